@@ -1,0 +1,92 @@
+"""Benchmark: one RewardShaper step plus one ball-game step, B trials x 4 agents.
+
+Reports milliseconds per batched step and the fraction of the matmul bound it reaches: the
+reservoir's multiply-adds per step divided by this machine's torch matmul rate, both measured in
+this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_res]`` per agent).
+A fraction of 1 would mean the step costs no more than its reservoir product.
+
+    python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.envs.ball import BallGame
+from bumarl.shaping.predictor import PredictorConfig
+from bumarl.shaping.shaper import RewardShaper, ShaperConfig
+
+
+def matmul_rate(batch: int, n_res: int, groups: int, repeats: int) -> float:
+    """Multiply-adds per second of the reservoir-shaped batched GEMM."""
+    h = torch.randn(groups, batch, n_res)
+    w = torch.randn(groups, n_res, n_res)
+    for _ in range(5):
+        torch.bmm(h, w)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        torch.bmm(h, w)
+    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--n-res", type=int, default=700)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    b, n = args.trials, BallGame.n_agents
+    cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=args.n_res)))
+    shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0)
+    env = BallGame(b)
+    gen = torch.Generator().manual_seed(0)
+    actions = torch.randn(args.steps, b, n, 2, generator=gen) * 2
+
+    def episode_start() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        shaper.reset()
+        obs = env.reset(seeds=list(range(b)))
+        r = torch.zeros(b, n, n)
+        return obs, r, torch.zeros(b, n, n, dtype=torch.bool)
+
+    obs, r_prev, mask = episode_start()
+    timed = 0.0
+    for k in range(args.steps + 20):
+        a = actions[k % args.steps]
+        start = time.perf_counter()
+        x = torch.cat([obs * 0.5, a / 5], -1)
+        shaper.shape(x, ~env.done)
+        shaper.update(r_prev, mask)
+        obs, reward, done = env.step(a)
+        r_prev = reward[:, None, :].expand(b, n, n)
+        mask = torch.ones(b, n, n, dtype=torch.bool)
+        if k >= 20:  # warm-up excluded
+            timed += time.perf_counter() - start
+        if bool(done.all()):
+            obs, r_prev, mask = episode_start()
+    step_s = timed / args.steps
+    rate = matmul_rate(b, args.n_res, n, repeats=50)
+    macs = shaper.predictor.reservoir.multiply_adds_per_step()  # type: ignore[union-attr]
+    bound_s = macs / rate
+    result = {
+        "trials": b,
+        "agents": n,
+        "n_res": args.n_res,
+        "threads": args.threads,
+        "ms_per_step": round(step_s * 1e3, 3),
+        "reservoir_mmacs_per_step": round(macs / 1e6, 1),
+        "matmul_gmacs_per_s": round(rate / 1e9, 1),
+        "matmul_bound_ms": round(bound_s * 1e3, 3),
+        "fraction_of_bound": round(bound_s / step_s, 3),
+    }
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

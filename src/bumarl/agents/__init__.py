@@ -1,0 +1,1 @@
+"""Learners and their feature extractors (reservoir, actor-critic)."""

@@ -1,0 +1,132 @@
+"""Statistics over independent trials, and the claims a run declares in ``summary.json``.
+
+The dissertation reports means with 95 % confidence intervals over trials (Fig. 2.6, 2.7) and
+t-tests between conditions (§2.5.1: the policy scales with and without interests, p ~ 1e-25).
+Every function here ignores NaN, the empty cells of the results contract (SPEC §6), so that a
+quantity not defined in some trials does not poison the others.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import stats
+
+Alternative = Literal["two-sided", "less", "greater"]
+"""Alternative hypothesis on ``a`` against ``b`` ("greater": mean of a > mean of b)."""
+
+
+def mean_ci(
+    x: ArrayLike, axis: int = 0, level: float = 0.95
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Mean and two-sided Student-t confidence interval over ``axis`` (the trials), NaN-safe.
+
+    ``mean ± t_{(1+level)/2, n-1} * s / sqrt(n)`` with ``s`` the sample standard deviation
+    (ddof 1) and ``n`` the number of non-NaN entries; the interval is NaN where ``n < 2`` and
+    the mean is NaN where ``n = 0``. Returns arrays of ``x``'s shape without ``axis``
+    (0-d for a 1-D ``x``; ``float()`` works on them).
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    a = np.asarray(x, dtype=np.float64)
+    n = np.sum(~np.isnan(a), axis=axis)
+    with warnings.catch_warnings():
+        # All-NaN slices and n < 2 are reported as NaN, which is the intended result.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(a, axis=axis)
+        sd = np.nanstd(a, axis=axis, ddof=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        half = stats.t.ppf(0.5 + level / 2.0, np.where(n >= 2, n - 1, np.nan)) * sd / np.sqrt(n)
+    return np.asarray(mean), np.asarray(mean - half), np.asarray(mean + half)
+
+
+def _finite(x: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=np.float64).ravel()
+    return a[~np.isnan(a)]
+
+
+def welch_ttest(
+    a: ArrayLike, b: ArrayLike, alternative: Alternative = "two-sided"
+) -> tuple[float, float]:
+    """Welch's unequal-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
+
+    ``t = (mean_a - mean_b) / sqrt(s_a^2/n_a + s_b^2/n_b)`` with Welch–Satterthwaite degrees of
+    freedom; NaN entries are dropped. Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
+    """
+    res = stats.ttest_ind(_finite(a), _finite(b), equal_var=False, alternative=alternative)
+    return float(res.statistic), float(res.pvalue)
+
+
+def student_ttest(
+    a: ArrayLike, b: ArrayLike, alternative: Alternative = "two-sided"
+) -> tuple[float, float]:
+    """Student's pooled-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
+
+    The dissertation's "t-test" of §2.5.1; NaN entries are dropped. Wraps
+    ``scipy.stats.ttest_ind(equal_var=True)``.
+    """
+    res = stats.ttest_ind(_finite(a), _finite(b), equal_var=True, alternative=alternative)
+    return float(res.statistic), float(res.pvalue)
+
+
+def spearman(
+    x: ArrayLike, y: ArrayLike, alternative: Alternative = "two-sided"
+) -> tuple[float, float]:
+    """Spearman rank correlation of paired ``x`` and ``y``; returns ``(rho, p)``.
+
+    Pairs with a NaN on either side are dropped (e.g. a trend of a metric over w_wm, Fig. 3.7).
+    """
+    xa = np.asarray(x, dtype=np.float64).ravel()
+    ya = np.asarray(y, dtype=np.float64).ravel()
+    if xa.shape != ya.shape:
+        raise ValueError(f"x and y must pair up, got {xa.shape} and {ya.shape}")
+    keep = ~(np.isnan(xa) | np.isnan(ya))
+    res = stats.spearmanr(xa[keep], ya[keep], alternative=alternative)
+    return float(res.statistic), float(res.pvalue)
+
+
+def _as_float(x: float | None) -> float | None:
+    return None if x is None else float(x)
+
+
+@dataclass
+class Claim:
+    """One checkable statement of a run, an entry of ``summary.json``'s ``claims`` (SPEC §6).
+
+    ``value`` is the measured statistic and ``threshold`` what it is compared with; the caller
+    decides ``holds`` (the direction of the comparison belongs to the claim). Types are
+    normalised on construction: ``holds`` becomes a Python ``bool`` (not ``numpy.bool_``,
+    which ``json`` cannot write), ``value``/``threshold`` Python floats or ``None``.
+    """
+
+    id: str
+    statement: str
+    statistic: str
+    value: float | None
+    threshold: float | None
+    holds: bool
+
+    def __post_init__(self) -> None:
+        self.value = _as_float(self.value)
+        self.threshold = _as_float(self.threshold)
+        self.holds = bool(self.holds)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form; a NaN or infinite value or threshold becomes ``None`` (null)."""
+
+        def clean(x: float | None) -> float | None:
+            return x if x is not None and math.isfinite(x) else None
+
+        return {
+            "id": self.id,
+            "statement": self.statement,
+            "statistic": self.statistic,
+            "value": clean(self.value),
+            "threshold": clean(self.threshold),
+            "holds": self.holds,
+        }

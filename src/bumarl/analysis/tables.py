@@ -1,0 +1,201 @@
+"""CSV tables of the results contract (SPEC §6), read and written with the standard library.
+
+A table in memory is a dict of columns (:data:`Table`): a column whose non-empty cells all
+parse as numbers is a float array with NaN for empty cells, any other column an array of
+strings. Files are written atomically (:func:`atomic_open`), so a crashed or interrupted run
+never leaves a half-written ``summary.json`` or figure behind; :class:`CsvAppender` grows a CSV
+row by row during a long run, so that the episodes finished so far survive a crash.
+
+Floats are written as the shortest decimal string that reads back to the same value (Python's
+``repr``; NumPy's ``str`` for NumPy floats, shortest for their own precision, so a float32 0.1
+is ``0.1``), hence statistics recomputed from a CSV equal those computed in memory. NaN and
+``None`` are written as empty cells, the contract's "not defined"; infinities are written as
+they are, for ``check_results.py`` to flag rather than for this module to hide.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import numbers
+import os
+import secrets
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+import numpy as np
+
+Table = dict[str, np.ndarray]
+"""Columns by name: float arrays (NaN = empty cell) or string arrays."""
+
+_CSV_FORMAT: dict[str, Any] = {"lineterminator": "\n"}
+
+
+@contextmanager
+def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path`` that replaces ``path`` only once fully written.
+
+    The temporary file lives in the same directory, so that ``os.replace`` is an atomic rename
+    on POSIX; it is flushed and fsync'ed before the rename, and removed if the body raises.
+    ``mode`` is ``"w"`` (text, ``newline=""`` for the csv module) or ``"wb"``. Missing parent
+    directories are created; permissions follow the umask.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    # os.open with mode 0o666 lets the umask decide the permissions, as for a plain open();
+    # tempfile.mkstemp would leave every output readable by its owner only (0o600).
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, mode, newline=None if mode == "wb" else "") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def format_cell(x: object) -> str:
+    """One CSV cell: empty for ``None``/NaN, exact shortest form for floats, ``str`` otherwise."""
+    if x is None:
+        return ""
+    if isinstance(x, str):
+        return x
+    if isinstance(x, np.floating):
+        return "" if np.isnan(x) else str(x)
+    if not isinstance(x, numbers.Number) and hasattr(x, "item"):
+        # 0-d NumPy arrays and torch scalars; float32 ones were handled above via np.floating.
+        x = x.item()
+    if isinstance(x, numbers.Integral):  # bools included: written as 1/0, read back as numbers
+        return str(int(x))
+    if isinstance(x, numbers.Real):
+        value = float(x)
+        return "" if math.isnan(value) else repr(value)
+    return str(x)
+
+
+def _check_width(row: Sequence[object], columns: Sequence[str]) -> None:
+    if len(row) != len(columns):
+        raise ValueError(f"row has {len(row)} cells, header {len(columns)}: {list(row)!r}")
+
+
+def write_csv(
+    path: str | os.PathLike[str], columns: Sequence[str], rows: Iterable[Sequence[object]]
+) -> Path:
+    """Write a header and ``rows`` to ``path`` atomically; returns the path.
+
+    Every row must have one cell per column; cells are formatted by :func:`format_cell`.
+    """
+    with atomic_open(path) as f:
+        writer = csv.writer(f, **_CSV_FORMAT)
+        writer.writerow(columns)
+        for row in rows:
+            _check_width(row, columns)
+            writer.writerow([format_cell(x) for x in row])
+    return Path(path)
+
+
+def _column(cells: list[str]) -> np.ndarray:
+    """A float column (NaN for empty cells) if every non-empty cell is a number, else strings."""
+    try:
+        return np.array([float(c) if c != "" else math.nan for c in cells], dtype=np.float64)
+    except ValueError:
+        return np.array(cells, dtype=str)
+
+
+def read_csv(path: str | os.PathLike[str]) -> Table:
+    """Read a CSV with a header row into columns (see :data:`Table`).
+
+    Integer columns such as ``trial`` or ``agent`` come back as floats too (NaN must fit);
+    cast them with ``astype(int)`` where needed.
+    """
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            raise ValueError(f"{path}: empty file, no header")
+        if len(set(header)) != len(header):
+            raise ValueError(f"{path}: duplicate column names in {header}")
+        cells: list[list[str]] = [[] for _ in header]
+        for row in reader:
+            if len(row) != len(header):
+                raise ValueError(
+                    f"{path} line {reader.line_num}: {len(row)} cells, header has {len(header)}"
+                )
+            for column, cell in zip(cells, row, strict=True):
+                column.append(cell)
+    return {name: _column(column) for name, column in zip(header, cells, strict=True)}
+
+
+class CsvAppender:
+    """Append rows to a CSV as a run produces them; the header is written once.
+
+    Re-opening an existing file (a resumed run) checks that its header matches ``columns`` and
+    drops a trailing partial line left by a crash mid-write, so the file stays parseable. Every
+    :meth:`append`/:meth:`extend` is flushed to the OS; :meth:`close` also fsyncs.
+
+    >>> with CsvAppender(path, ["trial", "episode", "return"]) as out:  # doctest: +SKIP
+    ...     out.append([0, 0, 1.5])
+    """
+
+    def __init__(self, path: str | os.PathLike[str], columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = list(columns)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_file():
+            self._repair_tail()
+        if self.path.is_file() and self.path.stat().st_size > 0:
+            with open(self.path, newline="") as f:
+                header = next(csv.reader(f), None)
+            if header != self.columns:
+                raise ValueError(f"{self.path}: header {header} differs from {self.columns}")
+            self._file = open(self.path, "a", newline="")
+            self._writer = csv.writer(self._file, **_CSV_FORMAT)
+        else:
+            self._file = open(self.path, "w", newline="")
+            self._writer = csv.writer(self._file, **_CSV_FORMAT)
+            self._writer.writerow(self.columns)
+            self._file.flush()
+
+    def _repair_tail(self) -> None:
+        """Truncate the file after its last newline (drops a row cut short by a crash)."""
+        with open(self.path, "rb+") as f:
+            data = f.read()
+            if not data.endswith(b"\n"):
+                f.truncate(data.rfind(b"\n") + 1)
+
+    def append(self, row: Sequence[object]) -> None:
+        """Write one row and flush it."""
+        self.extend([row])
+
+    def extend(self, rows: Iterable[Sequence[object]]) -> None:
+        """Write several rows (e.g. all agents of an episode) and flush once."""
+        for row in rows:
+            _check_width(row, self.columns)
+            self._writer.writerow([format_cell(x) for x in row])
+        self._file.flush()
+
+    def close(self) -> None:
+        """Flush, fsync and close the file (idempotent)."""
+        if not self._file.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+
+    def __enter__(self) -> CsvAppender:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,135 @@
+"""Command line: ``bumarl list | version | config | run | report``.
+
+Every error in what the user asked for (an unknown experiment, preset or ``--set`` key, a value
+of the wrong type or range, a non-empty output folder) exits with code 2 and one line naming
+what is wrong and what is allowed, before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from bumarl import __version__
+from bumarl.config import ConfigError, describe
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bumarl",
+        description="Bottom-up multi-agent RL: reproduce the dissertation's experiments.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("list", help="list the experiments and their presets")
+    sub.add_parser("version", help="print the version")
+
+    c = sub.add_parser("config", help="print an experiment's resolved config with help texts")
+    c.add_argument("experiment")
+    c.add_argument("--preset", default="quick")
+    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+
+    r = sub.add_parser("run", help="run an experiment and write the results contract")
+    r.add_argument("experiment", help="experiment name (see `bumarl list`)")
+    r.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
+    r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
+    r.add_argument("--episodes", type=int, help="episodes per trial (overrides the preset)")
+    r.add_argument("--seed", type=int, help="seed (overrides the preset)")
+    r.add_argument("--out", type=Path, help="output folder (default runs/EXPERIMENT-PRESET-TIME)")
+    r.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set shaper.interests.t_max=50 (repeatable)",
+    )
+    r.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    rep = sub.add_parser("report", help="rebuild summary, figures and report from a run's CSVs")
+    rep.add_argument("dir", type=Path)
+    return p
+
+
+def _cmd_list() -> None:
+    from bumarl.experiments.base import registry
+
+    for name, exp in sorted(registry().items()):
+        print(f"{name:16s} {exp.description}")
+        print(f"{'':16s} presets: {', '.join(exp.presets)}")
+
+
+def _cmd_config(args: argparse.Namespace) -> None:
+    from bumarl.config import to_dict
+    from bumarl.experiments.base import get_experiment, resolve_config
+
+    exp = get_experiment(args.experiment)
+    cfg = resolve_config(exp, args.preset, overrides=args.overrides)
+    flat: dict[str, object] = {}
+
+    def walk(d: dict[str, object], prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, prefix + k + ".")
+            else:
+                flat[prefix + k] = v
+
+    walk(to_dict(cfg), "")
+    for key, _, _, help_ in describe(exp.config_class):
+        print(f"{key} = {flat[key]!r}\n    {help_}")
+
+
+def _cmd_run(args: argparse.Namespace) -> None:
+    from bumarl.experiments import base
+
+    exp = base.get_experiment(args.experiment)
+    cfg = base.resolve_config(
+        exp,
+        args.preset,
+        trials=args.trials,
+        episodes=args.episodes,
+        seed=args.seed,
+        overrides=args.overrides,
+    )
+    out = args.out or Path("runs") / f"{exp.name}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    report = base.run(exp, args.preset, cfg, out, force=args.force, progress=not args.no_progress)
+    print(f"report: {report}")
+
+
+def _cmd_report(args: argparse.Namespace) -> None:
+    from bumarl.experiments import base
+
+    print(f"report: {base.report(args.dir)}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "list":
+            _cmd_list()
+        elif args.command == "version":
+            print(f"bumarl {__version__}")
+        elif args.command == "config":
+            _cmd_config(args)
+        elif args.command == "run":
+            _cmd_run(args)
+        elif args.command == "report":
+            _cmd_report(args)
+    except ConfigError as e:
+        print(f"bumarl: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        from bumarl.experiments.base import RunError
+
+        if not isinstance(e, RunError):
+            raise
+        print(f"bumarl: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

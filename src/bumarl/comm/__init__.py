@@ -1,0 +1,1 @@
+"""Reward exchange between agents (only scalar rewards are shared)."""

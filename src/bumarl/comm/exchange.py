@@ -1,0 +1,99 @@
+"""In-process reward exchange: what each agent receives of the others' scalar rewards.
+
+Alg. 1 lines 8-13: every agent publishes its reward ``r_{i,t}``; at step ``t`` it receives the
+previous step's rewards ``r~_{t-1} = r_{t-1} + eps``, ``eps ~ N(0, comm_noise^2)``, and
+zeros at ``t = 0``. A message may be dropped with probability ``drop_prob``; what was not
+received shows up as ``False`` in the mask, and the zeros of ``t = 0`` are masked too, so the
+reward predictor never learns from a reward that was not sent. An agent knows its own reward
+exactly: noise and drops apply to the others' rewards only.
+
+Noise and drops are drawn for a whole episode at :meth:`RewardExchange.reset`, one generator
+per trial, so that a batch of B trials equals B single runs stacked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bumarl.config import param
+from bumarl.rng import TrialRNG
+
+
+@dataclass(frozen=True)
+class CommConfig:
+    """Communication channel between the agents (dissertation §2.4.2)."""
+
+    noise: float = param(0.0, "standard deviation of the communication noise eps", low=0.0)
+    drop_prob: float = param(
+        0.0, "probability that one message (one reward to one agent) is lost", low=0.0, high=1.0
+    )
+
+
+class RewardExchange:
+    """Delivers ``r~_{t-1}`` to ``G`` receiving agents for ``B`` trials.
+
+    Args:
+        self_index: for each receiver, the index of its own reward among the N.
+        n_agents: N, the number of rewards published per step.
+        max_steps: the longest episode, to draw an episode's noise in one go.
+    """
+
+    def __init__(
+        self,
+        batch_size: int,
+        self_index: list[int],
+        n_agents: int,
+        max_steps: int,
+        config: CommConfig,
+        rng: TrialRNG,
+    ) -> None:
+        if len(rng) != batch_size:
+            raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
+        self.config, self.rng = config, rng
+        self.shape = (batch_size, len(self_index), n_agents)
+        self.max_steps = max_steps
+        own = torch.zeros(len(self_index), n_agents, dtype=torch.bool)
+        own[torch.arange(len(self_index)), torch.as_tensor(self_index)] = True
+        self._own = own
+        self._last: Tensor | None = None
+        self._t = 0
+        self._noise = torch.zeros(0)
+        self._drop = torch.zeros(0, dtype=torch.bool)
+
+    def reset(self) -> None:
+        """Episode start: forget the last rewards and draw this episode's noise and drops."""
+        self._last, self._t = None, 0
+        _, g, n = self.shape
+        steps = (self.max_steps, g, n)
+        # [B, T, G, N] per trial; drawn even when unused so that the streams do not depend on
+        # the config (changing the noise level does not change which messages are dropped).
+        self._noise = self.rng.normal(steps) * self.config.noise
+        self._drop = self.rng.uniform(steps) < self.config.drop_prob
+        self._noise = torch.where(self._own, 0.0, self._noise)
+        self._drop = self._drop & ~self._own
+
+    def publish(self, rewards: Tensor) -> None:
+        """Rewards of step t ``[B, N]``, as every agent publishes its own (Alg. 1 line 8)."""
+        b, _, n = self.shape
+        if tuple(rewards.shape) != (b, n):
+            raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
+        if not bool(torch.isfinite(rewards).all()):
+            bad = (~torch.isfinite(rewards)).nonzero()[0].tolist()
+            raise ValueError(
+                f"rewards must be finite: trial {bad[0]}, agent {bad[1]} published "
+                f"{rewards[bad[0], bad[1]].item()} at step {self._t}"
+            )
+        self._last = rewards
+        self._t += 1
+
+    def receive(self) -> tuple[Tensor, Tensor]:
+        """``(r~_{t-1} [B, G, N], mask [B, G, N])`` (Alg. 1 lines 9-13)."""
+        if self._last is None:
+            zeros = torch.zeros(self.shape)
+            return zeros, torch.zeros(self.shape, dtype=torch.bool)
+        k = min(self._t - 1, self.max_steps - 1)
+        r = self._last.to(self._noise.dtype).unsqueeze(1) + self._noise[:, k]
+        return r, ~self._drop[:, k]

@@ -1,0 +1,266 @@
+"""One config system: frozen dataclasses, a help text and an allowed range per field.
+
+Every config in bumarl is a frozen dataclass whose fields are declared with :func:`param`,
+which records a one-line help text and the allowed values. :func:`from_dict` builds a config
+from nested plain data (a preset, a ``--set key=value`` override, a ``config.yaml``) and
+validates every field once; errors are :class:`ConfigError` (a ``ValueError``) naming the field,
+the value and what is allowed, and unknown keys suggest the nearest valid one.
+
+>>> from dataclasses import dataclass
+>>> @dataclass(frozen=True)
+... class Toy:
+...     lr: float = param(1e-3, "learning rate", low=0.0, low_open=True)
+>>> from_dict(Toy, {"lr": 0.1}).lr
+0.1
+>>> from_dict(Toy, {"lrr": 0.1})
+Traceback (most recent call last):
+...
+bumarl.config.ConfigError: unknown key 'lrr' in Toy (did you mean 'lr'?); allowed: lr
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A config value or key is not allowed; the message names the key and what is allowed."""
+
+
+def param(
+    default: Any,
+    help: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    choices: Sequence[Any] | None = None,
+) -> Any:
+    """Declare a config field with its help text and allowed range (closed unless ``*_open``)."""
+    meta = {
+        "help": help,
+        "low": low,
+        "high": high,
+        "low_open": low_open,
+        "high_open": high_open,
+        "choices": tuple(choices) if choices is not None else None,
+    }
+    if dataclasses.is_dataclass(default) and not isinstance(default, type):
+        return dataclasses.field(default_factory=lambda: default, metadata=meta)
+    if isinstance(default, list | dict):
+        raise TypeError("mutable defaults are not allowed in a frozen config; use a tuple")
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _allowed(meta: Mapping[str, Any]) -> str:
+    if meta.get("choices") is not None:
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    parts = []
+    if meta.get("low") is not None:
+        parts.append(f"{'>' if meta['low_open'] else '>='} {meta['low']}")
+    if meta.get("high") is not None:
+        parts.append(f"{'<' if meta['high_open'] else '<='} {meta['high']}")
+    return " and ".join(parts) if parts else "any value of its type"
+
+
+def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
+    """Rows ``(key, type, default, help + allowed)`` for every (nested) field of ``cls``."""
+    rows = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        tp = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
+        if dataclasses.is_dataclass(tp):
+            rows.extend(describe(typing.cast(type, tp), key + "."))
+            continue
+        help_ = f.metadata.get("help", "")
+        rows.append((key, _type_name(tp), default, f"{help_} ({_allowed(f.metadata)})"))
+    return rows
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` (possibly a string from the command line) to the field type ``tp``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if isinstance(value, str):
+            value = [v for v in value.strip("()[] ").split(",") if v.strip()]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        elem = args[0] if args else Any
+        return tuple(_coerce(v, elem, key) for v in value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        try:
+            out = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+        if math.isnan(out):
+            raise ConfigError(f"{key}: NaN is not allowed")
+        return out
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")
+
+
+def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
+    if value is None:
+        return
+    items = value if isinstance(value, tuple) else (value,)
+    if meta.get("choices") is not None and any(v not in meta["choices"] for v in items):
+        raise ConfigError(f"{key}={value!r} is not allowed; allowed: {_allowed(meta)}")
+    for v in items:
+        if not isinstance(v, int | float) or isinstance(v, bool):
+            continue
+        low, high = meta.get("low"), meta.get("high")
+        bad_low = low is not None and (v <= low if meta["low_open"] else v < low)
+        bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
+        if bad_low or bad_high:
+            raise ConfigError(f"{key}={value!r} is out of range; allowed: {_allowed(meta)}")
+
+
+def validate(cfg: Any, prefix: str = "") -> None:
+    """Check every field of a (nested) config instance against its declared range."""
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            validate(v, prefix + f.name + ".")
+        else:
+            _check_range(v, f.metadata, prefix + f.name)
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+    """Build and validate a config of type ``cls`` from nested plain data.
+
+    Missing keys take their defaults. Raises :class:`ConfigError` on an unknown key (with the
+    nearest valid key suggested), a value of the wrong type or a value out of range.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: expected a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(typing.cast(Any, cls))}
+    kwargs: dict[str, Any] = {}
+    for k, v in data.items():
+        if k not in fields:
+            near = difflib.get_close_matches(str(k), list(fields), n=1)
+            hint = f" (did you mean {prefix + near[0]!r}?)" if near else ""
+            raise ConfigError(
+                f"unknown key {prefix + str(k)!r} in {cls.__name__}{hint}; "
+                f"allowed: {', '.join(fields)}"
+            )
+        tp = hints[k]
+        if dataclasses.is_dataclass(tp):
+            kwargs[k] = from_dict(typing.cast(type, tp), v, prefix + k + ".")
+        else:
+            kwargs[k] = _coerce(v, tp, prefix + k)
+    cfg = cls(**kwargs)
+    validate(cfg, prefix)
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain data of a config (tuples become lists), ready for YAML."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Turn ``["a.b=1", "c=x"]`` into nested ``{"a": {"b": "1"}, "c": "x"}`` (strings kept)."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError(f"--set expects key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        parts = key.strip().split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {p!r} is not a section")
+        node[parts[-1]] = value.strip()
+    return out
+
+
+def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge: values of ``over`` win; nested mappings are merged."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def dump_yaml(cfg: Any) -> str:
+    """The resolved config as YAML text (``config.yaml`` of the results contract)."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def load_yaml(text: str) -> dict[str, Any]:
+    """Parse YAML text written by :func:`dump_yaml` back to nested plain data."""
+    data = yaml.safe_load(text)
+    if not isinstance(data, dict):
+        raise ConfigError("config.yaml does not hold a mapping")
+    return data

@@ -1,0 +1,1 @@
+"""Stochastic dynamics models with bias-variance meta-optimisation (dissertation chapter 3)."""

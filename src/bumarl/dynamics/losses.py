@@ -1,0 +1,155 @@
+"""Bias-variance losses and meta-objectives of dissertation chapter 3 (SPEC §2).
+
+Pure functions on per-sample losses ``l`` of shape ``[..., n]``: the last dimension is the
+batch of samples, every leading dimension is kept (e.g. ``[E, n]`` for a sweep of E models
+trained in one vectorised pass). ``alpha`` may be a float or a tensor broadcastable to the
+leading shape, so that each model of a sweep has its own trade-off.
+
+- :func:`gaussian_nll`: ``-ln p_m(s' | s, a)`` of a diagonal Gaussian (the term of eq. 3.1).
+- :func:`utopia_shift`: ``l_i = NLL_i - u`` with ``u = min_i NLL_i`` detached (eq. 3.6).
+- :func:`mean_loss` (eq. 3.5) and :func:`worst_loss` (``L_worst = max_i l_i``, below eq. 3.7).
+- :func:`idmo_loss`: ``L_mean + alpha * L_worst`` (eq. 3.7).
+- :func:`spmo_loss`: ``max(L_mean, alpha * L_worst) + beta * (L_mean + alpha * L_worst)``
+  (eq. 3.8).
+- :func:`weighted_meta_objective` (eq. 3.17) and :func:`longterm_meta_objective` (eq. 3.18,
+  the outer average over validation windows; the windows' NLLs come from
+  :meth:`bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`).
+
+``alpha`` is restricted to [0, 1] as in §3.4.3 (at ``alpha >= 1`` SPMO degenerates to IDMO).
+NaN inputs raise ``ValueError`` naming the argument, so a diverged model fails loudly instead
+of silently training on NaN.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def _reject_nan(**tensors: Tensor) -> None:
+    """Raise ValueError naming the first argument that contains a NaN."""
+    for name, t in tensors.items():
+        if bool(torch.isnan(t).any()):
+            raise ValueError(f"{name} contains NaN")
+
+
+def _check_losses(l: Tensor) -> None:  # noqa: E741 (l: the dissertation's symbol)
+    if l.dim() < 1 or l.shape[-1] == 0:
+        raise ValueError(
+            f"l must have a non-empty last (sample) dimension, got shape {tuple(l.shape)}"
+        )
+    _reject_nan(l=l)
+
+
+def _check_alpha(alpha: float | Tensor, lead: torch.Size) -> None:
+    if isinstance(alpha, Tensor):
+        # NaN fails both comparisons, so it is rejected here too.
+        if not bool(((alpha >= 0.0) & (alpha <= 1.0)).all()):
+            raise ValueError("alpha must lie in [0, 1] (no NaN)")
+        try:
+            shape = torch.broadcast_shapes(alpha.shape, lead)
+        except RuntimeError as err:
+            raise ValueError(
+                f"alpha of shape {tuple(alpha.shape)} does not broadcast to the leading "
+                f"shape {tuple(lead)} of l"
+            ) from err
+        if shape != lead:
+            raise ValueError(
+                f"alpha of shape {tuple(alpha.shape)} would enlarge the leading shape "
+                f"{tuple(lead)} of l"
+            )
+    elif not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must lie in [0, 1], got {alpha}")
+
+
+def gaussian_nll(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
+    """Per-sample NLL of a diagonal Gaussian, summed over the last (state) dimension.
+
+    ``sum_j 0.5 * (log(2 pi) + log_var_j + (target_j - mean_j)^2 / exp(log_var_j))``, the
+    ``-ln p_m(s_{i+1} | s_i, a_i; theta)`` of eq. 3.1 / 3.6. All three inputs have shape
+    ``[..., dim]``; the result has shape ``[...]``.
+    """
+    if not (mean.shape == log_var.shape == target.shape):
+        raise ValueError(
+            "mean, log_var and target must have the same shape, got "
+            f"{tuple(mean.shape)}, {tuple(log_var.shape)}, {tuple(target.shape)}"
+        )
+    _reject_nan(mean=mean, log_var=log_var, target=target)
+    sq = (target - mean).square() * torch.exp(-log_var)
+    return (0.5 * (log_var + sq) + _HALF_LOG_2PI).sum(dim=-1)
+
+
+def utopia_shift(nll: Tensor) -> Tensor:
+    """``l_i = NLL_i - u`` with the utopia point ``u = min_i NLL_i`` over the last dim (eq. 3.6).
+
+    ``u`` is detached: it is a reference point of the scalarisation, not an objective, so no
+    gradient flows through the minimising sample's second appearance. ``l >= 0``.
+    """
+    _check_losses(nll)
+    return nll - nll.detach().amin(dim=-1, keepdim=True)
+
+
+def mean_loss(l: Tensor) -> Tensor:  # noqa: E741
+    """``L_mean = (1/N) sum_i l_i`` over the last dimension (eq. 3.5)."""
+    _check_losses(l)
+    return l.mean(dim=-1)
+
+
+def worst_loss(l: Tensor) -> Tensor:  # noqa: E741
+    """``L_worst = max_i l_i`` over the last dimension (defined below eq. 3.7)."""
+    _check_losses(l)
+    return l.amax(dim=-1)
+
+
+def idmo_loss(l: Tensor, alpha: float | Tensor) -> Tensor:  # noqa: E741
+    """Inter-data MOO loss ``L_mean + alpha * L_worst`` (eq. 3.7), alpha in [0, 1]."""
+    _check_losses(l)
+    _check_alpha(alpha, l.shape[:-1])
+    return l.mean(dim=-1) + alpha * l.amax(dim=-1)
+
+
+def spmo_loss(l: Tensor, alpha: float | Tensor, beta: float) -> Tensor:  # noqa: E741
+    """Statistics-perspective MOO loss (eq. 3.8), alpha in [0, 1], beta >= 0.
+
+    ``max(L_mean, alpha * L_worst) + beta * (L_mean + alpha * L_worst)``: the max picks, per
+    batch, whichever of the two statistics is currently dominant, so its gradient flows through
+    one of them only; the ``beta`` term is the augmentation of the Tchebycheff scalarisation.
+    """
+    _check_losses(l)
+    _check_alpha(alpha, l.shape[:-1])
+    if not beta >= 0.0:
+        raise ValueError(f"beta must be >= 0, got {beta}")
+    l_mean = l.mean(dim=-1)
+    weighted_worst = alpha * l.amax(dim=-1)
+    return torch.maximum(l_mean, weighted_worst) + beta * (l_mean + weighted_worst)
+
+
+def weighted_meta_objective(
+    l_mean: float | Tensor, l_worst: float | Tensor, w_wm: float
+) -> float | Tensor:
+    """``(1 - w_wm) * L_mean(D_val) + w_wm * L_worst(D_val)`` (eq. 3.17), w_wm in [0, 1].
+
+    ``l_mean`` and ``l_worst`` are the statistics over the whole validation set (SPEC §2).
+    """
+    if not 0.0 <= w_wm <= 1.0:
+        raise ValueError(f"w_wm must lie in [0, 1], got {w_wm}")
+    for name, value in (("l_mean", l_mean), ("l_worst", l_worst)):
+        if isinstance(value, Tensor):
+            _reject_nan(**{name: value})
+        elif math.isnan(value):
+            raise ValueError(f"{name} is NaN")
+    return (1.0 - w_wm) * l_mean + w_wm * l_worst
+
+
+def longterm_meta_objective(window_nll: Tensor) -> Tensor:
+    """``(1/K) sum_k l^{(H,k)}`` over the last dimension of K window NLLs (eq. 3.18).
+
+    ``l^{(H,k)} = NLL^{(H,k)} - u`` as printed in eq. 3.18; ``u`` is read as the utopia point
+    of eq. 3.6 taken over the K windows (their minimum), the same shift as every other loss of
+    the chapter.
+    """
+    return mean_loss(utopia_shift(window_nll))

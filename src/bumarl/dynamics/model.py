@@ -1,0 +1,227 @@
+"""Batched diagonal-Gaussian dynamics model ``p_m(s' | s, a; theta)`` (SPEC §2, dissertation 3.5.1).
+
+An MLP (3 hidden layers x 100, ReLU, as in §3.5.1) maps the normalised ``(s, a)`` to the mean
+and log-variance of the normalised state difference ``s' - s``. One instance holds ``E``
+independent models: every weight is ``[E, in, out]`` and every layer is one ``torch.baddbmm``,
+so a whole sweep (or the twin models of eq. 3.14) trains in one vectorised pass; all tensors are
+batch-first ``[E, n, dim]``. Summing the per-model losses before ``backward`` keeps the models
+independent, since each parameter slice only receives its own model's gradient (use
+``TAdam(..., n_batch_dims=1)`` so that t-Adam's weights are per model too).
+
+Log-variance soft bounds follow PETS (Chua et al. 2018) and mbrl-lib's ``GaussianMLP``: the raw
+output is squashed between learnable per-dimension bounds,
+``lv = max_lv - softplus(max_lv - raw)``, then ``lv = min_lv + softplus(lv - min_lv)``,
+with defaults ``max_lv = 0.5`` and ``min_lv = -10`` (PETS' initial values, also mbrl-lib's),
+both in the normalised delta space. The bounds are soft: the result may pass ``max_lv`` by
+``softplus(min_lv - max_lv)`` (~3e-5 at the defaults).
+:meth:`GaussianDynamicsModel.log_var_bound_penalty` is PETS' term that keeps the learnable
+bounds tight (PETS weights it by 0.01); the caller decides whether to add it, since the
+dissertation's losses (eq. 3.5-3.8) do not contain it.
+
+:meth:`GaussianDynamicsModel.rollout_nll` is the inner part of eq. 3.18. Index reading (SPEC
+§2): a window holds ``s_0..s_H`` and ``a_0..a_{H-1}``; the mean prediction is rolled ``H - 1``
+steps open-loop from ``s_0`` and the NLL of the true ``s_H`` is scored, so ``H = 1`` is the
+one-step NLL (eq. 3.18 as printed would score ``s_{H+1}``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from bumarl.dynamics.losses import gaussian_nll
+
+# Standard deviations below this are treated as constant features and left unscaled (the
+# PETS / mbrl-lib normaliser rule): dividing by ~0 would blow up any value unseen in the fit.
+_MIN_STD = 1e-6
+
+
+class BatchedLinear(nn.Module):
+    """``E`` independent affine maps ``x [E, n, in] -> [E, n, out]`` in one ``baddbmm``.
+
+    Initialised per model like ``nn.Linear``: weights and biases ~ U(-1/sqrt(in), 1/sqrt(in)).
+    """
+
+    def __init__(self, n_models: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(
+            torch.empty(n_models, in_features, out_features).uniform_(-bound, bound)
+        )
+        self.bias = nn.Parameter(torch.empty(n_models, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def _positive_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+def _check_shape(name: str, t: Tensor, shape: tuple[int, ...]) -> None:
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+
+
+class GaussianDynamicsModel(nn.Module):
+    """``E`` independent diagonal-Gaussian models of ``s' | s, a`` predicting ``s' - s``.
+
+    Args:
+        obs_dim: state dimension (>= 1).
+        act_dim: action dimension (>= 1; one-hot for discrete actions).
+        n_models: number ``E`` of independent models held in the batch dimension.
+        hidden: widths of the hidden layers (default three layers of 100, §3.5.1).
+        activation: factory of the hidden activation module (default ``nn.ReLU``).
+        min_log_var, max_log_var: initial soft bounds of the log-variance in normalised delta
+            units (PETS / mbrl-lib defaults -10 and 0.5); learnable, one per model and dimension.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        n_models: int = 1,
+        hidden: Sequence[int] = (100, 100, 100),
+        activation: Callable[[], nn.Module] = nn.ReLU,
+        min_log_var: float = -10.0,
+        max_log_var: float = 0.5,
+    ) -> None:
+        super().__init__()
+        _positive_int("obs_dim", obs_dim)
+        _positive_int("act_dim", act_dim)
+        _positive_int("n_models", n_models)
+        for width in hidden:
+            _positive_int("hidden width", width)
+        if not min_log_var < max_log_var:
+            raise ValueError(
+                f"min_log_var must be < max_log_var, got {min_log_var} and {max_log_var}"
+            )
+        self.obs_dim, self.act_dim, self.n_models = obs_dim, act_dim, n_models
+        in_dim = obs_dim + act_dim
+        widths = [in_dim, *hidden]
+        self.hidden_layers = nn.ModuleList(
+            BatchedLinear(n_models, a, b) for a, b in itertools.pairwise(widths)
+        )
+        self.output_layer = BatchedLinear(n_models, widths[-1], 2 * obs_dim)
+        self.activation = activation()
+        self.max_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(max_log_var)))
+        self.min_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(min_log_var)))
+        # Identity normalisation until set_normalizer is called.
+        self.input_mean: Tensor
+        self.input_std: Tensor
+        self.delta_mean: Tensor
+        self.delta_std: Tensor
+        self.register_buffer("input_mean", torch.zeros(n_models, 1, in_dim))
+        self.register_buffer("input_std", torch.ones(n_models, 1, in_dim))
+        self.register_buffer("delta_mean", torch.zeros(n_models, 1, obs_dim))
+        self.register_buffer("delta_std", torch.ones(n_models, 1, obs_dim))
+
+    @torch.no_grad()
+    def set_normalizer(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
+        """Fit the input and delta normalisation from transitions (typically the training set).
+
+        Shapes ``[n, dim]`` (one fit shared by all E models) or ``[E, n, dim]`` (one per model).
+        Stores the mean and the population std of ``(s, a)`` and of ``s' - s`` as buffers; a
+        std below 1e-6 (a constant feature) is replaced by 1.
+        """
+        per_model = states.dim() == 3 and states.shape[0] == self.n_models
+        if not (states.dim() == 2 or per_model) or states.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"states must be [n, obs_dim={self.obs_dim}] or [E={self.n_models}, n, obs_dim], "
+                f"got {tuple(states.shape)}"
+            )
+        _check_shape("actions", actions, (*states.shape[:-1], self.act_dim))
+        _check_shape("next_states", next_states, tuple(states.shape))
+        if states.shape[-2] == 0:
+            raise ValueError("set_normalizer needs at least one transition")
+        inputs = torch.cat([states, actions], dim=-1)
+        deltas = next_states - states
+        for mean_buf, std_buf, data in (
+            (self.input_mean, self.input_std, inputs),
+            (self.delta_mean, self.delta_std, deltas),
+        ):
+            mean = data.mean(dim=-2, keepdim=True)
+            std = data.std(dim=-2, keepdim=True, correction=0)
+            std = torch.where(std < _MIN_STD, torch.ones_like(std), std)
+            mean_buf.copy_(mean.expand_as(mean_buf))
+            std_buf.copy_(std.expand_as(std_buf))
+
+    def _check_batch(self, obs: Tensor, act: Tensor) -> None:
+        if obs.dim() != 3 or obs.shape[0] != self.n_models or obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"obs must be [E={self.n_models}, n, obs_dim={self.obs_dim}], "
+                f"got {tuple(obs.shape)}"
+            )
+        _check_shape("act", act, (*obs.shape[:-1], self.act_dim))
+
+    def _predict_delta(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and log-variance of ``s' - s`` in original units, both ``[E, n, obs_dim]``."""
+        self._check_batch(obs, act)
+        h = (torch.cat([obs, act], dim=-1) - self.input_mean) / self.input_std
+        for layer in self.hidden_layers:
+            h = self.activation(layer(h))
+        mean_n, raw_log_var = self.output_layer(h).split(self.obs_dim, dim=-1)
+        log_var_n = self.max_log_var - F.softplus(self.max_log_var - raw_log_var)
+        log_var_n = self.min_log_var + F.softplus(log_var_n - self.min_log_var)
+        # Undo the delta normalisation: x = mu + std * z, so log var_x = log var_z + 2 log std.
+        mean = self.delta_mean + self.delta_std * mean_n
+        log_var = log_var_n + 2.0 * torch.log(self.delta_std)
+        return mean, log_var
+
+    def forward(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
+        """``obs [E, n, obs_dim], act [E, n, act_dim] -> (mean of s', log-variance of s')``."""
+        delta_mean, log_var = self._predict_delta(obs, act)
+        return obs + delta_mean, log_var
+
+    def predict_mean(self, obs: Tensor, act: Tensor) -> Tensor:
+        """``E[p_m(. | s, a)]``, ``[E, n, obs_dim]``: the step of an open-loop mean rollout."""
+        return self(obs, act)[0]
+
+    def nll(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
+        """Per-sample ``-ln p_m(s' | s, a)`` (eq. 3.1), ``[E, n]``.
+
+        Scored on the delta ``s' - s`` (the same density, since ``s`` is given), which avoids
+        cancellation when ``|s|`` is large compared with the predicted change.
+        """
+        delta_mean, log_var = self._predict_delta(obs, act)
+        _check_shape("next_obs", next_obs, tuple(obs.shape))
+        return gaussian_nll(delta_mean, log_var, next_obs - obs)
+
+    def rollout_nll(self, obs_window: Tensor, act_window: Tensor) -> Tensor:
+        """NLL of the true ``s_H`` after an ``H - 1``-step open-loop mean rollout (eq. 3.18).
+
+        ``obs_window [E, K, H+1, obs_dim]`` holds ``s_0..s_H`` and ``act_window
+        [E, K, H, act_dim]`` the recorded ``a_0..a_{H-1}`` of K windows; returns ``[E, K]``.
+        ``s_bar_0 = s_0``, ``s_bar_{h+1} = E[p_m(. | s_bar_h, a_h)]``, and the result is
+        ``-ln p_m(s_H | s_bar_{H-1}, a_{H-1})``; ``H = 1`` gives the one-step :meth:`nll`.
+        """
+        if obs_window.dim() != 4 or act_window.dim() != 4:
+            raise ValueError(
+                "obs_window must be [E, K, H+1, obs_dim] and act_window [E, K, H, act_dim], got "
+                f"{tuple(obs_window.shape)} and {tuple(act_window.shape)}"
+            )
+        horizon = act_window.shape[2]
+        if horizon < 1 or obs_window.shape[2] != horizon + 1:
+            raise ValueError(
+                f"obs_window needs H+1 states for the H={horizon} actions of act_window "
+                f"(H >= 1), got {obs_window.shape[2]}"
+            )
+        if obs_window.shape[:2] != act_window.shape[:2]:
+            raise ValueError(
+                f"obs_window and act_window disagree on [E, K]: {tuple(obs_window.shape[:2])} "
+                f"vs {tuple(act_window.shape[:2])}"
+            )
+        state = obs_window[:, :, 0]
+        for h in range(horizon - 1):
+            state = self.predict_mean(state, act_window[:, :, h])
+        return self.nll(state, act_window[:, :, horizon - 1], obs_window[:, :, horizon])
+
+    def log_var_bound_penalty(self) -> Tensor:
+        """PETS' ``sum(max_log_var) - sum(min_log_var)`` per model, ``[E]`` (module docstring)."""
+        return (self.max_log_var - self.min_log_var).sum(dim=(-2, -1))

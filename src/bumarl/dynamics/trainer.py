@@ -1,0 +1,261 @@
+"""Epoch loop for E stochastic dynamics models trained in one vectorised pass (SPEC §2).
+
+:class:`ModelTrainer` owns the epochs over a dataset of transitions (the ``ModelTrainer`` of
+mbrl-lib, STYLE.md): minibatches, the per-sample losses of eq. 3.5-3.8, t-Adam (SPEC §3), the
+validation meta-objective and the per-epoch logs. ``E`` independent trials (seeds, or settings
+of a sweep) share one :class:`~bumarl.dynamics.model.GaussianDynamicsModel`:
+
+- fixed alpha (``meta_optimize = False``): ``E`` rows trained with ``mean`` (eq. 3.5),
+  ``worst`` (below eq. 3.7), ``idmo`` (eq. 3.7) or ``spmo`` (eq. 3.8) at ``config.alpha``;
+- meta-optimised alpha (``IDMO+MO`` / ``SPMO+MO``, §3.5.1): ``(1 + n_alpha_samples) * E`` twin
+  rows driven by :class:`~bumarl.dynamics.meta.TwinMetaOptimizer` (eq. 3.9-3.14).
+
+Randomness is per trial (:class:`~bumarl.rng.TrialRNG`): trial ``e`` draws its initial weights,
+its meta-policy, its minibatch order and its alphas from generators seeded by
+``(seed, stream, trial_offset + e)``, so a batch of E trials reproduces E separate runs. The
+minibatch order is one permutation per trial and epoch (drawn at the epoch's start); the twins
+of a trial share it (common random numbers), so ``dL`` of eq. 3.13 reflects alpha and not the
+order of the data. The last ``n mod batch_size`` transitions of each permutation are dropped, so
+that every minibatch's worst loss is a maximum over the same number of samples.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bumarl.config import param
+from bumarl.dynamics.losses import idmo_loss, mean_loss, spmo_loss, utopia_shift, worst_loss
+from bumarl.dynamics.meta import (
+    BetaMetaPolicy,
+    MetaConfig,
+    MetaObjective,
+    TwinMetaOptimizer,
+    uniform_per_trial_,
+)
+from bumarl.dynamics.model import BatchedLinear, GaussianDynamicsModel
+from bumarl.optim.tadam import TAdam
+from bumarl.rng import TrialRNG
+
+# TrialRNG streams of this module: one purpose each, so that changing one use of randomness
+# (e.g. n_alpha_samples) leaves the others' draws unchanged.
+_STREAM_MODEL_INIT, _STREAM_POLICY_INIT, _STREAM_ORDER, _STREAM_ALPHA = 30, 31, 32, 33
+
+
+@dataclass(frozen=True)
+class TrainerConfig:
+    """Model learning of chapter 3 (§3.5.1; defaults: Table 3.3, the lunar data set)."""
+
+    loss: str = param(
+        "mean",
+        "training loss: mean (eq. 3.5), worst, idmo (eq. 3.7) or spmo (eq. 3.8)",
+        choices=("mean", "worst", "idmo", "spmo"),
+    )
+    alpha: float = param(0.5, "fixed alpha of idmo / spmo without meta_optimize", low=0.0, high=1.0)
+    meta_optimize: bool = param(
+        False, "meta-optimise alpha with twin models (IDMO+MO / SPMO+MO; idmo or spmo only)"
+    )
+    beta: float = param(1e-4, "beta of SPMO (eq. 3.8; Tables 3.3 and 3.4)", low=0.0)
+    lr: float = param(
+        1e-4, "model learning rate (Table 3.3 lunar 1e-4; Table 3.4 tag 1e-5)", low=0.0
+    )
+    batch_size: int = param(64, "minibatch size (Table 3.3 lunar 64; Table 3.4 tag 32)", low=1)
+    k_dof: float = param(
+        1.0,
+        "t-Adam degrees of freedom per element of the model (inf = Adam)",
+        low=0.0,
+        low_open=True,
+    )
+    hidden: tuple[int, ...] = param((100, 100, 100), "hidden widths of the model (§3.5.1)", low=1)
+    min_log_var: float = param(-10.0, "initial soft lower bound of the normalised log-variance")
+    max_log_var: float = param(0.5, "initial soft upper bound of the normalised log-variance")
+    meta: MetaConfig = param(MetaConfig(), "meta-policy and twin meta-optimiser")
+
+
+@dataclass(frozen=True)
+class EpochLog:
+    """One epoch, per trial (each ``[E]``; the columns of ``epochs.csv``, SPEC §6).
+
+    ``alpha_mean`` / ``alpha_sample``: ``E[pi]`` and the drawn alpha (meta, see
+    :class:`~bumarl.dynamics.meta.MetaEpochResult`), the fixed alpha twice (fixed idmo / spmo),
+    NaN for ``mean`` / ``worst``. ``train_mean`` / ``train_worst``: the epoch's average over
+    minibatches of the utopia-shifted ``L_mean`` and ``L_worst`` (eq. 3.5-3.6) of the model that
+    continues. ``val_meta``: its meta-objective. ``delta_meta``: ``dL`` of eq. 3.13 (NaN without
+    meta-optimisation).
+    """
+
+    alpha_mean: Tensor
+    alpha_sample: Tensor
+    train_mean: Tensor
+    train_worst: Tensor
+    val_meta: Tensor
+    delta_meta: Tensor
+
+
+class ModelTrainer:
+    """Train ``n_trials`` independent dynamics models (or twin pairs) in lock-step.
+
+    Args:
+        train_data: ``(obs, act, next_obs)``, each ``[n, dim]`` (shared by the trials) or
+            ``[E, n, dim]`` (one training set per trial); also fits the normalisers.
+        meta_objective: ``(model, rows) -> [R]`` (:mod:`bumarl.dynamics.meta`); the
+            meta-optimiser's objective and the ``val_meta`` log in every mode.
+        config: the hyper-parameters.
+        n_trials: ``E``.
+        seed, trial_offset: trial ``e`` uses the streams of trial ``trial_offset + e`` (module
+            docstring), so trials can be split over several batches.
+        dtype, device: of the model, the meta-policy and the data.
+    """
+
+    def __init__(
+        self,
+        train_data: Sequence[Tensor],
+        meta_objective: MetaObjective,
+        config: TrainerConfig,
+        n_trials: int = 1,
+        seed: int = 0,
+        trial_offset: int = 0,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if config.meta_optimize and config.loss not in ("idmo", "spmo"):
+            raise ValueError(f"meta_optimize needs loss idmo or spmo, got {config.loss!r}")
+        obs, act, next_obs = (torch.as_tensor(t, dtype=dtype, device=device) for t in train_data)
+        per_trial = obs.dim() == 3
+        if obs.dim() not in (2, 3) or (per_trial and obs.shape[0] != n_trials):
+            raise ValueError(
+                f"train_data must be [n, dim] or [E={n_trials}, n, dim], got {tuple(obs.shape)}"
+            )
+        n = obs.shape[-2]
+        if n < config.batch_size:
+            raise ValueError(f"{n} transitions do not fill one minibatch of {config.batch_size}")
+        self.config, self.meta_objective, self.n_trials = config, meta_objective, n_trials
+        self.n_batches = n // config.batch_size
+        n_slots = 1 + config.meta.n_alpha_samples if config.meta_optimize else 1
+        n_rows = n_slots * n_trials
+        self.rows = torch.arange(n_rows, device=device) % n_trials
+        # Shared data are one "trial" of data that every row indexes.
+        self._data = [t if per_trial else t.unsqueeze(0) for t in (obs, act, next_obs)]
+        self._data_row = self.rows if per_trial else torch.zeros_like(self.rows)
+
+        def rng(stream: int) -> TrialRNG:
+            return TrialRNG(seed, n_trials, stream, trial_offset)
+
+        self.model = GaussianDynamicsModel(
+            obs.shape[-1],
+            act.shape[-1],
+            n_rows,
+            config.hidden,
+            min_log_var=config.min_log_var,
+            max_log_var=config.max_log_var,
+        ).to(dtype=dtype, device=device)
+        init_rng = rng(_STREAM_MODEL_INIT)
+        for layer in self.model.modules():
+            if isinstance(layer, BatchedLinear):
+                # nn.Linear's bound, as in BatchedLinear, drawn per trial.
+                bound = 1.0 / math.sqrt(layer.weight.shape[1])
+                uniform_per_trial_(layer.weight, bound, init_rng.generators)
+                uniform_per_trial_(layer.bias, bound, init_rng.generators)
+        self.model.set_normalizer(*(t[self._data_row] if per_trial else t[0] for t in self._data))
+        self.optimizer = TAdam(
+            self.model.parameters(), lr=config.lr, k_dof=config.k_dof, n_batch_dims=1
+        )
+        self._order_rng = rng(_STREAM_ORDER)
+        self.meta: TwinMetaOptimizer | None = None
+        if config.meta_optimize:
+            policy = BetaMetaPolicy(
+                n_trials,
+                config.meta.hidden,
+                config.meta.init_concentration,
+                config.meta.output_scale,
+                generators=rng(_STREAM_POLICY_INIT).generators,
+            ).to(dtype=dtype, device=device)
+            self.meta = TwinMetaOptimizer(
+                self.model,
+                self.optimizer,
+                policy,
+                meta_objective,
+                config.meta,
+                generators=rng(_STREAM_ALPHA).generators,
+            )
+
+    def _batch_loss(self, l: Tensor, alpha: Tensor) -> Tensor:  # noqa: E741
+        """The configured loss of every row, ``[R]``, from shifted per-sample losses ``[R, b]``."""
+        loss = self.config.loss
+        if loss == "mean":
+            return mean_loss(l)
+        if loss == "worst":
+            return worst_loss(l)
+        if loss == "idmo":
+            return idmo_loss(l, alpha)
+        return spmo_loss(l, alpha, self.config.beta)
+
+    def _train_epoch(self, alpha_rows: Tensor) -> Tensor:
+        """One pass over the training set for every row; ``[R, 2]`` epoch-mean L_mean, L_worst.
+
+        Rows are independent: the per-row losses are summed before ``backward``, so each row's
+        parameters receive only their own gradient, and t-Adam is per row (``n_batch_dims=1``).
+        """
+        b, n_batches = self.config.batch_size, self.n_batches
+        perms = torch.stack(
+            [
+                torch.randperm(self._data[0].shape[1], generator=g)
+                for g in self._order_rng.generators
+            ]
+        ).to(self.rows.device)
+        order = perms[:, : n_batches * b].view(self.n_trials, n_batches, b)[self.rows]
+        stats = torch.zeros(self.rows.shape[0], 2, dtype=alpha_rows.dtype, device=self.rows.device)
+        data_row = self._data_row.unsqueeze(1)
+        for j in range(n_batches):
+            obs, act, next_obs = (t[data_row, order[:, j]] for t in self._data)
+            l = utopia_shift(self.model.nll(obs, act, next_obs))  # noqa: E741
+            self.optimizer.zero_grad(set_to_none=True)
+            self._batch_loss(l, alpha_rows).sum().backward()
+            self.optimizer.step()
+            with torch.no_grad():
+                stats += torch.stack([l.mean(dim=-1), l.amax(dim=-1)], dim=-1)
+        return stats / n_batches
+
+    def run_epoch(self) -> EpochLog:
+        """Train one epoch (with one meta-step when meta-optimising) and return its log."""
+        dtype, device = self.model.output_layer.weight.dtype, self.rows.device
+        if self.meta is not None:
+            result = self.meta.epoch(self._train_epoch)
+            return EpochLog(
+                alpha_mean=result.alpha_mean,
+                alpha_sample=result.alpha_sample,
+                train_mean=result.train_stats[:, 0],
+                train_worst=result.train_stats[:, 1],
+                val_meta=result.val_meta,
+                delta_meta=result.delta_meta,
+            )
+        fixed = self.config.alpha if self.config.loss in ("idmo", "spmo") else math.nan
+        alpha = torch.full((self.n_trials,), fixed, dtype=dtype, device=device)
+        # mean and worst ignore alpha; the NaN is only the log's "not defined".
+        stats = self._train_epoch(alpha.nan_to_num(0.0))
+        with torch.no_grad():
+            val_meta = self.meta_objective(self.model, self.rows)
+        return EpochLog(
+            alpha_mean=alpha,
+            alpha_sample=alpha.clone(),
+            train_mean=stats[:, 0],
+            train_worst=stats[:, 1],
+            val_meta=val_meta,
+            delta_meta=torch.full_like(alpha, math.nan),
+        )
+
+    def train(self, n_epochs: int) -> list[EpochLog]:
+        """Run ``n_epochs`` epochs; one :class:`EpochLog` per epoch."""
+        return [self.run_epoch() for _ in range(n_epochs)]
+
+    def evaluate(self, objective: MetaObjective) -> Tensor:
+        """Score each trial's model with ``objective`` (e.g. on test data), ``[E]``.
+
+        Slot 0 is scored: after an epoch the twins of a trial are identical (eq. 3.14).
+        """
+        with torch.no_grad():
+            return objective(self.model, self.rows)[: self.n_trials]

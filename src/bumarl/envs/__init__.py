@@ -1,0 +1,1 @@
+"""Environments: batched cores (B games stepped at once) and PettingZoo facades."""

@@ -1,0 +1,1 @@
+"""Experiments of the dissertation and the runner that writes the results contract."""

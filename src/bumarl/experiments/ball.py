@@ -1,0 +1,316 @@
+"""The 2 v 2 ball game of dissertation §2.5.1 (Fig. 2.6-2.8): ``bumarl run ball``.
+
+Four agents, two teams with zero-sum rewards (``+ball_x/2`` left, ``-ball_x/2`` right), who see
+only their own position and the ball and share only scalar rewards. Each agent shapes its
+reward (:mod:`bumarl.shaping`) and learns with a Gaussian actor-critic on the utility. With
+interests they should find their allies (+1) and opponents (-1) and the left team, with the
+bigger paddles, should win; without (the ``no-interests`` ablation, zeta = 1) the utility of a
+zero-sum game is about 0 and nobody learns (Fig. 2.6a, 2.7a).
+
+All trials of a condition advance as one batch; the four agents, which share one config but
+not their parameters, are folded into the batch too (``[B, 4, ...]``). Conditions use the same
+per-trial seeds (paired: the same ball starts and exploration streams).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
+from bumarl.analysis import figures as figs
+from bumarl.analysis.stats import Claim, welch_ttest
+from bumarl.analysis.tables import CsvAppender, Table, read_csv
+from bumarl.comm.exchange import CommConfig, RewardExchange
+from bumarl.config import param
+from bumarl.envs.ball import BallConfig, BallGame
+from bumarl.rng import TrialRNG, derive_seed
+from bumarl.shaping.shaper import RewardShaper, ShaperConfig
+
+CONDITIONS = ("interests", "no-interests")
+EPISODE_COLUMNS = [
+    "condition",
+    "trial",
+    "episode",
+    "agent",
+    "return",
+    "steps",
+    "utility_return",
+    "policy_scale",
+]
+INTEREST_COLUMNS = ["condition", "trial", "episode", "observer", "target", "zeta"]
+LEFT, RIGHT = (0, 1), (2, 3)
+# Observation [own_x, own_y, ball_x, ball_y, ball_vx, ball_vy] scaled to about [-1, 1].
+OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
+
+
+@dataclass(frozen=True)
+class BallExperimentConfig:
+    """``bumarl run ball``: conditions x trials x episodes of the 2 v 2 ball game."""
+
+    trials: int = param(50, "independent trials per condition (advanced as one batch)", low=1)
+    episodes: int = param(500, "episodes per trial", low=1)
+    seed: int = param(0, "seed of everything random in the run", low=0)
+    conditions: tuple[str, ...] = param(CONDITIONS, "conditions to run", choices=CONDITIONS)
+    last_fraction: float = param(
+        0.1, "fraction of final episodes that the return claims average", low=0.0, high=1.0
+    )
+    env: BallConfig = param(BallConfig(), "the ball game (SPEC §4)")
+    shaper: ShaperConfig = param(ShaperConfig(), "reward shaping (SPEC §1)")
+    learner: ActorCriticConfig = param(ActorCriticConfig(), "actor-critic (SPEC §3)")
+    comm: CommConfig = param(CommConfig(), "reward communication")
+    threads: int = param(2, "torch CPU threads", low=1)
+
+
+def _episode_block(cond: str, episode: int, stats: dict[str, np.ndarray]) -> list[list[Any]]:
+    b, g = stats["return"].shape
+    return [
+        [
+            cond,
+            trial,
+            episode,
+            agent,
+            stats["return"][trial, agent],
+            int(stats["steps"][trial]),
+            stats["utility_return"][trial, agent],
+            stats["policy_scale"][trial, agent],
+        ]
+        for trial in range(b)
+        for agent in range(g)
+    ]
+
+
+def _interest_block(cond: str, episode: int, zeta: np.ndarray) -> list[list[Any]]:
+    b, g, n = zeta.shape
+    return [
+        [cond, trial, episode, obs, tgt, zeta[trial, obs, tgt]]
+        for trial in range(b)
+        for obs in range(g)
+        for tgt in range(n)
+    ]
+
+
+def run_condition(
+    cfg: BallExperimentConfig, condition: str, out: Path, bar: tqdm | None = None
+) -> None:
+    """Run ``cfg.trials`` trials of one condition as one batch, appending to the CSVs."""
+    b, n_agents = cfg.trials, BallGame.n_agents
+    shaper_cfg = replace(
+        cfg.shaper, interests=replace(cfg.shaper.interests, enabled=condition == "interests")
+    )
+    agents = list(range(n_agents))
+    env = BallGame(b, cfg.env)
+    env_rng = TrialRNG(cfg.seed, b, stream=10)
+    obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
+    obs_scale = torch.tensor(OBS_SCALE)
+    act_scale = cfg.env.max_speed
+    n_inputs = obs_dim + (act_dim if shaper_cfg.use_action else 0)
+    shaper = RewardShaper(n_inputs, agents, n_agents, b, shaper_cfg, derive_seed(cfg.seed, 1))
+    learner = ActorCritic(
+        obs_dim,
+        act_dim,
+        n_agents,
+        b,
+        cfg.learner,
+        derive_seed(cfg.seed, 2),
+        rng=TrialRNG(cfg.seed, b, stream=11),
+        obs_scale=obs_scale,
+        action_scale=act_scale,
+        max_steps=cfg.env.max_steps,
+    )
+    exchange = RewardExchange(
+        b, agents, n_agents, cfg.env.max_steps, cfg.comm, TrialRNG(cfg.seed, b, stream=12)
+    )
+    diag = torch.arange(n_agents)
+    with (
+        CsvAppender(out / "episodes.csv", EPISODE_COLUMNS) as ep_csv,
+        CsvAppender(out / "interests.csv", INTEREST_COLUMNS) as int_csv,
+    ):
+        for episode in range(cfg.episodes):
+            obs = env.reset(generators=env_rng.generators)
+            shaper.reset()
+            exchange.reset()
+            learner.reset(obs)
+            ret = torch.zeros(b, n_agents)
+            u_ret = torch.zeros(b, n_agents)
+            scale_sum = torch.zeros(b, n_agents)
+            steps = torch.zeros(b)
+            for _ in range(cfg.env.max_steps):
+                active = ~env.done
+                if not bool(active.any()):
+                    break
+                actions = learner.act()
+                x = obs * obs_scale
+                if shaper_cfg.use_action:
+                    x = torch.cat([x, actions / act_scale], -1)
+                scale_sum += learner.policy_scale() * active[:, None]
+                next_obs, reward, _ = env.step(actions)
+                r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
+                exchange.publish(reward)  # r_t (line 8)
+                out_t = shaper.shape(x, active)  # lines 14-17
+                learner.update(out_t.utility, next_obs, env.terminated, active)  # line 18
+                shaper.update(r_prev, mask)  # line 19
+                ret += reward * active[:, None]
+                u_ret += out_t.utility * active[:, None]
+                steps += active
+                obs = next_obs
+            zeta = shaper.interests.matrix()[:, diag, diag]  # each observer's own row
+            stats = {
+                "return": ret.numpy(),
+                "utility_return": u_ret.numpy(),
+                "policy_scale": (scale_sum / steps.clamp_min(1)[:, None]).numpy(),
+                "steps": steps.numpy(),
+            }
+            ep_csv.extend(_episode_block(condition, episode, stats))
+            int_csv.extend(_interest_block(condition, episode, zeta.numpy()))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(
+                    condition=condition,
+                    left=f"{ret[:, list(LEFT)].mean():+.2f}",
+                    right=f"{ret[:, list(RIGHT)].mean():+.2f}",
+                )
+
+
+# -- claims --------------------------------------------------------------------------------------
+def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: np.ndarray) -> Any:
+    """Mean of ``col`` over ``agents`` and the episodes ``eps``, per trial: ``[trials]``."""
+    sel = (
+        (table["condition"] == cond)
+        & np.isin(table["agent"], agents)
+        & np.isin(table["episode"], eps)
+    )
+    trials = table["trial"][sel].astype(int)
+    sums = np.bincount(trials, weights=table[col][sel])
+    counts = np.bincount(trials)
+    return sums[counts > 0] / counts[counts > 0]
+
+
+def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
+    """Claims C1-C4 of the ball issue, from the CSVs alone."""
+    n_ep = int(np.nanmax(episodes["episode"])) + 1
+    last = np.arange(n_ep - max(1, round(cfg.last_fraction * n_ep)), n_ep)
+    final = np.array([n_ep - 1])
+    conds = set(episodes["condition"].tolist())
+    claims = []
+    nan = float("nan")
+
+    if "interests" in conds:
+        left = _per_trial(episodes, "interests", LEFT, "return", last)
+        right = _per_trial(episodes, "interests", RIGHT, "return", last)
+        _, p = welch_ttest(left, right, alternative="greater")
+        claims.append(
+            Claim(
+                "C1",
+                f"with interests, the left team's mean return over the last {len(last)} "
+                f"episodes ({left.mean():+.3f}) exceeds the right team's ({right.mean():+.3f})",
+                "one-sided Welch t-test p over trials",
+                p,
+                0.05,
+                p < 0.05,
+            )
+        )
+        sel = (interests["condition"] == "interests") & (interests["episode"] == n_ep - 1)
+        obs, tgt = interests["observer"][sel].astype(int), interests["target"][sel].astype(int)
+        zeta = interests["zeta"][sel]
+        off = obs != tgt
+        team = np.isin(obs, LEFT) == np.isin(tgt, LEFT)
+        ok = np.where(team, zeta > 0.5, zeta < -0.5)[off]
+        frac = float(ok.mean()) if ok.size else nan
+        claims.append(
+            Claim(
+                "C2",
+                "with interests, at the final episode zeta > 0.5 for a teammate and < -0.5 for "
+                "an opponent in at least 90 % of (trial, observer, target) pairs",
+                "fraction of pairs classified correctly",
+                frac,
+                0.9,
+                frac >= 0.9,
+            )
+        )
+    if {"interests", "no-interests"} <= conds:
+        s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final)
+        s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final)
+        _, p3 = welch_ttest(s_int, s_no, alternative="less")
+        claims.append(
+            Claim(
+                "C3",
+                f"the left team's final policy scale is lower with interests ({s_int.mean():.3f})"
+                f" than without ({s_no.mean():.3f})",
+                "one-sided Welch t-test p over trials",
+                p3,
+                0.05,
+                p3 < 0.05,
+            )
+        )
+        adv = {
+            c: _per_trial(episodes, c, LEFT, "return", last)
+            - _per_trial(episodes, c, RIGHT, "return", last)
+            for c in ("interests", "no-interests")
+        }
+        _, p4 = welch_ttest(adv["interests"], adv["no-interests"], alternative="greater")
+        claims.append(
+            Claim(
+                "C4",
+                f"the left team's advantage over the last {len(last)} episodes is larger with "
+                f"interests ({adv['interests'].mean():+.3f}) than without "
+                f"({adv['no-interests'].mean():+.3f})",
+                "one-sided Welch t-test p over trials",
+                p4,
+                0.05,
+                p4 < 0.05,
+            )
+        )
+    return claims
+
+
+class BallExperiment:
+    """The experiment object the runner drives (see :mod:`bumarl.experiments.base`)."""
+
+    name = "ball"
+    description = "2 v 2 ball game, interests vs no-interests (dissertation §2.5.1, Fig. 2.6-2.8)"
+    config_class = BallExperimentConfig
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # Table 2.2 and §2.5.1.2: 50 trials x 500 episodes x <= 100 steps.
+        "paper": {},
+        # A few minutes on 2 cores: fewer trials and a smaller, faster-learning reservoir.
+        "quick": {
+            "trials": 16,
+            "episodes": 150,
+            "shaper": {"predictor": {"reservoir": {"n_res": 200}, "lr": 0.002}},
+            "learner": {
+                "reservoir": {"n_res": 200},
+                "lr_actor": 0.002,
+                "lr_critic": 0.002,
+            },
+        },
+    }
+
+    def run(self, cfg: BallExperimentConfig, out: Path, progress: bool) -> None:
+        torch.set_num_threads(cfg.threads)
+        total = len(cfg.conditions) * cfg.episodes
+        with tqdm(total=total, desc="ball", unit="ep", disable=not progress) as bar:
+            for cond in cfg.conditions:
+                run_condition(cfg, cond, out, bar)
+
+    def claims(self, cfg: BallExperimentConfig, out: Path) -> list[Claim]:
+        return ball_claims(cfg, read_csv(out / "episodes.csv"), read_csv(out / "interests.csv"))
+
+    def figures(self, cfg: BallExperimentConfig, out: Path) -> list[Path]:
+        fig_dir = out / "figures"
+        episodes = read_csv(out / "episodes.csv")
+        interests = read_csv(out / "interests.csv")
+        init = cfg.learner.init_scale * cfg.env.max_speed
+        return [
+            figs.learning_curves(episodes, fig_dir / "learning_curves.png"),
+            figs.policy_scales(episodes, fig_dir / "policy_scales.png", init),
+            figs.interest_matrices(interests, fig_dir / "interests.png"),
+        ]
+
+
+__all__ = ["BallExperiment", "BallExperimentConfig", "ball_claims", "run_condition"]

@@ -1,0 +1,184 @@
+"""The runner shared by every experiment: resolve a config, run it, write the results contract.
+
+An experiment is a small object (see :class:`Experiment`) that names its config class and its
+presets (data, merged over the config's defaults), runs every condition into CSVs, and derives
+its claims and figures from those CSVs alone. The runner owns everything else (SPEC §6)::
+
+    OUT/config.yaml     the fully resolved config (with the experiment and preset names)
+    OUT/*.csv           written by the experiment while it runs
+    OUT/summary.json    claims computed from the CSVs, wall time
+    OUT/figures/*.png   figures computed from the CSVs
+    OUT/report.md       claims and figures
+
+Bad input (unknown experiment or preset, an unknown ``--set`` key, a value of the wrong type or
+out of range, a non-empty output folder) raises :class:`RunError` or ``ConfigError`` before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+from bumarl.analysis.report import write_report, write_summary
+from bumarl.analysis.stats import Claim
+from bumarl.analysis.tables import atomic_open
+from bumarl.config import ConfigError, dump_yaml, from_dict, load_yaml, merge, parse_overrides
+
+CONTRACT_FILES = (
+    "config.yaml",
+    "episodes.csv",
+    "interests.csv",
+    "epochs.csv",
+    "scores.csv",
+    "summary.json",
+    "report.md",
+)
+
+
+class RunError(ValueError):
+    """A run cannot start as asked (the message says why and what is allowed)."""
+
+
+class Experiment(Protocol):
+    """What an experiment module provides to the runner."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def description(self) -> str: ...
+    @property
+    def config_class(self) -> type[Any]: ...
+    @property
+    def presets(self) -> Mapping[str, Mapping[str, Any]]: ...
+
+    def run(self, cfg: Any, out: Path, progress: bool) -> None:
+        """Run every condition, writing the experiment's CSVs into ``out``."""
+        ...
+
+    def claims(self, cfg: Any, out: Path) -> list[Claim]:
+        """The experiment's claims, computed from the CSVs in ``out``."""
+        ...
+
+    def figures(self, cfg: Any, out: Path) -> list[Path]:
+        """Figures computed from the CSVs in ``out``, written to ``out/figures``."""
+        ...
+
+
+def registry() -> dict[str, Experiment]:
+    """All experiments by name."""
+    from bumarl.experiments.ball import BallExperiment
+
+    experiments: list[Experiment] = [BallExperiment()]
+    return {e.name: e for e in experiments}
+
+
+def get_experiment(name: str) -> Experiment:
+    exps = registry()
+    if name not in exps:
+        raise RunError(f"unknown experiment {name!r}; allowed: {', '.join(sorted(exps))}")
+    return exps[name]
+
+
+def resolve_config(
+    exp: Experiment,
+    preset: str,
+    *,
+    trials: int | None = None,
+    episodes: int | None = None,
+    seed: int | None = None,
+    overrides: Sequence[str] = (),
+) -> Any:
+    """Preset, then the command-line shortcuts, then ``--set key=value`` pairs; validated."""
+    if preset not in exp.presets:
+        raise RunError(
+            f"unknown preset {preset!r} for {exp.name}; allowed: {', '.join(exp.presets)}"
+        )
+    data: dict[str, Any] = dict(exp.presets[preset])
+    shortcuts = {"trials": trials, "episodes": episodes, "seed": seed}
+    data = merge(data, {k: v for k, v in shortcuts.items() if v is not None})
+    data = merge(data, parse_overrides(overrides))
+    return from_dict(exp.config_class, data)
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise RunError(
+                f"--out {out} is not empty; choose another folder or pass --force to overwrite"
+            )
+        if not (out / "config.yaml").is_file():
+            raise RunError(f"--force refuses to clear {out}: it does not hold a bumarl run")
+        for name in CONTRACT_FILES:
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "figures", ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def write_config(out: Path, exp: Experiment, preset: str, cfg: Any) -> None:
+    header = f"# bumarl run {exp.name} --preset {preset}: the fully resolved config\n"
+    body = dump_yaml(cfg)
+    with atomic_open(out / "config.yaml") as f:
+        f.write(header + f"experiment: {exp.name}\npreset: {preset}\n" + body)
+
+
+def read_config(out: Path) -> tuple[Experiment, str, Any]:
+    """The experiment, preset and config of a finished (or running) run folder."""
+    path = out / "config.yaml"
+    if not path.is_file():
+        raise RunError(f"{out} holds no config.yaml: it is not a bumarl run folder")
+    data = load_yaml(path.read_text())
+    exp = get_experiment(str(data.pop("experiment", "")))
+    preset = str(data.pop("preset", ""))
+    return exp, preset, from_dict(exp.config_class, data)
+
+
+def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
+    """Claims, figures and report from the CSVs in ``out``; returns the report's path."""
+    claims = exp.claims(cfg, out)
+    write_summary(out, exp.name, preset, claims, wall_s)
+    figures = exp.figures(cfg, out)
+    summary = json.loads((out / "summary.json").read_text())
+    return write_report(out, f"bumarl {exp.name} ({preset})", summary, [str(f) for f in figures])
+
+
+def run(
+    exp: Experiment, preset: str, cfg: Any, out: Path, *, force: bool = False, progress: bool = True
+) -> Path:
+    """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
+    _prepare_out(out, force)
+    write_config(out, exp, preset, cfg)
+    start = time.perf_counter()
+    exp.run(cfg, out, progress)
+    return finish(out, exp, preset, cfg, time.perf_counter() - start)
+
+
+def report(out: Path) -> Path:
+    """Rebuild summary, figures and report of a run folder from its CSVs alone."""
+    exp, preset, cfg = read_config(out)
+    wall_s = float("nan")
+    if (out / "summary.json").is_file():
+        try:
+            wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
+        except (ValueError, TypeError):
+            pass
+    return finish(out, exp, preset, cfg, wall_s)
+
+
+__all__ = [
+    "ConfigError",
+    "Experiment",
+    "RunError",
+    "get_experiment",
+    "read_config",
+    "registry",
+    "report",
+    "resolve_config",
+    "run",
+]

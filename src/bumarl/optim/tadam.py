@@ -1,0 +1,176 @@
+"""t-Adam: Adam with a Student-t first moment (SPEC §3; dissertation §3.5.1, ref. [91]).
+
+Ilboudo, Kobayashi and Sugimoto, "TAdam: A robust stochastic gradient optimizer"
+(arXiv:2003.00179). The dissertation trains every network of chapter 3 with it (§3.5.1); the
+update is fixed by SPEC §3. Per parameter tensor with ``d = numel`` and ``nu = k_dof * d``::
+
+    w_t = (d + nu) / (nu + sum_j (g_t,j - m_{t-1},j)^2 / (v_{t-1},j + eps))
+    m_t = W_{t-1} / (W_{t-1} + w_t) * m_{t-1} + w_t / (W_{t-1} + w_t) * g_t
+    W_t = (2 - 1/beta1) * W_{t-1} + w_t,          W_0 = beta1 / (1 - beta1)
+    v_t = beta2 * v_{t-1} + (1 - beta2) * g_t^2
+    p_t = p_{t-1} - lr * (m_t / (1 - beta1^t)) / (sqrt(v_t / (1 - beta2^t)) + eps)
+
+Reading of which moments enter ``w_t``: the **previous** ``m_{t-1}`` and ``v_{t-1}``, as in the
+authors' reference implementation (github.com/Mahoumaru/TAdam, ``torchoptim/optimizers``: the
+weight is computed before either moment is updated). ``w_t`` is the
+E-step weight of the new gradient under the Student-t fitted so far; scoring ``g_t`` against a
+``v_t`` that already contains ``g_t^2`` would let an outlier inflate its own scale and mask
+itself. A consequence worth knowing: with ``v_0 = 0`` the first gradient is scored against
+``eps`` alone, so ``w_1`` is tiny and the first updates are damped until ``W_0`` has decayed
+(by ``2 - 1/beta1`` per step) and ``v`` has grown. Measured on a 1000-element tensor with
+steady noisy gradients and the defaults: the step is ~1e-8 of Adam's at t = 1, ~0.2 at t = 20,
+~0.94 at t = 40 and equal from t ~ 60 on.
+
+``k_dof = inf`` is exactly Adam: ``w_t -> 1``, ``1 / (W_0 + 1) = 1 - beta1`` and ``W_0`` is the
+fixed point of the ``W`` recursion at ``w = 1``, so the ``W`` state never changes. That branch
+runs Adam's own operations (``lerp`` with ``1 - beta1``) so it matches ``torch.optim.Adam``
+step for step. ``weight_decay`` is Adam's coupled L2 term (added to the gradient before the
+moments), the reference code's choice.
+
+The later journal version (t-momentum, IEEE TNNLS 2021) changed the recursion to
+``W_t = beta1 * (W_{t-1} + w_t)``; SPEC §3 fixes the arXiv form above.
+
+Extension for vectorised sweeps: ``n_batch_dims`` (default 0, the SPEC's per-tensor rule)
+declares that the first ``n_batch_dims`` dimensions of every parameter in a group index
+independent models (as in :class:`bumarl.dynamics.model.GaussianDynamicsModel`, whose
+parameters are ``[E, ...]``). ``d``, ``nu``, ``w`` and ``W`` are then computed per model slice,
+so a batch of E models steps exactly as E separately optimised models would.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch.optim.optimizer import Optimizer, ParamsT
+
+
+def _validate(hp: dict[str, Any]) -> None:
+    """Raise ValueError naming the first hyperparameter outside its allowed range."""
+    lr, (beta1, beta2), eps = hp["lr"], hp["betas"], hp["eps"]
+    k_dof, weight_decay, n_batch_dims = hp["k_dof"], hp["weight_decay"], hp["n_batch_dims"]
+    # Comparisons are written so that NaN fails them.
+    if not lr >= 0.0:
+        raise ValueError(f"lr must be >= 0, got {lr}")
+    # beta1 = 0 would make W_0 = 0 and 2 - 1/beta1 = -inf.
+    if not 0.0 < beta1 < 1.0:
+        raise ValueError(f"betas[0] must be in (0, 1), got {beta1}")
+    if not 0.0 <= beta2 < 1.0:
+        raise ValueError(f"betas[1] must be in [0, 1), got {beta2}")
+    # eps also keeps w finite at t = 1, where v_0 = 0.
+    if not eps > 0.0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    if not k_dof > 0.0:
+        raise ValueError(f"k_dof must be > 0 (math.inf gives Adam), got {k_dof}")
+    if not weight_decay >= 0.0:
+        raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
+    if isinstance(n_batch_dims, bool) or not isinstance(n_batch_dims, int) or n_batch_dims < 0:
+        raise ValueError(f"n_batch_dims must be an int >= 0, got {n_batch_dims!r}")
+
+
+class TAdam(Optimizer):
+    """t-Adam (SPEC §3): Adam whose first moment is a Student-t weighted running mean.
+
+    Args:
+        params: parameters or parameter groups.
+        lr: learning rate, >= 0.
+        betas: ``(beta1, beta2)``, beta1 in (0, 1), beta2 in [0, 1).
+        eps: > 0; added to ``v`` in the t-weight and to ``sqrt(v_hat)`` in the step.
+        k_dof: > 0; degrees of freedom per parameter element, ``nu = k_dof * d``;
+            ``math.inf`` is exactly Adam.
+        weight_decay: >= 0, coupled L2 penalty as in ``torch.optim.Adam``.
+        n_batch_dims: >= 0; leading parameter dimensions that index independent models
+            (see the module docstring). Every parameter of the group needs at least that many.
+    """
+
+    def __init__(
+        self,
+        params: ParamsT,
+        lr: float = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        k_dof: float = 1.0,
+        weight_decay: float = 0.0,
+        n_batch_dims: int = 0,
+    ) -> None:
+        defaults: dict[str, Any] = {
+            "lr": lr,
+            "betas": betas,
+            "eps": eps,
+            "k_dof": k_dof,
+            "weight_decay": weight_decay,
+            "n_batch_dims": n_batch_dims,
+        }
+        _validate(defaults)
+        super().__init__(params, defaults)
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """Add a group; its hyperparameters (defaults or overrides) are validated."""
+        super().add_param_group(param_group)
+        group = self.param_groups[-1]
+        _validate(group)
+        for p in group["params"]:
+            if p.dim() < group["n_batch_dims"]:
+                raise ValueError(
+                    f"n_batch_dims={group['n_batch_dims']} exceeds the dimensions of a "
+                    f"parameter of shape {tuple(p.shape)}"
+                )
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        """Perform one t-Adam step; ``closure`` re-evaluates the loss if given."""
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            lr, eps, k_dof = group["lr"], group["eps"], group["k_dof"]
+            weight_decay, n_batch_dims = group["weight_decay"], group["n_batch_dims"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                if p.grad.is_sparse:
+                    raise RuntimeError("TAdam does not support sparse gradients")
+                state = self.state[p]
+                if not state:
+                    state["step"] = torch.tensor(0.0)
+                    state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                    state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                    # One W per model slice, shaped to broadcast against p.
+                    w_shape = p.shape[:n_batch_dims] + (1,) * (p.dim() - n_batch_dims)
+                    state["weight_sum"] = torch.full(
+                        w_shape, beta1 / (1.0 - beta1), dtype=p.dtype, device=p.device
+                    )
+                state["step"] += 1
+                grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
+                exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
+
+                if math.isinf(k_dof):
+                    exp_avg.lerp_(grad, 1.0 - beta1)
+                else:
+                    weight_sum = state["weight_sum"]
+                    d = math.prod(p.shape[n_batch_dims:])
+                    nu = k_dof * d
+                    # Uses the previous m and v: see the module docstring.
+                    mahalanobis = (grad - exp_avg).square_().div_(exp_avg_sq + eps)
+                    if n_batch_dims == 0:
+                        dist = mahalanobis.sum()
+                    else:
+                        dist = mahalanobis.sum(
+                            dim=tuple(range(n_batch_dims, p.dim())), keepdim=True
+                        )
+                    w = (d + nu) / (nu + dist)
+                    # m + w/(W+w) (g - m) is the printed W/(W+w) m + w/(W+w) g.
+                    exp_avg.lerp_(grad, w / (weight_sum + w))
+                    weight_sum.mul_(2.0 - 1.0 / beta1).add_(w)
+
+                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+                step = state["step"].item()
+                bias_correction1 = 1.0 - beta1**step
+                bias_correction2_sqrt = (1.0 - beta2**step) ** 0.5
+                denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+                p.addcdiv_(exp_avg, denom, value=-lr / bias_correction1)
+        return loss

@@ -1,0 +1,49 @@
+"""Per-trial random streams, so that a batch of B trials equals B single runs stacked.
+
+Every trial ``b`` owns a ``torch.Generator`` seeded from ``(seed, b)`` through NumPy's
+``SeedSequence``. Random numbers are drawn per trial in blocks (a whole episode's noise at its
+start), so the Python loop over trials runs once per episode, never per step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+
+def derive_seed(seed: int, *keys: int) -> int:
+    """A 63-bit seed derived from ``seed`` and integer ``keys`` (stable across platforms)."""
+    ss = np.random.SeedSequence([seed, *keys])
+    return int(ss.generate_state(2, dtype=np.uint32).astype(np.uint64) @ [1 << 31, 1])
+
+
+class TrialRNG:
+    """One generator per trial; ``stream`` separates uses (env, policy, comm, ...)."""
+
+    def __init__(self, seed: int, n_trials: int, stream: int, trial_offset: int = 0) -> None:
+        self.generators = [
+            torch.Generator().manual_seed(derive_seed(seed, stream, trial_offset + b))
+            for b in range(n_trials)
+        ]
+
+    def __len__(self) -> int:
+        return len(self.generators)
+
+    def normal(self, shape: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Standard normal draws ``[B, *shape]``, trial ``b`` from its own generator."""
+        return torch.stack([torch.randn(*shape, generator=g, dtype=dtype) for g in self.generators])
+
+    def uniform(self, shape: Sequence[int], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Uniform [0, 1) draws ``[B, *shape]``, trial ``b`` from its own generator."""
+        return torch.stack([torch.rand(*shape, generator=g, dtype=dtype) for g in self.generators])
+
+    def get_state(self) -> list[torch.Tensor]:
+        return [g.get_state() for g in self.generators]
+
+    def set_state(self, states: Sequence[torch.Tensor]) -> None:
+        if len(states) != len(self.generators):
+            raise ValueError(f"expected {len(self.generators)} generator states, got {len(states)}")
+        for g, s in zip(self.generators, states, strict=True):
+            g.set_state(s)

@@ -1,0 +1,293 @@
+"""The equations of the reward-shaping algorithm as pure, batched torch functions.
+
+Dissertation §2.4 (Alg. 1 lines 14-19), implemented as fixed by SPEC §1 and §5. Every tensor
+carries a leading trial dimension ``B``; ``N`` is the number of agents whose rewards are
+predicted. The functions check their inputs (shapes, ranges, finiteness) and raise
+``ValueError`` naming the argument; they never return a silent NaN.
+
+>>> import torch
+>>> mu = torch.tensor([[1.0, -1.0]]); sigma = torch.ones(1, 2); nu = torch.tensor([5.0])
+>>> random_effects_utility(mu, sigma, nu, zeta=torch.tensor([[1.0, -1.0]]))
+tensor([1.])
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import numpy as np
+import torch
+from torch import Tensor
+
+# Gauss-Legendre nodes on the angle of z = tan(theta); see student_t_kl.
+KL_QUADRATURE_NODES = 96
+
+
+def _check_finite(name: str, x: Tensor) -> None:
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} must be finite; got NaN or inf")
+
+
+def _check_shape(name: str, x: Tensor, shape: tuple[int, ...]) -> None:
+    if tuple(x.shape) != shape:
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+
+
+def _check_mu_sigma_nu(mu: Tensor, sigma: Tensor, nu: Tensor, suffix: str = "") -> None:
+    if mu.dim() != 2:
+        raise ValueError(f"mu{suffix} must have shape [B, N], got {list(mu.shape)}")
+    _check_shape("sigma" + suffix, sigma, tuple(mu.shape))
+    _check_shape("nu" + suffix, nu, (mu.shape[0],))
+    _check_finite("mu" + suffix, mu)
+    _check_finite("sigma" + suffix, sigma)
+    if not bool((sigma > 0).all()):
+        raise ValueError(f"sigma{suffix} must be > 0 everywhere")
+    if not bool(((nu > 2) & torch.isfinite(nu)).all()):
+        raise ValueError(f"nu{suffix} must be finite and > 2 (finite Student-t variance)")
+
+
+def _t_log_normaliser(nu: Tensor) -> Tensor:
+    """log Gamma((nu+1)/2) - log Gamma(nu/2) - 0.5 log(nu pi): log density of t(0|0,1,nu).
+
+    For large nu the difference of two large lgamma values cancels, so the asymptotic series
+    ``lgamma(x + 1/2) - lgamma(x) = 0.5 log x - 1/(8x) + 1/(192 x^3) + O(x^-5)`` (x = nu/2) is
+    used above nu = 1000, where its truncation error is below 1e-17.
+    """
+    x = nu / 2
+    exact = torch.lgamma(x + 0.5) - torch.lgamma(x)
+    series = 0.5 * torch.log(x) - 1 / (8 * x) + 1 / (192 * x**3)
+    diff = torch.where(nu > 1000, series, exact)
+    return diff - 0.5 * torch.log(nu * math.pi)
+
+
+def student_t_nll(
+    r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None = None
+) -> Tensor:
+    """Negative log-likelihood of rewards under independent Student-t's (eq. 2.1-2.2, SPEC §1 i).
+
+    Eq. 2.1's multivariate t with diagonal scale is read as N independent univariate t's with
+    one shared ``nu`` (SPEC §5 item 4), so that missing rewards are marginalised by dropping
+    them: the loss sums ``-log t(r_j | mu_j, sigma_j, nu)`` over the entries where ``mask`` is
+    True.
+
+    Args:
+        r: communicated rewards ``[B, N]`` (unobserved entries may hold any finite value).
+        mu, sigma: location and scale ``[B, N]``; ``sigma > 0``.
+        nu: degrees of freedom ``[B]``, ``nu > 2``.
+        mask: boolean ``[B, N]``, True where the reward was received; None means all.
+
+    Returns:
+        ``[B]`` summed NLL over observed entries (0 for a row with none observed).
+    """
+    _check_mu_sigma_nu(mu, sigma, nu)
+    _check_shape("r", r, tuple(mu.shape))
+    _check_finite("r", r)
+    if mask is not None:
+        _check_shape("mask", mask, tuple(mu.shape))
+        # A huge unobserved value would overflow z^2 and turn the masked gradient into NaN.
+        r = torch.where(mask.bool(), r, mu.detach())
+    z = (r - mu) / sigma
+    nu_ = nu.unsqueeze(-1)
+    nll = (
+        -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * torch.log1p(z.square() / nu_)
+    )
+    if mask is not None:
+        nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
+    return nll.sum(-1)
+
+
+@cache
+def _angle_quadrature(n: int) -> tuple[np.ndarray, np.ndarray]:
+    x, w = np.polynomial.legendre.leggauss(n)
+    return x * (math.pi / 2), w * (math.pi / 2)
+
+
+def student_t_kl(
+    mu_p: Tensor, sigma_p: Tensor, nu_p: Tensor, mu_q: Tensor, sigma_q: Tensor, nu_q: Tensor
+) -> Tensor:
+    """KL(p || q) between univariate Student-t's, per output (eq. 2.4, SPEC §1 ii).
+
+    There is no closed form, so the integral is taken by Gauss-Legendre quadrature in
+    ``theta`` with ``x = mu_p + sigma_p * tan(theta)``, ``theta in (-pi/2, pi/2)``: the
+    substitution maps the heavy tails of ``p`` onto a finite interval on which the integrand
+    ``(1 + z^2) p(z) (log p - log q)`` vanishes at both ends for every ``nu > 2``. The integrand
+    is evaluated in float64 and the result clamped at 0 (KL >= 0).
+
+    Accuracy against ``scipy.integrate.quad`` (tests/shaping/test_functional.py), with 96
+    nodes, measured over 15 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
+    [0.1, 10] x mean shifts up to 5 sigma_p, near-identical pairs included: worst relative error
+    1.4e-4 (heavy tails, nu = 2.1, with a 5 sigma_p shift and sigma_q / sigma_p = 0.1); below
+    5e-8 for equal nu >= 30. It grows for sharper q (1.3e-3 at sigma_q / sigma_p = 0.01).
+
+    Args:
+        mu_p, sigma_p: ``[B, N]``; nu_p: ``[B]`` (the distribution under which we integrate).
+        mu_q, sigma_q: ``[B, N]``; nu_q: ``[B]``.
+
+    Returns:
+        ``[B, N]`` KL divergences, in the dtype of ``mu_p``.
+    """
+    _check_mu_sigma_nu(mu_p, sigma_p, nu_p, "_p")
+    _check_mu_sigma_nu(mu_q, sigma_q, nu_q, "_q")
+    _check_shape("mu_q", mu_q, tuple(mu_p.shape))
+    theta_np, w_np = _angle_quadrature(KL_QUADRATURE_NODES)
+    f64 = torch.float64
+    theta = torch.as_tensor(theta_np, dtype=f64, device=mu_p.device)
+    weights = torch.as_tensor(w_np, dtype=f64, device=mu_p.device)
+    z = torch.tan(theta)  # [K] standardised under p
+    nup = nu_p.to(f64)[:, None, None]
+    nuq = nu_q.to(f64)[:, None, None]
+    log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)
+    # q evaluated at x = mu_p + sigma_p z, standardised under q.
+    ratio = (sigma_p / sigma_q).to(f64).unsqueeze(-1)
+    shift = ((mu_p - mu_q) / sigma_q).to(f64).unsqueeze(-1)
+    zq = shift + ratio * z
+    log_qz = _t_log_normaliser(nuq) - 0.5 * (nuq + 1) * torch.log1p(zq.square() / nuq)
+    # log p(x) - log q(x) = log p_z(z) - log q_z(zq) - log(sigma_p / sigma_q)
+    log_ratio = log_pz - log_qz - torch.log(ratio)
+    integrand = (1 + z.square()) * torch.exp(log_pz) * log_ratio
+    kl = (integrand * weights).sum(-1)
+    return kl.clamp_min(0.0).to(mu_p.dtype)
+
+
+def exploration_bonus(
+    rho: Tensor, beta_prev: Tensor, alpha1: float, alpha2: float
+) -> tuple[Tensor, Tensor]:
+    """Scaled exploration bonus (eq. 2.3 and 2.5).
+
+    ``beta_t = alpha2 * beta_{t-1} + (1 - alpha2) * rho_t`` and
+    ``rho_bar_t = alpha1 / max(1, beta_t) * rho_t``: the moving average ``beta`` damps the
+    bonus while the predictor is still changing fast.
+
+    Args:
+        rho: KL of the predictor's latest update at the current input, ``[B]``, >= 0 (eq. 2.4).
+        beta_prev: the previous moving average ``[B]``.
+        alpha1: scale of the bonus (>= 0). alpha2: moving-average weight in [0, 1].
+
+    Returns:
+        ``(bonus [B], beta [B])``.
+    """
+    if rho.dim() != 1:
+        raise ValueError(f"rho must have shape [B], got {list(rho.shape)}")
+    _check_shape("beta_prev", beta_prev, tuple(rho.shape))
+    _check_finite("rho", rho)
+    _check_finite("beta_prev", beta_prev)
+    if bool((rho < 0).any()):
+        raise ValueError("rho must be >= 0 (a KL divergence)")
+    if not alpha1 >= 0:
+        raise ValueError(f"alpha1 must be >= 0, got {alpha1}")
+    if not 0 <= alpha2 <= 1:
+        raise ValueError(f"alpha2 must be in [0, 1], got {alpha2}")
+    beta = alpha2 * beta_prev + (1 - alpha2) * rho
+    bonus = alpha1 / beta.clamp_min(1.0) * rho
+    return bonus, beta
+
+
+def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tuple[Tensor, Tensor]:
+    """One step of the windowed online covariance of the predicted rewards (eq. 2.6, SPEC §1 iii).
+
+    Welford's recursion with the count capped at ``n = min(t, t_max)``, so that old states are
+    forgotten at rate ``1/t_max`` once the window is full::
+
+        d_old = x - m;  m += d_old / n;  C += (outer(d_old, x - m) - C) / n
+
+    Eq. 2.6 as printed keeps only variances and divides by a product of variances; this is the
+    sign-preserving covariance that the Pearson correlation of :func:`correlation` needs
+    (SPEC §5 item 1). While ``t <= t_max`` it is exactly the population covariance of the
+    ``x`` seen so far.
+
+    Args:
+        m: running mean ``[B, N]``. C: running covariance ``[B, N, N]``.
+        x: this step's predicted means ``mu(x_t)`` ``[B, N]``.
+        n: the window count ``min(t, t_max) >= 1``, an int or ``[B]``.
+
+    Returns:
+        The updated ``(m, C)``.
+    """
+    if x.dim() != 2:
+        raise ValueError(f"x must have shape [B, N], got {list(x.shape)}")
+    b, k = x.shape
+    _check_shape("m", m, (b, k))
+    _check_shape("C", C, (b, k, k))
+    _check_finite("x", x)
+    n_t = torch.as_tensor(n, dtype=x.dtype, device=x.device)
+    if n_t.dim() == 1:
+        _check_shape("n", n_t, (b,))
+    elif n_t.dim() != 0:
+        raise ValueError(f"n must be an int or have shape [B], got {list(n_t.shape)}")
+    if not bool((n_t >= 1).all()):
+        raise ValueError("n (the window count min(t, t_max)) must be >= 1")
+    n_t = n_t.reshape(-1, 1) if n_t.dim() == 1 else n_t
+    d_old = x - m
+    m_new = m + d_old / n_t
+    outer = d_old.unsqueeze(-1) * (x - m_new).unsqueeze(-2)
+    C_new = C + (outer - C) / n_t.unsqueeze(-1)
+    return m_new, C_new
+
+
+def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
+    """Pearson correlation ``zeta_jk = C_jk / sqrt(C_jj C_kk)`` of a covariance (SPEC §1 iii).
+
+    Entries whose variance is ``<= eps`` get 0 (no evidence of a relation); the result is
+    clipped to [-1, 1] against rounding and the diagonal is exactly 1.
+
+    Args:
+        C: covariance ``[B, N, N]``.
+
+    Returns:
+        zeta ``[B, N, N]``; row ``i`` holds agent ``i``'s interests when ``C`` was computed by
+        the observer from its own predictions.
+    """
+    if C.dim() != 3 or C.shape[-1] != C.shape[-2]:
+        raise ValueError(f"C must have shape [B, N, N], got {list(C.shape)}")
+    _check_finite("C", C)
+    var = torch.diagonal(C, dim1=-2, dim2=-1).clamp_min(0.0)
+    ok = var > eps
+    denom = torch.sqrt(var.unsqueeze(-1) * var.unsqueeze(-2))
+    valid = ok.unsqueeze(-1) & ok.unsqueeze(-2)
+    zeta = torch.where(valid, C / torch.where(valid, denom, torch.ones_like(denom)), 0.0)
+    zeta = zeta.clamp(-1.0, 1.0)
+    eye = torch.eye(C.shape[-1], dtype=torch.bool, device=C.device)
+    return torch.where(eye, torch.ones_like(zeta), zeta)
+
+
+def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) -> Tensor:
+    """Random-effects pooling of the interest-weighted predicted rewards (eq. 2.8, SPEC §1 iv).
+
+    DerSimonian-Laird: with ``v_j = sigma_j^2 nu / (nu - 2)`` (the Student-t variance),
+    ``w_j = 1 / v_j`` and ``y_j = zeta_j mu_j``::
+
+        y_fe = sum(w y) / sum(w);  Q = sum(w (y - y_fe)^2)
+        tau2 = max(0, (Q - (N - 1)) / (sum(w) - sum(w^2) / sum(w)))
+        u    = sum(w* y) / sum(w*),  w* = 1 / (v + tau2)
+
+    The printed eq. 2.8 centres ``Q`` on the unweighted mean and does not truncate; this is the
+    standard estimator (SPEC §5 item 3). The exploration bonus is added by the caller. The
+    denominator ``sum(w) - sum(w^2)/sum(w)`` is formed as ``sum_j w_j sum_{k != j} w_k / sum(w)``
+    to avoid cancellation when one weight dominates; it is 0 for ``N = 1``, where ``tau2 = 0``.
+
+    Args:
+        mu, sigma: predicted reward locations and scales ``[B, N]``. nu: ``[B]``, > 2.
+        zeta: the observer's interests in each agent ``[B, N]``, in [-1, 1].
+
+    Returns:
+        The utility without bonus ``[B]``; it lies between ``min(y)`` and ``max(y)``.
+    """
+    _check_mu_sigma_nu(mu, sigma, nu)
+    _check_shape("zeta", zeta, tuple(mu.shape))
+    _check_finite("zeta", zeta)
+    n_agents = mu.shape[-1]
+    v = sigma.square() * (nu / (nu - 2)).unsqueeze(-1)
+    w = 1.0 / v
+    y = zeta * mu
+    s1 = w.sum(-1)
+    y_fe = (w * y).sum(-1) / s1
+    q = (w * (y - y_fe.unsqueeze(-1)).square()).sum(-1)
+    # s1 - w_j suffers cancellation when w_j dominates; sum the other weights directly instead.
+    off = 1.0 - torch.eye(n_agents, dtype=w.dtype, device=w.device)
+    others = w @ off
+    c = (w * others).sum(-1) / s1
+    safe_c = torch.where(c > 0, c, torch.ones_like(c))
+    tau2 = torch.where(c > 0, ((q - (n_agents - 1)) / safe_c).clamp_min(0.0), torch.zeros_like(c))
+    w_star = 1.0 / (v + tau2.unsqueeze(-1))
+    return (w_star * y).sum(-1) / w_star.sum(-1)

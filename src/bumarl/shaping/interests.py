@@ -1,0 +1,82 @@
+"""Interests of an agent in the others, as correlations of its predicted rewards (eq. 2.6).
+
+Static interests (SPEC §1 iii): agent ``i`` keeps a windowed online covariance of its own
+predicted reward vector ``mu(x_t)`` over the states it visits; its interest in agent ``j`` is
+the Pearson correlation of ``mu_i`` and ``mu_j``: about +1 for an ally, 0 for an irrelevant
+agent, -1 for an opponent. The window count ``t`` runs over the agent's lifetime (it is not
+reset per episode). ``enabled=False`` is the "no interests" ablation: ``zeta = 1`` for all j.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bumarl.config import param
+from bumarl.shaping.functional import correlation, correlation_update
+
+
+@dataclass(frozen=True)
+class InterestConfig:
+    """Interest-classification hyper-parameters (Table 2.2)."""
+
+    enabled: bool = param(True, "classify interests (False: the no-interests ablation, zeta = 1)")
+    t_max: int = param(100, "window t_max of the online correlation (Table 2.2)", low=1)
+
+
+class InterestEstimator:
+    """Windowed correlation matrices ``[B, G, N, N]``; row ``self_index[g]`` is agent g's view.
+
+    Args:
+        self_index: for each of the ``G`` observers, the index of its own reward among the N.
+    """
+
+    def __init__(
+        self,
+        batch_size: int,
+        self_index: list[int],
+        n_targets: int,
+        config: InterestConfig,
+        **tensor_kw,
+    ) -> None:
+        if any(not 0 <= i < n_targets for i in self_index):
+            raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
+        self.config = config
+        g = len(self_index)
+        self.self_index = torch.as_tensor(self_index)
+        self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)
+        self.cov = torch.zeros(batch_size, g, n_targets, n_targets, **tensor_kw)
+        self.t = torch.zeros(batch_size, g, dtype=torch.long)
+
+    def matrix(self) -> Tensor:
+        """Each observer's full correlation matrix ``[B, G, N, N]``."""
+        b, g, n = self.mean.shape
+        return correlation(self.cov.reshape(b * g, n, n)).reshape(b, g, n, n)
+
+    def zeta(self) -> Tensor:
+        """Each observer's interests in every agent ``[B, G, N]`` (its own row of the matrix)."""
+        b, g, n = self.mean.shape
+        if not self.config.enabled:
+            return torch.ones_like(self.mean)
+        zeta = self.matrix()
+        idx = self.self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
+        return zeta.gather(2, idx).squeeze(2)
+
+    def update(self, mu: Tensor, active: Tensor) -> Tensor:
+        """Fold this step's predicted means ``mu [B, G, N]`` in (rows where ``active [B]``).
+
+        Returns the interests after the update ``[B, G, N]``.
+        """
+        b, g, n = self.mean.shape
+        t = torch.where(active[:, None], self.t + 1, self.t)
+        count = t.clamp(1, self.config.t_max).to(mu.dtype).reshape(-1)
+        m, c = correlation_update(
+            self.mean.reshape(b * g, n), self.cov.reshape(b * g, n, n), mu.reshape(b * g, n), count
+        )
+        keep = active[:, None, None]
+        self.mean = torch.where(keep, m.reshape(b, g, n), self.mean)
+        self.cov = torch.where(keep[..., None], c.reshape(b, g, n, n), self.cov)
+        self.t = t
+        return self.zeta()

@@ -1,0 +1,271 @@
+"""Student-t predictor of every agent's reward from the agent's own input (eq. 2.1-2.2).
+
+The predictor of one agent maps its input ``x = (s, a)`` to ``mu in R^N``, ``sigma in R^N_+``
+and one ``nu > 2`` (SPEC §1 i): ``sigma = softplus(.) + sigma_min``,
+``nu = 2 + nu_eps + softplus(.)``. It learns from the stream of communicated rewards, one SGD
+step per time step on the latest pair ``(x_{t-1}, r~_{t-1})`` (Alg. 1 line 19), and keeps the
+parameters before that step (``eta_old``) for the exploration bonus of eq. 2.4.
+
+Backbones: ``reservoir`` (default; a fixed echo-state network, only the linear readout is
+trained) or ``mlp`` (a feed-forward network trained end to end). Parameters are held per
+(trial, agent) row, ``R = B * G`` rows in all, and every operation is a batched matrix product
+over those rows.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.config import param
+from bumarl.shaping.functional import student_t_nll
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """Reward-predictor hyper-parameters (SPEC §1 i; Table 2.2)."""
+
+    backbone: str = param("reservoir", "feature extractor", choices=("reservoir", "mlp"))
+    reservoir: ReservoirConfig = param(ReservoirConfig(), "reservoir of the reservoir backbone")
+    mlp_hidden: tuple[int, ...] = param((100, 100), "hidden widths of the mlp backbone", low=1)
+    lr: float = param(
+        5e-4, "SGD learning rate of the predictor (Table 2.2)", low=0.0, low_open=True
+    )
+    sigma_min: float = param(
+        0.1,
+        "lower bound of the scale (bounds the NLL's gradient in mu by ~1/sigma_min)",
+        low=0.0,
+        low_open=True,
+    )
+    sigma_init: float = param(1.0, "initial scale of every prediction", low=0.0, low_open=True)
+    nu_init: float = param(10.0, "initial degrees of freedom", low=2.0, low_open=True)
+    nu_eps: float = param(1e-3, "nu = 2 + nu_eps + softplus(.)", low=0.0, low_open=True)
+
+
+class Prediction(NamedTuple):
+    """A Student-t prediction for ``[B, G]`` observers of ``N`` rewards."""
+
+    mu: Tensor  # [B, G, N]
+    sigma: Tensor  # [B, G, N]
+    nu: Tensor  # [B, G]
+
+
+def _readout(phi: Tensor, head: Tensor) -> Tensor:
+    """Linear readout of feature rows ``phi [R, k, F]`` by ``head [R, O, F]``: ``[R, k, O]``."""
+    return torch.bmm(head, phi.transpose(1, 2)).transpose(1, 2)
+
+
+def _inverse_softplus(y: float) -> float:
+    return y + math.log(-math.expm1(-y))
+
+
+class RewardPredictor:
+    """Per-(trial, agent) Student-t reward predictors with streaming SGD (eq. 2.1-2.2).
+
+    Call :meth:`predict` once per step (it advances a reservoir backbone), then :meth:`update`
+    with the rewards communicated for the *previous* step.
+    """
+
+    def __init__(
+        self,
+        n_inputs: int,
+        n_targets: int,
+        n_groups: int,
+        batch_size: int,
+        config: PredictorConfig,
+        seed: int,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if config.nu_init <= 2 + config.nu_eps:
+            raise ValueError(f"nu_init must be > 2 + nu_eps, got {config.nu_init}")
+        if config.sigma_init <= config.sigma_min:
+            raise ValueError(f"sigma_init must be > sigma_min, got {config.sigma_init}")
+        self.config = config
+        self.n_targets, self.n_groups, self.batch_size = n_targets, n_groups, batch_size
+        rows = batch_size * n_groups
+        gen = torch.Generator().manual_seed(seed)
+        self.reservoir: EchoStateNetwork | None = None
+        self.hidden: list[Tensor] = []
+        if config.backbone == "reservoir":
+            self.reservoir = EchoStateNetwork(
+                n_inputs, n_groups, batch_size, config.reservoir, seed, dtype, device
+            )
+            n_feat = self.reservoir.n_features
+        else:
+            widths = (n_inputs, *config.mlp_hidden)
+            for fan_in, fan_out in itertools.pairwise(widths):
+                bound = 1 / math.sqrt(fan_in + 1)
+                w = torch.rand(fan_in + 1, fan_out, generator=gen, dtype=torch.float64)
+                w = (2 * w - 1) * bound
+                self.hidden.append(w.to(device).expand(rows, -1, -1).clone())
+            n_feat = widths[-1]
+        # Readout [R, 2N + 1, features + bias] (outputs mu, pre-sigma, pre-nu), features last so
+        # that products and rank-1 updates run along contiguous memory. Starting from zeros with
+        # biases at the initial scale and nu makes every agent start from the same prediction.
+        # The readout is float64 whatever ``dtype``: float32 batched products round identical
+        # rows differently, the streaming SGD amplifies that, and two agents with identical
+        # rewards (teammates) would get visibly different predictions, which corrupts their
+        # correlation (eq. 2.6) wherever the predictions vary little over the window.
+        self.out_dtype = dtype
+        head = torch.zeros(rows, 2 * n_targets + 1, n_feat + 1, dtype=torch.float64, device=device)
+        head[:, n_targets : 2 * n_targets, -1] = _inverse_softplus(
+            config.sigma_init - config.sigma_min
+        )
+        head[:, -1, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
+        self.head = head
+        self.params: list[Tensor] = [*self.hidden, self.head]
+        self.params_old: list[Tensor] = list(self.params)
+        # Inputs (mlp) or features (reservoir) of the current and the previous step, as rows
+        # [R, 1, .]: the update of step t learns at x_{t-1} (Alg. 1 line 19).
+        self._x: Tensor | None = None
+        self._x_prev: Tensor | None = None
+        self._phi: Tensor | None = None
+        self._phi_prev: Tensor | None = None
+        # Reservoir only: the readout output at x_{t-1} under the current eta (from predict),
+        # and the rank-1 factors (phi, dL/dy) of the latest update, which give eta_old's
+        # prediction without keeping a second copy of the readout.
+        self._y_prev: Tensor | None = None
+        self._last_step: tuple[Tensor, Tensor] | None = None
+
+    # -- forward -------------------------------------------------------------------------------
+    def _features(self, x_rows: Tensor, params: list[Tensor]) -> Tensor:
+        """Backbone features with a bias column, ``[R, 1, F + 1]``, for the mlp backbone."""
+        h = x_rows
+        for w in params[:-1]:
+            h = torch.relu(torch.baddbmm(w[:, -1:, :], h, w[:, :-1, :]))
+        return F.pad(h, (0, 1), value=1.0)
+
+    def _distribution(self, out: Tensor) -> Prediction:
+        """Readout output ``[R, 2N + 1]`` to ``(mu, sigma, nu)`` with the ``[B, G]`` prefix."""
+        n = self.n_targets
+        out = out.to(self.out_dtype)
+        shape = (self.batch_size, self.n_groups)
+        mu = out[:, :n].reshape(*shape, n)
+        sigma = (F.softplus(out[:, n : 2 * n]) + self.config.sigma_min).reshape(*shape, n)
+        return Prediction(mu, sigma, self._nu(out).reshape(shape))
+
+    def _nu(self, out: Tensor) -> Tensor:
+        return 2 + self.config.nu_eps + F.softplus(out[:, -1])
+
+    def predict(self, x: Tensor) -> tuple[Prediction, Prediction]:
+        """Predict at ``x [B, G, n_inputs]`` with ``eta`` and with ``eta_old`` (eq. 2.1, 2.4).
+
+        Advances the reservoir by one step. Returns ``(current, old)``.
+        """
+        expected = (self.batch_size, self.n_groups)
+        if tuple(x.shape[:2]) != expected or x.dim() != 3:
+            raise ValueError(
+                f"x must have shape [{expected[0]}, {expected[1]}, n_inputs], got {list(x.shape)}"
+            )
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
+        x_rows = x.reshape(-1, 1, x.shape[-1]).double()
+        self._x_prev, self._x = self._x, x_rows
+        if self.reservoir is None:
+            out = _readout(self._features(x_rows, self.params), self.head)[:, 0]
+            out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
+            return self._distribution(out), self._distribution(out_old[:, 0])
+        h = self.reservoir.step(x).reshape(-1, 1, self.reservoir.n_features).double()
+        self._phi_prev, self._phi = self._phi, F.pad(h, (0, 1), value=1.0)
+        # One pass over the readout gives the outputs at x_t and at x_{t-1} (for the update).
+        rows = self._phi if self._phi_prev is None else torch.cat([self._phi, self._phi_prev], 1)
+        y = _readout(rows, self.head)
+        out = y[:, 0]
+        self._y_prev = y[:, 1] if self._phi_prev is not None else None
+        out_old = out
+        if self._last_step is not None:
+            # eta_old = eta + lr phi_u dL/dy_u^T, hence
+            # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
+            phi_u, grad_u = self._last_step
+            dot = (self._phi.squeeze(1) * phi_u).sum(-1, keepdim=True)
+            out_old = out + self.config.lr * dot * grad_u
+        return self._distribution(out), self._distribution(out_old)
+
+    # -- learning ------------------------------------------------------------------------------
+    def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
+        """Per-row NLL (eq. 2.2) of float64 readout outputs ``[R, 2N + 1]``."""
+        n = self.n_targets
+        sigma = F.softplus(out[:, n : 2 * n]) + self.config.sigma_min
+        r = r_prev.reshape(-1, n).double()
+        return student_t_nll(r, out[:, :n], sigma, self._nu(out), mask.reshape(-1, n))
+
+    def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
+        """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
+
+        Call after :meth:`predict` of step t. At the first step of an episode there is no
+        ``x_{t-1}`` and nothing is learned.
+
+        Args:
+            r_prev: communicated rewards of the previous step ``[B, G, N]``.
+            mask: ``[B, G, N]`` True where a reward was received (and the row is active).
+
+        Returns:
+            The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
+        """
+        shape = (self.batch_size, self.n_groups, self.n_targets)
+        if tuple(r_prev.shape) != shape:
+            raise ValueError(f"r_prev must have shape {list(shape)}, got {list(r_prev.shape)}")
+        if tuple(mask.shape) != shape:
+            raise ValueError(f"mask must have shape {list(shape)}, got {list(mask.shape)}")
+        if not bool(torch.isfinite(r_prev).all()):
+            raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
+        if self._x_prev is None:
+            return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
+        lr = self.config.lr
+        with torch.enable_grad():
+            if self.reservoir is not None:
+                # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step in place.
+                assert self._y_prev is not None and self._phi_prev is not None
+                out = self._y_prev.detach().requires_grad_(True)
+                nll = self._nll(out, r_prev, mask)
+                (grad_y,) = torch.autograd.grad(nll.sum(), out)
+                phi_prev = self._phi_prev
+                self.head.addcmul_(grad_y.unsqueeze(-1), phi_prev, value=-lr)
+                self._last_step = (phi_prev.squeeze(1), grad_y)
+            else:
+                params = [p.detach().requires_grad_(True) for p in self.params]
+                phi_prev = self._features(self._x_prev, params)
+                nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
+                grads = torch.autograd.grad(nll.sum(), params)
+                self.params_old = self.params
+                self.params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
+                self.hidden, self.head = self.params[:-1], self.params[-1]
+        return nll.detach().reshape(shape[:2])
+
+    def state_dict(self) -> dict[str, object]:
+        """Learned parameters and streaming state, for checkpoints."""
+        return {
+            "params": [p.clone() for p in self.params],
+            "params_old": [p.clone() for p in self.params_old],
+            "last_step": self._last_step,
+            "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
+            "x": self._x,
+            "x_prev": self._x_prev,
+            "phi": self._phi,
+            "phi_prev": self._phi_prev,
+            "y_prev": self._y_prev,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.params = [p.clone() for p in state["params"]]
+        self.params_old = [p.clone() for p in state["params_old"]]
+        self.hidden, self.head = self.params[:-1], self.params[-1]
+        self._last_step = state["last_step"]
+        if self.reservoir is not None:
+            self.reservoir.load_state_dict(state["reservoir"])
+        self._x, self._x_prev = state["x"], state["x_prev"]
+        self._phi, self._phi_prev, self._y_prev = state["phi"], state["phi_prev"], state["y_prev"]
+
+    def reset(self) -> None:
+        """Episode start: zero the reservoir and forget the previous input."""
+        if self.reservoir is not None:
+            self.reservoir.reset()
+        self._x = self._x_prev = self._phi = self._phi_prev = self._y_prev = None

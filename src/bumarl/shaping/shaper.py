@@ -1,0 +1,139 @@
+"""The reward shaper of one group of agents: Alg. 1 lines 14-19 for B trials at once.
+
+Each agent's shaper is its own: it sees only its own input ``x_t`` and the scalar rewards the
+others communicate, never their states. A :class:`RewardShaper` serves ``G`` agents that share
+a configuration (their parameters stay separate: every tensor has a ``[B, G]`` prefix), so that
+agents of one kind are advanced together; an agent in its own process is the case ``G = 1``.
+
+Per step::
+
+    out = shaper.shape(x_t, active)          # lines 14-17: predict, bonus, interests, utility
+    shaper.update(r_prev, mask)              # line 19: learn from r~_{t-1} at x_{t-1}
+
+The learner then trains on ``out.utility`` (line 18); the environment's reward is only
+communicated, never used directly.
+
+>>> import torch
+>>> shaper = RewardShaper(n_inputs=3, self_index=[0, 1], n_targets=2, batch_size=4,
+...                       config=ShaperConfig(predictor=PredictorConfig(
+...                           reservoir=ReservoirConfig(n_res=8))), seed=0)
+>>> shaper.reset()
+>>> out = shaper.shape(torch.zeros(4, 2, 3))
+>>> out.utility.shape
+torch.Size([4, 2])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.config import param
+from bumarl.shaping.bonus import BonusConfig, ExplorationBonus
+from bumarl.shaping.functional import random_effects_utility
+from bumarl.shaping.interests import InterestConfig, InterestEstimator
+from bumarl.shaping.predictor import PredictorConfig, RewardPredictor
+
+__all__ = [
+    "BonusConfig",
+    "InterestConfig",
+    "PredictorConfig",
+    "ReservoirConfig",
+    "RewardShaper",
+    "ShaperConfig",
+    "ShapingOutput",
+]
+
+
+@dataclass(frozen=True)
+class ShaperConfig:
+    """Configuration of the four components (SPEC §1)."""
+
+    predictor: PredictorConfig = param(PredictorConfig(), "i) reward predictor (eq. 2.1-2.2)")
+    bonus: BonusConfig = param(BonusConfig(), "ii) exploration bonus (eq. 2.3-2.5)")
+    interests: InterestConfig = param(InterestConfig(), "iii) interests (eq. 2.6)")
+    use_action: bool = param(True, "predict from (s, a); False: from the state only")
+
+
+class ShapingOutput(NamedTuple):
+    """What :meth:`RewardShaper.shape` computes for ``[B, G]`` agents at step t."""
+
+    utility: Tensor  # u_t [B, G] (eq. 2.8), the learner's reward
+    bonus: Tensor  # rho_bar_t [B, G] (eq. 2.3)
+    zeta: Tensor  # interests [B, G, N] (eq. 2.6)
+    mu: Tensor  # predicted rewards [B, G, N] (eq. 2.1)
+    sigma: Tensor  # [B, G, N]
+    nu: Tensor  # [B, G]
+
+
+class RewardShaper:
+    """Reward predictor, exploration bonus, interests and utility of ``G`` agents, B trials.
+
+    Args:
+        n_inputs: size of the predictor's input x_t (state, plus action if ``use_action``).
+        self_index: for each of the G agents, the index of its own reward among the N.
+        n_targets: N, the number of agents whose rewards are communicated.
+        batch_size: B, trials advanced together.
+        seed: seeds the reservoir (or mlp initialisation) of the predictors.
+    """
+
+    def __init__(
+        self,
+        n_inputs: int,
+        self_index: list[int],
+        n_targets: int,
+        batch_size: int,
+        config: ShaperConfig,
+        seed: int,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.config = config
+        self.batch_size, self.n_groups, self.n_targets = batch_size, len(self_index), n_targets
+        kw = {"dtype": dtype, "device": device}
+        self.predictor = RewardPredictor(
+            n_inputs, n_targets, self.n_groups, batch_size, config.predictor, seed, dtype, device
+        )
+        self.bonus = ExplorationBonus(batch_size, self.n_groups, config.bonus, **kw)
+        self.interests = InterestEstimator(
+            batch_size, self_index, n_targets, config.interests, **kw
+        )
+        self._active = torch.ones(batch_size, dtype=torch.bool, device=device)
+
+    def reset(self) -> None:
+        """Episode start (Alg. 1 line 3). Interests and ``beta`` persist across episodes."""
+        self.predictor.reset()
+
+    def shape(self, x: Tensor, active: Tensor | None = None) -> ShapingOutput:
+        """Alg. 1 lines 14-17 at ``x_t [B, G, n_inputs]``.
+
+        Args:
+            active: ``[B]`` bool, False for trials whose episode has ended (their interests and
+                ``beta`` are left as they are). None: all active.
+        """
+        b = self.batch_size
+        self._active = (
+            torch.ones(b, dtype=torch.bool, device=x.device) if active is None else active
+        )
+        current, old = self.predictor.predict(x)
+        bonus = self.bonus(current, old, self._active)
+        zeta = self.interests.update(current.mu, self._active)
+        n = self.n_targets
+        pooled = random_effects_utility(
+            current.mu.reshape(-1, n),
+            current.sigma.reshape(-1, n),
+            current.nu.reshape(-1),
+            zeta.reshape(-1, n),
+        ).reshape(b, self.n_groups)
+        return ShapingOutput(pooled + bonus, bonus, zeta, *current)
+
+    def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
+        """Alg. 1 line 19: learn from ``r~_{t-1} [B, G, N]`` (observed where ``mask``).
+
+        Rows of inactive trials (see :meth:`shape`) are masked out. Returns the NLL ``[B, G]``.
+        """
+        return self.predictor.update(r_prev, mask & self._active[:, None, None])

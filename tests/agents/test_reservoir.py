@@ -1,0 +1,176 @@
+"""Checks of :class:`bumarl.agents.reservoir.EchoStateNetwork` (SPEC §3, dissertation §2.5.1).
+
+The recurrent weights are checked with ``torch.linalg.eigvals`` and by counting non-zeros; one
+step is recomputed by hand in column-vector form ``tanh(W h + W_in u + b)`` for every group;
+the echo-state property is checked by starting two copies from different states.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+
+F64 = torch.float64
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: intra-op threads only add overhead (10x on a busy 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make(
+    n_inputs: int = 3,
+    n_groups: int = 2,
+    batch_size: int = 4,
+    seed: int = 0,
+    dtype: torch.dtype = F64,
+    **cfg: float,
+) -> EchoStateNetwork:
+    config = ReservoirConfig(**{"n_res": 30, **cfg})
+    return EchoStateNetwork(n_inputs, n_groups, batch_size, config, seed=seed, dtype=dtype)
+
+
+def recurrent_matrices(esn: EchoStateNetwork) -> torch.Tensor:
+    """``W [G, n, n]`` in column-vector form (the module stores its transpose)."""
+    return esn.w_rec.transpose(1, 2)
+
+
+@pytest.mark.parametrize("radius", [0.5, 0.9, 0.95, 0.99])
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_spectral_radius_equals_the_configured_value(radius: float, dtype: torch.dtype) -> None:
+    esn = make(n_groups=3, dtype=dtype, spectral_radius=radius, n_res=40)
+    eig = torch.linalg.eigvals(recurrent_matrices(esn).to(F64)).abs().amax(-1)
+    tol = 1e-10 if dtype == F64 else 1e-5
+    torch.testing.assert_close(eig, torch.full((3,), radius, dtype=F64), atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("density", [0.05, 0.1, 0.3, 1.0])
+def test_density_is_roughly_as_configured(density: float) -> None:
+    n = 50
+    esn = make(n_groups=4, density=density, n_res=n)
+    frac = (esn.w_rec != 0).to(F64).mean((1, 2))
+    # Binomial std of one group's fraction: sqrt(d (1 - d) / n^2) <= 0.01; allow 4 of them.
+    assert torch.all((frac - density).abs() < 0.04), frac
+    # Input weights and biases are dense.
+    assert bool((esn.w_in != 0).all()) and bool((esn.bias != 0).all())
+
+
+def test_input_and_bias_scales_bound_the_weights() -> None:
+    esn = make(input_scale=0.3, bias_scale=0.05, n_res=50)
+    assert float(esn.w_in.abs().max()) <= 0.3 and float(esn.w_in.abs().max()) > 0.2
+    assert float(esn.bias.abs().max()) <= 0.05 and float(esn.bias.abs().max()) > 0.03
+
+
+def test_state_starts_at_zero_and_reset_zeroes_it() -> None:
+    esn = make()
+    assert esn.state.shape == (4, 2, 30)
+    assert bool((esn.state == 0).all())
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        esn.step(torch.randn(4, 2, 3, generator=g, dtype=F64))
+    assert float(esn.state.abs().max()) > 0
+    esn.reset()
+    assert bool((esn.state == 0).all())
+    # After a reset the reservoir behaves exactly like a fresh one.
+    fresh = make()
+    u = torch.randn(4, 2, 3, generator=g, dtype=F64)
+    torch.testing.assert_close(esn.step(u), fresh.step(u), rtol=0, atol=0)
+
+
+def test_echo_state_property_forgets_the_initial_state() -> None:
+    esn = make(n_groups=2, batch_size=2, n_res=50, spectral_radius=0.9)
+    g = torch.Generator().manual_seed(1)
+    h0 = torch.rand(2, 2, 50, generator=g, dtype=F64) * 2 - 1  # [G, B, n]
+    h0[:, 1] = -h0[:, 0]  # trial 1 starts from the opposite state of trial 0
+    esn.load_state_dict({"h": h0})
+    first_gap = None
+    for _ in range(150):
+        # The same input for both trials, so only their initial states differ.
+        u = torch.randn(1, 2, 3, generator=g, dtype=F64).expand(2, 2, 3)
+        s = esn.step(u)
+        gap = float((s[0] - s[1]).abs().max())
+        first_gap = gap if first_gap is None else first_gap
+    assert first_gap > 0.1
+    assert gap < 1e-8
+
+
+@pytest.mark.parametrize("leak", [1.0, 0.3])
+def test_step_equals_a_hand_written_update(leak: float) -> None:
+    b, gr, k, n = 3, 2, 4, 20
+    esn = make(n_inputs=k, n_groups=gr, batch_size=b, n_res=n, leak=leak)
+    gen = torch.Generator().manual_seed(2)
+    h = torch.zeros(b, gr, n, dtype=F64)
+    for _ in range(4):
+        u = torch.randn(b, gr, k, generator=gen, dtype=F64)
+        out = esn.step(u)
+        for g in range(gr):
+            w = recurrent_matrices(esn)[g]  # [n, n]
+            w_in = esn.w_in[g].T  # [n, k]
+            bias = esn.bias[g, 0]  # [n]
+            for t in range(b):
+                new = torch.tanh(w @ h[t, g] + w_in @ u[t, g] + bias)
+                h[t, g] = (1 - leak) * h[t, g] + leak * new
+        torch.testing.assert_close(out, h, rtol=0, atol=1e-12)
+
+
+def test_trials_share_the_weights_and_are_independent() -> None:
+    """A batch of B trials equals B single-trial reservoirs of the same seed, stacked."""
+    big = make(batch_size=5, seed=3)
+    singles = [make(batch_size=1, seed=3) for _ in range(5)]
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(6):
+        u = torch.randn(5, 2, 3, generator=gen, dtype=F64)
+        out = big.step(u)
+        ref = torch.cat([s.step(u[i : i + 1]) for i, s in enumerate(singles)])
+        torch.testing.assert_close(out, ref, rtol=0, atol=1e-14)
+
+
+def test_seeds_pick_the_weights() -> None:
+    a, b, c = make(seed=7), make(seed=7), make(seed=8)
+    for name in ("w_rec", "w_in", "bias"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+        assert not torch.equal(getattr(a, name), getattr(c, name)), name
+    # Groups within one reservoir have their own draws.
+    assert not torch.equal(a.w_rec[0], a.w_rec[1])
+    # The draw does not depend on the batch size.
+    assert torch.equal(make(seed=7, batch_size=1).w_rec, a.w_rec)
+
+
+def test_dtype_and_n_features() -> None:
+    esn = make(dtype=torch.float32, n_res=12)
+    assert esn.n_features == 12
+    assert esn.step(torch.zeros(4, 2, 3)).dtype == torch.float32
+
+
+@pytest.mark.parametrize(
+    "shape", [(4, 2), (3, 2, 3), (4, 1, 3), (4, 2, 2), (4, 2, 3, 1), (2, 4, 3)]
+)
+def test_step_rejects_bad_shapes(shape: tuple[int, ...]) -> None:
+    esn = make()
+    with pytest.raises(ValueError, match="u must have shape"):
+        esn.step(torch.zeros(shape, dtype=F64))
+
+
+@pytest.mark.parametrize("args", [(0, 1, 1), (1, 0, 1), (1, 1, 0)])
+def test_constructor_rejects_empty_dimensions(args: tuple[int, int, int]) -> None:
+    with pytest.raises(ValueError, match="must be >= 1"):
+        EchoStateNetwork(*args, config=ReservoirConfig(n_res=4), seed=0)
+
+
+def test_state_dict_round_trip() -> None:
+    esn = make()
+    gen = torch.Generator().manual_seed(5)
+    for _ in range(3):
+        esn.step(torch.randn(4, 2, 3, generator=gen, dtype=F64))
+    saved = esn.state_dict()
+    u = torch.randn(4, 2, 3, generator=gen, dtype=F64)
+    expected = esn.step(u).clone()
+    esn.reset()
+    esn.load_state_dict(saved)
+    torch.testing.assert_close(esn.step(u), expected, rtol=0, atol=0)

@@ -1,0 +1,103 @@
+"""CSV round trips, empty cells, the incremental appender and atomic writes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bumarl.analysis.tables import CsvAppender, atomic_open, format_cell, read_csv, write_csv
+
+COLUMNS = ["condition", "trial", "episode", "agent", "return", "steps", "utility_return"]
+
+
+def test_round_trip_keeps_floats_exact_and_empty_cells(tmp_path: Path) -> None:
+    values = [0.1, 1 / 3, -2.5e-300, 123456789.123456789, float(np.float32(0.7))]
+    rows = [
+        ["interests", 0, k, np.int64(1), v, 100, None if k == 1 else math.nan if k == 2 else v]
+        for k, v in enumerate(values)
+    ]
+    path = write_csv(tmp_path / "episodes.csv", COLUMNS, rows)
+    table = read_csv(path)
+    assert list(table) == COLUMNS
+    assert table["condition"].tolist() == ["interests"] * 5
+    assert table["return"].dtype == np.float64
+    assert table["return"].tolist() == values  # exact, not approximately equal
+    np.testing.assert_array_equal(table["episode"], np.arange(5.0))
+    assert np.isnan(table["utility_return"][[1, 2]]).all()
+    assert path.read_text().splitlines()[2] == "interests,0,1,1,0.3333333333333333,100,"
+
+
+def test_format_cell_is_compact_for_numpy_types() -> None:
+    assert format_cell(np.float32(0.1)) == "0.1"  # shortest for float32, reads back exactly
+    assert np.float32(float(format_cell(np.float32(0.1)))) == np.float32(0.1)
+    assert format_cell(np.float64(2.0)) == "2.0"
+    assert format_cell(np.array(1.5)) == "1.5"
+    assert format_cell(np.int32(7)) == "7"
+    assert format_cell(True) == "1"
+    assert format_cell(np.float64("nan")) == ""
+    assert format_cell(float("inf")) == "inf"  # left for check_results.py to flag
+
+
+def test_mixed_column_stays_strings_and_all_empty_is_nan(tmp_path: Path) -> None:
+    path = write_csv(tmp_path / "t.csv", ["a", "b"], [["1", None], ["x", None]])
+    table = read_csv(path)
+    assert table["a"].tolist() == ["1", "x"]
+    assert table["b"].dtype == np.float64 and np.isnan(table["b"]).all()
+
+
+def test_write_rejects_ragged_rows_and_leaves_no_temp_file(tmp_path: Path) -> None:
+    path = tmp_path / "t.csv"
+    write_csv(path, ["a"], [[1]])
+    with pytest.raises(ValueError, match="cells"):
+        write_csv(path, ["a", "b"], [[1, 2], [3]])
+    # The failed write neither replaced the old file nor left its temporary behind.
+    assert path.read_text() == "a\n1\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv"]
+
+
+def test_atomic_open_creates_parents_and_cleans_up(tmp_path: Path) -> None:
+    target = tmp_path / "figures" / "x.bin"
+    with atomic_open(target, "wb") as f:
+        f.write(b"abc")
+        assert not target.exists()  # invisible until complete
+    assert target.read_bytes() == b"abc"
+    assert [p.name for p in target.parent.iterdir()] == ["x.bin"]
+    # Permissions follow the umask like a plain open(), not mkstemp's owner-only 0o600.
+    plain = tmp_path / "plain.bin"
+    plain.write_bytes(b"")
+    assert target.stat().st_mode == plain.stat().st_mode
+
+
+def test_read_rejects_ragged_files(tmp_path: Path) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text("a,b\n1,2\n3\n")
+    with pytest.raises(ValueError, match="line 3"):
+        read_csv(path)
+
+
+def test_appender_writes_header_once_and_resumes(tmp_path: Path) -> None:
+    path = tmp_path / "sub" / "episodes.csv"
+    with CsvAppender(path, ["trial", "episode", "return"]) as out:
+        out.append([0, 0, 1.5])
+        # Flushed per call: a reader sees the rows while the run goes on.
+        assert read_csv(path)["return"].tolist() == [1.5]
+        out.extend([[0, 1, None], [1, 0, -0.25]])
+    with CsvAppender(path, ["trial", "episode", "return"]) as out:
+        out.append([1, 1, 2.0])
+    table = read_csv(path)
+    assert path.read_text().count("trial") == 1
+    np.testing.assert_array_equal(table["episode"], [0, 1, 0, 1])
+    np.testing.assert_array_equal(table["return"], [1.5, np.nan, -0.25, 2.0])
+    with pytest.raises(ValueError, match="differs"):
+        CsvAppender(path, ["trial", "epoch", "return"])
+
+
+def test_appender_drops_a_row_cut_short_by_a_crash(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.csv"
+    path.write_text("trial,return\n0,1.5\n1,2.")
+    with CsvAppender(path, ["trial", "return"]) as out:
+        out.append([1, 2.25])
+    assert path.read_text() == "trial,return\n0,1.5\n1,2.25\n"

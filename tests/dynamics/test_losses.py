@@ -1,0 +1,136 @@
+"""Losses of eq. 3.5-3.8 and meta-objectives of eq. 3.17-3.18 on hand-computed batches."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bumarl.dynamics.losses import (
+    gaussian_nll,
+    idmo_loss,
+    longterm_meta_objective,
+    mean_loss,
+    spmo_loss,
+    utopia_shift,
+    weighted_meta_objective,
+    worst_loss,
+)
+
+L = torch.tensor([[0.0, 1.0, 2.0, 5.0]], dtype=torch.float64)  # mean 2, worst 5
+
+
+def test_utopia_shift_subtracts_the_detached_minimum() -> None:
+    nll = torch.tensor([[3.0, 1.0, 2.0], [-1.0, 4.0, 0.0]], requires_grad=True)
+    shifted = utopia_shift(nll)
+    torch.testing.assert_close(shifted, torch.tensor([[2.0, 0.0, 1.0], [0.0, 5.0, 1.0]]))
+    shifted.sum().backward()
+    # u is a constant: each NLL gets gradient 1, the minimiser included.
+    assert nll.grad is not None
+    torch.testing.assert_close(nll.grad, torch.ones(2, 3))
+
+
+def test_mean_worst_idmo() -> None:
+    assert mean_loss(L).item() == 2.0
+    assert worst_loss(L).item() == 5.0
+    assert idmo_loss(L, 0.0).item() == 2.0
+    assert idmo_loss(L, 0.5).item() == 2.0 + 0.5 * 5.0
+    assert idmo_loss(L, 1.0).item() == 7.0
+
+
+def test_spmo_max_switches_sides() -> None:
+    # alpha = 0.5: max(2, 2.5) = 2.5 (worst side); + 0.1 * (2 + 2.5).
+    assert spmo_loss(L, 0.5, 0.1).item() == pytest.approx(2.5 + 0.45)
+    # alpha = 0.2: max(2, 1.0) = 2 (mean side); + 0.1 * (2 + 1).
+    assert spmo_loss(L, 0.2, 0.1).item() == pytest.approx(2.0 + 0.3)
+
+    # With beta = 0 the gradient flows through the winning side only.
+    l_worst_side = L.clone().requires_grad_(True)
+    spmo_loss(l_worst_side, 0.5, 0.0).sum().backward()
+    assert l_worst_side.grad is not None
+    torch.testing.assert_close(
+        l_worst_side.grad, torch.tensor([[0.0, 0.0, 0.0, 0.5]], dtype=torch.float64)
+    )
+    l_mean_side = L.clone().requires_grad_(True)
+    spmo_loss(l_mean_side, 0.2, 0.0).sum().backward()
+    assert l_mean_side.grad is not None
+    torch.testing.assert_close(l_mean_side.grad, torch.full((1, 4), 0.25, dtype=torch.float64))
+
+
+def test_spmo_at_alpha_one_equals_idmo_up_to_scale() -> None:
+    # alpha = 1: the max is always L_worst, so SPMO = L_worst + beta * IDMO (§3.4.2.2).
+    torch.testing.assert_close(spmo_loss(L, 1.0, 0.1), 5.0 + 0.1 * idmo_loss(L, 1.0))
+
+
+def test_per_model_alpha_tensor() -> None:
+    losses = torch.tensor([[0.0, 1.0, 2.0, 5.0], [1.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 4.0]])
+    alpha = torch.tensor([0.5, 1.0, 0.1])
+    torch.testing.assert_close(idmo_loss(losses, alpha), torch.tensor([4.5, 2.0, 1.4]))
+    # max(2, 2.5), max(1, 1), max(1, 0.4); beta = 0.
+    torch.testing.assert_close(spmo_loss(losses, alpha, 0.0), torch.tensor([2.5, 1.0, 1.0]))
+    # Models x batches x samples, alpha per model broadcast over its batches.
+    l3 = losses.unsqueeze(1).expand(3, 2, 4)
+    torch.testing.assert_close(
+        idmo_loss(l3, alpha.view(3, 1)), torch.tensor([4.5, 2.0, 1.4]).view(3, 1).expand(3, 2)
+    )
+
+
+def test_gaussian_nll_matches_torch_normal() -> None:
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    log_var = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    target = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    expected = -torch.distributions.Normal(mean, torch.exp(0.5 * log_var)).log_prob(target).sum(-1)
+    torch.testing.assert_close(gaussian_nll(mean, log_var, target), expected)
+    # Hand value: standard normal at its mean, 2 dims -> 2 * 0.5 * log(2 pi).
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    assert gaussian_nll(zero, zero, zero).item() == pytest.approx(math.log(2 * math.pi))
+
+
+def test_meta_objectives() -> None:
+    assert weighted_meta_objective(2.0, 10.0, 0.25) == pytest.approx(0.75 * 2.0 + 0.25 * 10.0)
+    torch.testing.assert_close(
+        weighted_meta_objective(torch.tensor([2.0, 1.0]), torch.tensor([10.0, 3.0]), 1.0),
+        torch.tensor([10.0, 3.0]),
+    )
+    # eq. 3.18: mean over windows of NLL - min NLL: (3, 1, 2) -> (2, 0, 1) -> 1.
+    assert longterm_meta_objective(torch.tensor([3.0, 1.0, 2.0])).item() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("alpha", [-0.1, 1.5, math.nan])
+def test_alpha_out_of_range(alpha: float) -> None:
+    with pytest.raises(ValueError, match="alpha"):
+        idmo_loss(L, alpha)
+    with pytest.raises(ValueError, match="alpha"):
+        spmo_loss(L, torch.tensor([alpha], dtype=torch.float64), 0.1)
+
+
+def test_bad_inputs_name_the_argument() -> None:
+    nan_l = torch.tensor([[0.0, math.nan]])
+    for fn in (utopia_shift, mean_loss, worst_loss, longterm_meta_objective):
+        with pytest.raises(ValueError, match="contains NaN"):
+            fn(nan_l)
+    with pytest.raises(ValueError, match="l contains NaN"):
+        idmo_loss(nan_l, 0.5)
+    with pytest.raises(ValueError, match="beta"):
+        spmo_loss(L, 0.5, -1.0)
+    with pytest.raises(ValueError, match="beta"):
+        spmo_loss(L, 0.5, math.nan)
+    with pytest.raises(ValueError, match="alpha of shape"):
+        idmo_loss(L, torch.tensor([0.1, 0.2, 0.3]))  # leading shape of L is (1,)
+    with pytest.raises(ValueError, match="alpha of shape"):
+        idmo_loss(L, torch.full((2, 1), 0.5, dtype=torch.float64))  # would enlarge it
+    with pytest.raises(ValueError, match="last"):
+        mean_loss(torch.zeros(2, 0))
+    x = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match="log_var contains NaN"):
+        gaussian_nll(x, torch.full((2, 3), math.nan), x)
+    with pytest.raises(ValueError, match="same shape"):
+        gaussian_nll(x, x, torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="w_wm"):
+        weighted_meta_objective(1.0, 2.0, 1.2)
+    with pytest.raises(ValueError, match="l_worst is NaN"):
+        weighted_meta_objective(1.0, math.nan, 0.5)
+    with pytest.raises(ValueError, match="l_mean contains NaN"):
+        weighted_meta_objective(torch.tensor(math.nan), 1.0, 0.5)

@@ -1,0 +1,181 @@
+"""Batched Gaussian dynamics model (SPEC §2): likelihood, normaliser, sweep, eq. 3.18."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bumarl.dynamics.losses import spmo_loss, utopia_shift
+from bumarl.dynamics.model import GaussianDynamicsModel
+from bumarl.optim.tadam import TAdam
+
+OBS, ACT = 4, 2
+
+
+def _data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    obs = 3.0 + 2.0 * torch.randn(n, OBS, generator=g, dtype=torch.float64)
+    act = torch.rand(n, ACT, generator=g, dtype=torch.float64)
+    delta = 0.1 * torch.randn(n, OBS, generator=g, dtype=torch.float64) + 0.05 * act[:, :1]
+    return obs, act, obs + delta
+
+
+def _model(n_models: int, seed: int = 0, **kwargs: object) -> GaussianDynamicsModel:
+    torch.manual_seed(seed)
+    return GaussianDynamicsModel(OBS, ACT, n_models=n_models, **kwargs).double()  # type: ignore[arg-type]
+
+
+def test_nll_matches_torch_normal() -> None:
+    model = _model(2, hidden=(16, 16))
+    obs, act, nxt = _data(50)
+    model.set_normalizer(obs, act, nxt)
+    batch = [t.expand(2, *t.shape) for t in (obs, act, nxt)]
+    mean, log_var = model(batch[0], batch[1])
+    assert mean.shape == log_var.shape == (2, 50, OBS)
+    expected = -torch.distributions.Normal(mean, torch.exp(0.5 * log_var)).log_prob(batch[2])
+    nll = model.nll(*batch)
+    assert nll.shape == (2, 50)
+    torch.testing.assert_close(nll, expected.sum(-1))
+    torch.testing.assert_close(model.predict_mean(batch[0], batch[1]), mean)
+
+
+def test_normalizer_buffers() -> None:
+    model = _model(3)
+    obs, act, nxt = _data(40)
+    obs[:, 1] = 7.0  # a constant feature keeps std 1 instead of ~0
+    nxt[:, 1] = 7.0
+    model.set_normalizer(obs, act, nxt)
+    inputs = torch.cat([obs, act], dim=-1)
+    assert model.input_mean.shape == (3, 1, OBS + ACT)
+    torch.testing.assert_close(model.input_mean[2, 0], inputs.mean(0))
+    std = inputs.std(0, correction=0)
+    std[1] = 1.0
+    torch.testing.assert_close(model.input_std[0, 0], std)
+    torch.testing.assert_close(model.delta_mean[1, 0], (nxt - obs).mean(0))
+    assert model.delta_std[0, 0, 1].item() == 1.0
+
+    # One fit per model from [E, n, dim].
+    per_model = [torch.stack([t, 2.0 * t, 3.0 * t]) for t in (obs, act, nxt)]
+    model.set_normalizer(*per_model)
+    torch.testing.assert_close(model.input_mean[1, 0], 2.0 * inputs.mean(0))
+
+
+def test_log_variance_stays_within_soft_bounds() -> None:
+    model = _model(1, hidden=(8,))
+    obs, act, _ = _data(10)
+    with torch.no_grad():
+        for bias in (1e3, -1e3):
+            model.output_layer.bias.fill_(bias)
+            _, log_var = model(obs[None], act[None])
+            # Identity normaliser: log_var is in the bounds' units. The bounds are soft: the
+            # outer softplus lifts the top by softplus(-(0.5 + 10)) ~ 3e-5.
+            target = 0.5 if bias > 0 else -10.0
+            torch.testing.assert_close(log_var, torch.full_like(log_var, target), atol=3e-5, rtol=0)
+    assert model.log_var_bound_penalty().tolist() == [pytest.approx(OBS * 10.5)]
+
+
+def test_batched_sweep_equals_separate_models() -> None:
+    n_models, alphas = 3, torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    sweep = _model(n_models, hidden=(32, 32))
+    singles = [_model(1, seed=10 + i, hidden=(32, 32)) for i in range(n_models)]
+    initial = {k: v.clone() for k, v in sweep.state_dict().items()}
+    for i, single in enumerate(singles):
+        single.load_state_dict({k: v[i : i + 1].clone() for k, v in initial.items()})
+
+    obs, act, nxt = _data(64, seed=1)
+    for m in (sweep, *singles):
+        m.set_normalizer(obs, act, nxt)
+    opt_sweep = TAdam(sweep.parameters(), lr=1e-2, n_batch_dims=1)
+    opt_singles = [TAdam(m.parameters(), lr=1e-2) for m in singles]
+
+    def loss(model: GaussianDynamicsModel, alpha: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        e = model.n_models
+        batch = [t[idx].expand(e, -1, -1) for t in (obs, act, nxt)]
+        per_model = spmo_loss(utopia_shift(model.nll(*batch)), alpha, 1e-4)
+        # Summing over models keeps them independent: each slice gets its own gradient.
+        return (per_model + 0.01 * model.log_var_bound_penalty()).sum()
+
+    g = torch.Generator().manual_seed(2)
+    for _ in range(5):
+        idx = torch.randperm(64, generator=g)[:16]
+        opt_sweep.zero_grad()
+        loss(sweep, alphas, idx).backward()
+        opt_sweep.step()
+        for alpha, single, opt in zip(alphas, singles, opt_singles, strict=True):
+            opt.zero_grad()
+            loss(single, alpha.view(1), idx).backward()
+            opt.step()
+
+    trained = sweep.state_dict()
+    for i, single in enumerate(singles):
+        for key, value in single.state_dict().items():
+            torch.testing.assert_close(trained[key][i : i + 1], value, msg=key)
+    # The models did train, and differently (their alphas differ).
+    assert not torch.equal(trained["output_layer.weight"], initial["output_layer.weight"])
+    assert not torch.allclose(trained["output_layer.weight"][0], trained["output_layer.weight"][2])
+
+
+def _windows(e: int, k: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(5)
+    obs = torch.randn(e, k, horizon + 1, OBS, generator=g, dtype=torch.float64)
+    act = torch.randn(e, k, horizon, ACT, generator=g, dtype=torch.float64)
+    return obs, act
+
+
+def test_rollout_nll_with_one_step_is_the_one_step_nll() -> None:
+    model = _model(2, hidden=(16,))
+    obs_w, act_w = _windows(2, 7, 1)
+    out = model.rollout_nll(obs_w, act_w)
+    assert out.shape == (2, 7)
+    torch.testing.assert_close(out, model.nll(obs_w[:, :, 0], act_w[:, :, 0], obs_w[:, :, 1]))
+
+
+def test_rollout_nll_rolls_the_mean_open_loop() -> None:
+    model = _model(2, hidden=(16,))
+    obs_w, act_w = _windows(2, 5, 3)
+    s = model.predict_mean(obs_w[:, :, 0], act_w[:, :, 0])
+    s = model.predict_mean(s, act_w[:, :, 1])
+    expected = model.nll(s, act_w[:, :, 2], obs_w[:, :, 3])
+    torch.testing.assert_close(model.rollout_nll(obs_w, act_w), expected)
+
+
+def test_configurable_activation_changes_the_function() -> None:
+    obs, act, _ = _data(5)
+    relu = _model(1, hidden=(8,))
+    tanh = _model(1, hidden=(8,), activation=torch.nn.Tanh)
+    tanh.load_state_dict(relu.state_dict())
+    assert not torch.allclose(relu(obs[None], act[None])[0], tanh(obs[None], act[None])[0])
+
+
+def test_bad_inputs() -> None:
+    model = _model(2, hidden=(8,))
+    obs = torch.zeros(2, 5, OBS, dtype=torch.float64)
+    act = torch.zeros(2, 5, ACT, dtype=torch.float64)
+    with pytest.raises(ValueError, match="obs must be"):
+        model(obs[:1], act[:1])  # wrong E
+    with pytest.raises(ValueError, match="obs must be"):
+        model(obs[0], act[0])  # missing the model dimension
+    with pytest.raises(ValueError, match="act must have shape"):
+        model(obs, act[..., :1])
+    with pytest.raises(ValueError, match="next_obs must have shape"):
+        model.nll(obs, act, obs[:, :4])
+    with pytest.raises(ValueError, match="H\\+1 states"):
+        model.rollout_nll(torch.zeros(2, 3, 3, OBS), torch.zeros(2, 3, 3, ACT))
+    with pytest.raises(ValueError, match="H\\+1 states"):
+        model.rollout_nll(torch.zeros(2, 3, 1, OBS), torch.zeros(2, 3, 0, ACT))
+    with pytest.raises(ValueError, match="disagree"):
+        model.rollout_nll(torch.zeros(2, 3, 2, OBS), torch.zeros(2, 4, 1, ACT))
+    with pytest.raises(ValueError, match="obs_window must be"):
+        model.rollout_nll(obs, act)
+    with pytest.raises(ValueError, match="states must be"):
+        model.set_normalizer(torch.zeros(3, 5, OBS), torch.zeros(3, 5, ACT), torch.zeros(3, 5, OBS))
+    with pytest.raises(ValueError, match="actions must have shape"):
+        model.set_normalizer(torch.zeros(5, OBS), torch.zeros(4, ACT), torch.zeros(5, OBS))
+    with pytest.raises(ValueError, match="at least one"):
+        model.set_normalizer(torch.zeros(0, OBS), torch.zeros(0, ACT), torch.zeros(0, OBS))
+    with pytest.raises(ValueError, match="hidden width"):
+        GaussianDynamicsModel(OBS, ACT, hidden=(100, 0))
+    with pytest.raises(ValueError, match="n_models"):
+        GaussianDynamicsModel(OBS, ACT, n_models=0)
+    with pytest.raises(ValueError, match="min_log_var"):
+        GaussianDynamicsModel(OBS, ACT, min_log_var=1.0, max_log_var=0.5)

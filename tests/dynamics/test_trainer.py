@@ -1,0 +1,121 @@
+"""ModelTrainer (SPEC §2): batched trials equal separate runs; fixed-alpha training learns."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import pytest
+import torch
+from torch import Tensor
+
+from bumarl.dynamics.meta import MetaConfig, weighted_objective
+from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
+
+OBS, ACT = 3, 2
+TINY = {"hidden": (16, 16), "batch_size": 32, "lr": 1e-3}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    # Tiny matrices: intra-op threads only add contention.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _linear_gaussian(n: int, seed: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    """``s' = s A + a B + 0.05 * noise``, fixed ``A, B``: a toy system a model learns fast."""
+    g = torch.Generator().manual_seed(1234)
+    a_mat = torch.eye(OBS, dtype=torch.float64)
+    a_mat += 0.1 * torch.randn(OBS, OBS, generator=g, dtype=torch.float64)
+    b_mat = 0.5 * torch.randn(ACT, OBS, generator=g, dtype=torch.float64)
+    g.manual_seed(seed)
+    obs = torch.randn(n, OBS, generator=g, dtype=torch.float64)
+    act = 2 * torch.rand(n, ACT, generator=g, dtype=torch.float64) - 1
+    noise = 0.05 * torch.randn(n, OBS, generator=g, dtype=torch.float64)
+    return obs, act, obs @ a_mat + act @ b_mat + noise
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        TrainerConfig(loss="idmo", alpha=0.4, **TINY),
+        TrainerConfig(loss="spmo", meta_optimize=True, beta=0.1, **TINY),
+        TrainerConfig(
+            loss="idmo",
+            meta_optimize=True,
+            meta=MetaConfig(n_alpha_samples=2, normalize_dl=True, lr=1e-2),
+            **TINY,
+        ),
+    ],
+    ids=["fixed", "meta", "meta-2-samples"],
+)
+def test_batched_trials_equal_separate_runs(config: TrainerConfig) -> None:
+    train, val = _linear_gaussian(200), _linear_gaussian(60, seed=1)
+    objective = weighted_objective(val, 0.5)
+
+    def run(n_trials: int, offset: int) -> tuple[list[EpochLog], ModelTrainer]:
+        trainer = ModelTrainer(
+            train, objective, config, n_trials, seed=5, trial_offset=offset, dtype=torch.float64
+        )
+        return trainer.train(2), trainer
+
+    batched, trainer = run(3, 0)
+    n_slots = trainer.model.n_models // 3
+    for e in range(3):
+        single, single_trainer = run(1, e)
+        for log_b, log_s in zip(batched, single, strict=True):
+            for name in EpochLog.__dataclass_fields__:
+                torch.testing.assert_close(
+                    getattr(log_b, name)[e : e + 1], getattr(log_s, name), equal_nan=True
+                )
+        for (name, p_b), p_s in zip(
+            trainer.model.named_parameters(), single_trainer.model.parameters(), strict=True
+        ):
+            rows = [s * 3 + e for s in range(n_slots)]
+            torch.testing.assert_close(p_b[rows], p_s, msg=name)
+    # The trials are not copies of each other.
+    assert not torch.equal(batched[-1].val_meta[0], batched[-1].val_meta[1])
+
+
+@pytest.mark.parametrize("loss", ["mean", "worst", "idmo", "spmo"])
+def test_fixed_alpha_training_decreases_the_nll(loss: str) -> None:
+    train, val = _linear_gaussian(512), _linear_gaussian(200, seed=1)
+    objective = weighted_objective(val, 0.0)  # utopia-shifted mean NLL on validation data
+    config = TrainerConfig(loss=loss, alpha=0.5, hidden=(32, 32), batch_size=64, lr=3e-3)
+    trainer = ModelTrainer(train, objective, config, n_trials=2, seed=0, dtype=torch.float64)
+
+    def val_nll() -> Tensor:
+        with torch.no_grad():
+            return trainer.model.nll(*(t.expand(2, -1, -1) for t in val)).mean(-1)
+
+    before = val_nll()
+    logs = trainer.train(8)
+    after = val_nll()
+    assert bool((after < before - 0.5).all()), (before, after)
+    assert bool((logs[-1].val_meta < logs[0].val_meta).all())
+    alpha = logs[0].alpha_mean
+    if loss in ("idmo", "spmo"):
+        torch.testing.assert_close(alpha, torch.full((2,), 0.5, dtype=torch.float64))
+    else:
+        assert bool(alpha.isnan().all())
+    assert bool(logs[0].delta_meta.isnan().all())
+    assert bool((logs[-1].train_worst >= logs[-1].train_mean).all())
+    torch.testing.assert_close(trainer.evaluate(objective), logs[-1].val_meta)
+
+
+def test_per_trial_training_data_and_invalid_settings() -> None:
+    data = [torch.stack([t, t.flip(0)]) for t in _linear_gaussian(64)]
+    objective = weighted_objective(_linear_gaussian(20, seed=1), 1.0)
+    trainer = ModelTrainer(data, objective, TrainerConfig(**TINY), n_trials=2)
+    log = trainer.run_epoch()
+    assert log.val_meta.shape == log.train_mean.shape == (2,)
+    with pytest.raises(ValueError, match="meta_optimize"):
+        ModelTrainer(data, objective, TrainerConfig(loss="mean", meta_optimize=True), n_trials=2)
+    with pytest.raises(ValueError, match="minibatch"):
+        ModelTrainer(data, objective, TrainerConfig(batch_size=128), n_trials=2)
+    with pytest.raises(ValueError, match="train_data"):
+        ModelTrainer(data, objective, TrainerConfig(), n_trials=3)
+    assert math.isclose(TrainerConfig().beta, 1e-4)

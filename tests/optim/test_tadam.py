@@ -1,0 +1,154 @@
+"""t-Adam (SPEC §3): the Adam limit, two hand-worked steps, batched slices, state, validation."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+from bumarl.optim.tadam import TAdam
+
+SHAPES = [(), (3,), (4, 5), (2, 3, 4)]
+
+
+def _params(seed: int) -> list[torch.nn.Parameter]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.nn.Parameter(torch.randn(s, generator=g, dtype=torch.float64)) for s in SHAPES]
+
+
+def _grads(step: int) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(1000 + step)
+    # Varying scales so that v differs from element to element.
+    return [torch.randn(s, generator=g, dtype=torch.float64) * (1 + step) for s in SHAPES]
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 0.1])
+def test_infinite_dof_is_exactly_adam(weight_decay: float) -> None:
+    ours, ref = _params(0), _params(0)
+    opt = TAdam(ours, lr=0.01, betas=(0.8, 0.99), k_dof=math.inf, weight_decay=weight_decay)
+    adam = torch.optim.Adam(ref, lr=0.01, betas=(0.8, 0.99), weight_decay=weight_decay)
+    for step in range(8):
+        for p, q, grad in zip(ours, ref, _grads(step), strict=True):
+            p.grad, q.grad = grad.clone(), grad.clone()
+        opt.step()
+        adam.step()
+        for p, q in zip(ours, ref, strict=True):
+            torch.testing.assert_close(p, q, rtol=0.0, atol=1e-15)
+
+
+def test_two_hand_worked_steps_with_an_outlier() -> None:
+    # d = 2, k_dof = 1 -> nu = 2, d + nu = 4; beta1 = 0.9 -> W0 = 9, 2 - 1/beta1 = 8/9.
+    lr, beta1, beta2, eps = 0.1, 0.9, 0.999, 0.01
+    p = torch.nn.Parameter(torch.tensor([1.0, -1.0], dtype=torch.float64))
+    opt = TAdam([p], lr=lr, betas=(beta1, beta2), eps=eps, k_dof=1.0)
+
+    # Step 1: g1 = (0.1, -0.1), m0 = v0 = 0.
+    # sum (g - m0)^2 / (v0 + eps) = 2 * 0.01 / 0.01 = 2  ->  w1 = 4 / (2 + 2) = 1.
+    # m1 = 9/10 * 0 + 1/10 * g1 = (0.01, -0.01);  W1 = 8/9 * 9 + 1 = 9.
+    # v1 = 0.001 * g1^2 = (1e-5, 1e-5).
+    # step: m_hat = m1 / 0.1 = (0.1, -0.1); v_hat = v1 / 0.001 = (0.01, 0.01); sqrt = 0.1.
+    # p1 = p0 - 0.1 * 0.1 / (0.1 + 0.01) = p0 -+ 0.01 / 0.11.
+    p.grad = torch.tensor([0.1, -0.1], dtype=torch.float64)
+    opt.step()
+    p1 = [1.0 - 0.01 / 0.11, -1.0 + 0.01 / 0.11]
+    torch.testing.assert_close(p.detach(), torch.tensor(p1, dtype=torch.float64))
+
+    # Step 2: outlier g2 = (1.01, -1.01), so g2 - m1 = (1, -1).
+    # sum = 2 * 1 / (1e-5 + 0.01) = 2 / 0.01001  ->  w2 = 4 / (2 + 2 / 0.01001).
+    p.grad = torch.tensor([1.01, -1.01], dtype=torch.float64)
+    opt.step()
+    w2 = 4.0 / (2.0 + 2.0 / 0.01001)
+    assert 0.0197 < w2 < 0.0199  # the outlier gets ~2 % of an inlier's weight
+    m2 = 0.01 + w2 / (9.0 + w2) * 1.0  # first element; the second is its negative
+    v2 = 0.999 * 1e-5 + 0.001 * 1.01**2
+    m_hat = m2 / (1.0 - 0.9**2)
+    v_hat = v2 / (1.0 - 0.999**2)
+    delta = lr * m_hat / (math.sqrt(v_hat) + eps)
+    p2 = [p1[0] - delta, p1[1] + delta]
+    torch.testing.assert_close(p.detach(), torch.tensor(p2, dtype=torch.float64))
+    # Adam would have moved m by (1 - beta1) * (g2 - m1) = 0.1: t-Adam moves it ~50x less.
+    assert m2 - 0.01 < 0.1 / 40
+    assert opt.state[p]["weight_sum"].item() == pytest.approx(8.0 / 9.0 * 9.0 + w2)
+
+
+def test_batched_slices_step_like_separate_tensors() -> None:
+    batched = torch.nn.Parameter(torch.zeros(3, 2, 4, dtype=torch.float64))
+    separate = [torch.nn.Parameter(torch.zeros(2, 4, dtype=torch.float64)) for _ in range(3)]
+    opt_b = TAdam([batched], lr=0.05, k_dof=1.0, n_batch_dims=1)
+    opt_s = TAdam(separate, lr=0.05, k_dof=1.0)
+    g = torch.Generator().manual_seed(3)
+    for step in range(6):
+        # A different scale per slice: a shared t-weight would couple the slices.
+        grad = torch.randn(3, 2, 4, generator=g, dtype=torch.float64)
+        grad = grad * torch.tensor([0.1, 1.0, 10.0], dtype=torch.float64).view(3, 1, 1)
+        if step == 4:
+            grad[1] += 50.0  # an outlier in one slice only
+        batched.grad = grad.clone()
+        for i, p in enumerate(separate):
+            p.grad = grad[i].clone()
+        opt_b.step()
+        opt_s.step()
+    torch.testing.assert_close(batched.detach(), torch.stack([p.detach() for p in separate]))
+    assert opt_b.state[batched]["weight_sum"].shape == (3, 1, 1)
+
+
+def test_state_dict_round_trip() -> None:
+    def run(opt: TAdam, params: list[torch.nn.Parameter], steps: range) -> None:
+        for step in steps:
+            for p, grad in zip(params, _grads(step), strict=True):
+                p.grad = grad.clone()
+            opt.step()
+
+    params = _params(1)
+    opt = TAdam(params, lr=0.01)
+    run(opt, params, range(3))
+    saved_params = [p.detach().clone() for p in params]
+    # state_dict() holds references to the live state tensors.
+    saved_state = copy.deepcopy(opt.state_dict())
+
+    run(opt, params, range(3, 6))
+
+    restored = [torch.nn.Parameter(p.clone()) for p in saved_params]
+    opt2 = TAdam(restored, lr=0.01)
+    opt2.load_state_dict(saved_state)
+    run(opt2, restored, range(3, 6))
+    for p, q in zip(params, restored, strict=True):
+        torch.testing.assert_close(p, q, rtol=0.0, atol=0.0)
+
+
+def test_finite_dof_keeps_w_finite_on_first_step() -> None:
+    p = torch.nn.Parameter(torch.ones(5))
+    opt = TAdam([p], lr=0.1)
+    p.grad = torch.full((5,), 3.0)
+    opt.step()
+    assert torch.isfinite(p).all()
+    assert torch.isfinite(opt.state[p]["weight_sum"]).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"lr": -1e-3}, "lr"),
+        ({"lr": math.nan}, "lr"),
+        ({"betas": (0.0, 0.999)}, r"betas\[0\]"),
+        ({"betas": (1.0, 0.999)}, r"betas\[0\]"),
+        ({"betas": (0.9, 1.0)}, r"betas\[1\]"),
+        ({"betas": (0.9, -0.1)}, r"betas\[1\]"),
+        ({"eps": 0.0}, "eps"),
+        ({"k_dof": 0.0}, "k_dof"),
+        ({"k_dof": math.nan}, "k_dof"),
+        ({"weight_decay": -0.1}, "weight_decay"),
+        ({"n_batch_dims": -1}, "n_batch_dims"),
+        ({"n_batch_dims": 2}, "n_batch_dims"),  # exceeds the 1-d parameter below
+    ],
+)
+def test_bad_arguments_name_the_argument(kwargs: dict[str, object], name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        TAdam([torch.nn.Parameter(torch.zeros(3))], **kwargs)  # type: ignore[arg-type]
+
+
+def test_bad_group_override_is_rejected() -> None:
+    with pytest.raises(ValueError, match="k_dof"):
+        TAdam([{"params": [torch.nn.Parameter(torch.zeros(3))], "k_dof": -1.0}])

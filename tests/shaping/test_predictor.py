@@ -1,0 +1,366 @@
+"""Checks of :class:`bumarl.shaping.predictor.RewardPredictor` (SPEC §1 i-ii, eq. 2.1-2.4).
+
+``eta_old``'s prediction of the reservoir backbone is derived from the rank-1 factors of the
+latest update; here it is compared with an explicit copy of the readout (and of the whole
+predictor) taken before that update. Learning is checked on streams whose rewards are fixed
+functions of the input, and the masking, reset and checkpoint contracts one by one.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.shaping.functional import student_t_nll
+from bumarl.shaping.predictor import Prediction, PredictorConfig, RewardPredictor
+
+F64 = torch.float64
+B, G, N, K = 3, 2, 3, 2  # trials, observers, predicted rewards, input size
+BACKBONES = ["reservoir", "mlp"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: intra-op threads only add overhead (10x on a busy 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make(
+    backbone: str = "reservoir", dtype: torch.dtype = F64, seed: int = 0, **cfg: object
+) -> RewardPredictor:
+    config = PredictorConfig(
+        **{
+            "backbone": backbone,
+            "reservoir": ReservoirConfig(n_res=24),
+            "mlp_hidden": (16, 12),
+            "lr": 1e-2,
+            **cfg,
+        }
+    )
+    return RewardPredictor(K, N, G, B, config, seed=seed, dtype=dtype)
+
+
+def stream(seed: int, steps: int, dtype: torch.dtype = F64):
+    """Random inputs ``x [B, G, K]``, rewards ``r [B, G, N]`` and masks (some entries dropped)."""
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        x = torch.randn(B, G, K, generator=g, dtype=dtype)
+        r = torch.randn(B, G, N, generator=g, dtype=dtype) * 2
+        mask = torch.rand(B, G, N, generator=g) < 0.8
+        yield x, r, mask
+
+
+def assert_prediction_close(a: Prediction, b: Prediction, atol: float, rtol: float = 0.0) -> None:
+    for name, u, v in zip(Prediction._fields, a, b, strict=True):
+        torch.testing.assert_close(u, v, rtol=rtol, atol=atol, msg=lambda m, n=name: f"{n}: {m}")
+
+
+def readout_prediction(p: RewardPredictor, head: torch.Tensor) -> Prediction:
+    """The prediction of readout ``head`` on the reservoir's current state, written out."""
+    assert p.reservoir is not None
+    state = p.reservoir.state
+    phi = F.pad(state.reshape(B * G, -1), (0, 1), value=1.0).to(head.dtype)  # [R, F + 1]
+    # In the readout's own precision, then in that of the predictor's outputs.
+    out = torch.einsum("rof,rf->ro", head, phi).to(state.dtype)
+    cfg = p.config
+    mu = out[:, :N]
+    sigma = F.softplus(out[:, N : 2 * N]) + cfg.sigma_min
+    nu = 2 + cfg.nu_eps + F.softplus(out[:, -1])
+    return Prediction(mu.reshape(B, G, N), sigma.reshape(B, G, N), nu.reshape(B, G))
+
+
+# -- eta_old ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_eta_old_equals_an_explicit_copy_of_the_readout(dtype: torch.dtype) -> None:
+    """Reservoir backbone: the rank-1 reconstruction of eta_old matches a stored copy.
+
+    The copies are taken before every update that learns; the first step of an episode learns
+    nothing (there is no x_{t-1}), so across an episode start eta_old stays the parameters
+    before the last update of the previous episode.
+    """
+    p = make(dtype=dtype, lr=5e-2)
+    # float32: nu ~ 10 has an ulp of 1e-6, so the tolerance is relative as well.
+    tol = (1e-12, 0.0) if dtype == F64 else (1e-6, 1e-6)
+    starts = (0, 12)
+    head_before: torch.Tensor | None = None
+    twin: RewardPredictor | None = None
+    for t, (x, r, mask) in enumerate(stream(1, 25, dtype)):
+        if t in starts:
+            p.reset()
+            if twin is not None:
+                twin.reset()
+        cur, old = p.predict(x)
+        assert_prediction_close(cur, readout_prediction(p, p.head), *tol)
+        if head_before is None:
+            assert_prediction_close(old, cur, 0.0)
+        else:
+            assert twin is not None
+            assert_prediction_close(old, readout_prediction(p, head_before), *tol)
+            assert_prediction_close(old, twin.predict(x)[0], *tol)
+            # A real update happened, so the check is not vacuous.
+            assert float((old.mu - cur.mu).abs().max()) > 1e-4
+        if t not in starts:  # (otherwise the twin keeps pace through its predict above)
+            head_before = p.head.clone()
+            twin = copy.deepcopy(p)
+        p.update(r, mask)
+
+
+def test_eta_old_of_the_mlp_backbone_is_the_parameters_before_the_update() -> None:
+    p = make("mlp", lr=5e-2)
+    twin = None
+    for t, (x, r, mask) in enumerate(stream(2, 10)):
+        cur, old = p.predict(x)
+        if twin is not None:
+            twin_cur, _ = twin.predict(x)
+            assert_prediction_close(old, twin_cur, 1e-12)
+            if t > 1:
+                assert float((old.mu - cur.mu).abs().max()) > 1e-4
+        twin = copy.deepcopy(p)
+        p.update(r, mask)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_before_any_update_eta_old_equals_eta(backbone: str) -> None:
+    p = make(backbone)
+    (x, _, _) = next(stream(3, 1))
+    cur, old = p.predict(x)
+    assert_prediction_close(cur, old, 0.0)
+    # Every row starts from the same prediction: mu 0, sigma sigma_init, nu nu_init.
+    torch.testing.assert_close(cur.mu, torch.zeros(B, G, N, dtype=F64))
+    torch.testing.assert_close(cur.sigma, torch.full((B, G, N), 1.0, dtype=F64))
+    torch.testing.assert_close(cur.nu, torch.full((B, G), 10.0, dtype=F64))
+
+
+# -- learning -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_predictor_learns_rewards_that_are_functions_of_the_input(backbone: str) -> None:
+    """r_0 = +x_0, r_1 = -x_0: the streaming NLL falls (lr 5e-3, 10x the default)."""
+    cfg = PredictorConfig(
+        backbone=backbone, reservoir=ReservoirConfig(n_res=40), mlp_hidden=(32,), lr=5e-3
+    )
+    b = 4
+    p = RewardPredictor(2, 2, 1, b, cfg, seed=0)
+    g = torch.Generator().manual_seed(1)
+    ones = torch.ones(b, 1, 2, dtype=torch.bool)
+    r_prev = torch.zeros(b, 1, 2)
+    nll = []
+    for _ in range(600):
+        x = torch.randn(b, 1, 2, generator=g)
+        p.predict(x)
+        nll.append(p.update(r_prev, ones))
+        r_prev = torch.cat([x[..., :1], -x[..., :1]], -1)
+    # Entry k is the NLL of (x_k, r_k), learned at step k + 1; step 0 learns nothing.
+    losses = torch.stack(nll[1:]).mean((1, 2))
+    first, last = float(losses[:100].mean()), float(losses[-100:].mean())
+    assert last < first - 0.5, (first, last)
+    # The predictions themselves follow the rule (20 more inputs, no more learning).
+    err, size = 0.0, 0.0
+    for _ in range(20):
+        x = torch.randn(b, 1, 2, generator=g)
+        target = torch.cat([x[..., :1], -x[..., :1]], -1)
+        err += float((p.predict(x)[0].mu - target).abs().mean())
+        size += float(target.abs().mean())
+    assert err < 0.5 * size, err / size
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_update_returns_the_nll_of_the_previous_pair(backbone: str) -> None:
+    """update(r~_{t-1}) scores r~_{t-1} at x_{t-1} under eta as it stands before this step."""
+    p = make(backbone)
+    x_prev: torch.Tensor | None = None
+    state_prev: torch.Tensor | None = None
+    for x, r, mask in stream(4, 6):
+        p.predict(x)
+        if x_prev is None:
+            nll = p.update(r, mask)
+            torch.testing.assert_close(nll, torch.zeros(B, G, dtype=F64), rtol=0, atol=0)
+        else:
+            if p.reservoir is not None:
+                assert state_prev is not None
+                state_now = p.reservoir.state.clone()
+                p.reservoir.load_state_dict({"h": state_prev.transpose(0, 1).clone()})
+                at_prev = readout_prediction(p, p.head)
+                p.reservoir.load_state_dict({"h": state_now.transpose(0, 1).clone()})
+            else:
+                at_prev = copy.deepcopy(p).predict(x_prev)[0]
+            ref = student_t_nll(
+                r.reshape(-1, N),
+                at_prev.mu.reshape(-1, N),
+                at_prev.sigma.reshape(-1, N),
+                at_prev.nu.reshape(-1),
+                mask.reshape(-1, N),
+            ).reshape(B, G)
+            nll = p.update(r, mask)
+            torch.testing.assert_close(nll, ref, rtol=0, atol=1e-12)
+        x_prev = x
+        state_prev = p.reservoir.state.clone() if p.reservoir is not None else None
+
+
+# -- masking ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_nothing_observed_changes_nothing(backbone: str) -> None:
+    p = make(backbone)
+    none = torch.zeros(B, G, N, dtype=torch.bool)
+    for t, (x, r, mask) in enumerate(stream(5, 8)):
+        p.predict(x)
+        if t < 4:
+            p.update(r, mask)
+            continue
+        before = [q.clone() for q in p.params]
+        nll = p.update(r * 1e30, none)  # huge unobserved values must not leak in either
+        for q0, q1 in zip(before, p.params, strict=True):
+            assert torch.equal(q0, q1)
+        assert bool((nll == 0).all())
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_unobserved_rewards_leave_their_readout_rows_alone(backbone: str) -> None:
+    p = make(backbone)
+    mask = torch.zeros(B, G, N, dtype=torch.bool)
+    mask[..., 0] = True  # only agent 0's reward is received, by every observer
+    for t, (x, r, _) in enumerate(stream(6, 6)):
+        p.predict(x)
+        before = p.head.clone()
+        p.update(r, mask)
+        if t == 0:
+            continue
+        moved = (p.head - before).abs().amax(-1)  # [R, 2N + 1]
+        for j in (1, 2):
+            assert bool((moved[:, j] == 0).all()), f"mu_{j} readout moved"
+            assert bool((moved[:, N + j] == 0).all()), f"sigma_{j} readout moved"
+        assert bool((moved[:, 0] > 0).all()) and bool((moved[:, N] > 0).all())
+        assert bool((moved[:, -1] > 0).all())  # the shared nu learns from agent 0
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_masked_rows_are_independent_of_the_other_rows(backbone: str) -> None:
+    """Rows are separate predictors: a row's mask does not affect another row's parameters."""
+    a, b = make(backbone), make(backbone)
+    for x, r, mask in stream(7, 6):
+        a.predict(x)
+        b.predict(x)
+        a.update(r, mask)
+        mask_b = mask.clone()
+        mask_b[1] = False  # trial 1 of b observes nothing
+        b.update(r, mask_b)
+    rows = torch.arange(B * G).reshape(B, G)
+    other = rows[[0, 2]].reshape(-1)
+    for qa, qb in zip(a.params, b.params, strict=True):
+        assert torch.equal(qa[other], qb[other])
+
+
+# -- reset --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_first_step_after_reset_learns_nothing(backbone: str) -> None:
+    p = make(backbone)
+    data = list(stream(8, 8))
+    for t, (x, r, mask) in enumerate(data):
+        if t in (0, 5):
+            p.reset()
+        p.predict(x)
+        before = [q.clone() for q in p.params]
+        nll = p.update(r, mask)
+        changed = any(not torch.equal(q0, q1) for q0, q1 in zip(before, p.params, strict=True))
+        if t in (0, 5):
+            assert not changed and bool((nll == 0).all())
+        else:
+            assert changed and bool((nll != 0).any())
+
+
+def test_reset_zeroes_the_reservoir() -> None:
+    p = make()
+    for x, r, mask in stream(9, 3):
+        p.predict(x)
+        p.update(r, mask)
+    p.reset()
+    assert p.reservoir is not None and bool((p.reservoir.state == 0).all())
+
+
+# -- ranges -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", BACKBONES)
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_sigma_above_sigma_min_and_nu_above_two(backbone: str, dtype: torch.dtype) -> None:
+    """Rewards of scale 100, then a constant 0 (sigma shrinks), with a large lr of 5e-2."""
+    p = make(backbone, dtype=dtype, lr=5e-2)
+    g = torch.Generator().manual_seed(10)
+    r = torch.zeros(B, G, N, dtype=dtype)
+    ones = torch.ones(B, G, N, dtype=torch.bool)
+    for t in range(250):
+        x = torch.randn(B, G, K, generator=g, dtype=dtype)
+        for pred in p.predict(x):
+            assert bool((pred.sigma > p.config.sigma_min).all())
+            assert bool((pred.nu > 2).all())
+            assert all(bool(torch.isfinite(q).all()) for q in pred)
+        p.update(r, ones)
+        big = torch.randn(B, G, N, generator=g, dtype=dtype) * 100
+        r = big if t < 120 else torch.zeros_like(big)
+
+
+# -- checkpoints --------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_state_dict_round_trip(backbone: str) -> None:
+    data = list(stream(11, 14))
+    p = make(backbone)
+    for x, r, mask in data[:6]:
+        p.predict(x)
+        p.update(r, mask)
+    saved = p.state_dict()
+    expected = []
+    for x, r, mask in data[6:]:
+        expected.append(p.predict(x))
+        p.update(r, mask)
+    q = make(backbone)  # same seed: the reservoir is part of the construction, not the state
+    for x, r, mask in data[:2]:  # some unrelated progress, to be overwritten
+        q.predict(x)
+        q.update(r, mask)
+    q.load_state_dict(saved)
+    for (x, r, mask), (cur, old) in zip(data[6:], expected, strict=True):
+        got_cur, got_old = q.predict(x)
+        assert_prediction_close(got_cur, cur, 0.0)
+        assert_prediction_close(got_old, old, 0.0)
+        q.update(r, mask)
+    # Loading into the original predictor rewinds it too.
+    p.load_state_dict(saved)
+    assert_prediction_close(p.predict(data[6][0])[0], expected[0][0], 0.0)
+
+
+# -- input checks -------------------------------------------------------------------------------
+def test_bad_predict_input_names_x() -> None:
+    p = make()
+    for shape in [(B, G), (B, G + 1, K), (B + 1, G, K), (B, G, K, 1)]:
+        with pytest.raises(ValueError, match="x must have shape"):
+            p.predict(torch.zeros(shape, dtype=F64))
+    bad = torch.zeros(B, G, K, dtype=F64)
+    bad[1, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"x \(the predictor's input\) must be finite"):
+        p.predict(bad)
+
+
+def test_bad_update_input_names_the_argument() -> None:
+    p = make()
+    p.predict(torch.zeros(B, G, K, dtype=F64))
+    ok_r = torch.zeros(B, G, N, dtype=F64)
+    ok_m = torch.ones(B, G, N, dtype=torch.bool)
+    with pytest.raises(ValueError, match="r_prev must have shape"):
+        p.update(torch.zeros(B, G, N + 1, dtype=F64), ok_m)
+    with pytest.raises(ValueError, match="mask must have shape"):
+        p.update(ok_r, torch.ones(B, G, dtype=torch.bool))
+    bad = ok_r.clone()
+    bad[0, 1, 2] = float("inf")
+    with pytest.raises(ValueError, match=r"r_prev .* must be finite"):
+        p.update(bad, ok_m)
+
+
+@pytest.mark.parametrize(
+    ("cfg", "match"), [({"nu_init": 2.0005}, "nu_init"), ({"sigma_init": 0.01}, "sigma_init")]
+)
+def test_inconsistent_config_is_rejected(cfg: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make(**cfg)

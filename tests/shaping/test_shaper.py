@@ -1,0 +1,268 @@
+"""Checks of :class:`bumarl.shaping.shaper.RewardShaper` (SPEC §1, Alg. 1 lines 14-19).
+
+A batch of trials is compared with single trials stacked; the utility and the bonus are
+recomputed by hand from the predictions (the bonus with an explicit copy of the predictor
+taken before each update); the no-interests ablation, the handling of ended trials and the
+core claim of chapter 2 (interests recover the team structure of a 2 v 2 game) are checked.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.shaping.functional import random_effects_utility, student_t_kl
+from bumarl.shaping.shaper import (
+    BonusConfig,
+    InterestConfig,
+    PredictorConfig,
+    RewardShaper,
+    ShaperConfig,
+    ShapingOutput,
+)
+
+F64 = torch.float64
+N, K = 3, 2  # agents (rewards), input size
+SELF = [0, 1, 2]  # one shaper serves every agent
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: intra-op threads only add overhead (10x on a busy 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def config(interests: bool = True, backbone: str = "reservoir", lr: float = 2e-2) -> ShaperConfig:
+    return ShaperConfig(
+        predictor=PredictorConfig(
+            backbone=backbone, reservoir=ReservoirConfig(n_res=20), mlp_hidden=(12,), lr=lr
+        ),
+        bonus=BonusConfig(alpha1=0.5, alpha2=0.9),
+        interests=InterestConfig(enabled=interests, t_max=10),
+    )
+
+
+def make(
+    batch_size: int, dtype: torch.dtype = torch.float32, seed: int = 0, **cfg: object
+) -> RewardShaper:
+    return RewardShaper(K, SELF, N, batch_size, config(**cfg), seed=seed, dtype=dtype)
+
+
+def stream(batch_size: int, steps: int, seed: int = 0, dtype: torch.dtype = torch.float32):
+    """Random ``x [B, G, K]``, rewards ``r [B, G, N]``, masks and trial activity per step."""
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        x = torch.randn(batch_size, len(SELF), K, generator=g, dtype=dtype)
+        r = torch.randn(batch_size, 1, N, generator=g, dtype=dtype).expand(-1, len(SELF), -1)
+        r = r + 0.1 * torch.randn(batch_size, len(SELF), N, generator=g, dtype=dtype)
+        mask = torch.rand(batch_size, len(SELF), N, generator=g) < 0.9
+        active = torch.rand(batch_size, generator=g) < 0.9
+        yield x, r, mask, active
+
+
+# -- batch = stacked single trials ------------------------------------------------------------
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_batch_equals_single_trials_stacked(backbone: str) -> None:
+    """B = 7 against seven B = 1 shapers of the same seed, over 30 steps with an episode start.
+
+    float32 with atol 1e-6 (rtol 1e-5): a batched matmul may round differently for different
+    batch sizes, so bit-equality is not required.
+    """
+    b = 7
+    batch = make(b, backbone=backbone)
+    singles = [make(1, backbone=backbone) for _ in range(b)]
+    for shaper in [batch, *singles]:
+        shaper.reset()
+    for t, (x, r, mask, active) in enumerate(stream(b, 30, seed=1)):
+        if t == 15:
+            for shaper in [batch, *singles]:
+                shaper.reset()
+        out = batch.shape(x, active)
+        batch.update(r, mask)
+        refs = []
+        for i, s in enumerate(singles):
+            refs.append(s.shape(x[i : i + 1], active[i : i + 1]))
+            s.update(r[i : i + 1], mask[i : i + 1])
+        for name, got, *parts in zip(ShapingOutput._fields, out, *refs, strict=True):
+            torch.testing.assert_close(
+                got,
+                torch.cat(parts),
+                atol=1e-6,
+                rtol=1e-5,
+                msg=lambda m, n=name, t=t: f"{n} at step {t}: {m}",
+            )
+    # The run did learn something, so the comparison is not of constants.
+    assert float(out.bonus.abs().max()) > 0
+    assert float(out.mu.std()) > 1e-2
+
+
+def test_same_seed_same_run_different_seed_different_reservoir() -> None:
+    data = list(stream(2, 10, seed=2))
+
+    def run(seed: int) -> torch.Tensor:
+        s = make(2, seed=seed)
+        s.reset()
+        for x, r, mask, _ in data:
+            u = s.shape(x).utility
+            s.update(r, mask)
+        return u
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+# -- ablation -----------------------------------------------------------------------------------
+def test_no_interests_ablation_gives_zeta_one() -> None:
+    s = make(3, interests=False)
+    s.reset()
+    for x, r, mask, active in stream(3, 15, seed=3):
+        out = s.shape(x, active)
+        s.update(r, mask)
+        assert torch.equal(out.zeta, torch.ones(3, len(SELF), N))
+        ref = random_effects_utility(
+            out.mu.reshape(-1, N), out.sigma.reshape(-1, N), out.nu.reshape(-1), torch.ones(9, N)
+        ).reshape(3, len(SELF))
+        torch.testing.assert_close(out.utility, ref + out.bonus, rtol=0, atol=0)
+
+
+# -- utility and bonus by hand ------------------------------------------------------------------
+@pytest.mark.parametrize("interests", [True, False])
+def test_utility_is_random_effects_plus_bonus_by_hand(interests: bool) -> None:
+    """u = random_effects_utility(mu, sigma, nu, zeta) + bonus, and the bonus is eq. 2.3-2.5.
+
+    rho is recomputed with an explicit deep copy of the predictor taken before its latest
+    update, whose current prediction is eta_old's; beta is tracked here.
+    """
+    b, alpha1, alpha2 = 4, 0.5, 0.9
+    s = make(b, dtype=F64, interests=interests)
+    s.reset()
+    beta = torch.zeros(b, len(SELF), dtype=F64)
+    before = None
+    for t, (x, r, mask, active) in enumerate(stream(b, 20, seed=4, dtype=F64)):
+        out = s.shape(x, active)
+        pooled = random_effects_utility(
+            out.mu.reshape(-1, N),
+            out.sigma.reshape(-1, N),
+            out.nu.reshape(-1),
+            out.zeta.reshape(-1, N),
+        ).reshape(b, len(SELF))
+        torch.testing.assert_close(out.utility, pooled + out.bonus, rtol=0, atol=1e-12)
+        if before is None:
+            old = (out.mu, out.sigma, out.nu)  # no update yet: eta_old = eta
+        else:
+            old = before.predict(x)[0]
+        rho = student_t_kl(
+            out.mu.reshape(-1, N),
+            out.sigma.reshape(-1, N),
+            out.nu.reshape(-1),
+            old[0].reshape(-1, N),
+            old[1].reshape(-1, N),
+            old[2].reshape(-1),
+        ).reshape(b, len(SELF), N)
+        rho = rho.sum(-1)
+        new_beta = alpha2 * beta + (1 - alpha2) * rho
+        bonus = alpha1 / new_beta.clamp_min(1.0) * rho
+        torch.testing.assert_close(out.bonus, bonus, rtol=1e-10, atol=1e-12)
+        beta = torch.where(active[:, None], new_beta, beta)
+        torch.testing.assert_close(s.bonus.beta, beta, rtol=0, atol=1e-12)
+        if t > 1:  # step 0 learns nothing, so rho_1 = 0
+            assert float(rho.max()) > 0
+        before = copy.deepcopy(s.predictor)
+        s.update(r, mask)
+
+
+def test_zeta_is_the_observers_row_of_its_correlation_matrix() -> None:
+    s = make(2, dtype=F64)
+    s.reset()
+    for x, r, mask, _ in stream(2, 25, seed=5, dtype=F64):
+        out = s.shape(x)
+        s.update(r, mask)
+    mat = s.interests.matrix()  # [B, G, N, N]
+    for g, i in enumerate(SELF):
+        torch.testing.assert_close(out.zeta[:, g], mat[:, g, i])
+        assert torch.equal(out.zeta[:, g, i], torch.ones(2, dtype=F64))
+    assert bool((out.zeta.abs() <= 1).all())
+    assert float((out.zeta - 1).abs().max()) > 1e-3  # not the ablation's constant
+
+
+# -- ended trials -------------------------------------------------------------------------------
+def test_inactive_trials_keep_interests_beta_and_readout() -> None:
+    """Rows of ended trials stay as they are while the other trials go on.
+
+    The readout is compared from the second inactive step on: the first one learns from
+    ``r~_{t-1}`` at ``x_{t-1}``, a step at which the trial was still active (whether that pair
+    is learned is a separate question, see the report).
+    """
+    b = 4
+    s = make(b)
+    s.reset()
+    data = list(stream(b, 16, seed=6))
+    for x, r, mask, _ in data[:10]:  # warm up with every trial active
+        s.shape(x)
+        s.update(r, mask)
+    active = torch.tensor([True, False, True, False])
+    idle = ~active
+    grid = torch.arange(b * len(SELF)).reshape(b, len(SELF))
+    rows, other = grid[idle].reshape(-1), grid[active].reshape(-1)
+    mean, cov, t = s.interests.mean.clone(), s.interests.cov.clone(), s.interests.t.clone()
+    beta = s.bonus.beta.clone()
+    assert float(beta[idle].abs().min()) > 0
+    head = None
+    for x, r, mask, _ in data[10:]:
+        s.shape(x, active)
+        s.update(r, torch.ones_like(mask))
+        head = s.predictor.head.clone() if head is None else head
+    assert torch.equal(s.interests.mean[idle], mean[idle])
+    assert torch.equal(s.interests.cov[idle], cov[idle])
+    assert torch.equal(s.interests.t[idle], t[idle])
+    assert torch.equal(s.bonus.beta[idle], beta[idle])
+    assert torch.equal(s.predictor.head[rows], head[rows])
+    # The active trials did move on.
+    assert not torch.equal(s.interests.cov[active], cov[active])
+    assert not torch.equal(s.bonus.beta[active], beta[active])
+    assert bool((s.interests.t[active] == t[active] + 6).all())
+    assert not torch.equal(s.predictor.head[other], head[other])
+
+
+# -- the core claim of chapter 2 ----------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1])
+def test_interests_recover_the_team_structure_of_a_2v2_game(seed: int) -> None:
+    """r = [+c, +c, -c, -c] + noise, every observer sees c (noisily) in its own input.
+
+    Default lr (5e-4), t_max 100, n_res 30, episodes of 50 steps, 300 steps in all, comm
+    noise 0.3 on each received reward: every observer's interest in its teammate ends > 0.5
+    and in each opponent < -0.5 (in practice about +-0.99).
+    """
+    b, n = 3, 4
+    cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=30)))
+    s = RewardShaper(2, [0, 1, 2, 3], n, b, cfg, seed=seed)
+    g = torch.Generator().manual_seed(100 + seed)
+    team = torch.tensor([1.0, 1.0, -1.0, -1.0])
+    r_prev = torch.zeros(b, n, n)
+    mask = torch.zeros(b, n, n, dtype=torch.bool)
+    for t in range(300):
+        if t % 50 == 0:
+            s.reset()
+            mask = torch.zeros_like(mask)
+        c = torch.randn(b, 1, 1, generator=g)
+        # Observer input: a noisy view of c and an unrelated second feature (its "action").
+        x = torch.cat(
+            [c + 0.1 * torch.randn(b, n, 1, generator=g), torch.randn(b, n, 1, generator=g)], -1
+        )
+        out = s.shape(x)
+        s.update(r_prev, mask)
+        r = team * c[:, :, 0]  # [b, n]
+        r_prev = r[:, None, :] + 0.3 * torch.randn(b, n, n, generator=g)
+        mask = torch.ones_like(mask)
+    same_team = torch.outer(team, team)  # +1 for teammates (and self), -1 across teams
+    zeta = out.zeta  # [b, observer, target]
+    off_diag = ~torch.eye(n, dtype=torch.bool)
+    teammates = same_team > 0
+    assert bool((zeta[:, teammates & off_diag] > 0.5).all()), zeta
+    assert bool((zeta[:, ~teammates] < -0.5).all()), zeta
