@@ -55,7 +55,12 @@ def _draw_weights(
     n = config.n_res
     w = torch.rand(n_groups, n, n, generator=g, dtype=torch.float64) * 2 - 1
     w = w * (torch.rand(n_groups, n, n, generator=g, dtype=torch.float64) < config.density)
-    radius = torch.linalg.eigvals(w).abs().amax(-1).clamp_min(1e-12)
+    radius = torch.linalg.eigvals(w).abs().amax(-1)
+    if bool((radius < 1e-9).any()):
+        raise ValueError(
+            f"the sparse recurrent draw has spectral radius 0 (n_res={n}, density="
+            f"{config.density}): too few connections for a reservoir; raise n_res or density"
+        )
     w = w * (config.spectral_radius / radius)[:, None, None]
     w_in = (torch.rand(n_groups, n_inputs, n, generator=g, dtype=torch.float64) * 2 - 1) * (
         config.input_scale
@@ -94,9 +99,10 @@ class EchoStateNetwork:
         self.config = config
         self.n_inputs, self.n_groups, self.batch_size = n_inputs, n_groups, batch_size
         w_rec, w_in, bias = _draw_weights(n_inputs, n_groups, config, seed)
-        self.w_rec = w_rec.to(dtype=dtype, device=device)
-        self.w_in = w_in.to(dtype=dtype, device=device)
-        self.bias = bias.to(dtype=dtype, device=device)
+        # Copies, so that no reservoir can alter the cached draw that others share.
+        self.w_rec = w_rec.to(dtype=dtype, device=device, copy=True)
+        self.w_in = w_in.to(dtype=dtype, device=device, copy=True)
+        self.bias = bias.to(dtype=dtype, device=device, copy=True)
         self._h = torch.zeros(n_groups, batch_size, config.n_res, dtype=dtype, device=device)
 
     @property
@@ -109,8 +115,8 @@ class EchoStateNetwork:
         return self._h.transpose(0, 1)
 
     def reset(self) -> None:
-        """Zero the state of every trial (episode start)."""
-        self._h.zero_()
+        """Zero the state of every trial (episode start); states returned earlier stay valid."""
+        self._h = torch.zeros_like(self._h)
 
     def step(self, u: Tensor) -> Tensor:
         """One step with inputs ``u [B, G, n_inputs]``; returns the state ``[B, G, n_res]``."""

@@ -82,7 +82,9 @@ def _cell(x: Any) -> str:
     return str(x).replace("|", "\\|").replace("\n", " ")
 
 
-def _wall_time(seconds: float) -> str:
+def _wall_time(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "not recorded"
     if seconds < 60:
         return f"{seconds:.1f} s"
     minutes, s = divmod(round(seconds), 60)
@@ -125,7 +127,7 @@ def write_report(
         "",
         f"- experiment: `{summary['experiment']}`",
         f"- preset: `{summary['preset']}`",
-        f"- wall time: {_wall_time(float(summary['wall_s']))}",
+        f"- wall time: {_wall_time(summary.get('wall_s'))}",
         "",
         "## Claims",
         "",

@@ -86,7 +86,9 @@ class RewardExchange:
                 f"rewards must be finite: trial {bad[0]}, agent {bad[1]} published "
                 f"{rewards[bad[0], bad[1]].item()} at step {self._t}"
             )
-        self._last = rewards
+        if self._t >= self.max_steps:
+            raise ValueError(f"publish called more than max_steps={self.max_steps} times")
+        self._last = rewards.clone()
         self._t += 1
 
     def receive(self) -> tuple[Tensor, Tensor]:
@@ -94,6 +96,6 @@ class RewardExchange:
         if self._last is None:
             zeros = torch.zeros(self.shape)
             return zeros, torch.zeros(self.shape, dtype=torch.bool)
-        k = min(self._t - 1, self.max_steps - 1)
-        r = self._last.to(self._noise.dtype).unsqueeze(1) + self._noise[:, k]
+        k = self._t - 1
+        r = self._last.unsqueeze(1) + self._noise[:, k].to(self._last.dtype)
         return r, ~self._drop[:, k]

@@ -11,7 +11,9 @@ Per step::
     shaper.update(r_prev, mask)              # line 19: learn from r~_{t-1} at x_{t-1}
 
 The learner then trains on ``out.utility`` (line 18); the environment's reward is only
-communicated, never used directly.
+communicated, never used directly. As in Alg. 1, the reward of an episode's last step is not
+learned: the next episode starts from ``r~_{-1} = 0`` (lines 9-10), and a trial whose episode
+has ended is inactive, exactly as if it ran alone.
 
 >>> import torch
 >>> shaper = RewardShaper(n_inputs=3, self_index=[0, 1], n_targets=2, batch_size=4,

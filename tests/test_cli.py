@@ -1,0 +1,103 @@
+"""Smoke tests of every CLI command on tiny budgets (the results contract is checked too)."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bumarl.cli import main
+
+CHECKER = Path(__file__).resolve().parents[2] / "shared" / "check_results.py"
+
+
+def _contract_problems(out: Path) -> list[str]:
+    if not CHECKER.is_file():
+        pytest.skip("../shared/check_results.py is not present")
+    spec = importlib.util.spec_from_file_location("check_results", CHECKER)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.check(out)
+
+
+TINY = ["--trials", "2", "--episodes", "3", "--no-progress", "--set", "env.max_steps=30"]
+
+
+def test_help_list_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    assert main(["list"]) == 0
+    assert "ball" in capsys.readouterr().out
+    assert main(["version"]) == 0
+    assert capsys.readouterr().out.startswith("bumarl ")
+
+
+def test_config_prints_every_field_with_help(capsys):
+    assert main(["config", "ball", "--preset", "quick"]) == 0
+    out = capsys.readouterr().out
+    assert "shaper.interests.t_max = 100" in out and "learner.gamma" in out
+
+
+def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0
+    assert f"report: {out / 'report.md'}" in capsys.readouterr().out
+    assert _contract_problems(out) == []
+    summary = json.loads((out / "summary.json").read_text())
+    assert [c["id"] for c in summary["claims"]] == ["C1", "C2", "C3", "C4"]
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2 * 3 * 4  # header + conditions x trials x episodes x agents
+
+    for f in [out / "summary.json", out / "report.md", *(out / "figures").glob("*.png")]:
+        f.unlink()
+    assert main(["report", str(out)]) == 0
+    assert _contract_problems(out) == []
+    assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "nosuch"], "unknown experiment 'nosuch'; allowed: ball"),
+        (
+            ["run", "ball", "--preset", "huge"],
+            "unknown preset 'huge' for ball; allowed: paper, quick",
+        ),
+        (
+            ["run", "ball", "--set", "shaper.interests.tmax=3"],
+            "did you mean 'shaper.interests.t_max'",
+        ),
+        (["run", "ball", "--set", "trials=many"], "trials: expected an integer"),
+        (["run", "ball", "--set", "trials=0"], "trials=0 is out of range; allowed: >= 1"),
+        (["run", "ball", "--set", "conditions=both"], "conditions=('both',) is not allowed"),
+        (["report", "/nonexistent/run"], "holds no config.yaml"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "never"
+    argv = [*args, "--out", str(out)] if args[0] == "run" else args
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_non_empty_out_is_refused_without_force(tmp_path, capsys):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["run", "ball", *TINY, "--out", str(out)]) == 2
+    assert "is not empty" in capsys.readouterr().err
+    assert main(["run", "ball", *TINY, "--out", str(out), "--force"]) == 2
+    assert "does not hold a bumarl run" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+
+
+def test_console_script_entry_point():
+    done = subprocess.run(
+        [sys.executable, "-m", "bumarl.cli", "version"], capture_output=True, text=True, check=True
+    )
+    assert done.stdout.startswith("bumarl ")

@@ -1,0 +1,80 @@
+"""The config system: defaults, coercion from strings, ranges, unknown keys, YAML round trip."""
+
+from dataclasses import dataclass
+
+import pytest
+
+from bumarl.config import (
+    ConfigError,
+    describe,
+    dump_yaml,
+    from_dict,
+    load_yaml,
+    param,
+    parse_overrides,
+    to_dict,
+)
+
+
+@dataclass(frozen=True)
+class Inner:
+    lr: float = param(1e-3, "learning rate", low=0.0, low_open=True)
+    n: int = param(3, "count", low=1, high=10)
+
+
+@dataclass(frozen=True)
+class Outer:
+    name: str = param("a", "a name", choices=("a", "b"))
+    flag: bool = param(False, "a switch")
+    sizes: tuple[int, ...] = param((1, 2), "sizes", low=1)
+    inner: Inner = param(Inner(), "nested")
+
+
+def test_defaults_and_nesting():
+    cfg = from_dict(Outer, {})
+    assert cfg == Outer()
+    assert from_dict(Outer, {"inner": {"n": 5}}).inner.n == 5
+
+
+def test_strings_from_the_command_line_are_coerced():
+    cfg = from_dict(Outer, parse_overrides(["inner.lr=0.5", "flag=true", "sizes=3,4", "name=b"]))
+    assert cfg.inner.lr == 0.5 and cfg.flag is True and cfg.sizes == (3, 4) and cfg.name == "b"
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"inner": {"lr": 0.0}}, r"inner\.lr=0\.0 is out of range; allowed: > 0\.0"),
+        ({"inner": {"n": 11}}, r"inner\.n=11 is out of range; allowed: >= 1 and <= 10"),
+        ({"inner": {"n": "x"}}, r"inner\.n: expected an integer"),
+        ({"inner": {"n": 2.5}}, r"inner\.n: expected an integer"),
+        ({"flag": "maybe"}, r"flag: expected true or false"),
+        ({"name": "c"}, r"name='c' is not allowed; allowed: one of 'a', 'b'"),
+        ({"sizes": [0]}, r"sizes=\(0,\) is out of range"),
+        (
+            {"inner": {"lrr": 1.0}},
+            r"unknown key 'inner\.lrr' in Inner \(did you mean 'inner\.lr'\?\)",
+        ),
+        ({"inner": {"lr": "nan"}}, r"inner\.lr: NaN is not allowed"),
+    ],
+)
+def test_bad_values_name_the_key_and_what_is_allowed(data, message):
+    with pytest.raises(ConfigError, match=message):
+        from_dict(Outer, data)
+
+
+def test_yaml_round_trip():
+    cfg = from_dict(Outer, {"sizes": [5], "inner": {"lr": 0.25}})
+    assert from_dict(Outer, load_yaml(dump_yaml(cfg))) == cfg
+    assert to_dict(cfg)["sizes"] == [5]
+
+
+def test_describe_lists_every_leaf_with_help_and_range():
+    rows = {key: help_ for key, _, _, help_ in describe(Outer)}
+    assert set(rows) == {"name", "flag", "sizes", "inner.lr", "inner.n"}
+    assert rows["inner.n"] == "count (>= 1 and <= 10)"
+
+
+def test_override_syntax_errors():
+    with pytest.raises(ConfigError, match="expects key=value"):
+        parse_overrides(["novalue"])
