@@ -101,3 +101,23 @@ def test_console_script_entry_point():
         [sys.executable, "-m", "bumarl.cli", "version"], capture_output=True, text=True, check=True
     )
     assert done.stdout.startswith("bumarl ")
+
+
+@pytest.mark.parametrize("name", ["lunar", "tag"])
+def test_data_generates_then_loads_from_the_cache(tmp_path, capsys, name):
+    argv = ["data", name, "--n", "300", "--cache", str(tmp_path)]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert "300 transitions" in first
+    (cached,) = (tmp_path / "data").glob(f"{name}-*.npz")
+    stamp = cached.stat().st_mtime_ns
+    assert main(argv) == 0
+    assert cached.stat().st_mtime_ns == stamp  # loaded, not regenerated
+    assert capsys.readouterr().out.splitlines()[:-1] == first.splitlines()[:-1]
+
+
+def test_data_bad_input(tmp_path, capsys):
+    assert main(["data", "mars", "--cache", str(tmp_path)]) == 2
+    assert "unknown data set 'mars'; allowed: lunar, tag" in capsys.readouterr().err
+    assert main(["data", "lunar", "--n", "1", "--cache", str(tmp_path)]) == 2
+    assert not (tmp_path / "data").exists()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from bumarl import __version__
 from bumarl.config import ConfigError, describe
+from bumarl.experiments.base import RunError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,6 +52,21 @@ def _parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("report", help="rebuild summary, figures and report from a run's CSVs")
     rep.add_argument("dir", type=Path)
+
+    d = sub.add_parser("data", help="generate (or load) a chapter-3 data set into the cache")
+    d.add_argument("name", help="lunar or tag")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--n", type=int, help="number of transitions (default: the dissertation's)")
+    d.add_argument(
+        "--cache", type=Path, help="cache folder (default $BUMARL_CACHE or ~/.cache/bumarl)"
+    )
+    d.add_argument("--regenerate", action="store_true", help="rebuild even if cached")
+
+    rec = sub.add_parser("record", help="fly the lunar lander with the keyboard and save the data")
+    rec.add_argument("name", choices=["lunar"])
+    rec.add_argument("--out", type=Path, required=True, help="output .npz file")
+    rec.add_argument("--episodes", type=int, default=5)
+    rec.add_argument("--seed", type=int, default=0)
     return p
 
 
@@ -105,6 +121,39 @@ def _cmd_report(args: argparse.Namespace) -> None:
     print(f"report: {base.report(args.dir)}")
 
 
+def _cmd_data(args: argparse.Namespace) -> None:
+    from bumarl.dynamics.data import dataset
+
+    if args.name not in ("lunar", "tag"):
+        raise RunError(f"unknown data set {args.name!r}; allowed: lunar, tag")
+    if args.n is not None and args.n < 2:
+        raise RunError(f"--n must be >= 2, got {args.n}")
+    start = time.perf_counter()
+    data = dataset(
+        args.name,
+        seed=args.seed,
+        n_transitions=args.n,
+        cache=args.cache,
+        regenerate=args.regenerate,
+    )
+    for agent, t in data.items():
+        episodes = len(set(t.episode.tolist()))
+        print(
+            f"{args.name}/{agent}: {len(t)} transitions in {episodes} episodes, "
+            f"obs {t.obs.shape[1]}, act {t.act.shape[1]}"
+        )
+    print(f"({time.perf_counter() - start:.1f} s)")
+
+
+def _cmd_record(args: argparse.Namespace) -> None:
+    from bumarl.dynamics.recorder import record_lunar
+
+    if args.episodes < 1:
+        raise RunError(f"--episodes must be >= 1, got {args.episodes}")
+    data = record_lunar(args.out, args.episodes, args.seed)
+    print(f"saved {len(data)} transitions to {args.out}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -118,14 +167,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             _cmd_run(args)
         elif args.command == "report":
             _cmd_report(args)
-    except ConfigError as e:
-        print(f"bumarl: error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:
-        from bumarl.experiments.base import RunError
-
-        if not isinstance(e, RunError):
-            raise
+        elif args.command == "data":
+            _cmd_data(args)
+        elif args.command == "record":
+            _cmd_record(args)
+    except (ConfigError, RunError) as e:
         print(f"bumarl: error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -46,4 +46,4 @@ class TrialRNG:
         if len(states) != len(self.generators):
             raise ValueError(f"expected {len(self.generators)} generator states, got {len(states)}")
         for g, s in zip(self.generators, states, strict=True):
-            g.set_state(s)
+            g.set_state(s.clone())  # a view of stacked states crashes set_state

@@ -95,81 +95,112 @@ def _interest_block(cond: str, episode: int, zeta: np.ndarray) -> list[list[Any]
     ]
 
 
+class BallTrials:
+    """``cfg.trials`` trials of one condition: environment, shapers, learners and channel.
+
+    :meth:`episode` plays one episode of every trial in lock-step (Alg. 1) and returns the
+    per-trial statistics that ``episodes.csv`` and ``interests.csv`` record. Trial ``k`` of the
+    batch is trial ``first_trial + k`` of the run: its random streams do not depend on the batch
+    it runs in, so trials may be split across batches or processes.
+    """
+
+    def __init__(self, cfg: BallExperimentConfig, condition: str, first_trial: int = 0) -> None:
+        if condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
+        self.cfg, self.condition = cfg, condition
+        b, n = cfg.trials, BallGame.n_agents
+        self.shaper_cfg = replace(
+            cfg.shaper, interests=replace(cfg.shaper.interests, enabled=condition == "interests")
+        )
+        agents = list(range(n))
+        self.env = BallGame(b, cfg.env)
+        self.env_rng = TrialRNG(cfg.seed, b, stream=10, trial_offset=first_trial)
+        self.obs_scale = torch.tensor(OBS_SCALE)
+        obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
+        n_inputs = obs_dim + (act_dim if self.shaper_cfg.use_action else 0)
+        self.shaper = RewardShaper(
+            n_inputs, agents, n, b, self.shaper_cfg, derive_seed(cfg.seed, 1)
+        )
+        self.learner = ActorCritic(
+            obs_dim,
+            act_dim,
+            n,
+            b,
+            cfg.learner,
+            derive_seed(cfg.seed, 2),
+            rng=TrialRNG(cfg.seed, b, stream=11, trial_offset=first_trial),
+            obs_scale=self.obs_scale,
+            action_scale=cfg.env.max_speed,
+            max_steps=cfg.env.max_steps,
+        )
+        self.exchange = RewardExchange(
+            b,
+            agents,
+            n,
+            cfg.env.max_steps,
+            cfg.comm,
+            TrialRNG(cfg.seed, b, stream=12, trial_offset=first_trial),
+        )
+
+    def episode(self) -> dict[str, np.ndarray]:
+        """One episode of every trial; returns ``return``, ``utility_return``,
+        ``policy_scale`` ``[B, 4]``, ``steps`` ``[B]`` and ``zeta`` ``[B, 4, 4]``."""
+        env, shaper, learner, exchange = self.env, self.shaper, self.learner, self.exchange
+        b, n = self.cfg.trials, BallGame.n_agents
+        act_scale = self.cfg.env.max_speed
+        obs = env.reset(generators=self.env_rng.generators)
+        shaper.reset()
+        exchange.reset()
+        learner.reset(obs)
+        ret = torch.zeros(b, n)
+        u_ret = torch.zeros(b, n)
+        scale_sum = torch.zeros(b, n)
+        steps = torch.zeros(b)
+        for _ in range(self.cfg.env.max_steps):
+            active = ~env.done
+            if not bool(active.any()):
+                break
+            actions = learner.act()
+            x = obs * self.obs_scale
+            if self.shaper_cfg.use_action:
+                x = torch.cat([x, actions / act_scale], -1)
+            scale_sum += learner.policy_scale() * active[:, None]
+            next_obs, reward, _ = env.step(actions)
+            r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
+            exchange.publish(reward)  # r_t (line 8)
+            out = shaper.shape(x, active)  # lines 14-17
+            learner.update(out.utility, next_obs, env.terminated, active)  # line 18
+            shaper.update(r_prev, mask)  # line 19
+            ret += reward * active[:, None]
+            u_ret += out.utility * active[:, None]
+            steps += active
+            obs = next_obs
+        diag = torch.arange(n)
+        return {
+            "return": ret.numpy(),
+            "utility_return": u_ret.numpy(),
+            "policy_scale": (scale_sum / steps.clamp_min(1)[:, None]).numpy(),
+            "steps": steps.numpy(),
+            "zeta": shaper.interests.matrix()[:, diag, diag].numpy(),  # each observer's row
+        }
+
+
 def run_condition(
     cfg: BallExperimentConfig, condition: str, out: Path, bar: tqdm | None = None
 ) -> None:
     """Run ``cfg.trials`` trials of one condition as one batch, appending to the CSVs."""
-    b, n_agents = cfg.trials, BallGame.n_agents
-    shaper_cfg = replace(
-        cfg.shaper, interests=replace(cfg.shaper.interests, enabled=condition == "interests")
-    )
-    agents = list(range(n_agents))
-    env = BallGame(b, cfg.env)
-    env_rng = TrialRNG(cfg.seed, b, stream=10)
-    obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
-    obs_scale = torch.tensor(OBS_SCALE)
-    act_scale = cfg.env.max_speed
-    n_inputs = obs_dim + (act_dim if shaper_cfg.use_action else 0)
-    shaper = RewardShaper(n_inputs, agents, n_agents, b, shaper_cfg, derive_seed(cfg.seed, 1))
-    learner = ActorCritic(
-        obs_dim,
-        act_dim,
-        n_agents,
-        b,
-        cfg.learner,
-        derive_seed(cfg.seed, 2),
-        rng=TrialRNG(cfg.seed, b, stream=11),
-        obs_scale=obs_scale,
-        action_scale=act_scale,
-        max_steps=cfg.env.max_steps,
-    )
-    exchange = RewardExchange(
-        b, agents, n_agents, cfg.env.max_steps, cfg.comm, TrialRNG(cfg.seed, b, stream=12)
-    )
-    diag = torch.arange(n_agents)
+    trials = BallTrials(cfg, condition)
     with (
         CsvAppender(out / "episodes.csv", EPISODE_COLUMNS) as ep_csv,
         CsvAppender(out / "interests.csv", INTEREST_COLUMNS) as int_csv,
     ):
         for episode in range(cfg.episodes):
-            obs = env.reset(generators=env_rng.generators)
-            shaper.reset()
-            exchange.reset()
-            learner.reset(obs)
-            ret = torch.zeros(b, n_agents)
-            u_ret = torch.zeros(b, n_agents)
-            scale_sum = torch.zeros(b, n_agents)
-            steps = torch.zeros(b)
-            for _ in range(cfg.env.max_steps):
-                active = ~env.done
-                if not bool(active.any()):
-                    break
-                actions = learner.act()
-                x = obs * obs_scale
-                if shaper_cfg.use_action:
-                    x = torch.cat([x, actions / act_scale], -1)
-                scale_sum += learner.policy_scale() * active[:, None]
-                next_obs, reward, _ = env.step(actions)
-                r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
-                exchange.publish(reward)  # r_t (line 8)
-                out_t = shaper.shape(x, active)  # lines 14-17
-                learner.update(out_t.utility, next_obs, env.terminated, active)  # line 18
-                shaper.update(r_prev, mask)  # line 19
-                ret += reward * active[:, None]
-                u_ret += out_t.utility * active[:, None]
-                steps += active
-                obs = next_obs
-            zeta = shaper.interests.matrix()[:, diag, diag]  # each observer's own row
-            stats = {
-                "return": ret.numpy(),
-                "utility_return": u_ret.numpy(),
-                "policy_scale": (scale_sum / steps.clamp_min(1)[:, None]).numpy(),
-                "steps": steps.numpy(),
-            }
+            stats = trials.episode()
             ep_csv.extend(_episode_block(condition, episode, stats))
-            int_csv.extend(_interest_block(condition, episode, zeta.numpy()))
+            int_csv.extend(_interest_block(condition, episode, stats["zeta"]))
             if bar is not None:
                 bar.update(1)
+                ret = stats["return"]
                 bar.set_postfix(
                     condition=condition,
                     left=f"{ret[:, list(LEFT)].mean():+.2f}",
@@ -313,4 +344,4 @@ class BallExperiment:
         ]
 
 
-__all__ = ["BallExperiment", "BallExperimentConfig", "ball_claims", "run_condition"]
+__all__ = ["BallExperiment", "BallExperimentConfig", "BallTrials", "ball_claims", "run_condition"]

@@ -1,0 +1,82 @@
+"""Benchmark: agent-steps per second of the full ball-game learning loop at B = 1 and B = 100.
+
+The loop is the experiment's own (:class:`bumarl.experiments.ball.BallTrials`): environment,
+reward exchange, four reward shapers and four actor-critic learners per trial. Reports
+agent-steps per second at each batch size, their ratio (target >= 20x), and the fraction of
+this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
+the shaper's and the learner's), both measured in this run.
+
+    python benchmarks/ball_throughput.py [--batches 1 100] [--episodes 3] [--n-res 700]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from bumarl.config import from_dict
+from bumarl.experiments.ball import BallExperimentConfig, BallTrials
+
+
+def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
+    """Multiply-adds per second of a reservoir-shaped batched GEMM."""
+    h, w = torch.randn(groups, batch, n_res), torch.randn(groups, n_res, n_res)
+    for _ in range(3):
+        torch.bmm(h, w)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        torch.bmm(h, w)
+    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
+
+
+def measure(batch: int, episodes: int, n_res: int) -> dict[str, float]:
+    cfg = from_dict(
+        BallExperimentConfig,
+        {
+            "trials": batch,
+            "shaper": {"predictor": {"reservoir": {"n_res": n_res}}},
+            "learner": {"reservoir": {"n_res": n_res}},
+        },
+    )
+    trials = BallTrials(cfg, "interests")
+    trials.episode()  # warm-up (allocations, first-touch)
+    steps, start = 0.0, time.perf_counter()
+    for _ in range(episodes):
+        steps += float(trials.episode()["steps"].sum())
+    wall = time.perf_counter() - start
+    agent_steps = steps * 4
+    macs = 2 * 4 * n_res * (n_res + 8) * steps  # two reservoirs per agent, per trial-step
+    return {"agent_steps_per_s": agent_steps / wall, "reservoir_macs_per_s": macs / wall}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 100])
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--n-res", type=int, default=700)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    results = {b: measure(b, args.episodes, args.n_res) for b in args.batches}
+    rate = matmul_rate(max(args.batches), args.n_res, 4)
+    lo, hi = min(args.batches), max(args.batches)
+    out = {
+        "n_res": args.n_res,
+        "threads": args.threads,
+        "agent_steps_per_s": {str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()},
+        f"ratio_B{hi}_over_B{lo}": round(
+            results[hi]["agent_steps_per_s"] / results[lo]["agent_steps_per_s"], 1
+        ),
+        "matmul_gmacs_per_s": round(rate / 1e9, 1),
+        "fraction_of_matmul_rate": {
+            str(b): round(r["reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
+        },
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

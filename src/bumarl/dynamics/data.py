@@ -1,0 +1,393 @@
+"""Transition data sets for the model learning of chapter 3 (§3.5.1; SPEC §2 "Data", §5 item 6).
+
+Two data sets of ``(s_t, a_t, s_{t+1})`` stored as whole episodes, so that the split and the
+H-step windows of the long-term meta-objective (eq. 3.18) never cross an episode:
+
+- ``lunar`` (§3.5.1.1): ``LunarLanderContinuous-v3`` (the dissertation's ``-v2`` is gone from
+  Gymnasium), N = 70,394. The dissertation's data came from a human expert; here the operator
+  is Gymnasium's heuristic lander with seeded human-like imperfections (SPEC §5 item 6, see
+  :func:`generate_lunar`). :mod:`bumarl.dynamics.recorder` lets a person record their own.
+- ``tag`` (§3.5.1.2): MPE2 ``simple_tag`` (3 predators, 1 prey, 2 obstacles), N = 30,000 per
+  agent, actions from the scripted controllers of eq. 3.15 (predators) and eq. 3.16 (prey),
+  each agent kept within 90 % of the screen; one data set per agent (16-dim observations for
+  the predators, 14-dim for the prey, one-hot actions).
+
+:func:`dataset` generates a data set once and caches it as a compressed ``.npz``;
+:func:`split_by_episode` gives the 7:3-then-7:3 split of §3.5.1; :func:`windows` cuts the
+consecutive-state windows.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.box2d.lunar_lander import heuristic
+from mpe2 import simple_tag_v3
+
+LUNAR_N = 70_394
+"""Transitions in the lunar data set (§3.5.1.1)."""
+TAG_N = 30_000
+"""Transitions per agent in the tag data set (§3.5.1.2)."""
+
+# Imperfections of the lunar operator (documented in generate_lunar). At 50 steps per second a
+# step is 20 ms. The heuristic is a pure feedback controller that cannot anticipate as a person
+# does, so delays near a human's ~200 ms make it crash most episodes; 1-4 steps keep roughly
+# three landings in four successful (measured: mean return about 210).
+LUNAR_DELAY_STEPS = (1, 4)
+LUNAR_NOISE_STD = 0.1
+LUNAR_LAPSE_PROB = 0.01
+LUNAR_LAPSE_STEPS = (3, 10)
+
+TAG_MAX_CYCLES = 25
+"""Steps per tag episode: the dissertation gives none; this is the MPE default of [93]."""
+TAG_BOUND = 0.9
+"""The controllers keep each agent within 90 % of the screen ``[-1, 1]^2`` (§3.5.1.2)."""
+MPE_DT = 0.1
+"""MPE's integration step (``World.dt``), for the controllers' one-step look-ahead."""
+
+Episode = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""One episode's ``(obs [T, obs_dim], act [T, act_dim], next_obs [T, obs_dim])``."""
+
+# Discrete MPE actions (mpe2 ``_set_action``): u_x -= 1, u_x += 1, u_y -= 1, u_y += 1.
+NOOP, LEFT, RIGHT, DOWN, UP = range(5)
+N_TAG_ACTIONS = 5
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: a field-wise == of arrays has no truth value
+class Transitions:
+    """Rows ``(obs, act) -> next_obs`` with their episode id and step within the episode.
+
+    Rows of one episode are stored in step order with consecutive steps, so that
+    ``next_obs[i] == obs[i + 1]`` within an episode.
+    """
+
+    obs: np.ndarray
+    """``[n, obs_dim]`` float32 state ``s_t``."""
+    act: np.ndarray
+    """``[n, act_dim]`` float32 action ``a_t`` (one-hot for discrete actions)."""
+    next_obs: np.ndarray
+    """``[n, obs_dim]`` float32 state ``s_{t+1}``."""
+    episode: np.ndarray
+    """``[n]`` int64 episode id."""
+    step: np.ndarray
+    """``[n]`` int64 step ``t`` within the episode."""
+
+    def __post_init__(self) -> None:
+        n = len(self.obs)
+        if any(len(getattr(self, f.name)) != n for f in fields(self)):
+            raise ValueError("all fields of Transitions need the same number of rows")
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def select(self, mask_or_index: np.ndarray | slice) -> Transitions:
+        """The rows picked by a boolean mask, an index array or a slice."""
+        return Transitions(**{f.name: getattr(self, f.name)[mask_or_index] for f in fields(self)})
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Episode]) -> Transitions:
+        """Stack episodes in order, with ids ``0, 1, ...`` and steps ``0 .. T - 1``."""
+        lengths = [len(obs) for obs, _, _ in episodes]
+        return cls(
+            obs=np.concatenate([e[0] for e in episodes]).astype(np.float32),
+            act=np.concatenate([e[1] for e in episodes]).astype(np.float32),
+            next_obs=np.concatenate([e[2] for e in episodes]).astype(np.float32),
+            episode=np.repeat(np.arange(len(episodes), dtype=np.int64), lengths),
+            step=np.concatenate([np.arange(t, dtype=np.int64) for t in lengths]),
+        )
+
+
+@dataclass(frozen=True)
+class Split:
+    """Train / validation / test partition by episode (§3.5.1)."""
+
+    train: Transitions
+    val: Transitions
+    test: Transitions
+
+
+# ----------------------------------------------------------------------------- lunar
+
+
+def _lunar_episode(env: gym.Env, rng: np.random.Generator, reset_seed: int | None) -> Episode:
+    """One episode of the imperfect heuristic operator (see :func:`generate_lunar`)."""
+    assert env.spec is not None and env.spec.max_episode_steps is not None
+    horizon = env.spec.max_episode_steps
+    # The episode's randomness is drawn in one block at its start (as bumarl.rng does), so
+    # the draws do not depend on how the episode unfolds.
+    delay = int(rng.integers(LUNAR_DELAY_STEPS[0], LUNAR_DELAY_STEPS[1] + 1))
+    noise = rng.normal(0.0, LUNAR_NOISE_STD, size=(horizon, 2))
+    lapse_start = rng.random(horizon) < LUNAR_LAPSE_PROB
+    lapse_len = rng.integers(LUNAR_LAPSE_STEPS[0], LUNAR_LAPSE_STEPS[1] + 1, size=horizon)
+    lapse_hold = rng.random(horizon) < 0.5
+
+    obs, _ = env.reset(seed=reset_seed)
+    seen, acts = [obs], []
+    action = np.zeros(2)
+    lapse_left, hold = 0, False
+    for t in range(horizon):
+        if lapse_left == 0 and lapse_start[t]:
+            lapse_left, hold = int(lapse_len[t]), bool(lapse_hold[t])
+        if lapse_left > 0:
+            lapse_left -= 1
+            if not hold:
+                action = np.zeros(2)  # main engine off (a_0 <= 0), side engines off (|a_1| < .5)
+        else:
+            delayed = seen[max(0, t - delay)]
+            action = np.clip(heuristic(env, delayed) + noise[t], -1.0, 1.0)
+        obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+        seen.append(obs)
+        acts.append(action)
+        if terminated or truncated:
+            break
+    states = np.asarray(seen, dtype=np.float32)
+    return states[:-1], np.asarray(acts, dtype=np.float32), states[1:]
+
+
+def generate_lunar(n_transitions: int = LUNAR_N, seed: int = 0) -> Transitions:
+    """Lunar-lander transitions from the heuristic lander with human-like imperfections.
+
+    The operator is ``gymnasium.envs.box2d.lunar_lander.heuristic`` (continuous branch: main
+    throttle and side-engine command in ``[-1, 1]``) on ``LunarLanderContinuous-v3``, made
+    imperfect in three seeded ways (SPEC §5 item 6):
+
+    - reaction delay: per episode ``d ~ U{1, ..., 4}`` steps (20-80 ms); the operator acts on
+      the observation of ``d`` steps ago (on the first one while fewer have passed);
+    - action noise: ``N(0, 0.1^2)`` added to both commands, then clipped to ``[-1, 1]``;
+    - lapses: with probability 0.01 per step a lapse of ``U{3, ..., 10}`` steps starts, during
+      which the operator either does nothing (``a = 0``: all engines off) or holds its last
+      action (each with probability 1/2).
+
+    The recorded action is the executed one. Whole episodes are collected (terminated on
+    landing at rest or crash, truncated at 1000 steps) until ``n_transitions`` is reached;
+    the last episode is cut to give exactly ``n_transitions`` rows. Observations are 8-dim,
+    actions 2-dim. Deterministic given ``seed``: the environment is seeded on its first reset
+    and the operator's randomness comes from ``numpy.random.default_rng(seed)``.
+    """
+    env = gym.make("LunarLanderContinuous-v3")
+    rng = np.random.default_rng(seed)
+    episodes: list[Episode] = []
+    total = 0
+    while total < n_transitions:
+        episode = _lunar_episode(env, rng, reset_seed=seed if not episodes else None)
+        episodes.append(episode)
+        total += len(episode[0])
+    env.close()
+    return Transitions.from_episodes(episodes).select(slice(0, n_transitions))
+
+
+# ----------------------------------------------------------------------------- tag
+
+
+def _bound_override(actions: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Replace actions of agents heading beyond ``TAG_BOUND`` by a move back inside (§3.5.1.2).
+
+    The test is on the position one step ahead at the current velocity (``obs[2:4] + dt *
+    obs[0:2]``): an agent at full speed would otherwise overshoot the bound by its momentum
+    (measured: the prey then spends ~10 % of the steps outside the screen instead of ~4 %).
+    Where both coordinates are out, the one further out is corrected.
+    """
+    ahead = obs[:, 2:4] + MPE_DT * obs[:, 0:2]
+    out = np.abs(ahead) > TAG_BOUND
+    axis = np.argmax(np.where(out, np.abs(ahead), -np.inf), axis=1)
+    inward = np.where(
+        axis == 0,
+        np.where(ahead[:, 0] > 0, LEFT, RIGHT),
+        np.where(ahead[:, 1] > 0, DOWN, UP),
+    )
+    return np.where(out.any(axis=1), inward, actions)
+
+
+def predator_action(obs: np.ndarray) -> np.ndarray:
+    """Eq. 3.15: predators ``[B, 16]`` observations -> ``[B]`` actions towards the prey.
+
+    ``d_{i,4}`` is the prey's position relative to predator i (``obs[12:14]``, the last of the
+    other agents). The predator moves along the axis where the prey is further away, then the
+    90 % bound of :func:`_bound_override` applies.
+    """
+    dh, dv = obs[:, 12], obs[:, 13]
+    horizontal = np.abs(dh) >= np.abs(dv)
+    actions = np.where(horizontal, np.where(dh <= 0, LEFT, RIGHT), np.where(dv <= 0, DOWN, UP))
+    return _bound_override(actions, obs)
+
+
+def prey_action(obs: np.ndarray) -> np.ndarray:
+    """Eq. 3.16: prey ``[B, 14]`` observations -> ``[B]`` actions away from the predators.
+
+    ``d_{4,i}`` are the predators' positions relative to the prey (``obs[8:14]``). The
+    horizontal offset is taken from the horizontally nearest predator ``i_min^h`` and the
+    vertical one from the vertically nearest ``i_min^v`` (the definitions below eq. 3.16). The
+    prey flees along the axis of the smaller offset, then the 90 % bound applies.
+    """
+    rel = obs[:, 8:14].reshape(-1, 3, 2)
+    rows = np.arange(len(obs))
+    dh = rel[rows, np.argmin(np.abs(rel[:, :, 0]), axis=1), 0]
+    dv = rel[rows, np.argmin(np.abs(rel[:, :, 1]), axis=1), 1]
+    horizontal = np.abs(dh) <= np.abs(dv)
+    actions = np.where(horizontal, np.where(dh > 0, LEFT, RIGHT), np.where(dv > 0, DOWN, UP))
+    return _bound_override(actions, obs)
+
+
+def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transitions]:
+    """Predator-prey transitions of MPE2 ``simple_tag``, one data set per agent (§3.5.1.2).
+
+    Predators ``adversary_0..2`` act by eq. 3.15 and the prey ``agent_0`` by eq. 3.16, each on
+    its own observation, overridden to move back inside where it is heading (one step ahead)
+    beyond 90 % of the screen ``[-1, 1]^2`` (the area outside which ``simple_tag`` penalises
+    the prey; agents start uniformly in it). The equations
+    are deterministic; the data vary through the random initial placement of every episode.
+    Episodes last ``TAG_MAX_CYCLES = 25`` steps (unstated in the dissertation; the MPE
+    default). Each agent's data set holds its own observation (16-dim predators, 14-dim prey),
+    its one-hot action (no-op, left, right, down, up) and its next observation, with episode ids
+    shared across agents. Whole episodes are collected until ``n_transitions`` rows per agent
+    (the last one cut). Deterministic given ``seed`` (the environment is seeded on its first
+    reset).
+    """
+    env = simple_tag_v3.parallel_env(max_cycles=TAG_MAX_CYCLES, continuous_actions=False)
+    names = list(env.possible_agents)
+    predators = [a for a in names if a.startswith("adversary")]
+    (prey,) = (a for a in names if a not in predators)
+    eye = np.eye(N_TAG_ACTIONS, dtype=np.float32)
+    episodes: dict[str, list[Episode]] = {a: [] for a in names}
+    total = 0
+    while total < n_transitions:
+        obs, _ = env.reset(seed=seed if total == 0 else None)
+        rows: dict[str, list[tuple[np.ndarray, int, np.ndarray]]] = {a: [] for a in names}
+        while env.agents:
+            chase = predator_action(np.stack([obs[a] for a in predators]))
+            actions = dict(zip(predators, chase.tolist(), strict=True))
+            actions[prey] = int(prey_action(obs[prey][None])[0])
+            next_obs, _, _, _, _ = env.step(actions)
+            for a in names:
+                rows[a].append((obs[a], actions[a], next_obs[a]))
+            obs = next_obs
+        for a in names:
+            o, u, o2 = zip(*rows[a], strict=True)
+            episodes[a].append((np.stack(o), eye[list(u)], np.stack(o2)))
+        total += len(rows[names[0]])
+    env.close()
+    return {
+        a: Transitions.from_episodes(eps).select(slice(0, n_transitions))
+        for a, eps in episodes.items()
+    }
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def save(path: Path, data: dict[str, Transitions]) -> None:
+    """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``), atomically.
+
+    The file is written beside ``path`` under a temporary name and moved into place with
+    ``os.replace``, so that a reader never sees a half-written cache file.
+    """
+    path = Path(path)
+    arrays = {f"{name}/{f.name}": getattr(t, f.name) for name, t in data.items() for f in fields(t)}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def load(path: Path) -> dict[str, Transitions]:
+    """Read a file written by :func:`save`."""
+    with np.load(path, allow_pickle=False) as npz:
+        grouped: dict[str, dict[str, np.ndarray]] = {}
+        for key in npz.files:
+            name, field = key.rsplit("/", 1)
+            grouped.setdefault(name, {})[field] = npz[key]
+    return {name: Transitions(**arrays) for name, arrays in grouped.items()}
+
+
+def cache_dir() -> Path:
+    """``$BUMARL_CACHE``, else ``~/.cache/bumarl``."""
+    return Path(os.environ.get("BUMARL_CACHE") or Path.home() / ".cache" / "bumarl")
+
+
+_GENERATORS: dict[str, tuple[Callable[[int, int], dict[str, Transitions]], int]] = {
+    "lunar": (lambda n, seed: {"lander": generate_lunar(n, seed)}, LUNAR_N),
+    "tag": (generate_tag, TAG_N),
+}
+
+
+def dataset(
+    name: str,
+    *,
+    seed: int = 0,
+    n_transitions: int | None = None,
+    cache: Path | None = None,
+    regenerate: bool = False,
+) -> dict[str, Transitions]:
+    """The data set ``name`` (``"lunar"`` -> ``{"lander": ...}``, ``"tag"`` -> one per agent).
+
+    Generated once and cached as ``{cache}/data/{name}-seed{seed}-n{n}.npz`` (``cache``
+    defaults to :func:`cache_dir`, ``n`` to the dissertation's size); ``regenerate`` rebuilds
+    the file.
+    """
+    if name not in _GENERATORS:
+        raise ValueError(f"unknown dataset {name!r}; allowed: {', '.join(sorted(_GENERATORS))}")
+    generate, default_n = _GENERATORS[name]
+    n = default_n if n_transitions is None else n_transitions
+    path = (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
+    if path.exists() and not regenerate:
+        return load(path)
+    data = generate(n, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save(path, data)
+    return data
+
+
+# ----------------------------------------------------------------------------- split, windows
+
+
+def split_by_episode(data: Transitions, seed: int = 0) -> Split:
+    """Split by episode: 70 % train, then the remaining 30 % split 7:3 into val and test.
+
+    §3.5.1 divides the data so that ``N_trn : (N_val + N_tst) = 7 : 3`` and
+    ``N_val : N_tst = 7 : 3``, i.e. 70 % / 21 % / 9 %. SPEC §2 applies this to episodes, not
+    rows, so that no window crosses the split: the episodes are shuffled with
+    ``numpy.random.default_rng(seed)`` and cut by count (rounded), so the row proportions are
+    only approximately 70 / 21 / 9 where episode lengths differ. Rows keep their order. The
+    split depends only on the episode ids and ``seed``, so the agents of ``tag`` (which share
+    episode ids) are split alike.
+    """
+    ids = np.unique(data.episode)
+    if len(ids) < 3:
+        raise ValueError(f"need at least 3 episodes to split, got {len(ids)}")
+    ids = np.random.default_rng(seed).permutation(ids)
+    n_train = min(round(0.7 * len(ids)), len(ids) - 2)
+    n_val = min(max(round(0.7 * (len(ids) - n_train)), 1), len(ids) - n_train - 1)
+    parts = np.split(ids, [n_train, n_train + n_val])
+    return Split(*(data.select(np.isin(data.episode, part)) for part in parts))
+
+
+def windows(data: Transitions, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """All windows of ``length + 1`` consecutive states within one episode.
+
+    Returns ``obs_windows [K, length + 1, obs_dim]`` (``s_t .. s_{t+length}``) and
+    ``act_windows [K, length, act_dim]`` (``a_t .. a_{t+length-1}``), one window per start row
+    ``i`` whose rows ``i .. i + length - 1`` are consecutive steps of one episode; the last
+    state is row ``i + length - 1``'s ``next_obs``, so an episode of T rows gives
+    ``T - length + 1`` windows. These are the validation windows of eq. 3.18.
+    """
+    if length < 1:
+        raise ValueError(f"window length must be >= 1, got {length}")
+    n = len(data)
+    # linked[i]: row i + 1 continues row i's episode; a window needs length - 1 links in a row.
+    linked = (data.episode[1:] == data.episode[:-1]) & (data.step[1:] == data.step[:-1] + 1)
+    links = np.concatenate([[0], np.cumsum(linked)])
+    starts = np.arange(max(n - length + 1, 0))
+    starts = starts[links[starts + length - 1] - links[starts] == length - 1]
+    rows = starts[:, None] + np.arange(length)
+    obs = np.concatenate([data.obs[rows], data.next_obs[rows[:, -1:]]], axis=1)
+    return obs, data.act[rows]

@@ -1,0 +1,69 @@
+"""Keyboard recorder: a person flies the lunar lander and records a data set (SPEC §2, §5 item 6).
+
+The dissertation's lunar data were collected by a human expert (§3.5.1.1); the shipped data
+come from an imperfect heuristic operator instead (:func:`bumarl.dynamics.data.generate_lunar`).
+This recorder lets a person collect their own, in the format of :func:`bumarl.dynamics.data.save`
+(one data set, ``"lander"``), so that it can replace the generated one.
+
+Keys: up arrow = main engine (full throttle), left / right arrow = left / right side engine
+(push the lander left / right and turn it), Escape or closing the window = stop.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pygame
+
+from bumarl.dynamics.data import Episode, Transitions, save
+
+
+def keys_to_action(up: bool, left: bool, right: bool) -> np.ndarray:
+    """Pressed arrow keys -> ``LunarLanderContinuous`` action ``[main, lateral]``.
+
+    ``main = 1`` (full throttle) with up, else ``-1`` (off). ``lateral = -1`` fires the left
+    engine (the lander is pushed left), ``+1`` the right one; both keys or neither give ``0``
+    (off: the side engines fire only for ``|lateral| > 0.5``).
+    """
+    return np.array([1.0 if up else -1.0, float(right) - float(left)], dtype=np.float32)
+
+
+def record_lunar(out_path: Path, episodes: int, seed: int) -> Transitions:
+    """Fly ``episodes`` episodes with the keyboard and save them to ``out_path``.
+
+    The environment is seeded with ``seed`` on its first reset. Stopping early keeps what
+    was flown so far, the unfinished episode included (its rows are valid transitions).
+    Returns the recorded transitions.
+    """
+    env = gym.make("LunarLanderContinuous-v3", render_mode="human")
+    recorded: list[Episode] = []
+    stop = False
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed if k == 0 else None)  # opens the window (pygame.init)
+        states, acts = [obs], []
+        done = False
+        while not (done or stop):
+            for event in pygame.event.get():
+                if event.type == pygame.QUIT or (
+                    event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE
+                ):
+                    stop = True
+            keys = pygame.key.get_pressed()
+            action = keys_to_action(keys[pygame.K_UP], keys[pygame.K_LEFT], keys[pygame.K_RIGHT])
+            obs, _, terminated, truncated, _ = env.step(action)  # renders at the env's 50 FPS
+            states.append(obs)
+            acts.append(action)
+            done = terminated or truncated
+        if acts:
+            s = np.asarray(states, dtype=np.float32)
+            recorded.append((s[:-1], np.asarray(acts), s[1:]))
+        if stop:
+            break
+    env.close()
+    if not recorded:
+        raise RuntimeError("nothing was recorded")
+    data = Transitions.from_episodes(recorded)
+    save(Path(out_path), {"lander": data})
+    return data

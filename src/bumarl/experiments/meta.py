@@ -1,0 +1,542 @@
+"""Meta-optimised bias-variance trade-off of model learning (dissertation §3.5.2-3.5.3).
+
+Two experiments, ``bumarl run meta-weighted`` and ``bumarl run meta-longterm``, train diagonal
+Gaussian dynamics models (:mod:`bumarl.dynamics`) on the ``lunar`` or ``tag`` data set
+(:mod:`bumarl.dynamics.data`, option ``data``) with the methods of §3.5.1:
+
+- ``IDMO+MO`` / ``SPMO+MO``: loss eq. 3.7 / 3.8 with alpha meta-optimised by the twin
+  meta-gradient (eq. 3.9-3.14), in the dissertation's form by default (one alpha sample per
+  epoch, ``dL`` as printed); ``lunar.meta.n_alpha_samples`` / ``lunar.meta.normalize_dl`` (and
+  the same under ``tag``) switch on the variance reductions of
+  :class:`~bumarl.dynamics.meta.MetaConfig`;
+- ``Mean`` / ``Worst``: the baselines ``L_mean`` (eq. 3.5) and ``L_worst`` (below eq. 3.7).
+
+``meta-weighted`` (§3.5.2, Fig. 3.6-3.9) meta-optimises the weighted sum of eq. 3.17 for each
+``w_wm`` of a grid (0, 0.05, ..., 1 in the paper); ``meta-longterm`` (§3.5.3, Fig. 3.10-3.25)
+the long-term NLL of eq. 3.18 for horizons ``H = 1`` and ``H = 10``. A *setting* is one ``w_wm``
+or one ``H``; the CSVs label it ``w_wm=0.25`` or ``H=10``, followed by `` agent=NAME`` on the
+multi-agent ``tag`` data, where each agent (3 predators, 1 prey) has its own data set and its own
+models (§3.5.1.2) and is reported separately, as its own data set.
+
+Batching. For each agent, each method trains ``E = len(settings) * trials`` models as one
+batch (:class:`~bumarl.dynamics.trainer.ModelTrainer`; trial ``e`` is setting ``e // trials``,
+trial ``e % trials`` of it), so the ``w_wm`` sweep or both horizons advance in one vectorised
+pass; the meta-objective gathers each model's own ``w_wm`` or ``H``. Methods differ in their
+loss and so run as separate batches, with the same seed: model ``e`` of every method starts from
+the same weights and sees the same minibatch order (common random numbers), which pairs the
+methods' comparison. The baselines train one batch per setting too (their training does not
+depend on the setting), which keeps this pairing for every setting. Agents of ``tag`` differ in
+their observation size, hence one batch per agent.
+
+Outputs (SPEC §6): ``epochs.csv`` (one row per model and epoch; besides the contract's columns,
+``delta_meta``, the ``dL`` of eq. 3.13) and ``scores.csv`` (one row per model after training):
+``alpha`` is the learned ``E[pi]``; ``test_meta`` the setting's meta-objective on the test split
+(eq. 3.17 or 3.18); ``test_mean`` / ``test_worst`` and ``train_mean`` / ``train_worst`` the
+utopia-shifted ``L_mean`` / ``L_worst`` (eq. 3.5-3.6) over the whole test / training split;
+``test_nll_mean`` / ``test_nll_max`` the raw NLL's mean and maximum over the test split. Both
+kinds are kept because the utopia point is each model's own best sample, so shifted losses of
+different models are not on one scale.
+
+Claims, from the CSVs alone, per method and agent. "Final" values are means over the last
+``last_epochs`` epochs (§3.5.2.1: "the values obtained in the final five epochs"):
+
+- meta-weighted: Spearman's rho between ``w_wm`` and the trial-mean final ``alpha`` > 0.8
+  (Fig. 3.6/3.8); the final training ``L_mean`` rises (rho > 0) and ``L_worst`` falls (rho < 0)
+  with ``w_wm`` on the training split, where the dissertation's loss figures are computed
+  (§3.5.3.2); the test split's rho (``scores.csv``) is stated beside them. SPEC §5 item 5:
+  Fig. 3.7's caption has the opposite directions; the text's are checked.
+- meta-longterm, at the largest horizon (10 in the paper): SPMO+MO's ``test_meta`` below
+  IDMO+MO's and below Mean's (one-sided Welch over trials, p < 0.05; Fig. 3.11 / 3.13), and
+  SPMO+MO's trial-mean final ``E[alpha]`` > 0.5 (Fig. 3.10).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from bumarl.analysis import figures_meta as figs
+from bumarl.analysis.stats import Claim, spearman, welch_ttest
+from bumarl.analysis.tables import CsvAppender, Table, read_csv
+from bumarl.config import ConfigError, param
+from bumarl.dynamics.data import Split, Transitions, dataset, split_by_episode, windows
+from bumarl.dynamics.meta import MetaObjective, longterm_objective, weighted_objective
+from bumarl.dynamics.model import GaussianDynamicsModel
+from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
+from bumarl.rng import derive_seed
+
+METHODS: dict[str, tuple[str, bool]] = {
+    "SPMO+MO": ("spmo", True),
+    "IDMO+MO": ("idmo", True),
+    "Mean": ("mean", False),
+    "Worst": ("worst", False),
+}
+"""Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
+MO_METHODS = ("IDMO+MO", "SPMO+MO")
+EPOCH_COLUMNS = [
+    "method",
+    "setting",
+    "trial",
+    "epoch",
+    "alpha_mean",
+    "alpha_sample",
+    "train_mean",
+    "train_worst",
+    "val_meta",
+    "delta_meta",
+]
+SCORE_COLUMNS = [
+    "method",
+    "setting",
+    "trial",
+    "alpha",
+    "test_mean",
+    "test_worst",
+    "test_meta",
+    "train_mean",
+    "train_worst",
+    "test_nll_mean",
+    "test_nll_max",
+]
+W_WM_PAPER = tuple(round(0.05 * k, 2) for k in range(21))
+"""w_wm = 0, 0.05, ..., 1 (§3.5.2)."""
+# Transitions scored at a time in the end-of-run statistics (bounds the activations' memory).
+_CHUNK = 4096
+
+
+@dataclass(frozen=True)
+class MetaExperimentConfig:
+    """What both chapter-3 experiments share (§3.5.1; Tables 3.3 and 3.4)."""
+
+    trials: int = param(10, "independent trials per method and setting (§3.5.1: 10)", low=1)
+    epochs: int = param(200, "training epochs per trial (§3.5.1: 200)", low=1)
+    seed: int = param(0, "seed of the models' initialisation, minibatch order and alphas", low=0)
+    data: str = param("lunar", "data set: lunar (§3.5.1.1) or tag (§3.5.1.2)", choices=("lunar", "tag"))
+    data_seed: int = param(
+        0, "seed of the data set and its episode split (one data set for all trials)", low=0
+    )
+    n_transitions: int | None = param(
+        None, "transitions per agent (None: the dissertation's 70,394 lunar / 30,000 tag)", low=1
+    )
+    last_epochs: int = param(
+        5, "final epochs averaged for final alpha and losses (§3.5.2.1: five)", low=1
+    )
+    device: str = param("cpu", "torch device (cuda only where torch finds a GPU)", choices=("cpu", "cuda"))
+    threads: int = param(
+        1,
+        "torch CPU threads (measured on 2 cores: a second thread gains ~20 % when the machine "
+        "is idle and costs up to 20x when another process holds a core)",
+        low=1,
+    )
+    lunar: TrainerConfig = param(
+        TrainerConfig(),
+        "model learning on lunar (Table 3.3); loss, alpha and meta_optimize are set per method",
+    )
+    tag: TrainerConfig = param(
+        TrainerConfig(lr=1e-5, batch_size=32),
+        "model learning on tag (Table 3.4); loss, alpha and meta_optimize are set per method",
+    )
+
+
+@dataclass(frozen=True)
+class MetaWeightedConfig(MetaExperimentConfig):
+    """``bumarl run meta-weighted``: eq. 3.17 for every ``w_wm`` of a grid (§3.5.2)."""
+
+    methods: tuple[str, ...] = param(MO_METHODS, "methods to run", choices=MO_METHODS)
+    w_wm: tuple[float, ...] = param(
+        W_WM_PAPER, "priorities of the worst loss in eq. 3.17", low=0.0, high=1.0
+    )
+
+
+@dataclass(frozen=True)
+class MetaLongtermConfig(MetaExperimentConfig):
+    """``bumarl run meta-longterm``: eq. 3.18 for every horizon ``H`` (§3.5.3)."""
+
+    methods: tuple[str, ...] = param(tuple(METHODS), "methods to run", choices=tuple(METHODS))
+    horizons: tuple[int, ...] = param((1, 10), "horizons H of eq. 3.18", low=1)
+
+
+# -- data ----------------------------------------------------------------------------------------
+def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
+    """Each agent's data set of ``cfg.data``, split 70/21/9 by episode (§3.5.1)."""
+    data = dataset(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
+    return {name: split_by_episode(t, cfg.data_seed) for name, t in data.items()}
+
+
+def _tensors(part: Transitions, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    return tuple(  # type: ignore[return-value]
+        torch.as_tensor(x, device=device) for x in (part.obs, part.act, part.next_obs)
+    )
+
+
+def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    obs, act = windows(part, horizon)
+    if len(obs) == 0:
+        raise ValueError(f"no episode of {len(part)} transitions holds a window of H={horizon}")
+    return torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device)
+
+
+def nll_statistics(data: Sequence[Tensor]) -> MetaObjective:
+    """Per model row ``[R, 4]``: raw NLL mean and max, utopia-shifted ``L_mean`` and ``L_worst``.
+
+    Over the whole set ``data = (obs, act, next_obs)``, each ``[n, dim]``; the utopia point of
+    eq. 3.6 is the set's minimum NLL of each row (as in eq. 3.17).
+    """
+
+    def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
+        r, n = rows.shape[0], data[0].shape[0]
+        with torch.no_grad():
+            nll = torch.cat(
+                [
+                    model.nll(*(t[i : i + _CHUNK].expand(r, -1, -1) for t in data))
+                    for i in range(0, n, _CHUNK)
+                ],
+                dim=1,
+            )
+            lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
+            return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
+
+    return statistics
+
+
+def per_setting(objectives: Sequence[MetaObjective], n_trials: int) -> MetaObjective:
+    """One objective per setting, combined: trial ``e`` is scored by ``objectives[e // n_trials]``.
+
+    Every objective scores every row (a batched model has no cheaper subset) and each row keeps
+    its own setting's value; a loop over settings, not over models.
+    """
+
+    def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
+        values = torch.stack([f(model, rows) for f in objectives])  # [S, R]
+        return values.gather(0, (rows // n_trials).unsqueeze(0)).squeeze(0)
+
+    return objective
+
+
+# -- running -------------------------------------------------------------------------------------
+def _epoch_rows(
+    method: str, settings: Sequence[str], n_trials: int, epoch: int, log: EpochLog
+) -> list[list[Any]]:
+    cols = [
+        getattr(log, c).cpu().numpy()
+        for c in ("alpha_mean", "alpha_sample", "train_mean", "train_worst", "val_meta")
+    ]
+    delta = log.delta_meta.cpu().numpy()
+    return [
+        [method, settings[e // n_trials], e % n_trials, epoch, *(c[e] for c in cols), delta[e]]
+        for e in range(len(settings) * n_trials)
+    ]
+
+
+ObjectiveFactory = Callable[[Transitions, torch.device], MetaObjective]
+"""``(data split, device) -> meta-objective`` of the ``E = settings x trials`` layout."""
+
+
+def run_method(
+    cfg: MetaExperimentConfig,
+    method: str,
+    split: Split,
+    settings: Sequence[str],
+    make_objective: ObjectiveFactory,
+    seed: int,
+    epoch_csv: CsvAppender,
+    bar: tqdm | None = None,
+) -> list[list[Any]]:
+    """Train ``method`` for every setting and trial as one batch; returns its ``scores.csv`` rows.
+
+    Appends one ``epochs.csv`` row per model and epoch while it trains.
+    """
+    device = torch.device(cfg.device)
+    loss, meta_optimize = METHODS[method]
+    base: TrainerConfig = getattr(cfg, cfg.data)
+    config = replace(base, loss=loss, meta_optimize=meta_optimize)
+    n_models = len(settings) * cfg.trials
+    trainer = ModelTrainer(
+        _tensors(split.train, device),
+        make_objective(split.val, device),
+        config,
+        n_trials=n_models,
+        seed=seed,
+        device=device,
+    )
+    for epoch in range(cfg.epochs):
+        log = trainer.run_epoch()
+        epoch_csv.extend(_epoch_rows(method, settings, cfg.trials, epoch, log))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(
+                method=method,
+                alpha=f"{log.alpha_mean.nanmean():.3f}",
+                val_meta=f"{log.val_meta.mean():.3g}",
+            )
+    if trainer.meta is not None:
+        with torch.no_grad():
+            alpha = trainer.meta.policy.mean().cpu().numpy()
+    else:
+        alpha = np.full(n_models, math.nan)
+    test = trainer.evaluate(nll_statistics(_tensors(split.test, device))).cpu().numpy()
+    train = trainer.evaluate(nll_statistics(_tensors(split.train, device))).cpu().numpy()
+    test_meta = trainer.evaluate(make_objective(split.test, device)).cpu().numpy()
+    return [
+        [
+            method,
+            settings[e // cfg.trials],
+            e % cfg.trials,
+            alpha[e],
+            test[e, 2],
+            test[e, 3],
+            test_meta[e],
+            train[e, 2],
+            train[e, 3],
+            test[e, 0],
+            test[e, 1],
+        ]
+        for e in range(n_models)
+    ]
+
+
+# -- claims --------------------------------------------------------------------------------------
+def _final(epochs: Table, last_epochs: int) -> np.ndarray:
+    """Rows of ``epochs`` in the last ``last_epochs`` epochs of the run."""
+    n_ep = int(np.nanmax(epochs["epoch"])) + 1
+    return epochs["epoch"] >= n_ep - last_epochs
+
+
+def _trend(
+    table: Table, column: str, method: str, settings: Sequence[str], mask: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per setting, the trial mean of the per-trial mean of ``column``; and the w_wm values."""
+    w = np.array([float(figs.parse_setting(s)["w_wm"]) for s in settings])
+    means = np.array(
+        [figs.per_trial(table, column, method, s, mask).mean() for s in settings]
+    )
+    return w, means
+
+
+def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> list[Claim]:
+    """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs."""
+    final = _final(epochs, cfg.last_epochs)
+    claims = []
+    for agent, settings in figs.settings_by_agent(epochs).items():
+        at = f", agent {agent}" if agent else ""
+        for method in [m for m in figs.methods(epochs) if m in MO_METHODS]:
+            key = f"[{method}{', ' + agent if agent else ''}]"
+            w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
+            rho, p = spearman(w, alpha)
+            claims.append(
+                Claim(
+                    f"alpha_rises_with_w_wm{key}",
+                    f"{method}{at}: the final E[alpha] (mean of the last {cfg.last_epochs} "
+                    f"epochs, trial mean) rises with w_wm (Fig. 3.6/3.8): from "
+                    f"{alpha[np.argmin(w)]:.3f} at w_wm={w.min():g} to {alpha[np.argmax(w)]:.3f} "
+                    f"at w_wm={w.max():g}; Spearman p = {p:.3g}",
+                    f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
+                    rho,
+                    0.8,
+                    rho > 0.8,
+                )
+            )
+            for column, word, sign in (("mean", "rises", 1.0), ("worst", "falls", -1.0)):
+                w, train = _trend(epochs, f"train_{column}", method, settings, final)
+                _, test = _trend(scores, f"test_{column}", method, settings, None)
+                rho, _ = spearman(w, train)
+                rho_test, _ = spearman(w, test)
+                claims.append(
+                    Claim(
+                        f"{column}_loss_{word}_with_w_wm{key}",
+                        f"{method}{at}: the {column} loss {word} with w_wm on the training "
+                        f"split (final {cfg.last_epochs} epochs' minibatch L_{column}, Fig. "
+                        f"3.7/3.9, SPEC §5 item 5); on the test split (whole-split L_{column}) "
+                        f"rho = {rho_test:+.3f}",
+                        f"Spearman rho(w_wm, training L_{column}) over {len(w)} settings",
+                        rho,
+                        0.0,
+                        sign * rho > 0.0,
+                    )
+                )
+    return claims
+
+
+def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
+    """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
+    final = _final(epochs, cfg.last_epochs)
+    present = figs.methods(scores)
+    claims: list[Claim] = []
+    if "SPMO+MO" not in present:
+        return claims
+    for agent, settings in figs.settings_by_agent(scores).items():
+        horizon = max(int(figs.parse_setting(s)["H"]) for s in settings)
+        (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
+        at = f", agent {agent}" if agent else ""
+        suffix = f"[{agent}]" if agent else ""
+        spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
+        for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
+            if other not in present:
+                continue
+            rival = figs.per_trial(scores, "test_meta", other, setting)
+            _, p = welch_ttest(spmo, rival, alternative="less")
+            claims.append(
+                Claim(
+                    f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
+                    f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
+                    f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}) (Fig. {fig})",
+                    "one-sided Welch t-test p over trials",
+                    p,
+                    0.05,
+                    p < 0.05,
+                )
+            )
+        alpha = figs.per_trial(epochs, "alpha_mean", "SPMO+MO", setting, final)
+        claims.append(
+            Claim(
+                f"H{horizon}_alpha_above_half{suffix}",
+                f"H = {horizon}{at}: SPMO+MO's final E[alpha] (mean of the last "
+                f"{cfg.last_epochs} epochs) exceeds 0.5 (Fig. 3.10/3.18)",
+                f"mean over {alpha.size} trials of the final E[alpha]",
+                float(alpha.mean()),
+                0.5,
+                float(alpha.mean()) > 0.5,
+            )
+        )
+    return claims
+
+
+# -- experiments ---------------------------------------------------------------------------------
+class _MetaExperiment:
+    """The parts of both experiments that differ only in settings, objective and claims."""
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    config_class: ClassVar[type[MetaExperimentConfig]]
+    presets: ClassVar[dict[str, dict[str, Any]]]
+
+    def settings(self, cfg: Any) -> list[str]:
+        """Setting labels in the order of the batch (``e // trials``)."""
+        raise NotImplementedError
+
+    def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
+        """The meta-objective of every model of the batch, on the data ``part``."""
+        raise NotImplementedError
+
+    def run(self, cfg: Any, out: Path, progress: bool) -> None:
+        if cfg.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
+        torch.set_num_threads(cfg.threads)
+        agents = load_agents(cfg)
+        total = len(agents) * len(cfg.methods) * cfg.epochs
+        with (
+            CsvAppender(out / "epochs.csv", EPOCH_COLUMNS) as epoch_csv,
+            CsvAppender(out / "scores.csv", SCORE_COLUMNS) as score_csv,
+            tqdm(total=total, desc=self.name, unit="epoch", disable=not progress) as bar,
+        ):
+            for k, (agent, split) in enumerate(agents.items()):
+                labels = self.settings(cfg)
+                if len(agents) > 1:
+                    labels = [f"{s} agent={agent}" for s in labels]
+
+                def make(part: Transitions, device: torch.device) -> MetaObjective:
+                    return self.objective(cfg, part, device)
+
+                for method in cfg.methods:
+                    rows = run_method(
+                        cfg, method, split, labels, make, derive_seed(cfg.seed, k), epoch_csv, bar
+                    )
+                    score_csv.extend(rows)
+
+
+class MetaWeightedExperiment(_MetaExperiment):
+    """``meta-weighted``: the experiment object the runner drives (:mod:`.base`)."""
+
+    name = "meta-weighted"
+    description = (
+        "alpha meta-optimised for eq. 3.17 over a w_wm grid, IDMO+MO / SPMO+MO "
+        "(dissertation §3.5.2, Fig. 3.6-3.9)"
+    )
+    config_class = MetaWeightedConfig
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data.
+        "paper": {},
+        "quick": {},
+    }
+
+    def settings(self, cfg: MetaWeightedConfig) -> list[str]:
+        return [f"w_wm={w:g}" for w in cfg.w_wm]
+
+    def objective(
+        self, cfg: MetaWeightedConfig, part: Transitions, device: torch.device
+    ) -> MetaObjective:
+        w = torch.tensor(cfg.w_wm, dtype=torch.float64).repeat_interleave(cfg.trials)
+        return weighted_objective(_tensors(part, device), w.to(device))
+
+    def claims(self, cfg: MetaWeightedConfig, out: Path) -> list[Claim]:
+        return weighted_claims(cfg, read_csv(out / "epochs.csv"), read_csv(out / "scores.csv"))
+
+    def figures(self, cfg: MetaWeightedConfig, out: Path) -> list[Path]:
+        fig_dir = out / "figures"
+        epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+        return [
+            figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", cfg.last_epochs),
+            figs.losses_vs_weight(epochs, scores, fig_dir / "losses_vs_w_wm.png", cfg.last_epochs),
+            figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="method"),
+        ]
+
+
+class MetaLongtermExperiment(_MetaExperiment):
+    """``meta-longterm``: the experiment object the runner drives (:mod:`.base`)."""
+
+    name = "meta-longterm"
+    description = (
+        "alpha meta-optimised for the H-step NLL of eq. 3.18, SPMO+MO / IDMO+MO / Mean / Worst "
+        "(dissertation §3.5.3, Fig. 3.10-3.25)"
+    )
+    config_class = MetaLongtermConfig
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
+        "paper": {},
+        "quick": {},
+    }
+
+    def settings(self, cfg: MetaLongtermConfig) -> list[str]:
+        return [f"H={h}" for h in cfg.horizons]
+
+    def objective(
+        self, cfg: MetaLongtermConfig, part: Transitions, device: torch.device
+    ) -> MetaObjective:
+        return per_setting(
+            [longterm_objective(_windows(part, h, device), h) for h in cfg.horizons], cfg.trials
+        )
+
+    def claims(self, cfg: MetaLongtermConfig, out: Path) -> list[Claim]:
+        return longterm_claims(cfg, read_csv(out / "epochs.csv"), read_csv(out / "scores.csv"))
+
+    def figures(self, cfg: MetaLongtermConfig, out: Path) -> list[Path]:
+        fig_dir = out / "figures"
+        epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+        return [
+            figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="setting"),
+            figs.score_boxes(scores, fig_dir / "scores.png"),
+        ]
+
+
+__all__ = [
+    "METHODS",
+    "MetaExperimentConfig",
+    "MetaLongtermConfig",
+    "MetaLongtermExperiment",
+    "MetaWeightedConfig",
+    "MetaWeightedExperiment",
+    "load_agents",
+    "longterm_claims",
+    "nll_statistics",
+    "per_setting",
+    "run_method",
+    "weighted_claims",
+]

@@ -1,0 +1,350 @@
+"""Data sets of chapter 3 (SPEC §2 "Data"): generation, split by episode, windows, cache."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.envs.box2d.lunar_lander import heuristic
+
+from bumarl.dynamics import data as D
+from bumarl.dynamics.data import (
+    DOWN,
+    LEFT,
+    RIGHT,
+    UP,
+    Transitions,
+    dataset,
+    generate_lunar,
+    generate_tag,
+    load,
+    predator_action,
+    prey_action,
+    save,
+    split_by_episode,
+    windows,
+)
+from bumarl.dynamics.recorder import keys_to_action
+
+N_LUNAR, N_TAG = 1500, 500
+
+
+@pytest.fixture(scope="module")
+def lunar() -> Transitions:
+    return generate_lunar(N_LUNAR, seed=0)
+
+
+@pytest.fixture(scope="module")
+def tag() -> dict[str, Transitions]:
+    return generate_tag(N_TAG, seed=0)
+
+
+def _toy(lengths: list[int], obs_dim: int = 3, act_dim: int = 2) -> Transitions:
+    """Episodes whose states count up (obs row t of episode e = e * 1000 + t)."""
+    episodes = []
+    for e, t in enumerate(lengths):
+        s = (e * 1000 + np.arange(t + 1, dtype=np.float32))[:, None].repeat(obs_dim, axis=1)
+        a = (e * 1000 + np.arange(t, dtype=np.float32))[:, None].repeat(act_dim, axis=1)
+        episodes.append((s[:-1], a, s[1:]))
+    return Transitions.from_episodes(episodes)
+
+
+def _assert_equal(a: Transitions, b: Transitions) -> None:
+    for f in fields(Transitions):
+        np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name), err_msg=f.name)
+
+
+def _assert_consecutive(t: Transitions) -> None:
+    same = t.episode[1:] == t.episode[:-1]
+    np.testing.assert_array_equal(t.step[1:][same], t.step[:-1][same] + 1)
+    np.testing.assert_array_equal(t.next_obs[:-1][same], t.obs[1:][same])
+    np.testing.assert_array_equal(t.step[1:][~same], 0)  # episodes start at step 0
+
+
+# ----------------------------------------------------------------------------- lunar
+
+
+def test_lunar_shapes_and_dtypes(lunar: Transitions) -> None:
+    assert len(lunar) == N_LUNAR  # the last episode is cut to hit n exactly
+    assert lunar.obs.shape == lunar.next_obs.shape == (N_LUNAR, 8)
+    assert lunar.act.shape == (N_LUNAR, 2)
+    assert lunar.obs.dtype == lunar.act.dtype == lunar.next_obs.dtype == np.float32
+    assert lunar.episode.dtype == lunar.step.dtype == np.int64
+    assert np.all(np.abs(lunar.act) <= 1.0)
+    assert len(np.unique(lunar.episode)) > 3  # whole episodes, several of them
+
+
+def test_lunar_episodes_are_consecutive(lunar: Transitions) -> None:
+    _assert_consecutive(lunar)
+
+
+def test_lunar_is_deterministic_given_the_seed(lunar: Transitions) -> None:
+    _assert_equal(generate_lunar(N_LUNAR, seed=0), lunar)
+    other = generate_lunar(N_LUNAR, seed=1)
+    assert not np.array_equal(other.obs, lunar.obs)
+
+
+def test_lunar_operator_lands_and_is_imperfect(lunar: Transitions) -> None:
+    ends = np.flatnonzero(np.diff(lunar.episode))
+    assert np.mean(lunar.next_obs[ends, 6:8].min(axis=1) == 1.0) > 0.5  # mostly both legs down
+    env = gym.make("LunarLanderContinuous-v3")
+    perfect = np.array([heuristic(env, s) for s in lunar.obs])
+    assert np.mean(np.abs(perfect - lunar.act).max(axis=1) > 1e-3) > 0.9  # delay and noise
+    assert np.any(np.all(lunar.act == 0.0, axis=1))  # no-op lapses
+    assert np.any(np.all(lunar.act[1:] == lunar.act[:-1], axis=1))  # held-action lapses
+
+
+# ----------------------------------------------------------------------------- tag
+
+
+def test_tag_shapes_one_hot_and_shared_episodes(tag: dict[str, Transitions]) -> None:
+    assert list(tag) == ["adversary_0", "adversary_1", "adversary_2", "agent_0"]
+    for name, t in tag.items():
+        dim = 14 if name == "agent_0" else 16
+        assert len(t) == N_TAG
+        assert t.obs.shape == t.next_obs.shape == (N_TAG, dim)
+        assert t.obs.dtype == t.act.dtype == np.float32
+        assert t.act.shape == (N_TAG, 5)
+        assert set(np.unique(t.act)) == {0.0, 1.0}
+        np.testing.assert_array_equal(t.act.sum(axis=1), 1.0)
+        assert t.act[:, 0].sum() == 0  # the controllers never choose no-op
+        np.testing.assert_array_equal(t.episode, tag["agent_0"].episode)
+        assert t.step.max() == D.TAG_MAX_CYCLES - 1
+        _assert_consecutive(t)
+
+
+def test_tag_actions_follow_the_controllers(tag: dict[str, Transitions]) -> None:
+    np.testing.assert_array_equal(
+        tag["adversary_1"].act.argmax(axis=1), predator_action(tag["adversary_1"].obs)
+    )
+    np.testing.assert_array_equal(
+        tag["agent_0"].act.argmax(axis=1), prey_action(tag["agent_0"].obs)
+    )
+
+
+def test_tag_prey_stays_inside_the_screen_mostly(tag: dict[str, Transitions]) -> None:
+    # Collisions with obstacles and predators can push it out for a few steps.
+    inside = np.abs(tag["agent_0"].obs[:, 2:4]).max(axis=1) <= 1.0
+    assert inside.mean() > 0.9
+
+
+def test_tag_is_deterministic_given_the_seed(tag: dict[str, Transitions]) -> None:
+    again = generate_tag(N_TAG, seed=0)
+    for name in tag:
+        _assert_equal(again[name], tag[name])
+    assert not np.array_equal(generate_tag(N_TAG, seed=1)["agent_0"].obs, tag["agent_0"].obs)
+
+
+def test_predator_controller_eq_3_15() -> None:
+    cases = {  # prey offset d_{i,4} -> action
+        (-0.5, 0.2): LEFT,
+        (0.5, -0.2): RIGHT,
+        (0.1, -0.3): DOWN,
+        (-0.1, 0.3): UP,
+        (0.0, 0.0): LEFT,  # ties: |dh| >= |dv| and dh <= 0
+    }
+    obs = np.zeros((len(cases), 16), dtype=np.float32)
+    obs[:, 12:14] = list(cases)
+    np.testing.assert_array_equal(predator_action(obs), list(cases.values()))
+
+
+def test_prey_controller_eq_3_16_uses_the_nearest_per_axis() -> None:
+    def prey_obs(rel: list[tuple[float, float]]) -> np.ndarray:
+        obs = np.zeros(14, dtype=np.float32)
+        obs[8:14] = np.ravel(rel)
+        return obs
+
+    cases = [
+        # i_min^h = predator 0 (dh = 0.1 > 0), i_min^v = predator 1 (dv = -0.3): flee left
+        ([(0.1, 0.9), (0.8, -0.3), (0.9, 0.8)], LEFT),
+        ([(-0.1, 0.9), (0.8, -0.3), (0.9, 0.8)], RIGHT),
+        # i_min^h = predator 2 (dh = 0.6), i_min^v = predator 0 (dv = 0.2 > 0): flee down
+        ([(0.9, 0.2), (-0.8, 0.7), (0.6, -0.5)], DOWN),
+        ([(0.9, -0.2), (-0.8, 0.7), (0.6, -0.5)], UP),
+    ]
+    obs = np.stack([prey_obs(rel) for rel, _ in cases])
+    np.testing.assert_array_equal(prey_action(obs), [a for _, a in cases])
+
+
+def test_controllers_return_inside_90_percent_of_the_screen() -> None:
+    # (position, velocity) -> action; the bound is tested one step (dt = 0.1) ahead
+    cases = {
+        ((0.95, 0.0), (0.0, 0.0)): LEFT,
+        ((-0.95, 0.5), (0.0, 0.0)): RIGHT,
+        ((0.2, 0.93), (0.0, 0.0)): DOWN,
+        ((0.0, -0.91), (0.0, 0.0)): UP,
+        ((0.92, -0.97), (0.0, 0.0)): UP,  # both out: the coordinate further out first
+        ((0.0, 0.85), (0.0, 1.0)): DOWN,  # inside, but heading out fast
+        ((0.0, 0.95), (0.0, -1.0)): RIGHT,  # outside, but returning: chase the prey
+    }
+    obs = np.zeros((len(cases), 16), dtype=np.float32)
+    obs[:, 12] = 0.5  # the prey is to the right
+    obs[:, 2:4] = [p for p, _ in cases]
+    obs[:, 0:2] = [v for _, v in cases]
+    np.testing.assert_array_equal(predator_action(obs), list(cases.values()))
+    prey = np.zeros((len(cases), 14), dtype=np.float32)
+    prey[:, 8:14] = [0.1, 0.5] * 3  # all predators close on the right
+    prey[:, :4] = obs[:, :4]
+    expected = list(cases.values())
+    expected[-1] = LEFT  # the prey flees instead
+    np.testing.assert_array_equal(prey_action(prey), expected)
+
+
+# ----------------------------------------------------------------------------- split, windows
+
+
+def test_split_by_episode_is_disjoint_complete_and_seeded() -> None:
+    rng = np.random.default_rng(0)
+    data = _toy(rng.integers(5, 15, size=100).tolist())
+    split = split_by_episode(data, seed=3)
+    parts = [split.train, split.val, split.test]
+    ids = [set(p.episode.tolist()) for p in parts]
+    assert [len(i) for i in ids] == [70, 21, 9]  # 7:3, then 7:3 of the remaining 30
+    assert ids[0].isdisjoint(ids[1]) and ids[0].isdisjoint(ids[2]) and ids[1].isdisjoint(ids[2])
+    assert sum(len(p) for p in parts) == len(data)
+    for p in parts:
+        _assert_consecutive(p)  # whole episodes in their original order
+    again = split_by_episode(data, seed=3)
+    assert set(again.test.episode.tolist()) == ids[2]
+    assert set(split_by_episode(data, seed=4).test.episode.tolist()) != ids[2]
+
+
+def test_split_row_proportions_on_lunar(lunar: Transitions) -> None:
+    split = split_by_episode(lunar, seed=0)
+    assert len(split.train) + len(split.val) + len(split.test) == len(lunar)
+    assert len(split.test) > 0 and len(split.val) > 0
+    assert 0.4 < len(split.train) / len(lunar) < 0.95
+
+
+def test_windows_match_a_reference_loop_and_never_cross_episodes() -> None:
+    data = _toy([3, 1, 6, 4])
+    length = 3
+    obs_w, act_w = windows(data, length)
+    assert obs_w.shape == (1 + 0 + 4 + 2, length + 1, 3) and act_w.shape == (7, length, 2)
+    expected_obs, expected_act = [], []
+    for e in np.unique(data.episode):
+        ep = data.select(data.episode == e)
+        states = np.concatenate([ep.obs, ep.next_obs[-1:]])
+        for t in range(len(ep) - length + 1):
+            expected_obs.append(states[t : t + length + 1])
+            expected_act.append(ep.act[t : t + length])
+    np.testing.assert_array_equal(obs_w, np.stack(expected_obs))
+    np.testing.assert_array_equal(act_w, np.stack(expected_act))
+    # states count up within an episode and jump by ~1000 between them
+    np.testing.assert_array_equal(np.diff(obs_w[:, :, 0], axis=1), 1.0)
+
+
+def test_windows_skip_gaps_and_handle_short_data() -> None:
+    data = _toy([6])
+    gapped = data.select(np.array([0, 1, 2, 4, 5]))  # step 3 missing
+    obs_w, _ = windows(gapped, 2)
+    np.testing.assert_array_equal(obs_w[:, :, 0], [[0, 1, 2], [1, 2, 3], [4, 5, 6]])
+    assert windows(data, 7)[0].shape == (0, 8, 3)
+    with pytest.raises(ValueError):
+        windows(data, 0)
+
+
+def test_windows_on_a_split_stay_inside_it(lunar: Transitions) -> None:
+    split = split_by_episode(lunar, seed=0)
+    obs_w, act_w = windows(split.val, 10)
+    assert len(obs_w) == sum(
+        max(n - 9, 0) for n in np.unique(split.val.episode, return_counts=True)[1]
+    )
+    val_rows = {row.tobytes() for row in split.val.obs}
+    assert all(w.tobytes() in val_rows for w in obs_w[:, 0])
+    assert act_w.shape == (len(obs_w), 10, 2)
+
+
+# ----------------------------------------------------------------------------- storage
+
+
+def test_save_load_round_trip_is_atomic(tmp_path: Path, tag: dict[str, Transitions]) -> None:
+    path = tmp_path / "tag.npz"
+    save(path, tag)
+    assert [p.name for p in tmp_path.iterdir()] == ["tag.npz"]  # no temporary file left
+    loaded = load(path)
+    assert list(loaded) == list(tag)
+    for name in tag:
+        _assert_equal(loaded[name], tag[name])
+        assert loaded[name].obs.dtype == np.float32 and loaded[name].episode.dtype == np.int64
+
+
+def test_failed_save_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "toy.npz"
+    save(path, {"x": _toy([2])})
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", broken)
+    with pytest.raises(OSError, match="disk full"):
+        save(path, {"x": _toy([5])})
+    assert [p.name for p in tmp_path.iterdir()] == ["toy.npz"]
+    assert len(load(path)["x"]) == 2
+
+
+def test_dataset_generates_once_then_loads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    first = dataset("lunar", seed=2, n_transitions=300, cache=tmp_path)
+    assert list(first) == ["lander"]
+    assert (tmp_path / "data" / "lunar-seed2-n300.npz").is_file()
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise AssertionError("regenerated although cached")
+
+    monkeypatch.setattr(D, "generate_lunar", fail)
+    _assert_equal(
+        dataset("lunar", seed=2, n_transitions=300, cache=tmp_path)["lander"], first["lander"]
+    )
+    with pytest.raises(AssertionError, match="regenerated"):
+        dataset("lunar", seed=2, n_transitions=300, cache=tmp_path, regenerate=True)
+
+
+def test_dataset_uses_the_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path))
+    assert D.cache_dir() == tmp_path
+    data = dataset("tag", n_transitions=50)
+    assert set(data) == {"adversary_0", "adversary_1", "adversary_2", "agent_0"}
+    assert (tmp_path / "data" / "tag-seed0-n50.npz").is_file()
+    monkeypatch.delenv("BUMARL_CACHE")
+    assert D.cache_dir() == Path.home() / ".cache" / "bumarl"
+
+
+def test_dataset_rejects_unknown_names(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"'cartpole'.*lunar, tag"):
+        dataset("cartpole", cache=tmp_path)
+
+
+# ----------------------------------------------------------------------------- recorder
+
+
+def test_keys_to_action() -> None:
+    cases = {
+        (False, False, False): [-1.0, 0.0],
+        (True, False, False): [1.0, 0.0],
+        (False, True, False): [-1.0, -1.0],
+        (False, False, True): [-1.0, 1.0],
+        (True, True, True): [1.0, 0.0],
+    }
+    for keys, expected in cases.items():
+        action = keys_to_action(*keys)
+        assert action.dtype == np.float32
+        np.testing.assert_array_equal(action, expected)
+
+
+def test_left_key_pushes_the_lander_left() -> None:
+    def vx_after(action: np.ndarray) -> float:
+        env = gym.make("LunarLanderContinuous-v3")
+        env.reset(seed=0)
+        for _ in range(10):
+            obs, *_ = env.step(action)
+        return float(obs[2])
+
+    idle = vx_after(keys_to_action(False, False, False))
+    assert (
+        vx_after(keys_to_action(False, True, False))
+        < idle
+        < vx_after(keys_to_action(False, False, True))
+    )

@@ -1,0 +1,115 @@
+"""The ball experiment: determinism, batching, claims computed from CSVs, and a slow C2 check."""
+
+import numpy as np
+import pytest
+
+from bumarl.analysis.tables import read_csv
+from bumarl.config import from_dict
+from bumarl.experiments.ball import (
+    EPISODE_COLUMNS,
+    INTEREST_COLUMNS,
+    BallExperiment,
+    BallExperimentConfig,
+    BallTrials,
+    ball_claims,
+    run_condition,
+)
+
+TINY = {
+    "trials": 3,
+    "episodes": 2,
+    "env": {"max_steps": 25},
+    "shaper": {"predictor": {"reservoir": {"n_res": 30}}},
+    "learner": {"reservoir": {"n_res": 30}},
+}
+
+
+def _cfg(**over):
+    data = {**TINY, **over}
+    return from_dict(BallExperimentConfig, data)
+
+
+def test_same_seed_same_bytes_different_seed_different(tmp_path):
+    for name, seed in [("a", 0), ("b", 0), ("c", 1)]:
+        (tmp_path / name).mkdir()
+        run_condition(_cfg(seed=seed), "interests", tmp_path / name)
+    a, b, c = ((tmp_path / n / "episodes.csv").read_bytes() for n in "abc")
+    assert a == b
+    assert a != c
+    assert (tmp_path / "a" / "interests.csv").read_bytes() == (
+        tmp_path / "b" / "interests.csv"
+    ).read_bytes()
+
+
+def test_batch_of_trials_equals_single_trials():
+    """Trial b of a batch equals the same trial run alone (its own seeds, same reservoirs)."""
+    batch = BallTrials(_cfg(trials=3), "interests")
+    singles = [BallTrials(_cfg(trials=1), "interests", first_trial=b) for b in range(3)]
+    for _ in range(2):
+        together = batch.episode()
+        for b, single in enumerate(singles):
+            alone = single.episode()
+            for key in ("return", "utility_return", "policy_scale", "steps", "zeta"):
+                np.testing.assert_allclose(alone[key][0], together[key][b], rtol=1e-4, atol=1e-5)
+
+
+def _fake_tables(left_wins: bool, n_trials=8, n_eps=10):
+    rng = np.random.default_rng(0)
+    ep_rows, int_rows = [], []
+    for cond in ("interests", "no-interests"):
+        for t in range(n_trials):
+            for e in range(n_eps):
+                edge = (1.0 if left_wins else -1.0) if cond == "interests" else 0.0
+                noise = rng.normal(0, 0.1)
+                for a in range(4):
+                    sign = 1 if a < 2 else -1
+                    scale = (0.5 if (cond == "interests" and a < 2) else 2.0) + rng.normal(0, 0.01)
+                    ep_rows.append([cond, t, e, a, sign * (edge + noise), 50, 0.0, scale])
+                    for tgt in range(4):
+                        team = (a < 2) == (tgt < 2)
+                        z = 1.0 if a == tgt else (0.9 if team else -0.9)
+                        int_rows.append([cond, t, e, a, tgt, z if cond == "interests" else 0.0])
+    as_table = lambda cols, rows: {  # noqa: E731
+        c: np.array([r[i] for r in rows], dtype=object if i == 0 else float)
+        for i, c in enumerate(cols)
+    }
+    return as_table(EPISODE_COLUMNS, ep_rows), as_table(INTEREST_COLUMNS, int_rows)
+
+
+def test_claims_follow_the_data():
+    cfg = _cfg()
+    held = {c.id: c.holds for c in ball_claims(cfg, *_fake_tables(left_wins=True))}
+    assert held == {"C1": True, "C2": True, "C3": True, "C4": True}
+    claims = {c.id: c for c in ball_claims(cfg, *_fake_tables(left_wins=False))}
+    assert not claims["C1"].holds and not claims["C4"].holds
+    assert claims["C2"].value == 1.0 and claims["C3"].holds  # interests and scales unchanged
+
+
+def test_claims_with_one_condition_only():
+    episodes, interests = _fake_tables(left_wins=True)
+    keep = episodes["condition"] == "interests"
+    episodes = {k: v[keep] for k, v in episodes.items()}
+    ids = [c.id for c in ball_claims(_cfg(), episodes, interests)]
+    assert ids == ["C1", "C2"]
+
+
+def test_presets_resolve():
+    for preset in BallExperiment.presets.values():
+        from_dict(BallExperimentConfig, preset)
+
+
+@pytest.mark.slow
+def test_interests_find_the_teams_on_a_reduced_budget(tmp_path):
+    """C2 on a reduced budget: teammates > 0.5, opponents < -0.5 in >= 90 % of pairs."""
+    cfg = from_dict(
+        BallExperimentConfig,
+        {**BallExperiment.presets["quick"], "trials": 8, "episodes": 30},
+    )
+    run_condition(cfg, "interests", tmp_path)
+    claims = {
+        c.id: c
+        for c in ball_claims(
+            cfg, read_csv(tmp_path / "episodes.csv"), read_csv(tmp_path / "interests.csv")
+        )
+    }
+    assert claims["C2"].holds, claims["C2"].value
