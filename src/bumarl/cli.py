@@ -16,6 +16,7 @@ from pathlib import Path
 from bumarl import __version__
 from bumarl.config import ConfigError, describe
 from bumarl.experiments.base import RunError
+from bumarl.experiments.checkpoint import StopRequested
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,7 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     r = sub.add_parser("run", help="run an experiment and write the results contract")
-    r.add_argument("experiment", help="experiment name (see `bumarl list`)")
+    r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
     r.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
     r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
     r.add_argument("--episodes", type=int, help="episodes per trial (overrides the preset)")
@@ -48,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
         help="override a config field, e.g. --set shaper.interests.t_max=50 (repeatable)",
     )
     r.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
+    r.add_argument(
+        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="rebuild summary, figures and report from a run's CSVs")
@@ -101,6 +105,17 @@ def _cmd_config(args: argparse.Namespace) -> None:
 def _cmd_run(args: argparse.Namespace) -> None:
     from bumarl.experiments import base
 
+    if args.resume is not None:
+        given = [a for a in ("trials", "episodes", "seed", "out") if getattr(args, a) is not None]
+        if args.overrides or given or args.force:
+            raise RunError("--resume takes the run's own config.yaml; drop the other options")
+        exp, _, _ = base.read_config(args.resume)
+        if args.experiment is not None and args.experiment != exp.name:
+            raise RunError(f"{args.resume} holds a {exp.name!r} run, not {args.experiment!r}")
+        print(f"report: {base.resume(args.resume, progress=not args.no_progress)}")
+        return
+    if args.experiment is None:
+        raise RunError("name an experiment (see `bumarl list`) or pass --resume DIR")
     exp = base.get_experiment(args.experiment)
     cfg = base.resolve_config(
         exp,
@@ -111,6 +126,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
         overrides=args.overrides,
     )
     out = args.out or Path("runs") / f"{exp.name}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    args.out = out
     report = base.run(exp, args.preset, cfg, out, force=args.force, progress=not args.no_progress)
     print(f"report: {report}")
 
@@ -174,7 +190,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, RunError) as e:
         print(f"bumarl: error: {e}", file=sys.stderr)
         return 2
+    except StopRequested as e:
+        where = args.resume or args.out
+        print(f"bumarl: {e}; checkpoint saved. Continue with: bumarl run --resume {where}")
+        return 130
+    except OSError as e:
+        # A write error (disk full, permissions): the last complete checkpoint is intact.
+        print(f"bumarl: error writing results: {e}{_checkpoint_hint(args)}", file=sys.stderr)
+        return 1
+    except ValueError as e:
+        if args.command != "run":
+            raise
+        # A failure inside the run (e.g. NaN from an environment): say where the state is.
+        print(f"bumarl: run failed: {e}{_checkpoint_hint(args)}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _checkpoint_hint(args: argparse.Namespace) -> str:
+    out = getattr(args, "resume", None) or getattr(args, "out", None)
+    if out is None or not (Path(out) / "checkpoint.pt").is_file():
+        return ""
+    path = Path(out) / "checkpoint.pt"
+    return f"\nthe last checkpoint is intact: {path} (continue: bumarl run --resume {out})"
 
 
 if __name__ == "__main__":

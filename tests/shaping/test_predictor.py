@@ -66,7 +66,10 @@ def readout_prediction(p: RewardPredictor, head: torch.Tensor) -> Prediction:
     """The prediction of readout ``head`` on the reservoir's current state, written out."""
     assert p.reservoir is not None
     state = p.reservoir.state
-    phi = F.pad(state.reshape(B * G, -1), (0, 1), value=1.0).to(head.dtype)  # [R, F + 1]
+    h = state.reshape(B * G, -1).to(head.dtype)
+    if p.config.normalize_features:  # features h / sqrt(n_res), see the predictor's docstring
+        h = h / h.shape[-1] ** 0.5
+    phi = F.pad(h, (0, 1), value=1.0)  # [R, F + 1]
     # In the readout's own precision, then in that of the predictor's outputs.
     out = torch.einsum("rof,rf->ro", head, phi).to(state.dtype)
     cfg = p.config
@@ -141,9 +144,14 @@ def test_before_any_update_eta_old_equals_eta(backbone: str) -> None:
 # -- learning -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_predictor_learns_rewards_that_are_functions_of_the_input(backbone: str) -> None:
-    """r_0 = +x_0, r_1 = -x_0: the streaming NLL falls (lr 5e-3, 10x the default)."""
+    """r_0 = +x_0, r_1 = -x_0: the streaming NLL falls.
+
+    lr 5e-3 (10x the default) for the mlp; 5e-2 for the reservoir, whose features are scaled by
+    1/sqrt(n_res) (about the same step on 40 neurons as 5e-3 on raw features).
+    """
+    lr = 5e-2 if backbone == "reservoir" else 5e-3
     cfg = PredictorConfig(
-        backbone=backbone, reservoir=ReservoirConfig(n_res=40), mlp_hidden=(32,), lr=5e-3
+        backbone=backbone, reservoir=ReservoirConfig(n_res=40), mlp_hidden=(32,), lr=lr
     )
     b = 4
     p = RewardPredictor(2, 2, 1, b, cfg, seed=0)

@@ -14,6 +14,7 @@ per-trial seeds (paired: the same ball starts and exploration streams).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
@@ -29,6 +30,7 @@ from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.config import param
 from bumarl.envs.ball import BallConfig, BallGame
+from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
@@ -64,7 +66,10 @@ class BallExperimentConfig:
     shaper: ShaperConfig = param(ShaperConfig(), "reward shaping (SPEC §1)")
     learner: ActorCriticConfig = param(ActorCriticConfig(), "actor-critic (SPEC §3)")
     comm: CommConfig = param(CommConfig(), "reward communication")
-    threads: int = param(2, "torch CPU threads", low=1)
+    threads: int = param(2, "torch CPU threads (results are reproducible for a fixed value)", low=1)
+    checkpoint_every: int = param(
+        25, "episodes between checkpoints (and at each condition's end)", low=1
+    )
 
 
 def _episode_block(cond: str, episode: int, stats: dict[str, np.ndarray]) -> list[list[Any]]:
@@ -142,6 +147,21 @@ class BallTrials:
             TrialRNG(cfg.seed, b, stream=12, trial_offset=first_trial),
         )
 
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly, at an episode boundary."""
+        return {
+            "shaper": self.shaper.state_dict(),
+            "learner": self.learner.state_dict(),
+            "env_rng": self.env_rng.get_state(),
+            "comm_rng": self.exchange.rng.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.shaper.load_state_dict(state["shaper"])
+        self.learner.load_state_dict(state["learner"])
+        self.env_rng.set_state(state["env_rng"])
+        self.exchange.rng.set_state(state["comm_rng"])
+
     def episode(self) -> dict[str, np.ndarray]:
         """One episode of every trial; returns ``return``, ``utility_return``,
         ``policy_scale`` ``[B, 4]``, ``steps`` ``[B]`` and ``zeta`` ``[B, 4, 4]``."""
@@ -186,15 +206,34 @@ class BallTrials:
 
 
 def run_condition(
-    cfg: BallExperimentConfig, condition: str, out: Path, bar: tqdm | None = None
+    cfg: BallExperimentConfig,
+    condition: str,
+    out: Path,
+    bar: tqdm | None = None,
+    *,
+    start: tuple[int, dict[str, Any]] | None = None,
+    on_checkpoint: Callable[[int, BallTrials], None] | None = None,
+    stop: list[bool] | None = None,
 ) -> None:
-    """Run ``cfg.trials`` trials of one condition as one batch, appending to the CSVs."""
+    """Run ``cfg.trials`` trials of one condition as one batch, appending to the CSVs.
+
+    Args:
+        start: ``(episode, state)`` to continue from a checkpoint.
+        on_checkpoint: called with ``(next_episode, trials)`` every ``cfg.checkpoint_every``
+            episodes and after the last one, once the CSV rows are flushed.
+        stop: a flag set on Ctrl-C; the run checkpoints and raises StopRequested at the next
+            episode boundary.
+    """
     trials = BallTrials(cfg, condition)
+    first = 0
+    if start is not None:
+        first, state = start
+        trials.load_state_dict(state)
     with (
         CsvAppender(out / "episodes.csv", EPISODE_COLUMNS) as ep_csv,
         CsvAppender(out / "interests.csv", INTEREST_COLUMNS) as int_csv,
     ):
-        for episode in range(cfg.episodes):
+        for episode in range(first, cfg.episodes):
             stats = trials.episode()
             ep_csv.extend(_episode_block(condition, episode, stats))
             int_csv.extend(_interest_block(condition, episode, stats["zeta"]))
@@ -206,6 +245,14 @@ def run_condition(
                     left=f"{ret[:, list(LEFT)].mean():+.2f}",
                     right=f"{ret[:, list(RIGHT)].mean():+.2f}",
                 )
+            done = episode + 1
+            stopping = stop is not None and stop[0]
+            if on_checkpoint is not None and (
+                done % cfg.checkpoint_every == 0 or done == cfg.episodes or stopping
+            ):
+                on_checkpoint(done, trials)
+            if stopping and done < cfg.episodes:
+                raise checkpoint.StopRequested(f"stopped after episode {done} of {condition}")
 
 
 # -- claims --------------------------------------------------------------------------------------
@@ -322,12 +369,36 @@ class BallExperiment:
         },
     }
 
-    def run(self, cfg: BallExperimentConfig, out: Path, progress: bool) -> None:
+    def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:
+        """Every condition in turn; checkpoints in ``out``; ``resume`` continues from one."""
         torch.set_num_threads(cfg.threads)
+        csvs = ["episodes.csv", "interests.csv"]
+        saved = checkpoint.load(out) if resume else None
+        if saved is None:
+            checkpoint.reset_csvs(out, csvs)
+            saved = {"condition": 0, "episode": 0, "trials": None}
         total = len(cfg.conditions) * cfg.episodes
-        with tqdm(total=total, desc="ball", unit="ep", disable=not progress) as bar:
-            for cond in cfg.conditions:
-                run_condition(cfg, cond, out, bar)
+        done_before = saved["condition"] * cfg.episodes + saved["episode"]
+
+        with (
+            checkpoint.stop_on_interrupt() as stop,
+            tqdm(
+                total=total, initial=done_before, desc="ball", unit="ep", disable=not progress
+            ) as bar,
+        ):
+            for k, cond in enumerate(cfg.conditions):
+                if k < saved["condition"]:
+                    continue
+                resuming = k == saved["condition"] and saved["trials"] is not None
+                start = (saved["episode"], saved["trials"]) if resuming else None
+                if resuming and saved["episode"] >= cfg.episodes:
+                    continue
+
+                def save(next_episode: int, trials: BallTrials, k: int = k) -> None:
+                    state = {"condition": k, "episode": next_episode, "trials": trials.state_dict()}
+                    checkpoint.save(out, state, csvs)
+
+                run_condition(cfg, cond, out, bar, start=start, on_checkpoint=save, stop=stop)
 
     def claims(self, cfg: BallExperimentConfig, out: Path) -> list[Claim]:
         return ball_claims(cfg, read_csv(out / "episodes.csv"), read_csv(out / "interests.csv"))

@@ -64,6 +64,12 @@ class InterestEstimator:
         idx = self.self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
         return zeta.gather(2, idx).squeeze(2)
 
+    def state_dict(self) -> dict[str, Tensor]:
+        return {"mean": self.mean.clone(), "cov": self.cov.clone(), "t": self.t.clone()}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        self.mean, self.cov, self.t = (state[k].clone() for k in ("mean", "cov", "t"))
+
     def update(self, mu: Tensor, active: Tensor) -> Tensor:
         """Fold this step's predicted means ``mu [B, G, N]`` in (rows where ``active [B]``).
 

@@ -7,9 +7,19 @@ step per time step on the latest pair ``(x_{t-1}, r~_{t-1})`` (Alg. 1 line 19), 
 parameters before that step (``eta_old``) for the exploration bonus of eq. 2.4.
 
 Backbones: ``reservoir`` (default; a fixed echo-state network, only the linear readout is
-trained) or ``mlp`` (a feed-forward network trained end to end). Parameters are held per
-(trial, agent) row, ``R = B * G`` rows in all, and every operation is a batched matrix product
-over those rows.
+trained) or ``mlp`` (a feed-forward network trained end to end).
+
+Step size. One SGD step moves ``mu_j`` towards a reward by about
+``lr * |phi|^2 * (nu + 1) / (nu sigma_j^2)`` of the error. With raw tanh features
+``|phi|^2 ~ 0.3 n_res`` (about 200 at Table 2.2's N_res = 700), so at lr 0.0005 the step exceeds
+the whole error as soon as ``sigma < 0.35``: the predictor oscillates from reward to reward, its
+KL between consecutive parameters stays large and the exploration bonus sits at its ceiling
+``alpha_1`` for the whole run. ``normalize_features`` (default) divides the reservoir features
+by ``sqrt(n_res)`` so ``|phi|^2 ~ 1`` at any reservoir size and the streaming step is stable
+down to ``sigma ~ 0.03``; Table 2.2 gives the learning rate but not the feature scale.
+
+Parameters are held per (trial, agent) row, ``R = B * G`` rows in all, and every operation is
+a batched matrix product over those rows.
 """
 
 from __future__ import annotations
@@ -46,6 +56,9 @@ class PredictorConfig:
     )
     sigma_init: float = param(1.0, "initial scale of every prediction", low=0.0, low_open=True)
     nu_init: float = param(10.0, "initial degrees of freedom", low=2.0, low_open=True)
+    normalize_features: bool = param(
+        True, "scale reservoir features by 1/sqrt(n_res) before the readout (see module doc)"
+    )
     nu_eps: float = param(1e-3, "nu = 2 + nu_eps + softplus(.)", low=0.0, low_open=True)
 
 
@@ -121,6 +134,7 @@ class RewardPredictor:
         )
         head[:, -1, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
         self.head = head
+        self._feature_scale = 1 / math.sqrt(n_feat)
         self.params: list[Tensor] = [*self.hidden, self.head]
         self.params_old: list[Tensor] = list(self.params)
         # Inputs (mlp) or features (reservoir) of the current and the previous step, as rows
@@ -174,6 +188,8 @@ class RewardPredictor:
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return self._distribution(out), self._distribution(out_old[:, 0])
         h = self.reservoir.step(x).reshape(-1, 1, self.reservoir.n_features).double()
+        if self.config.normalize_features:
+            h = h * self._feature_scale
         self._phi_prev, self._phi = self._phi, F.pad(h, (0, 1), value=1.0)
         # One pass over the readout gives the outputs at x_t and at x_{t-1} (for the update).
         rows = self._phi if self._phi_prev is None else torch.cat([self._phi, self._phi_prev], 1)

@@ -28,7 +28,7 @@ torch.Size([4, 2])
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -132,6 +132,19 @@ class RewardShaper:
             zeta.reshape(-1, n),
         ).reshape(b, self.n_groups)
         return ShapingOutput(pooled + bonus, bonus, zeta, *current)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the shaper has learned or accumulated, for checkpoints."""
+        return {
+            "predictor": self.predictor.state_dict(),
+            "beta": self.bonus.beta.clone(),
+            "interests": self.interests.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.predictor.load_state_dict(state["predictor"])
+        self.bonus.beta = state["beta"].clone()
+        self.interests.load_state_dict(state["interests"])
 
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
         """Alg. 1 line 19: learn from ``r~_{t-1} [B, G, N]`` (observed where ``mask``).

@@ -1,0 +1,94 @@
+"""Checkpoints of a running experiment, written atomically, and a clean stop on Ctrl-C.
+
+A checkpoint holds the experiment's whole state at a boundary (end of an episode or epoch):
+learners, shapers, optimisers, random-generator states, and the length in bytes of every CSV
+the run appends to. Resuming truncates each CSV to that length and continues, so a run killed
+at any moment (even by SIGKILL) and resumed writes the same bytes as one never interrupted.
+
+The file is written to a temporary name beside the target, fsync'ed and renamed over the old
+checkpoint, so there is always one complete checkpoint on disk.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tempfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT = "checkpoint.pt"
+
+
+class StopRequested(Exception):
+    """Raised at a boundary after Ctrl-C (or SIGTERM), once the checkpoint is saved."""
+
+
+def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
+    """Write ``state`` plus the current sizes of ``csvs`` (names in ``out``) atomically."""
+    sizes = {name: (out / name).stat().st_size if (out / name).exists() else 0 for name in csvs}
+    target = out / CHECKPOINT
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{CHECKPOINT}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"state": state, "csv_sizes": sizes}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return target
+
+
+def load(out: Path) -> dict[str, Any] | None:
+    """The saved state, with every CSV truncated back to its size at that checkpoint.
+
+    Returns None (and empties the CSVs) if the run never reached a checkpoint.
+    """
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return None
+    saved = torch.load(path, weights_only=False)
+    for name, size in saved["csv_sizes"].items():
+        csv_path = out / name
+        if csv_path.exists():
+            with open(csv_path, "rb+") as f:
+                f.truncate(size)
+    state: dict[str, Any] = saved["state"]
+    return state
+
+
+def reset_csvs(out: Path, csvs: Sequence[str]) -> None:
+    """A resumed run that had no checkpoint yet starts its CSVs afresh."""
+    for name in csvs:
+        (out / name).unlink(missing_ok=True)
+
+
+@contextmanager
+def stop_on_interrupt() -> Iterator[list[bool]]:
+    """Turn SIGINT/SIGTERM into a request that the run loop honours at its next boundary.
+
+    Yields a one-element list whose value becomes True when a stop was requested; a second
+    Ctrl-C interrupts at once.
+    """
+    requested = [False]
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: Any) -> None:
+        if requested[0]:
+            raise KeyboardInterrupt
+        requested[0] = True
+
+    for s in previous:
+        signal.signal(s, handler)
+    try:
+        yield requested
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
