@@ -64,7 +64,7 @@ def _fake_tables(left_wins: bool, n_trials=8, n_eps=10):
                 for a in range(4):
                     sign = 1 if a < 2 else -1
                     scale = (0.5 if (cond == "interests" and a < 2) else 2.0) + rng.normal(0, 0.01)
-                    ep_rows.append([cond, t, e, a, sign * (edge + noise), 50, 0.0, scale])
+                    ep_rows.append([cond, t, e, a, sign * (edge + noise), 50, 0.0, scale, 0])
                     for tgt in range(4):
                         team = (a < 2) == (tgt < 2)
                         z = 1.0 if a == tgt else (0.9 if team else -0.9)
@@ -113,3 +113,43 @@ def test_interests_find_the_teams_on_a_reduced_budget(tmp_path):
         )
     }
     assert claims["C2"].holds, claims["C2"].value
+
+
+def _poison(trials: BallTrials, at_step: int, what: str) -> None:
+    """Make the environment return NaN for trial 1, agent 2 at one step."""
+    real_step, count = trials.env.step, [0]
+
+    def step(actions):
+        obs, reward, done = real_step(actions)
+        if count[0] == at_step:
+            if what == "reward":
+                reward = reward.clone()
+                reward[1, 2] = float("nan")
+            else:
+                obs = obs.clone()
+                obs[1, 2, 0] = float("inf")
+        count[0] += 1
+        return obs, reward, done
+
+    trials.env.step = step
+
+
+@pytest.mark.parametrize("what", ["reward", "observation"])
+def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
+    trials = BallTrials(_cfg(), "interests")
+    _poison(trials, at_step=4, what=what)
+    with pytest.raises(
+        ValueError, match=f"non-finite {what} for trial 1, agent 2 at episode 0, step 4"
+    ):
+        trials.episode()
+
+
+def test_non_finite_steps_can_be_dropped_and_counted():
+    clean = BallTrials(_cfg(nonfinite="drop"), "interests").episode()
+    trials = BallTrials(_cfg(nonfinite="drop"), "interests")
+    _poison(trials, at_step=4, what="reward")
+    stats = trials.episode()
+    assert stats["dropped_steps"].tolist() == [0, 1, 0]
+    assert all(np.isfinite(v).all() for v in stats.values())
+    for key in ("return", "utility_return", "zeta"):  # the other trials are untouched
+        np.testing.assert_array_equal(stats[key][[0, 2]], clean[key][[0, 2]])

@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
@@ -44,6 +45,7 @@ EPISODE_COLUMNS = [
     "steps",
     "utility_return",
     "policy_scale",
+    "dropped_steps",
 ]
 INTEREST_COLUMNS = ["condition", "trial", "episode", "observer", "target", "zeta"]
 LEFT, RIGHT = (0, 1), (2, 3)
@@ -67,9 +69,38 @@ class BallExperimentConfig:
     learner: ActorCriticConfig = param(ActorCriticConfig(), "actor-critic (SPEC §3)")
     comm: CommConfig = param(CommConfig(), "reward communication")
     threads: int = param(2, "torch CPU threads (results are reproducible for a fixed value)", low=1)
+    nonfinite: str = param(
+        "stop",
+        "NaN/inf from the environment: stop naming trial, agent and step, or drop that step",
+        choices=("stop", "drop"),
+    )
     checkpoint_every: int = param(
         25, "episodes between checkpoints (and at each condition's end)", low=1
     )
+
+
+def check_env_output(
+    obs: Tensor, reward: Tensor, policy: str, where: str
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Guard against NaN/inf from an environment: ``(obs, reward, bad [B])``.
+
+    ``policy="stop"`` raises a ValueError naming the trial, agent and ``where`` (episode and
+    step); ``"drop"`` zeroes the non-finite entries and returns which trials must skip the step.
+    """
+    bad_obs = ~torch.isfinite(obs).all(-1)  # [B, G]
+    bad_rew = ~torch.isfinite(reward)  # [B, G]
+    bad = (bad_obs | bad_rew).any(-1)
+    if not bool(bad.any()):
+        return obs, reward, bad
+    if policy == "stop":
+        trial, agent = (bad_obs | bad_rew).nonzero()[0].tolist()
+        what = "observation" if bool(bad_obs[trial, agent]) else "reward"
+        raise ValueError(
+            f"the environment returned a non-finite {what} for trial {trial}, agent {agent} at "
+            f"{where} (set nonfinite=drop to skip such steps)"
+        )
+    clean = torch.zeros((), dtype=obs.dtype)
+    return torch.where(torch.isfinite(obs), obs, clean), torch.where(bad_rew, clean, reward), bad
 
 
 def _episode_block(cond: str, episode: int, stats: dict[str, np.ndarray]) -> list[list[Any]]:
@@ -84,6 +115,7 @@ def _episode_block(cond: str, episode: int, stats: dict[str, np.ndarray]) -> lis
             int(stats["steps"][trial]),
             stats["utility_return"][trial, agent],
             stats["policy_scale"][trial, agent],
+            int(stats["dropped_steps"][trial]),
         ]
         for trial in range(b)
         for agent in range(g)
@@ -146,6 +178,7 @@ class BallTrials:
             cfg.comm,
             TrialRNG(cfg.seed, b, stream=12, trial_offset=first_trial),
         )
+        self.episodes_done = 0
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly, at an episode boundary."""
@@ -154,6 +187,7 @@ class BallTrials:
             "learner": self.learner.state_dict(),
             "env_rng": self.env_rng.get_state(),
             "comm_rng": self.exchange.rng.get_state(),
+            "episodes_done": self.episodes_done,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -161,6 +195,7 @@ class BallTrials:
         self.learner.load_state_dict(state["learner"])
         self.env_rng.set_state(state["env_rng"])
         self.exchange.rng.set_state(state["comm_rng"])
+        self.episodes_done = state["episodes_done"]
 
     def episode(self) -> dict[str, np.ndarray]:
         """One episode of every trial; returns ``return``, ``utility_return``,
@@ -176,7 +211,8 @@ class BallTrials:
         u_ret = torch.zeros(b, n)
         scale_sum = torch.zeros(b, n)
         steps = torch.zeros(b)
-        for _ in range(self.cfg.env.max_steps):
+        dropped = torch.zeros(b)
+        for t in range(self.cfg.env.max_steps):
             active = ~env.done
             if not bool(active.any()):
                 break
@@ -186,6 +222,11 @@ class BallTrials:
                 x = torch.cat([x, actions / act_scale], -1)
             scale_sum += learner.policy_scale() * active[:, None]
             next_obs, reward, _ = env.step(actions)
+            next_obs, reward, bad = check_env_output(
+                next_obs, reward, self.cfg.nonfinite, f"episode {self.episodes_done}, step {t}"
+            )
+            dropped += bad
+            active = active & ~bad
             r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
             exchange.publish(reward)  # r_t (line 8)
             out = shaper.shape(x, active)  # lines 14-17
@@ -196,11 +237,13 @@ class BallTrials:
             steps += active
             obs = next_obs
         diag = torch.arange(n)
+        self.episodes_done += 1
         return {
             "return": ret.numpy(),
             "utility_return": u_ret.numpy(),
             "policy_scale": (scale_sum / steps.clamp_min(1)[:, None]).numpy(),
             "steps": steps.numpy(),
+            "dropped_steps": dropped.numpy(),
             "zeta": shaper.interests.matrix()[:, diag, diag].numpy(),  # each observer's row
         }
 
@@ -356,10 +399,11 @@ class BallExperiment:
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # Table 2.2 and §2.5.1.2: 50 trials x 500 episodes x <= 100 steps.
         "paper": {},
-        # A few minutes on 2 cores: fewer trials and a smaller, faster-learning reservoir.
+        # A few minutes on 2 cores: fewer trials and episodes, a smaller reservoir with a
+        # larger learning rate.
         "quick": {
             "trials": 16,
-            "episodes": 150,
+            "episodes": 200,
             "shaper": {"predictor": {"reservoir": {"n_res": 200}, "lr": 0.002}},
             "learner": {
                 "reservoir": {"n_res": 200},
