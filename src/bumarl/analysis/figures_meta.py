@@ -22,18 +22,20 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
-from bumarl.analysis.figures import _save
 from bumarl.analysis.stats import mean_ci
-from bumarl.analysis.tables import Table
+from bumarl.analysis.tables import Table, atomic_open
 
 # One colour per method across every figure.
 _COLOURS = {"SPMO+MO": "C3", "IDMO+MO": "C0", "Mean": "C2", "Worst": "C7"}
+_DPI = 150
 
 
 def parse_setting(label: str) -> dict[str, str]:
@@ -100,6 +102,20 @@ def _grid(n_rows: int, n_cols: int, width: float, height: float) -> tuple[Figure
     return fig, fig.subplots(n_rows, n_cols, squeeze=False)
 
 
+def _save(fig: Figure, out_png: str | os.PathLike[str]) -> Path:
+    with atomic_open(out_png, "wb") as f:
+        fig.savefig(f, format="png", dpi=_DPI)
+    return Path(out_png)
+
+
+def _log_y(ax: Axes) -> None:
+    """A log y axis labelled at 1, 2, 5 x 10^k in plain numbers (also within one decade)."""
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def _agent_title(agent: str, text: str) -> str:
     return f"{agent}: {text}" if agent else text
 
@@ -132,7 +148,8 @@ def losses_vs_weight(
     its last ``last_epochs`` epochs (``epochs.csv``), as the dissertation plots them. Dashed:
     the test split, ``L_mean`` / ``L_worst`` of the final model over the whole split
     (``scores.csv``); its worst loss is a maximum over many more samples than a minibatch's, so
-    the two are compared by their trend, on a log axis.
+    the two are compared by their trend. Linear axes: a log axis would clip the lower end of a
+    wide confidence interval.
     """
     groups = settings_by_agent(epochs)
     final = final_rows(epochs, last_epochs)
@@ -146,11 +163,10 @@ def losses_vs_weight(
                 test = [per_trial(scores, f"test_{stat}", method, s) for s in settings]
                 _ci_line(ax, w, train, colour, "-", f"{method} (training)")
                 _ci_line(ax, w, test, colour, "--", f"{method} (test)")
-            ax.set_yscale("log")
             ax.set_xlabel("$w_{wm}$")
             ax.set_ylabel(f"$L_{{{stat}}}$ (utopia-shifted NLL)")
             ax.set_title(_agent_title(agent, f"{panel} {stat} loss"))
-            ax.grid(alpha=0.3, which="both")
+            ax.grid(alpha=0.3)
     axes[0, -1].legend(loc="best", fontsize="x-small")
     return _save(fig, out_png)
 
@@ -169,43 +185,74 @@ def alpha_curves(epochs: Table, out_png: str | os.PathLike[str], panel: str = "s
     """Fig. 3.10 / 3.14 / 3.18 / 3.22: ``E[alpha]`` per epoch, mean and 95 % CI over trials.
 
     ``panel="setting"``: one panel per setting, one curve per method (the long-term figures);
-    ``panel="method"``: one panel per method, one curve per setting, coloured from small to
-    large (the ``w_wm`` sweep). Methods without alpha (Mean, Worst) are left out.
+    ``panel="method"``: one panel per method, one curve per setting, coloured from the first
+    setting to the last (the ``w_wm`` sweep). Methods without alpha (Mean, Worst) are left out.
     """
     if panel not in ("setting", "method"):
         raise ValueError(f"panel must be 'setting' or 'method', got {panel!r}")
-    with_alpha = [
-        m for m in methods(epochs) if np.isfinite(epochs["alpha_mean"][epochs["method"] == m]).any()
-    ]
+    alpha_defined = np.isfinite(epochs["alpha_mean"])
+    method_column = epochs["method"].astype(str)
+    with_alpha = [m for m in methods(epochs) if alpha_defined[method_column == m].any()]
     groups = settings_by_agent(epochs)
     n_cols = max(len(s) for s in groups.values()) if panel == "setting" else len(with_alpha)
-    fig, axes = _grid(len(groups), n_cols, 4.0, 3.0)
-    cmap = fig.colormaps["viridis"] if hasattr(fig, "colormaps") else None
+    fig, axes = _grid(len(groups), max(n_cols, 1), 4.0, 3.0)
     for row, (agent, settings) in zip(axes, groups.items(), strict=True):
+        # Each panel: its title and its curves as (method, setting, label, colour).
+        panels: list[tuple[str, list[tuple[str, str, str, Any]]]]
         if panel == "setting":
-            pairs = [(s, [(m, m, _COLOURS.get(m, "k")) for m in with_alpha]) for s in settings]
+            panels = [(s, [(m, s, m, _COLOURS.get(m, "k")) for m in with_alpha]) for s in settings]
         else:
-            shades = np.linspace(0.0, 0.9, len(settings))
-            pairs = [
-                (m, [(s, parse_setting(s).popitem()[1], shades[k]) for k, s in enumerate(settings)])
+            shades = colormaps["viridis"](np.linspace(0.0, 0.9, len(settings)))
+            panels = [
+                (m, [(m, s, s.split()[0], shades[k]) for k, s in enumerate(settings)])
                 for m in with_alpha
             ]
-        for ax, (title, curves) in zip(row, pairs, strict=False):
-            for key, label, colour in curves:
-                method, setting = (key, title) if panel == "setting" else (title, key)
+        for ax, (title, curves) in zip(row, panels, strict=False):
+            for method, setting, label, colour in curves:
                 alpha, eps = _alpha_matrix(epochs, method, setting)
                 mean, lo, hi = mean_ci(alpha, axis=0)
-                c = colour if isinstance(colour, str) else _viridis(float(colour))
-                ax.plot(eps, mean, color=c, lw=1.2, label=label)
-                ax.fill_between(eps, lo, hi, color=c, alpha=0.15, lw=0)
+                ax.plot(eps, mean, color=colour, lw=1.2, label=label)
+                ax.fill_between(eps, lo, hi, color=colour, alpha=0.15, lw=0)
             ax.set_ylim(0.0, 1.0)
             ax.set_xlabel("epoch")
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.set_title(_agent_title(agent, title))
             ax.grid(alpha=0.3)
             ax.legend(loc="best", fontsize="x-small", ncol=2 if len(curves) > 6 else 1)
-        for ax in row[len(pairs) :]:
+        for ax in row[len(panels) :]:
             ax.set_axis_off()
         row[0].set_ylabel("E[alpha]")
-    del cmap
+    return _save(fig, out_png)
+
+
+SCORE_COLUMNS = ("test_meta", "test_mean", "test_worst")
+"""What :func:`score_boxes` shows by default: the meta-objective and both losses on test data."""
+
+
+def score_boxes(
+    scores: Table, out_png: str | os.PathLike[str], columns: tuple[str, ...] = SCORE_COLUMNS
+) -> Path:
+    """Fig. 3.11 / 3.13 / 3.15 / 3.17: box plots over trials of test scores, per method.
+
+    One row of panels per column of ``scores.csv`` and one panel per setting (and agent); a
+    log axis where the values are positive and span more than a factor of 10, since Mean's and
+    Worst's scores can lie orders of magnitude apart.
+    """
+    panels = [(agent, s) for agent, ss in settings_by_agent(scores).items() for s in ss]
+    names = methods(scores)
+    fig, axes = _grid(len(columns), len(panels), 0.6 * len(names) + 1.6, 2.8)
+    for row, column in zip(axes, columns, strict=True):
+        for ax, (agent, setting) in zip(row, panels, strict=True):
+            data = [per_trial(scores, column, m, setting) for m in names]
+            boxes = ax.boxplot(data, tick_labels=names, patch_artist=True, widths=0.6)
+            for patch, m in zip(boxes["boxes"], names, strict=True):
+                patch.set_facecolor(_COLOURS.get(m, "0.8"))
+                patch.set_alpha(0.6)
+            values = np.concatenate(data)
+            if values.size and values.min() > 0 and values.max() > 10 * values.min():
+                _log_y(ax)
+            ax.tick_params(axis="x", labelsize="small", rotation=30)
+            ax.set_title(_agent_title(agent, setting.split()[0]), fontsize="medium")
+            ax.grid(axis="y", alpha=0.3, which="both")
+        row[0].set_ylabel(column)
     return _save(fig, out_png)

@@ -28,6 +28,7 @@ from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
 from bumarl.analysis.tables import atomic_open
 from bumarl.config import ConfigError, dump_yaml, from_dict, load_yaml, merge, parse_overrides
+from bumarl.experiments import checkpoint
 
 CONTRACT_FILES = (
     "config.yaml",
@@ -56,8 +57,12 @@ class Experiment(Protocol):
     @property
     def presets(self) -> Mapping[str, Mapping[str, Any]]: ...
 
-    def run(self, cfg: Any, out: Path, progress: bool) -> None:
-        """Run every condition, writing the experiment's CSVs into ``out``."""
+    def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
+        """Run every condition, writing the experiment's CSVs and checkpoints into ``out``.
+
+        With ``resume``, continue from the checkpoint in ``out`` (see :mod:`.checkpoint`);
+        Ctrl-C raises :class:`~.checkpoint.StopRequested` after saving one.
+        """
         ...
 
     def claims(self, cfg: Any, out: Path) -> list[Claim]:
@@ -72,8 +77,13 @@ class Experiment(Protocol):
 def registry() -> dict[str, Experiment]:
     """All experiments by name."""
     from bumarl.experiments.ball import BallExperiment
+    from bumarl.experiments.meta import MetaLongtermExperiment, MetaWeightedExperiment
 
-    experiments: list[Experiment] = [BallExperiment()]
+    experiments: list[Experiment] = [
+        BallExperiment(),
+        MetaWeightedExperiment(),
+        MetaLongtermExperiment(),
+    ]
     return {e.name: e for e in experiments}
 
 
@@ -115,7 +125,7 @@ def _prepare_out(out: Path, force: bool) -> None:
             )
         if not (out / "config.yaml").is_file():
             raise RunError(f"--force refuses to clear {out}: it does not hold a bumarl run")
-        for name in CONTRACT_FILES:
+        for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, ".elapsed_s"):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "figures", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -154,9 +164,33 @@ def run(
     """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
     _prepare_out(out, force)
     write_config(out, exp, preset, cfg)
+    return _execute(exp, preset, cfg, out, progress, resume=False)
+
+
+def resume(out: Path, *, progress: bool = True) -> Path:
+    """Continue the run in ``out`` from its last checkpoint (its own ``config.yaml``)."""
+    exp, preset, cfg = read_config(out)
+    if (out / "summary.json").is_file():
+        raise RunError(f"{out} holds a finished run (summary.json exists); nothing to resume")
+    return _execute(exp, preset, cfg, out, progress, resume=True)
+
+
+def _execute(
+    exp: Experiment, preset: str, cfg: Any, out: Path, progress: bool, resume: bool
+) -> Path:
+    elapsed_file = out / ".elapsed_s"
+    before = float(elapsed_file.read_text()) if resume and elapsed_file.is_file() else 0.0
     start = time.perf_counter()
-    exp.run(cfg, out, progress)
-    return finish(out, exp, preset, cfg, time.perf_counter() - start)
+    try:
+        exp.run(cfg, out, progress, resume)
+    finally:
+        # Wall time accumulates over interrupted and resumed sessions.
+        elapsed_file.write_text(repr(before + time.perf_counter() - start))
+    wall_s = float(elapsed_file.read_text())
+    report_path = finish(out, exp, preset, cfg, wall_s)
+    elapsed_file.unlink()
+    (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
+    return report_path
 
 
 def report(out: Path) -> Path:
@@ -180,5 +214,6 @@ __all__ = [
     "registry",
     "report",
     "resolve_config",
+    "resume",
     "run",
 ]

@@ -24,9 +24,14 @@ trial ``e % trials`` of it), so the ``w_wm`` sweep or both horizons advance in o
 pass; the meta-objective gathers each model's own ``w_wm`` or ``H``. Methods differ in their
 loss and so run as separate batches, with the same seed: model ``e`` of every method starts from
 the same weights and sees the same minibatch order (common random numbers), which pairs the
-methods' comparison. The baselines train one batch per setting too (their training does not
-depend on the setting), which keeps this pairing for every setting. Agents of ``tag`` differ in
-their observation size, hence one batch per agent.
+methods' comparison. The baselines' training does not depend on the setting, yet they too train
+one model per setting and trial, which keeps this pairing in every setting for ~1/6 more compute
+in ``meta-longterm``. Agents of ``tag`` differ in their observation size, hence one batch per
+agent. Everything runs in float32 on ``device``; ``cuda`` is checked when the run starts (not in
+the config, so that ``bumarl report`` of a GPU run works on a machine without one).
+
+Checkpoints (:mod:`.checkpoint`) fall between (agent, method) units: a stopped run resumes by
+redoing the unit it was in (see :meth:`_MetaExperiment.run`).
 
 Outputs (SPEC §6): ``epochs.csv`` (one row per model and epoch; besides the contract's columns,
 ``delta_meta``, the ``dL`` of eq. 3.13) and ``scores.csv`` (one row per model after training):
@@ -53,8 +58,10 @@ Claims, from the CSVs alone, per method and agent. "Final" values are means over
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -71,6 +78,7 @@ from bumarl.dynamics.data import Split, Transitions, dataset, split_by_episode, 
 from bumarl.dynamics.meta import MetaObjective, longterm_objective, weighted_objective
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
+from bumarl.experiments import checkpoint
 from bumarl.rng import derive_seed
 
 METHODS: dict[str, tuple[str, bool]] = {
@@ -119,7 +127,9 @@ class MetaExperimentConfig:
     trials: int = param(10, "independent trials per method and setting (§3.5.1: 10)", low=1)
     epochs: int = param(200, "training epochs per trial (§3.5.1: 200)", low=1)
     seed: int = param(0, "seed of the models' initialisation, minibatch order and alphas", low=0)
-    data: str = param("lunar", "data set: lunar (§3.5.1.1) or tag (§3.5.1.2)", choices=("lunar", "tag"))
+    data: str = param(
+        "lunar", "data set: lunar (§3.5.1.1) or tag (§3.5.1.2)", choices=("lunar", "tag")
+    )
     data_seed: int = param(
         0, "seed of the data set and its episode split (one data set for all trials)", low=0
     )
@@ -129,7 +139,9 @@ class MetaExperimentConfig:
     last_epochs: int = param(
         5, "final epochs averaged for final alpha and losses (§3.5.2.1: five)", low=1
     )
-    device: str = param("cpu", "torch device (cuda only where torch finds a GPU)", choices=("cpu", "cuda"))
+    device: str = param(
+        "cpu", "torch device (cuda only where torch finds a GPU)", choices=("cpu", "cuda")
+    )
     threads: int = param(
         1,
         "torch CPU threads (measured on 2 cores: a second thread gains ~20 % when the machine "
@@ -144,6 +156,17 @@ class MetaExperimentConfig:
         TrainerConfig(lr=1e-5, batch_size=32),
         "model learning on tag (Table 3.4); loss, alpha and meta_optimize are set per method",
     )
+
+    def __post_init__(self) -> None:
+        # Each method sets these (METHODS); a value given here would be silently ignored.
+        default = TrainerConfig()
+        for section in ("lunar", "tag"):
+            for key in ("loss", "alpha", "meta_optimize"):
+                if getattr(getattr(self, section), key) != getattr(default, key):
+                    raise ConfigError(
+                        f"{section}.{key} is set by each method ({', '.join(METHODS)}); "
+                        f"leave it at {getattr(default, key)!r} and choose with 'methods'"
+                    )
 
 
 @dataclass(frozen=True)
@@ -172,9 +195,10 @@ def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
 
 
 def _tensors(part: Transitions, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    return tuple(  # type: ignore[return-value]
+    obs, act, next_obs = (
         torch.as_tensor(x, device=device) for x in (part.obs, part.act, part.next_obs)
     )
+    return obs, act, next_obs
 
 
 def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Tensor, Tensor]:
@@ -249,10 +273,13 @@ def run_method(
     seed: int,
     epoch_csv: CsvAppender,
     bar: tqdm | None = None,
+    stop: Sequence[bool] = (False,),
 ) -> list[list[Any]]:
     """Train ``method`` for every setting and trial as one batch; returns its ``scores.csv`` rows.
 
-    Appends one ``epochs.csv`` row per model and epoch while it trains.
+    Appends one ``epochs.csv`` row per model and epoch while it trains; raises
+    :class:`~bumarl.experiments.checkpoint.StopRequested` after an epoch once ``stop[0]`` is set
+    (by :func:`~bumarl.experiments.checkpoint.stop_on_interrupt`).
     """
     device = torch.device(cfg.device)
     loss, meta_optimize = METHODS[method]
@@ -277,6 +304,8 @@ def run_method(
                 alpha=f"{log.alpha_mean.nanmean():.3f}",
                 val_meta=f"{log.val_meta.mean():.3g}",
             )
+        if stop[0]:
+            raise checkpoint.StopRequested
     if trainer.meta is not None:
         with torch.no_grad():
             alpha = trainer.meta.policy.mean().cpu().numpy()
@@ -304,26 +333,18 @@ def run_method(
 
 
 # -- claims --------------------------------------------------------------------------------------
-def _final(epochs: Table, last_epochs: int) -> np.ndarray:
-    """Rows of ``epochs`` in the last ``last_epochs`` epochs of the run."""
-    n_ep = int(np.nanmax(epochs["epoch"])) + 1
-    return epochs["epoch"] >= n_ep - last_epochs
-
-
 def _trend(
     table: Table, column: str, method: str, settings: Sequence[str], mask: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per setting, the trial mean of the per-trial mean of ``column``; and the w_wm values."""
     w = np.array([float(figs.parse_setting(s)["w_wm"]) for s in settings])
-    means = np.array(
-        [figs.per_trial(table, column, method, s, mask).mean() for s in settings]
-    )
+    means = np.array([figs.per_trial(table, column, method, s, mask).mean() for s in settings])
     return w, means
 
 
 def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs."""
-    final = _final(epochs, cfg.last_epochs)
+    final = figs.final_rows(epochs, cfg.last_epochs)
     claims = []
     for agent, settings in figs.settings_by_agent(epochs).items():
         at = f", agent {agent}" if agent else ""
@@ -367,7 +388,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
 
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
-    final = _final(epochs, cfg.last_epochs)
+    final = figs.final_rows(epochs, cfg.last_epochs)
     present = figs.methods(scores)
     claims: list[Claim] = []
     if "SPMO+MO" not in present:
@@ -410,46 +431,65 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
 
 
 # -- experiments ---------------------------------------------------------------------------------
-class _MetaExperiment:
-    """The parts of both experiments that differ only in settings, objective and claims."""
+class _MetaExperiment(ABC):
+    """What both experiments share; they differ in their settings, objective, claims, figures."""
 
     name: ClassVar[str]
     description: ClassVar[str]
     config_class: ClassVar[type[MetaExperimentConfig]]
     presets: ClassVar[dict[str, dict[str, Any]]]
 
+    @abstractmethod
     def settings(self, cfg: Any) -> list[str]:
         """Setting labels in the order of the batch (``e // trials``)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
-        raise NotImplementedError
 
-    def run(self, cfg: Any, out: Path, progress: bool) -> None:
+    def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
+        """Every (agent, method) in turn; ``resume`` skips those finished before a stop.
+
+        A checkpoint after each (agent, method) records how many are finished and the CSVs'
+        sizes; a resumed run truncates the CSVs to them and redoes the unfinished one, whose
+        seeds do not depend on the others, so it writes the bytes of an uninterrupted run.
+        Ctrl-C stops at the next epoch's end (the unfinished unit's rows are dropped on resume).
+        """
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
         torch.set_num_threads(cfg.threads)
+        csvs = ["epochs.csv", "scores.csv"]
+        saved = checkpoint.load(out) if resume else None
+        if saved is None:
+            checkpoint.reset_csvs(out, csvs)
+        done = 0 if saved is None else int(saved["units"])
         agents = load_agents(cfg)
-        total = len(agents) * len(cfg.methods) * cfg.epochs
+        make = partial(self.objective, cfg)
+        units = [(k, agent, m) for k, agent in enumerate(agents) for m in cfg.methods]
         with (
+            checkpoint.stop_on_interrupt() as stop,
             CsvAppender(out / "epochs.csv", EPOCH_COLUMNS) as epoch_csv,
             CsvAppender(out / "scores.csv", SCORE_COLUMNS) as score_csv,
-            tqdm(total=total, desc=self.name, unit="epoch", disable=not progress) as bar,
+            tqdm(
+                total=len(units) * cfg.epochs,
+                initial=done * cfg.epochs,
+                desc=self.name,
+                unit="epoch",
+                disable=not progress,
+            ) as bar,
         ):
-            for k, (agent, split) in enumerate(agents.items()):
+            for i, (k, agent, method) in enumerate(units):
+                if i < done:
+                    continue
                 labels = self.settings(cfg)
                 if len(agents) > 1:
                     labels = [f"{s} agent={agent}" for s in labels]
-
-                def make(part: Transitions, device: torch.device) -> MetaObjective:
-                    return self.objective(cfg, part, device)
-
-                for method in cfg.methods:
-                    rows = run_method(
-                        cfg, method, split, labels, make, derive_seed(cfg.seed, k), epoch_csv, bar
-                    )
-                    score_csv.extend(rows)
+                seed = derive_seed(cfg.seed, k)
+                rows = run_method(
+                    cfg, method, agents[agent], labels, make, seed, epoch_csv, bar, stop
+                )
+                score_csv.extend(rows)
+                checkpoint.save(out, {"units": i + 1}, csvs)
 
 
 class MetaWeightedExperiment(_MetaExperiment):
@@ -464,7 +504,14 @@ class MetaWeightedExperiment(_MetaExperiment):
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data.
         "paper": {},
-        "quick": {},
+        # Under 10 minutes on 2 cores: measured 4 min 20 s on lunar (tag trains 4 agents, ~4x);
+        # less data, time and trials, 5 w_wm; the hyper-parameters stay those of the tables.
+        "quick": {
+            "trials": 3,
+            "epochs": 80,
+            "n_transitions": 10_000,
+            "w_wm": (0.0, 0.25, 0.5, 0.75, 1.0),
+        },
     }
 
     def settings(self, cfg: MetaWeightedConfig) -> list[str]:
@@ -501,7 +548,9 @@ class MetaLongtermExperiment(_MetaExperiment):
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
         "paper": {},
-        "quick": {},
+        # Under 10 minutes on 2 cores: measured 4 min 17 s on lunar (tag trains 4 agents, ~4x);
+        # less data and time; 5 trials for the Welch tests; the tables' hyper-parameters.
+        "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
     }
 
     def settings(self, cfg: MetaLongtermConfig) -> list[str]:

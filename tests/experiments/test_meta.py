@@ -1,0 +1,276 @@
+"""meta-weighted and meta-longterm (§3.5.2-3.5.3): smoke runs, claims from hand-made CSVs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bumarl.analysis.tables import read_csv, write_csv
+from bumarl.cli import main
+from bumarl.dynamics.meta import longterm_objective, weighted_objective
+from bumarl.dynamics.model import GaussianDynamicsModel
+from bumarl.experiments import checkpoint, meta
+from bumarl.experiments.base import get_experiment, resolve_config
+from bumarl.experiments.meta import (
+    EPOCH_COLUMNS,
+    SCORE_COLUMNS,
+    MetaLongtermConfig,
+    MetaWeightedConfig,
+    longterm_claims,
+    nll_statistics,
+    per_setting,
+    weighted_claims,
+)
+
+CHECKER = Path(__file__).resolve().parents[3] / "shared" / "check_results.py"
+# Tiny budget: a few hundred transitions (generated in well under a second), 2 epochs.
+TINY = ["--trials", "2", "--no-progress", "--set", "epochs=2", "--set", "last_epochs=1"]
+
+
+@pytest.fixture(autouse=True)
+def _data_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Generated data sets go to the test's folder, not to the user's cache.
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "cache"))
+
+
+def _contract_problems(out: Path) -> list[str]:
+    if not CHECKER.is_file():
+        pytest.skip("../shared/check_results.py is not present")
+    spec = importlib.util.spec_from_file_location("check_results", CHECKER)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.check(out)
+
+
+def _run_and_rebuild(args: list[str], out: Path) -> dict:
+    """Run, check the contract, delete the derived files and rebuild them with ``report``."""
+    assert main(["run", *args, *TINY, "--out", str(out)]) == 0
+    assert _contract_problems(out) == []
+    summary = json.loads((out / "summary.json").read_text())
+    for f in [out / "summary.json", out / "report.md", *(out / "figures").glob("*.png")]:
+        f.unlink()
+    assert main(["report", str(out)]) == 0
+    assert _contract_problems(out) == []
+    assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
+    return summary
+
+
+def test_meta_weighted_smoke(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["meta-weighted", "--set", "n_transitions=1500", "--set", "w_wm=0,0.5,1"]
+    summary = _run_and_rebuild(args, out)
+    epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+    assert list(epochs) == EPOCH_COLUMNS and list(scores) == SCORE_COLUMNS
+    assert len(epochs["epoch"]) == 2 * 3 * 2 * 2  # methods x settings x trials x epochs
+    assert len(scores["trial"]) == 2 * 3 * 2
+    assert set(scores["setting"]) == {"w_wm=0", "w_wm=0.5", "w_wm=1"}
+    assert bool((np.abs(scores["alpha"] - 0.5) < 0.1).all())  # 2 epochs barely move it
+    ids = [c["id"] for c in summary["claims"]]
+    assert ids[:3] == [
+        "alpha_rises_with_w_wm[IDMO+MO]",
+        "mean_loss_rises_with_w_wm[IDMO+MO]",
+        "worst_loss_falls_with_w_wm[IDMO+MO]",
+    ]
+    assert len(ids) == 6
+    # eq. 3.17 at w_wm = 0 is the mean loss, at w_wm = 1 the worst loss.
+    w0, w1 = scores["setting"] == "w_wm=0", scores["setting"] == "w_wm=1"
+    np.testing.assert_allclose(scores["test_meta"][w0], scores["test_mean"][w0], rtol=1e-5)
+    np.testing.assert_allclose(scores["test_meta"][w1], scores["test_worst"][w1], rtol=1e-5)
+    assert bool((scores["test_nll_max"] >= scores["test_nll_mean"]).all())
+
+
+def test_meta_longterm_smoke_on_tag_has_one_setting_per_agent(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["meta-longterm", "--set", "data=tag", "--set", "n_transitions=400"]
+    summary = _run_and_rebuild(args, out)
+    scores = read_csv(out / "scores.csv")
+    agents = ["adversary_0", "adversary_1", "adversary_2", "agent_0"]
+    assert set(scores["setting"]) == {f"H={h} agent={a}" for h in (1, 10) for a in agents}
+    assert len(scores["trial"]) == 4 * 2 * 4 * 2  # agents x settings x methods x trials
+    assert np.isnan(scores["alpha"][scores["method"] == "Mean"]).all()
+    ids = [c["id"] for c in summary["claims"]]
+    assert len(ids) == 3 * 4
+    assert "H10_spmo_below_idmo[agent_0]" in ids and "H10_alpha_above_half[adversary_2]" in ids
+
+
+def test_interrupted_run_resumes_to_the_same_csvs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    exp = get_experiment("meta-weighted")
+    overrides = ["epochs=2", "n_transitions=1500", "w_wm=0,1"]
+    cfg = resolve_config(exp, "quick", trials=1, overrides=overrides)
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    whole.mkdir()
+    part.mkdir()
+    exp.run(cfg, whole, False, False)
+
+    original, calls = meta.run_method, []
+
+    def ctrl_c_in_second_method(*args: object) -> list[list[object]]:
+        # As if Ctrl-C came during the second method's first epoch.
+        calls.append(args)
+        return original(*args[:-1], [len(calls) == 2])  # type: ignore[arg-type]
+
+    monkeypatch.setattr(meta, "run_method", ctrl_c_in_second_method)
+    with pytest.raises(checkpoint.StopRequested):
+        exp.run(cfg, part, False, False)
+    assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
+    monkeypatch.setattr(meta, "run_method", original)
+    exp.run(cfg, part, False, True)
+    for name in ("epochs.csv", "scores.csv"):
+        assert (part / name).read_bytes() == (whole / name).read_bytes(), name
+
+
+def test_cli_errors_name_the_field(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["run", "meta-weighted", "--episodes", "3", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown key 'episodes'" in capsys.readouterr().err
+    assert main(["run", "meta-longterm", "--set", "data=moon"]) == 2
+    assert "data='moon' is not allowed" in capsys.readouterr().err
+    assert main(["run", "meta-longterm", "--set", "tag.loss=worst"]) == 2
+    assert "tag.loss is set by each method" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        out = tmp_path / "b"
+        assert main(["run", "meta-weighted", "--set", "device=cuda", "--out", str(out)]) == 2
+        assert "device='cuda'" in capsys.readouterr().err
+
+
+def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
+    paper = resolve_config(get_experiment("meta-weighted"), "paper")
+    assert (paper.trials, paper.epochs, len(paper.w_wm)) == (10, 200, 21)
+    assert paper.w_wm[1] == 0.05 and paper.w_wm[-1] == 1.0
+    assert (paper.lunar.lr, paper.lunar.batch_size, paper.lunar.beta) == (1e-4, 64, 1e-4)
+    assert (paper.tag.lr, paper.tag.batch_size, paper.tag.meta.lr) == (1e-5, 32, 1e-4)
+    longterm = resolve_config(get_experiment("meta-longterm"), "paper")
+    assert longterm.horizons == (1, 10) and longterm.methods == (
+        "SPMO+MO",
+        "IDMO+MO",
+        "Mean",
+        "Worst",
+    )
+    for name in ("meta-weighted", "meta-longterm"):
+        quick = resolve_config(get_experiment(name), "quick")
+        assert quick.n_transitions is not None and quick.epochs < 200
+
+
+def _model(n_rows: int) -> GaussianDynamicsModel:
+    torch.manual_seed(0)
+    return GaussianDynamicsModel(3, 2, n_rows, hidden=(8,))
+
+
+def _episodes(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    return (
+        torch.randn(n, 3, generator=g),
+        torch.rand(n, 2, generator=g),
+        torch.randn(n, 3, generator=g),
+    )
+
+
+def test_per_setting_scores_each_row_with_its_own_objective() -> None:
+    obs, act, _ = _episodes(60)
+    win_obs, win_act = obs[:50].reshape(5, 10, 3), act[:45].reshape(5, 9, 2)
+    objectives = [longterm_objective((win_obs, win_act), h) for h in (1, 4)]
+    model, rows = _model(6), torch.arange(6) % 3  # 2 slots x 3 trials: settings [0, 0, 1]
+    combined = per_setting(objectives, n_trials=2)(model, rows)
+    each = [f(model, rows) for f in objectives]
+    setting = rows // 2
+    expected = torch.where(setting == 0, each[0], each[1])
+    torch.testing.assert_close(combined, expected)
+
+
+def test_nll_statistics_match_the_meta_objective() -> None:
+    data = _episodes(50)
+    model, rows = _model(2), torch.arange(2)
+    stats = nll_statistics(data)(model, rows)
+    nll = model.nll(*(t.expand(2, -1, -1) for t in data)).detach()
+    torch.testing.assert_close(stats[:, 0], nll.mean(1))
+    torch.testing.assert_close(stats[:, 1], nll.amax(1))
+    for w, col in ((0.0, 2), (1.0, 3)):
+        torch.testing.assert_close(stats[:, col], weighted_objective(data, w)(model, rows))
+
+
+def _write(path: Path, columns: list[str], rows: list[list[object]]) -> dict:
+    write_csv(path, columns, rows)
+    return read_csv(path)
+
+
+def test_weighted_claims_from_hand_made_csvs(tmp_path: Path) -> None:
+    cfg = MetaWeightedConfig(trials=2, epochs=3, w_wm=(0.0, 0.5, 1.0), last_epochs=2)
+    epoch_rows, score_rows = [], []
+    for method, sign in (("IDMO+MO", 1.0), ("SPMO+MO", -1.0)):
+        for w in cfg.w_wm:
+            for trial in range(2):
+                # SPMO+MO's trends run the wrong way; epoch 0 is outside the final two epochs.
+                alpha = 0.5 + sign * 0.3 * (w - 0.5)
+                for epoch in range(3):
+                    a = 0.5 if epoch == 0 else alpha + 0.01 * trial
+                    mean, worst = 1.0 + sign * w, 10.0 - sign * w
+                    epoch_rows.append(
+                        [method, f"w_wm={w:g}", trial, epoch, a, a, mean, worst, 0.0, 0.0]
+                    )
+                score_rows.append(
+                    [method, f"w_wm={w:g}", trial, alpha, 2 - w, 20 + w, 0, 0, 0, 0, 0]
+                )
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
+    claims = {c.id: c for c in weighted_claims(cfg, epochs, scores)}
+    assert len(claims) == 6
+    idmo = [
+        claims[f"{k}[IDMO+MO]"]
+        for k in (
+            "alpha_rises_with_w_wm",
+            "mean_loss_rises_with_w_wm",
+            "worst_loss_falls_with_w_wm",
+        )
+    ]
+    spmo = [
+        claims[f"{k}[SPMO+MO]"]
+        for k in (
+            "alpha_rises_with_w_wm",
+            "mean_loss_rises_with_w_wm",
+            "worst_loss_falls_with_w_wm",
+        )
+    ]
+    assert [c.value for c in idmo] == [1.0, 1.0, -1.0] and all(c.holds for c in idmo)
+    assert [c.value for c in spmo] == [-1.0, -1.0, 1.0] and not any(c.holds for c in spmo)
+    assert "from 0.355 at w_wm=0 to 0.655 at w_wm=1" in idmo[0].statement
+    # The test split's trends are stated beside the training split's.
+    assert "rho = -1.000" in idmo[1].statement and "rho = +1.000" in idmo[2].statement
+
+
+def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
+    cfg = MetaLongtermConfig(trials=4, epochs=2, last_epochs=1)
+    agents = ("adversary_0", "agent_0")
+    meta = {"SPMO+MO": 1.0, "IDMO+MO": 2.0, "Mean": 1.05, "Worst": 1.5}
+    epoch_rows, score_rows = [], []
+    for agent in agents:
+        for method, level in meta.items():
+            for h in cfg.horizons:
+                setting = f"H={h} agent={agent}"
+                for trial in range(4):
+                    alpha = 0.8 if method.endswith("+MO") else float("nan")
+                    for epoch in range(2):
+                        a = 0.5 if epoch == 0 else alpha
+                        epoch_rows.append([method, setting, trial, epoch, a, a, 1, 2, 3, 0])
+                    score = level + 0.1 * trial * (h == 10)
+                    score_rows.append([method, setting, trial, alpha, 1, 2, score, 1, 2, 0, 1])
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
+    claims = {c.id: c for c in longterm_claims(cfg, epochs, scores)}
+    assert sorted(claims) == sorted(
+        f"H10_{k}[{a}]"
+        for k in ("spmo_below_idmo", "spmo_below_mean", "alpha_above_half")
+        for a in agents
+    )
+    below_idmo = claims["H10_spmo_below_idmo[agent_0]"]
+    assert below_idmo.holds and below_idmo.value < 1e-4  # 1.15 vs 2.15, equal spread
+    below_mean = claims["H10_spmo_below_mean[agent_0]"]
+    assert not below_mean.holds and below_mean.value > 0.05  # 1.15 vs 1.20 over 4 trials
+    alpha = claims["H10_alpha_above_half[adversary_0]"]
+    assert alpha.value == pytest.approx(0.8) and alpha.holds
