@@ -41,7 +41,7 @@ def measure(batch: int, episodes: int, n_res: int) -> dict[str, float]:
             "learner": {"reservoir": {"n_res": n_res}},
         },
     )
-    trials = BallTrials(cfg, "interests")
+    trials = BallTrials(cfg, ("interests",))
     trials.episode()  # warm-up (allocations, first-touch)
     steps, start = 0.0, time.perf_counter()
     for _ in range(episodes):

@@ -22,11 +22,26 @@ def derive_seed(seed: int, *keys: int) -> int:
 class TrialRNG:
     """One generator per trial; ``stream`` separates uses (env, policy, comm, ...)."""
 
-    def __init__(self, seed: int, n_trials: int, stream: int, trial_offset: int = 0) -> None:
-        self.generators = [
-            torch.Generator().manual_seed(derive_seed(seed, stream, trial_offset + b))
-            for b in range(n_trials)
-        ]
+    def __init__(
+        self,
+        seed: int,
+        n_trials: int,
+        stream: int,
+        trial_offset: int = 0,
+        trial_ids: Sequence[int] | None = None,
+    ) -> None:
+        """Generators for trials ``trial_offset + b``, or for the given ``trial_ids``.
+
+        Two rows with the same trial id get identical streams (paired conditions).
+        """
+        ids = (
+            list(trial_ids)
+            if trial_ids is not None
+            else range(trial_offset, trial_offset + n_trials)
+        )
+        if len(ids) != n_trials:
+            raise ValueError(f"trial_ids must hold n_trials={n_trials} ids, got {len(ids)}")
+        self.generators = [torch.Generator().manual_seed(derive_seed(seed, stream, b)) for b in ids]
 
     def __len__(self) -> int:
         return len(self.generators)

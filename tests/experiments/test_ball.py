@@ -12,7 +12,7 @@ from bumarl.experiments.ball import (
     BallExperimentConfig,
     BallTrials,
     ball_claims,
-    run_condition,
+    run_trials,
 )
 
 TINY = {
@@ -32,7 +32,7 @@ def _cfg(**over):
 def test_same_seed_same_bytes_different_seed_different(tmp_path):
     for name, seed in [("a", 0), ("b", 0), ("c", 1)]:
         (tmp_path / name).mkdir()
-        run_condition(_cfg(seed=seed), "interests", tmp_path / name)
+        run_trials(_cfg(seed=seed), tmp_path / name)
     a, b, c = ((tmp_path / n / "episodes.csv").read_bytes() for n in "abc")
     assert a == b
     assert a != c
@@ -43,14 +43,29 @@ def test_same_seed_same_bytes_different_seed_different(tmp_path):
 
 def test_batch_of_trials_equals_single_trials():
     """Trial b of a batch equals the same trial run alone (its own seeds, same reservoirs)."""
-    batch = BallTrials(_cfg(trials=3), "interests")
-    singles = [BallTrials(_cfg(trials=1), "interests", first_trial=b) for b in range(3)]
+    batch = BallTrials(_cfg(trials=3), ("interests",))
+    singles = [BallTrials(_cfg(trials=1), ("interests",), first_trial=b) for b in range(3)]
     for _ in range(2):
         together = batch.episode()
         for b, single in enumerate(singles):
             alone = single.episode()
             for key in ("return", "utility_return", "policy_scale", "steps", "zeta"):
                 np.testing.assert_allclose(alone[key][0], together[key][b], rtol=1e-4, atol=1e-5)
+
+
+def test_conditions_in_one_batch_equal_separate_batches():
+    """Both conditions share a batch; each condition's rows equal a batch of that condition."""
+    both = BallTrials(_cfg(), ("interests", "no-interests"))
+    alone = {c: BallTrials(_cfg(), (c,)) for c in ("interests", "no-interests")}
+    for _ in range(2):
+        together = both.episode()
+        for k, c in enumerate(("interests", "no-interests")):
+            single = alone[c].episode()
+            rows = slice(3 * k, 3 * k + 3)
+            for key in ("return", "utility_return", "policy_scale", "zeta"):
+                np.testing.assert_allclose(single[key], together[key][rows], rtol=1e-4, atol=1e-5)
+    assert both.row_condition == ["interests"] * 3 + ["no-interests"] * 3
+    assert both.row_trial == [0, 1, 2, 0, 1, 2]
 
 
 def _fake_tables(left_wins: bool, n_trials=8, n_eps=10):
@@ -103,9 +118,14 @@ def test_interests_find_the_teams_on_a_reduced_budget(tmp_path):
     """C2 on a reduced budget: teammates > 0.5, opponents < -0.5 in >= 90 % of pairs."""
     cfg = from_dict(
         BallExperimentConfig,
-        {**BallExperiment.presets["quick"], "trials": 8, "episodes": 30},
+        {
+            **BallExperiment.presets["quick"],
+            "trials": 8,
+            "episodes": 30,
+            "conditions": ["interests"],
+        },
     )
-    run_condition(cfg, "interests", tmp_path)
+    run_trials(cfg, tmp_path)
     claims = {
         c.id: c
         for c in ball_claims(
@@ -136,7 +156,7 @@ def _poison(trials: BallTrials, at_step: int, what: str) -> None:
 
 @pytest.mark.parametrize("what", ["reward", "observation"])
 def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
-    trials = BallTrials(_cfg(), "interests")
+    trials = BallTrials(_cfg(), ("interests",))
     _poison(trials, at_step=4, what=what)
     with pytest.raises(
         ValueError, match=f"non-finite {what} for trial 1, agent 2 at episode 0, step 4"
@@ -145,8 +165,8 @@ def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
 
 
 def test_non_finite_steps_can_be_dropped_and_counted():
-    clean = BallTrials(_cfg(nonfinite="drop"), "interests").episode()
-    trials = BallTrials(_cfg(nonfinite="drop"), "interests")
+    clean = BallTrials(_cfg(nonfinite="drop"), ("interests",)).episode()
+    trials = BallTrials(_cfg(nonfinite="drop"), ("interests",))
     _poison(trials, at_step=4, what="reward")
     stats = trials.episode()
     assert stats["dropped_steps"].tolist() == [0, 1, 0]

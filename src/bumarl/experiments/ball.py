@@ -14,8 +14,8 @@ per-trial seeds (paired: the same ball starts and exploration streams).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -103,60 +103,82 @@ def check_env_output(
     return torch.where(torch.isfinite(obs), obs, clean), torch.where(bad_rew, clean, reward), bad
 
 
-def _episode_block(cond: str, episode: int, stats: dict[str, np.ndarray]) -> list[list[Any]]:
-    b, g = stats["return"].shape
+def _episode_block(
+    trials: BallTrials, episode: int, stats: dict[str, np.ndarray]
+) -> list[list[Any]]:
     return [
         [
-            cond,
-            trial,
+            trials.row_condition[row],
+            trials.row_trial[row],
             episode,
             agent,
-            stats["return"][trial, agent],
-            int(stats["steps"][trial]),
-            stats["utility_return"][trial, agent],
-            stats["policy_scale"][trial, agent],
-            int(stats["dropped_steps"][trial]),
+            stats["return"][row, agent],
+            int(stats["steps"][row]),
+            stats["utility_return"][row, agent],
+            stats["policy_scale"][row, agent],
+            int(stats["dropped_steps"][row]),
         ]
-        for trial in range(b)
-        for agent in range(g)
+        for row in range(trials.batch_size)
+        for agent in range(BallGame.n_agents)
     ]
 
 
-def _interest_block(cond: str, episode: int, zeta: np.ndarray) -> list[list[Any]]:
-    b, g, n = zeta.shape
+def _interest_block(trials: BallTrials, episode: int, zeta: np.ndarray) -> list[list[Any]]:
+    _, g, n = zeta.shape
     return [
-        [cond, trial, episode, obs, tgt, zeta[trial, obs, tgt]]
-        for trial in range(b)
+        [trials.row_condition[row], trials.row_trial[row], episode, obs, tgt, zeta[row, obs, tgt]]
+        for row in range(trials.batch_size)
         for obs in range(g)
         for tgt in range(n)
     ]
 
 
 class BallTrials:
-    """``cfg.trials`` trials of one condition: environment, shapers, learners and channel.
+    """``cfg.trials`` trials of each condition as one batch: environment, shapers, learners.
 
-    :meth:`episode` plays one episode of every trial in lock-step (Alg. 1) and returns the
-    per-trial statistics that ``episodes.csv`` and ``interests.csv`` record. Trial ``k`` of the
-    batch is trial ``first_trial + k`` of the run: its random streams do not depend on the batch
-    it runs in, so trials may be split across batches or processes.
+    Row ``c * trials + k`` of the batch is trial ``first_trial + k`` of condition
+    ``conditions[c]``. Conditions differ only in the per-row interest switch; a trial's random
+    streams depend on its trial number alone (not on its condition or batch), so the conditions
+    are paired (same ball starts and exploration noise) and trials may be split across batches
+    or processes. :meth:`episode` plays one episode of every row in lock-step (Alg. 1) and
+    returns the per-row statistics that ``episodes.csv`` and ``interests.csv`` record.
     """
 
-    def __init__(self, cfg: BallExperimentConfig, condition: str, first_trial: int = 0) -> None:
-        if condition not in CONDITIONS:
-            raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
-        self.cfg, self.condition = cfg, condition
-        b, n = cfg.trials, BallGame.n_agents
-        self.shaper_cfg = replace(
-            cfg.shaper, interests=replace(cfg.shaper.interests, enabled=condition == "interests")
-        )
+    def __init__(
+        self,
+        cfg: BallExperimentConfig,
+        conditions: Sequence[str] = CONDITIONS,
+        first_trial: int = 0,
+    ) -> None:
+        bad = [c for c in conditions if c not in CONDITIONS]
+        if bad or not conditions:
+            raise ValueError(f"conditions must be some of {CONDITIONS}, got {list(conditions)}")
+        self.cfg, self.conditions = cfg, tuple(conditions)
+        t, n = cfg.trials, BallGame.n_agents
+        b = t * len(self.conditions)
+        self.batch_size = b
+        self.row_condition = [c for c in self.conditions for _ in range(t)]
+        self.row_trial = [first_trial + k for _ in self.conditions for k in range(t)]
+        enabled = torch.tensor([c == "interests" for c in self.row_condition])
+
+        def streams(stream: int) -> TrialRNG:
+            return TrialRNG(cfg.seed, b, stream=stream, trial_ids=self.row_trial)
+
         agents = list(range(n))
         self.env = BallGame(b, cfg.env)
-        self.env_rng = TrialRNG(cfg.seed, b, stream=10, trial_offset=first_trial)
+        self.env_rng = streams(10)
         self.obs_scale = torch.tensor(OBS_SCALE)
         obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
-        n_inputs = obs_dim + (act_dim if self.shaper_cfg.use_action else 0)
+        self.use_action = cfg.shaper.use_action
+        n_inputs = obs_dim + (act_dim if self.use_action else 0)
         self.shaper = RewardShaper(
-            n_inputs, agents, n, b, self.shaper_cfg, derive_seed(cfg.seed, 1)
+            n_inputs,
+            agents,
+            n,
+            b,
+            cfg.shaper,
+            derive_seed(cfg.seed, 1),
+            interests_enabled=enabled,
         )
         self.learner = ActorCritic(
             obs_dim,
@@ -165,19 +187,12 @@ class BallTrials:
             b,
             cfg.learner,
             derive_seed(cfg.seed, 2),
-            rng=TrialRNG(cfg.seed, b, stream=11, trial_offset=first_trial),
+            rng=streams(11),
             obs_scale=self.obs_scale,
             action_scale=cfg.env.max_speed,
             max_steps=cfg.env.max_steps,
         )
-        self.exchange = RewardExchange(
-            b,
-            agents,
-            n,
-            cfg.env.max_steps,
-            cfg.comm,
-            TrialRNG(cfg.seed, b, stream=12, trial_offset=first_trial),
-        )
+        self.exchange = RewardExchange(b, agents, n, cfg.env.max_steps, cfg.comm, streams(12))
         self.episodes_done = 0
 
     def state_dict(self) -> dict[str, Any]:
@@ -201,7 +216,7 @@ class BallTrials:
         """One episode of every trial; returns ``return``, ``utility_return``,
         ``policy_scale`` ``[B, 4]``, ``steps`` ``[B]`` and ``zeta`` ``[B, 4, 4]``."""
         env, shaper, learner, exchange = self.env, self.shaper, self.learner, self.exchange
-        b, n = self.cfg.trials, BallGame.n_agents
+        b, n = self.batch_size, BallGame.n_agents
         act_scale = self.cfg.env.max_speed
         obs = env.reset(generators=self.env_rng.generators)
         shaper.reset()
@@ -218,7 +233,7 @@ class BallTrials:
                 break
             actions = learner.act()
             x = obs * self.obs_scale
-            if self.shaper_cfg.use_action:
+            if self.use_action:
                 x = torch.cat([x, actions / act_scale], -1)
             scale_sum += learner.policy_scale() * active[:, None]
             next_obs, reward, _ = env.step(actions)
@@ -248,9 +263,8 @@ class BallTrials:
         }
 
 
-def run_condition(
+def run_trials(
     cfg: BallExperimentConfig,
-    condition: str,
     out: Path,
     bar: tqdm | None = None,
     *,
@@ -258,7 +272,7 @@ def run_condition(
     on_checkpoint: Callable[[int, BallTrials], None] | None = None,
     stop: list[bool] | None = None,
 ) -> None:
-    """Run ``cfg.trials`` trials of one condition as one batch, appending to the CSVs.
+    """Run every condition's trials as one batch, appending to the CSVs.
 
     Args:
         start: ``(episode, state)`` to continue from a checkpoint.
@@ -267,7 +281,7 @@ def run_condition(
         stop: a flag set on Ctrl-C; the run checkpoints and raises StopRequested at the next
             episode boundary.
     """
-    trials = BallTrials(cfg, condition)
+    trials = BallTrials(cfg, cfg.conditions)
     first = 0
     if start is not None:
         first, state = start
@@ -278,15 +292,13 @@ def run_condition(
     ):
         for episode in range(first, cfg.episodes):
             stats = trials.episode()
-            ep_csv.extend(_episode_block(condition, episode, stats))
-            int_csv.extend(_interest_block(condition, episode, stats["zeta"]))
+            ep_csv.extend(_episode_block(trials, episode, stats))
+            int_csv.extend(_interest_block(trials, episode, stats["zeta"]))
             if bar is not None:
                 bar.update(1)
-                ret = stats["return"]
+                ret = stats["return"][: cfg.trials]  # the first condition's rows
                 bar.set_postfix(
-                    condition=condition,
-                    left=f"{ret[:, list(LEFT)].mean():+.2f}",
-                    right=f"{ret[:, list(RIGHT)].mean():+.2f}",
+                    {cfg.conditions[0]: f"left {ret[:, list(LEFT)].mean():+.2f}"}, refresh=False
                 )
             done = episode + 1
             stopping = stop is not None and stop[0]
@@ -295,7 +307,7 @@ def run_condition(
             ):
                 on_checkpoint(done, trials)
             if stopping and done < cfg.episodes:
-                raise checkpoint.StopRequested(f"stopped after episode {done} of {condition}")
+                raise checkpoint.StopRequested(f"stopped after episode {done}")
 
 
 # -- claims --------------------------------------------------------------------------------------
@@ -414,35 +426,28 @@ class BallExperiment:
     }
 
     def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:
-        """Every condition in turn; checkpoints in ``out``; ``resume`` continues from one."""
+        """All conditions as one batch; checkpoints in ``out``; ``resume`` continues from one."""
         torch.set_num_threads(cfg.threads)
         csvs = ["episodes.csv", "interests.csv"]
         saved = checkpoint.load(out) if resume else None
         if saved is None:
             checkpoint.reset_csvs(out, csvs)
-            saved = {"condition": 0, "episode": 0, "trials": None}
-        total = len(cfg.conditions) * cfg.episodes
-        done_before = saved["condition"] * cfg.episodes + saved["episode"]
+        start = (saved["episode"], saved["trials"]) if saved is not None else None
+
+        def save(next_episode: int, trials: BallTrials) -> None:
+            checkpoint.save(out, {"episode": next_episode, "trials": trials.state_dict()}, csvs)
 
         with (
             checkpoint.stop_on_interrupt() as stop,
             tqdm(
-                total=total, initial=done_before, desc="ball", unit="ep", disable=not progress
+                total=cfg.episodes,
+                initial=0 if start is None else start[0],
+                desc=f"ball {cfg.trials} trials x {len(cfg.conditions)} conditions",
+                unit="ep",
+                disable=not progress,
             ) as bar,
         ):
-            for k, cond in enumerate(cfg.conditions):
-                if k < saved["condition"]:
-                    continue
-                resuming = k == saved["condition"] and saved["trials"] is not None
-                start = (saved["episode"], saved["trials"]) if resuming else None
-                if resuming and saved["episode"] >= cfg.episodes:
-                    continue
-
-                def save(next_episode: int, trials: BallTrials, k: int = k) -> None:
-                    state = {"condition": k, "episode": next_episode, "trials": trials.state_dict()}
-                    checkpoint.save(out, state, csvs)
-
-                run_condition(cfg, cond, out, bar, start=start, on_checkpoint=save, stop=stop)
+            run_trials(cfg, out, bar, start=start, on_checkpoint=save, stop=stop)
 
     def claims(self, cfg: BallExperimentConfig, out: Path) -> list[Claim]:
         return ball_claims(cfg, read_csv(out / "episodes.csv"), read_csv(out / "interests.csv"))
@@ -459,4 +464,4 @@ class BallExperiment:
         ]
 
 
-__all__ = ["BallExperiment", "BallExperimentConfig", "BallTrials", "ball_claims", "run_condition"]
+__all__ = ["BallExperiment", "BallExperimentConfig", "BallTrials", "ball_claims", "run_trials"]

@@ -39,11 +39,22 @@ class InterestEstimator:
         self_index: list[int],
         n_targets: int,
         config: InterestConfig,
+        enabled: Tensor | None = None,
         **tensor_kw,
     ) -> None:
         if any(not 0 <= i < n_targets for i in self_index):
             raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
         self.config = config
+        # Per-trial switch [B] (overrides config.enabled) so both conditions can share a batch.
+        self.enabled = (
+            torch.full((batch_size,), config.enabled, dtype=torch.bool)
+            if enabled is None
+            else enabled.to(torch.bool)
+        )
+        if tuple(self.enabled.shape) != (batch_size,):
+            raise ValueError(
+                f"enabled must have shape [{batch_size}], got {list(self.enabled.shape)}"
+            )
         g = len(self_index)
         self.self_index = torch.as_tensor(self_index)
         self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)
@@ -58,11 +69,12 @@ class InterestEstimator:
     def zeta(self) -> Tensor:
         """Each observer's interests in every agent ``[B, G, N]`` (its own row of the matrix)."""
         b, g, n = self.mean.shape
-        if not self.config.enabled:
+        if not bool(self.enabled.any()):
             return torch.ones_like(self.mean)
         zeta = self.matrix()
         idx = self.self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
-        return zeta.gather(2, idx).squeeze(2)
+        own = zeta.gather(2, idx).squeeze(2)
+        return torch.where(self.enabled[:, None, None], own, torch.ones_like(own))
 
     def state_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean.clone(), "cov": self.cov.clone(), "t": self.t.clone()}

@@ -81,6 +81,8 @@ class RewardShaper:
         n_targets: N, the number of agents whose rewards are communicated.
         batch_size: B, trials advanced together.
         seed: seeds the reservoir (or mlp initialisation) of the predictors.
+        interests_enabled: ``[B]`` bool, per-trial switch of the interests; False rows are the
+            no-interests ablation (``zeta = 1``). None: ``config.interests.enabled`` for all.
     """
 
     def __init__(
@@ -93,6 +95,7 @@ class RewardShaper:
         seed: int,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
+        interests_enabled: Tensor | None = None,
     ) -> None:
         self.config = config
         self.batch_size, self.n_groups, self.n_targets = batch_size, len(self_index), n_targets
@@ -102,7 +105,7 @@ class RewardShaper:
         )
         self.bonus = ExplorationBonus(batch_size, self.n_groups, config.bonus, **kw)
         self.interests = InterestEstimator(
-            batch_size, self_index, n_targets, config.interests, **kw
+            batch_size, self_index, n_targets, config.interests, interests_enabled, **kw
         )
         self._active = torch.ones(batch_size, dtype=torch.bool, device=device)
 
