@@ -75,11 +75,16 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys):
         (["run", "ball", "--set", "trials=0"], "trials=0 is out of range; allowed: >= 1"),
         (["run", "ball", "--set", "conditions=both"], "conditions=('both',) is not allowed"),
         (["report", "/nonexistent/run"], "holds no config.yaml"),
+        (["run", "ball", "--set", "conditions=interests,interests"], "at most once"),
+        (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
+        (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
     out = tmp_path / "never"
     argv = [*args, "--out", str(out)] if args[0] == "run" else args
+    if args[0] == "data":
+        argv = [*args, "--cache", str(out)]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
@@ -121,3 +126,14 @@ def test_data_bad_input(tmp_path, capsys):
     assert "unknown data set 'mars'; allowed: lunar, tag" in capsys.readouterr().err
     assert main(["data", "lunar", "--n", "1", "--cache", str(tmp_path)]) == 2
     assert not (tmp_path / "data").exists()
+
+
+def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0
+    (out / "interests.csv").unlink()
+    assert main(["report", str(out)]) == 2
+    assert "cannot rebuild the report from its CSVs" in capsys.readouterr().err
+    (out / "config.yaml").write_text("experiment: ball\n  bad: [indent")
+    assert main(["report", str(out)]) == 2
+    assert "config.yaml is not valid YAML" in capsys.readouterr().err

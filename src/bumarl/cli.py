@@ -8,6 +8,7 @@ what is wrong and what is allowed, before anything is written.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -142,6 +143,8 @@ def _cmd_data(args: argparse.Namespace) -> None:
 
     if args.name not in ("lunar", "tag"):
         raise RunError(f"unknown data set {args.name!r}; allowed: lunar, tag")
+    if args.seed < 0:
+        raise RunError(f"--seed must be >= 0, got {args.seed}")
     if args.n is not None and args.n < 2:
         raise RunError(f"--n must be >= 2, got {args.n}")
     start = time.perf_counter()
@@ -166,6 +169,12 @@ def _cmd_record(args: argparse.Namespace) -> None:
 
     if args.episodes < 1:
         raise RunError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise RunError(f"--seed must be >= 0, got {args.seed}")
+    if os.environ.get("SDL_VIDEODRIVER") == "dummy" or not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform != "linux"
+    ):
+        raise RunError("bumarl record needs a display to fly the lander (no DISPLAY is set)")
     data = record_lunar(args.out, args.episodes, args.seed)
     print(f"saved {len(data)} transitions to {args.out}")
 

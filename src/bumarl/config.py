@@ -260,7 +260,10 @@ def dump_yaml(cfg: Any) -> str:
 
 def load_yaml(text: str) -> dict[str, Any]:
     """Parse YAML text written by :func:`dump_yaml` back to nested plain data."""
-    data = yaml.safe_load(text)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config.yaml is not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise ConfigError("config.yaml does not hold a mapping")
     return data

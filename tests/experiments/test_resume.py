@@ -99,3 +99,19 @@ def test_resume_errors(reference, tmp_path, capsys):
     assert "holds no config.yaml" in capsys.readouterr().err
     assert main(["run", "--resume", str(reference), "--trials", "3"]) == 2
     assert "drop the other options" in capsys.readouterr().err
+
+
+def test_a_stopped_run_can_be_reported_and_still_resumed(reference, tmp_path, capsys):
+    out = tmp_path / "run"
+    proc = _bumarl("run", "ball", *TINY, "--out", str(out))
+    _wait_for_rows(proc, out / "episodes.csv", 1 + 2 * 4 * 3)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the interrupt arrived")
+    assert main(["report", str(out)]) == 0
+    assert "(partial)" in (out / "report.md").read_text()
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    for name in CSVS:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert "(partial)" not in (out / "report.md").read_text()

@@ -74,6 +74,21 @@ def student_ttest(
     return float(res.statistic), float(res.pvalue)
 
 
+def paired_ttest(
+    a: ArrayLike, b: ArrayLike, alternative: Alternative = "two-sided"
+) -> tuple[float, float]:
+    """Paired t-test of ``mean(a - b)`` for matched samples (same trial, two conditions).
+
+    Pairs with a NaN on either side are dropped. Wraps ``scipy.stats.ttest_rel``.
+    """
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have equal shapes, got {x.shape} and {y.shape}")
+    keep = np.isfinite(x) & np.isfinite(y)
+    res = stats.ttest_rel(x[keep], y[keep], alternative=alternative)
+    return float(res.statistic), float(res.pvalue)
+
+
 def spearman(
     x: ArrayLike, y: ArrayLike, alternative: Alternative = "two-sided"
 ) -> tuple[float, float]:

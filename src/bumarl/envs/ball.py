@@ -229,6 +229,12 @@ class BallGame:
         self.terminated = torch.zeros(b, dtype=torch.bool, device=self.device)
         self.truncated = torch.zeros_like(self.terminated)
         self.done = torch.zeros_like(self.terminated)
+        self.stopped = torch.zeros_like(self.terminated)
+
+    def stop(self, games: Tensor) -> None:
+        """End the episodes of ``games [B]`` (bool) now; they stay frozen until :meth:`reset`."""
+        self.stopped = self.stopped | games
+        self.done = self.done | games
 
     def step(self, actions: Tensor | np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
         """Advance every game that is not done by one step.
@@ -262,7 +268,7 @@ class BallGame:
         self.t = self.t + live.to(torch.int64)
         self.terminated = self.ball_pos[:, 0].abs() > cfg.end_x
         self.truncated = (self.t >= cfg.max_steps) & ~self.terminated
-        self.done = self.terminated | self.truncated
+        self.done = self.terminated | self.truncated | self.stopped
         rewards = self._reward_sign * (self.ball_pos[:, :1] / FIELD_X)
         rewards = torch.where(live[:, None], rewards, torch.zeros_like(rewards))
         return self._obs(), rewards, self.done.clone()

@@ -26,10 +26,10 @@ from tqdm import tqdm
 
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
 from bumarl.analysis import figures as figs
-from bumarl.analysis.stats import Claim, welch_ttest
+from bumarl.analysis.stats import Claim, paired_ttest, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.comm.exchange import CommConfig, RewardExchange
-from bumarl.config import param
+from bumarl.config import ConfigError, param
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
@@ -71,12 +71,22 @@ class BallExperimentConfig:
     threads: int = param(2, "torch CPU threads (results are reproducible for a fixed value)", low=1)
     nonfinite: str = param(
         "stop",
-        "NaN/inf from the environment: stop naming trial, agent and step, or drop that step",
+        "NaN/inf from the environment: stop, naming trial, agent and step; or drop: end that "
+        "trial's episode at the step, unlearned, and count it",
         choices=("stop", "drop"),
     )
-    checkpoint_every: int = param(
-        25, "episodes between checkpoints (and at each condition's end)", low=1
-    )
+    checkpoint_every: int = param(25, "episodes between checkpoints (and after the last)", low=1)
+
+    def __post_init__(self) -> None:
+        if not self.conditions or len(set(self.conditions)) != len(self.conditions):
+            raise ConfigError(
+                f"conditions must name each of {CONDITIONS} at most once, got {self.conditions}"
+            )
+        if not self.shaper.interests.enabled:
+            raise ConfigError(
+                "shaper.interests.enabled is set by the condition; choose the conditions instead "
+                "(--set conditions=no-interests)"
+            )
 
 
 def check_env_output(
@@ -85,7 +95,8 @@ def check_env_output(
     """Guard against NaN/inf from an environment: ``(obs, reward, bad [B])``.
 
     ``policy="stop"`` raises a ValueError naming the trial, agent and ``where`` (episode and
-    step); ``"drop"`` zeroes the non-finite entries and returns which trials must skip the step.
+    step); ``"drop"`` zeroes the non-finite entries and returns the trials whose episode the
+    caller must end at this step (neither that step nor a later one of the episode is learned).
     """
     bad_obs = ~torch.isfinite(obs).all(-1)  # [B, G]
     bad_rew = ~torch.isfinite(reward)  # [B, G]
@@ -241,7 +252,11 @@ class BallTrials:
                 next_obs, reward, self.cfg.nonfinite, f"episode {self.episodes_done}, step {t}"
             )
             dropped += bad
-            active = active & ~bad
+            if bool(bad.any()):
+                # End those trials' episodes here: nothing of the broken step is learned, and
+                # the exchange's next delivery (this step's rewards) is masked by ``active``.
+                env.stop(bad)
+                active = active & ~bad
             r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
             exchange.publish(reward)  # r_t (line 8)
             out = shaper.shape(x, active)  # lines 14-17
@@ -369,13 +384,14 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
     if {"interests", "no-interests"} <= conds:
         s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final)
         s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final)
-        _, p3 = welch_ttest(s_int, s_no, alternative="less")
+        # Paired: trial k of both conditions shares its seeds (ball starts, noise, reservoirs).
+        _, p3 = paired_ttest(s_int, s_no, alternative="less")
         claims.append(
             Claim(
                 "C3",
                 f"the left team's final policy scale is lower with interests ({s_int.mean():.3f})"
                 f" than without ({s_no.mean():.3f})",
-                "one-sided Welch t-test p over trials",
+                "one-sided paired t-test p over trials",
                 p3,
                 0.05,
                 p3 < 0.05,
@@ -386,14 +402,14 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
             - _per_trial(episodes, c, RIGHT, "return", last)
             for c in ("interests", "no-interests")
         }
-        _, p4 = welch_ttest(adv["interests"], adv["no-interests"], alternative="greater")
+        _, p4 = paired_ttest(adv["interests"], adv["no-interests"], alternative="greater")
         claims.append(
             Claim(
                 "C4",
                 f"the left team's advantage over the last {len(last)} episodes is larger with "
                 f"interests ({adv['interests'].mean():+.3f}) than without "
                 f"({adv['no-interests'].mean():+.3f})",
-                "one-sided Welch t-test p over trials",
+                "one-sided paired t-test p over trials",
                 p4,
                 0.05,
                 p4 < 0.05,

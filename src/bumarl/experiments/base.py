@@ -170,9 +170,12 @@ def run(
 def resume(out: Path, *, progress: bool = True) -> Path:
     """Continue the run in ``out`` from its last checkpoint (its own ``config.yaml``)."""
     exp, preset, cfg = read_config(out)
-    if (out / "summary.json").is_file():
+    if (out / "summary.json").is_file() and not (out / checkpoint.CHECKPOINT).is_file():
         raise RunError(f"{out} holds a finished run (summary.json exists); nothing to resume")
-    return _execute(exp, preset, cfg, out, progress, resume=True)
+    try:
+        return _execute(exp, preset, cfg, out, progress, resume=True)
+    except checkpoint.CheckpointError as e:
+        raise RunError(str(e)) from None
 
 
 def _execute(
@@ -194,15 +197,24 @@ def _execute(
 
 
 def report(out: Path) -> Path:
-    """Rebuild summary, figures and report of a run folder from its CSVs alone."""
+    """Rebuild summary, figures and report of a run folder from its CSVs alone.
+
+    A run that stopped before its end (a checkpoint is present) is reported as it stands, as
+    preset ``"<preset> (partial)"``; it can still be resumed.
+    """
     exp, preset, cfg = read_config(out)
+    if (out / checkpoint.CHECKPOINT).is_file():
+        preset = f"{preset} (partial)"
     wall_s = float("nan")
     if (out / "summary.json").is_file():
         try:
             wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
         except (ValueError, TypeError):
             pass
-    return finish(out, exp, preset, cfg, wall_s)
+    try:
+        return finish(out, exp, preset, cfg, wall_s)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise RunError(f"{out}: cannot rebuild the report from its CSVs: {e!r}") from None
 
 
 __all__ = [

@@ -24,13 +24,30 @@ import torch
 CHECKPOINT = "checkpoint.pt"
 
 
+class CheckpointError(ValueError):
+    """A checkpoint does not match the files beside it."""
+
+
 class StopRequested(Exception):
     """Raised at a boundary after Ctrl-C (or SIGTERM), once the checkpoint is saved."""
 
 
 def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
-    """Write ``state`` plus the current sizes of ``csvs`` (names in ``out``) atomically."""
-    sizes = {name: (out / name).stat().st_size if (out / name).exists() else 0 for name in csvs}
+    """Write ``state`` plus the current sizes of ``csvs`` (names in ``out``) atomically.
+
+    The CSVs are fsync'ed first, so that the sizes recorded are on disk even after a crash of
+    the machine (a killed process loses nothing that was flushed).
+    """
+    sizes = {}
+    for name in csvs:
+        path = out / name
+        sizes[name] = path.stat().st_size if path.exists() else 0
+        if path.exists():
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
     target = out / CHECKPOINT
     fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{CHECKPOINT}.", suffix=".tmp")
     try:
@@ -57,9 +74,14 @@ def load(out: Path) -> dict[str, Any] | None:
     saved = torch.load(path, weights_only=False)
     for name, size in saved["csv_sizes"].items():
         csv_path = out / name
-        if csv_path.exists():
-            with open(csv_path, "rb+") as f:
-                f.truncate(size)
+        have = csv_path.stat().st_size if csv_path.exists() else 0
+        if have < size:
+            raise CheckpointError(
+                f"{csv_path} holds {have} bytes but the checkpoint recorded {size}: the CSVs "
+                "do not belong to this checkpoint; the run cannot be resumed"
+            )
+        with open(csv_path, "rb+") as f:
+            f.truncate(size)
     state: dict[str, Any] = saved["state"]
     return state
 

@@ -305,7 +305,10 @@ def run_method(
                 val_meta=f"{log.val_meta.mean():.3g}",
             )
         if stop[0]:
-            raise checkpoint.StopRequested
+            raise checkpoint.StopRequested(
+                f"stopped in {method} after epoch {epoch + 1} of {cfg.epochs} (a resumed run "
+                "repeats this method's epochs)"
+            )
     if trainer.meta is not None:
         with torch.no_grad():
             alpha = trainer.meta.policy.mean().cpu().numpy()

@@ -18,7 +18,7 @@ has ended is inactive, exactly as if it ran alone.
 >>> import torch
 >>> shaper = RewardShaper(n_inputs=3, self_index=[0, 1], n_targets=2, batch_size=4,
 ...                       config=ShaperConfig(predictor=PredictorConfig(
-...                           reservoir=ReservoirConfig(n_res=8))), seed=0)
+...                           reservoir=ReservoirConfig(n_res=32))), seed=0)
 >>> shaper.reset()
 >>> out = shaper.shape(torch.zeros(4, 2, 3))
 >>> out.utility.shape

@@ -1,0 +1,116 @@
+"""benchmarks/meta_vs_search.py on a tiny budget: its table, costs and batched grid."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+import torch
+
+from bumarl.dynamics.data import dataset, split_by_episode
+from bumarl.dynamics.meta import weighted_objective
+from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "meta_vs_search.py"
+N_TRANSITIONS = 800  # four lunar episodes: 461 / 175 / 164 transitions after the split
+EPOCHS = 2
+
+
+@pytest.fixture(scope="module")
+def bench() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("meta_vs_search", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_main_tiny_budget(
+    bench: ModuleType, cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "result.json"
+    argv = ["--setting", "H=3", "w_wm=0.5", "--trials", "1", "--epochs", str(EPOCHS)]
+    argv += ["--n-transitions", str(N_TRANSITIONS), "--out", str(out)]
+    result = bench.main(argv)
+
+    assert (cache / "data" / f"lunar-seed0-n{N_TRANSITIONS}.npz").is_file()
+    assert [r["setting"] for r in result["results"]] == ["H=3", "w_wm=0.5"]
+    expected = {
+        "SPMO+MO": 2 * EPOCHS,
+        "IDMO+MO": 2 * EPOCHS,
+        "Grid SPMO (val-selected)": 11 * EPOCHS,
+        "Grid SPMO (oracle, test-selected)": 11 * EPOCHS,
+        "TPE SPMO (val-selected)": 11 * EPOCHS,
+    }
+    printed = capsys.readouterr().out
+    for r in result["results"]:
+        rows = r["rows"]
+        assert {row["method"]: row["cost"] for row in rows} == expected
+        assert [row["method"] for row in rows] == list(expected)
+        for row in rows:
+            assert row["test"][0] > 0 and row["wall_s"] >= 0
+        grid, tpe = r["grid"], r["tpe"]
+        assert len(grid["test"]) == 11 and len(tpe["trials"][0]) == 11
+        # Selection by validation, the oracle by test; the gap reference is the grid's pick.
+        val = [v[0] for v in grid["val"]]
+        test = [v[0] for v in grid["test"]]
+        assert grid["selected"]["alpha"] == [bench.GRID[val.index(min(val))]]
+        assert grid["oracle"]["test"] == [min(test)]
+        assert rows[2]["gap"][0] == 0.0
+        assert rows[3]["test"][0] <= rows[2]["test"][0]
+        trials = tpe["trials"][0]
+        assert tpe["selected"]["val"] == [min(t["val"] for t in trials)]
+        assert all(0.0 <= t["alpha"] <= 1.0 for t in trials)
+        assert all(0.0 < a < 1.0 for a in r["mo"]["SPMO+MO"]["alpha"])
+    for where in ("lunar H=3", "lunar w_wm=0.5"):
+        table = result["tables"][where]
+        assert table in printed
+        for method in expected:
+            assert f"| {method} |" in table
+    saved = json.loads(out.read_text())
+    assert saved["tables"] == result["tables"]
+    assert saved["args"]["setting"] == ["H=3", "w_wm=0.5"]
+
+
+def test_setting_parsing(bench: ModuleType) -> None:
+    args = bench.parse_args(["--setting", "H=10"])
+    experiment, cfg = bench.experiment_config("H=10", args)
+    assert cfg.horizons == (10,) and bench.setting_label(experiment, cfg) == "H=10"
+    experiment, cfg = bench.experiment_config("w_wm=0.5", args)
+    assert cfg.w_wm == (0.5,) and bench.setting_label(experiment, cfg) == "w_wm=0.5"
+    assert bench.parse_args([]).setting == ["H=10"]
+    for bad in ("H10", "alpha=0.5", "w_wm=2"):
+        with pytest.raises(ValueError):
+            bench.experiment_config(bad, args)
+
+
+def test_batched_grid_equals_separate_fixed_alpha_runs(bench: ModuleType, cache: Path) -> None:
+    """Slot s of seed t in the batch is the unbatched fixed-alpha run of seed t at alphas[s]."""
+    split = split_by_episode(dataset("lunar", n_transitions=N_TRANSITIONS)["lander"])
+    train = [torch.as_tensor(x) for x in (split.train.obs, split.train.act, split.train.next_obs)]
+    val = [torch.as_tensor(x) for x in (split.val.obs, split.val.act, split.val.next_obs)]
+    objective = weighted_objective(val, 0.5)
+    config = TrainerConfig(loss="spmo", hidden=(16, 16))
+    grid = (0.0, 0.3, 1.0)
+    alphas = torch.tensor(grid, dtype=torch.float64).unsqueeze(1).expand(-1, 2)
+    cpu = torch.device("cpu")
+    batched = bench.FixedAlphaTrainer(train, objective, config, alphas, seed=5, device=cpu)
+    assert batched.model.n_models == 6
+    batched.fit(EPOCHS)
+    scores = batched.scores(objective)
+    for s, alpha in enumerate(grid):
+        single = ModelTrainer(train, objective, replace(config, alpha=alpha), n_trials=2, seed=5)
+        single.train(EPOCHS)
+        torch.testing.assert_close(scores[s], single.evaluate(objective), rtol=1e-4, atol=1e-5)
