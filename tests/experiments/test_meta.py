@@ -274,3 +274,16 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert not below_mean.holds and below_mean.value > 0.05  # 1.15 vs 1.20 over 4 trials
     alpha = claims["H10_alpha_above_half[adversary_0]"]
     assert alpha.value == pytest.approx(0.8) and alpha.holds
+
+
+def test_same_seed_same_bytes_different_seed_different(tmp_path: Path) -> None:
+    exp = get_experiment("meta-longterm")
+    overrides = ["epochs=2", "n_transitions=1500", "horizons=1", "methods=SPMO+MO,Mean"]
+    runs = {}
+    for name, seed in [("a", 0), ("b", 0), ("c", 1)]:
+        cfg = resolve_config(exp, "quick", trials=1, seed=seed, overrides=overrides)
+        (tmp_path / name).mkdir()
+        exp.run(cfg, tmp_path / name, False, False)
+        runs[name] = [(tmp_path / name / f).read_bytes() for f in ("epochs.csv", "scores.csv")]
+    assert runs["a"] == runs["b"]
+    assert runs["a"][0] != runs["c"][0]
