@@ -115,3 +115,30 @@ def test_a_stopped_run_can_be_reported_and_still_resumed(reference, tmp_path, ca
     for name in CSVS:
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     assert "(partial)" not in (out / "report.md").read_text()
+
+
+def test_a_write_error_says_so_and_keeps_the_last_checkpoint(
+    reference, tmp_path, capsys, monkeypatch
+):
+    import errno
+
+    from bumarl.analysis import tables
+
+    out = tmp_path / "run"
+    real_extend, calls = tables.CsvAppender.extend, [0]
+
+    def full_disk(self, rows):
+        calls[0] += 1
+        if calls[0] > 10:  # past the first checkpoint (every 2 episodes, 2 CSVs per episode)
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.path))
+        real_extend(self, rows)
+
+    monkeypatch.setattr(tables.CsvAppender, "extend", full_disk)
+    assert main(["run", "ball", *TINY, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "error writing results: [Errno 28] No space left on device" in err
+    assert f"the last checkpoint is intact: {out / 'checkpoint.pt'}" in err
+    monkeypatch.setattr(tables.CsvAppender, "extend", real_extend)
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    for name in CSVS:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
