@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 
 import pytest
 import torch
@@ -119,3 +121,58 @@ def test_per_trial_training_data_and_invalid_settings() -> None:
     with pytest.raises(ValueError, match="train_data"):
         ModelTrainer(data, objective, TrainerConfig(), n_trials=3)
     assert math.isclose(TrainerConfig().beta, 1e-4)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        TrainerConfig(loss="spmo", alpha=0.3, **TINY),
+        TrainerConfig(
+            loss="idmo",
+            meta_optimize=True,
+            meta=MetaConfig(n_alpha_samples=2, normalize_dl=True, lr=1e-2),
+            **TINY,
+        ),
+    ],
+    ids=["fixed", "meta"],
+)
+def test_state_dict_round_trip_continues_the_same_run(config: TrainerConfig) -> None:
+    train, val = _linear_gaussian(200), _linear_gaussian(60, seed=1)
+    objective = weighted_objective(val, 0.5)
+
+    def build() -> ModelTrainer:
+        return ModelTrainer(train, objective, config, 2, seed=3, dtype=torch.float64)
+
+    whole = build()
+    whole.train(2)
+    # Through torch.save, as a checkpoint is.
+    buffer = io.BytesIO()
+    torch.save(whole.state_dict(), buffer)
+    buffer.seek(0)
+    resumed = build()
+    resumed.load_state_dict(torch.load(buffer, weights_only=False))
+    assert resumed.epochs_done == 2
+    logs_whole, logs_resumed = whole.train(2), resumed.train(2)
+    for log_w, log_r in zip(logs_whole, logs_resumed, strict=True):
+        for name in EpochLog.__dataclass_fields__:
+            assert torch.equal(
+                getattr(log_w, name).nan_to_num(-1.0), getattr(log_r, name).nan_to_num(-1.0)
+            ), name
+    for (name, p_w), p_r in zip(
+        whole.model.state_dict().items(), resumed.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(p_w, p_r), name
+    if whole.meta is not None and resumed.meta is not None:
+        for p_w, p_r in zip(
+            whole.meta.policy.parameters(), resumed.meta.policy.parameters(), strict=True
+        ):
+            assert torch.equal(p_w, p_r)
+        assert whole.meta.dl_steps == resumed.meta.dl_steps == 4
+    # A trainer that was not restored draws differently.
+    fresh = build()
+    assert not torch.equal(fresh.train(1)[0].val_meta, logs_whole[0].val_meta)
+    with pytest.raises(ValueError, match="meta_optimize"):
+        other = replace(config, meta_optimize=not config.meta_optimize, loss="idmo")
+        ModelTrainer(train, objective, other, 2, seed=3, dtype=torch.float64).load_state_dict(
+            whole.state_dict()
+        )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ from bumarl.analysis.tables import read_csv, write_csv
 from bumarl.cli import main
 from bumarl.dynamics.meta import longterm_objective, weighted_objective
 from bumarl.dynamics.model import GaussianDynamicsModel
+from bumarl.dynamics.trainer import EpochLog, ModelTrainer
 from bumarl.experiments import checkpoint, meta
 from bumarl.experiments.base import get_experiment, resolve_config
 from bumarl.experiments.meta import (
@@ -112,16 +115,72 @@ def test_interrupted_run_resumes_to_the_same_csvs(
 
     original, calls = meta.run_method, []
 
-    def ctrl_c_in_second_method(*args: object) -> list[list[object]]:
+    def ctrl_c_in_second_method(*args: object, **kwargs: object) -> list[list[object]]:
         # As if Ctrl-C came during the second method's first epoch.
         calls.append(args)
-        return original(*args[:-1], [len(calls) == 2])  # type: ignore[arg-type]
+        return original(*args[:-1], [len(calls) == 2], **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(meta, "run_method", ctrl_c_in_second_method)
-    with pytest.raises(checkpoint.StopRequested):
+    with pytest.raises(checkpoint.StopRequested, match="resume"):
         exp.run(cfg, part, False, False)
     assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
     monkeypatch.setattr(meta, "run_method", original)
+    exp.run(cfg, part, False, True)
+    for name in ("epochs.csv", "scores.csv"):
+        assert (part / name).read_bytes() == (whole / name).read_bytes(), name
+
+
+class _Killed(Exception):
+    """Stands in for SIGKILL: the run ends at once, with no checkpoint of its own."""
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "kill"])
+def test_run_stopped_in_the_middle_of_a_method_resumes_to_the_same_csvs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, how: str
+) -> None:
+    # ctrl-c: the stop flag is set during epoch 2 of 4 of the second method (checkpoints every
+    # epoch). kill: the run dies in epoch 4 of 4, after a checkpoint at epoch 2 and epoch 3's
+    # rows, which the resumed run must drop and write again.
+    exp = get_experiment("meta-weighted")
+    every = 1 if how == "ctrl-c" else 2
+    overrides = ["epochs=4", f"checkpoint_every={every}", "n_transitions=1500", "w_wm=0,1"]
+    cfg = resolve_config(exp, "quick", trials=1, overrides=overrides)
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    whole.mkdir()
+    part.mkdir()
+    exp.run(cfg, whole, False, False)
+
+    flag = [False]
+    built: list[ModelTrainer] = []
+
+    class Interrupted(ModelTrainer):
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+            built.append(self)
+
+        def run_epoch(self) -> EpochLog:
+            if how == "kill" and len(built) == 2 and self.epochs_done == 3:
+                raise _Killed
+            log = super().run_epoch()
+            if how == "ctrl-c" and len(built) == 2 and self.epochs_done == 2:
+                flag[0] = True
+            return log
+
+    @contextmanager
+    def fake_interrupt() -> Iterator[list[bool]]:
+        yield flag
+
+    with monkeypatch.context() as m:
+        m.setattr(meta, "ModelTrainer", Interrupted)
+        m.setattr(checkpoint, "stop_on_interrupt", fake_interrupt)
+        with pytest.raises(_Killed if how == "kill" else checkpoint.StopRequested):
+            exp.run(cfg, part, False, False)
+    saved = torch.load(part / checkpoint.CHECKPOINT, weights_only=False)["state"]
+    assert saved["units"] == 1 and saved["partial"]["epoch"] == 2
+    assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
+    if how == "kill":
+        with open(part / "epochs.csv", "a") as f:
+            f.write("IDMO+MO,w_wm=0,0,3,0.5")  # a row cut short by the kill
     exp.run(cfg, part, False, True)
     for name in ("epochs.csv", "scores.csv"):
         assert (part / name).read_bytes() == (whole / name).read_bytes(), name

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -325,6 +326,36 @@ class TwinMetaOptimizer:
             winner_rows=winner_rows,
             train_stats=train_stats[winner_rows.to(train_stats.device)],
         )
+
+    def state_dict(self) -> dict[str, Any]:
+        """The meta-policy, its t-Adam state, the alpha generators and the running RMS of dL.
+
+        The model and its optimiser belong to the caller (:class:`ModelTrainer` saves them).
+        """
+        return {
+            "policy": self.policy.state_dict(),
+            "meta_optimizer": self.meta_optimizer.state_dict(),
+            "generators": None
+            if self.generators is None
+            else [g.get_state() for g in self.generators],
+            "dl_sq": self.dl_sq.clone(),
+            "dl_steps": self.dl_steps,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into an optimiser built with the same arguments."""
+        self.policy.load_state_dict(state["policy"])
+        self.meta_optimizer.load_state_dict(state["meta_optimizer"])
+        states = state["generators"]
+        if (states is None) != (self.generators is None):
+            raise ValueError("the state's alpha generators do not match this optimiser's")
+        if self.generators is not None:
+            if len(states) != len(self.generators):
+                raise ValueError(f"need {len(self.generators)} generator states, got {len(states)}")
+            for g, s in zip(self.generators, states, strict=True):
+                g.set_state(s.clone())  # a view of stacked states crashes set_state
+        self.dl_sq.copy_(state["dl_sq"])
+        self.dl_steps = int(state["dl_steps"])
 
     def _scaled(self, delta: Tensor) -> Tensor:
         """``dL`` as used in J: unchanged, or divided by its bias-corrected running RMS."""

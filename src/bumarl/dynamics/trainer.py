@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -165,6 +166,7 @@ class ModelTrainer:
             self.model.parameters(), lr=config.lr, k_dof=config.k_dof, n_batch_dims=1
         )
         self._order_rng = rng(_STREAM_ORDER)
+        self.epochs_done = 0
         self.meta: TwinMetaOptimizer | None = None
         if config.meta_optimize:
             policy = BetaMetaPolicy(
@@ -222,6 +224,7 @@ class ModelTrainer:
 
     def run_epoch(self) -> EpochLog:
         """Train one epoch (with one meta-step when meta-optimising) and return its log."""
+        self.epochs_done += 1
         dtype, device = self.model.output_layer.weight.dtype, self.rows.device
         if self.meta is not None:
             result = self.meta.epoch(self._train_epoch)
@@ -251,6 +254,33 @@ class ModelTrainer:
     def train(self, n_epochs: int) -> list[EpochLog]:
         """Run ``n_epochs`` epochs; one :class:`EpochLog` per epoch."""
         return [self.run_epoch() for _ in range(n_epochs)]
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that evolves while training, for a checkpoint between epochs.
+
+        The model's parameters and buffers, t-Adam's state, the minibatch-order generators,
+        the epoch counter and, when meta-optimising, the meta-optimiser's state
+        (:meth:`~bumarl.dynamics.meta.TwinMetaOptimizer.state_dict`). The data, the
+        meta-objective and the configuration are not saved: the trainer is rebuilt from them.
+        """
+        return {
+            "epochs_done": self.epochs_done,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "order_rng": self._order_rng.get_state(),
+            "meta": None if self.meta is None else self.meta.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into a trainer built with the same arguments."""
+        if (state["meta"] is None) != (self.meta is None):
+            raise ValueError("the state was saved with a different meta_optimize setting")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._order_rng.set_state(state["order_rng"])
+        if self.meta is not None:
+            self.meta.load_state_dict(state["meta"])
+        self.epochs_done = int(state["epochs_done"])
 
     def evaluate(self, objective: MetaObjective) -> Tensor:
         """Score each trial's model with ``objective`` (e.g. on test data), ``[E]``.

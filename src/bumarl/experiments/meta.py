@@ -30,8 +30,9 @@ in ``meta-longterm``. Agents of ``tag`` differ in their observation size, hence 
 agent. Everything runs in float32 on ``device``; ``cuda`` is checked when the run starts (not in
 the config, so that ``bumarl report`` of a GPU run works on a machine without one).
 
-Checkpoints (:mod:`.checkpoint`) fall between (agent, method) units: a stopped run resumes by
-redoing the unit it was in (see :meth:`_MetaExperiment.run`).
+Checkpoints (:mod:`.checkpoint`) fall every ``checkpoint_every`` epochs inside an (agent, method)
+unit, at Ctrl-C and after each unit: a stopped or killed run resumes from the last one (see
+:meth:`_MetaExperiment.run`).
 
 Outputs (SPEC §6): ``epochs.csv`` (one row per model and epoch; besides the contract's columns,
 ``delta_meta``, the ``dL`` of eq. 3.13) and ``scores.csv`` (one row per model after training):
@@ -138,6 +139,9 @@ class MetaExperimentConfig:
     )
     last_epochs: int = param(
         5, "final epochs averaged for final alpha and losses (§3.5.2.1: five)", low=1
+    )
+    checkpoint_every: int = param(
+        10, "epochs between checkpoints (and at the end of each method)", low=1
     )
     device: str = param(
         "cpu", "torch device (cuda only where torch finds a GPU)", choices=("cpu", "cuda")
@@ -262,6 +266,8 @@ def _epoch_rows(
 
 ObjectiveFactory = Callable[[Transitions, torch.device], MetaObjective]
 """``(data split, device) -> meta-objective`` of the ``E = settings x trials`` layout."""
+SaveUnit = Callable[[dict[str, Any]], None]
+"""Saves a checkpoint of an unfinished unit, ``{"epoch": epochs done, "trainer": state}``."""
 
 
 def run_method(
@@ -274,12 +280,17 @@ def run_method(
     epoch_csv: CsvAppender,
     bar: tqdm | None = None,
     stop: Sequence[bool] = (False,),
+    save: SaveUnit | None = None,
+    resume: dict[str, Any] | None = None,
 ) -> list[list[Any]]:
     """Train ``method`` for every setting and trial as one batch; returns its ``scores.csv`` rows.
 
-    Appends one ``epochs.csv`` row per model and epoch while it trains; raises
-    :class:`~bumarl.experiments.checkpoint.StopRequested` after an epoch once ``stop[0]`` is set
-    (by :func:`~bumarl.experiments.checkpoint.stop_on_interrupt`).
+    Appends one ``epochs.csv`` row per model and epoch while it trains. Every
+    ``cfg.checkpoint_every`` epochs (except after the last, which the caller's end-of-unit
+    checkpoint covers) it calls ``save`` with the epochs done and the trainer's state; once
+    ``stop[0]`` is set (by :func:`~bumarl.experiments.checkpoint.stop_on_interrupt`) it saves
+    after the epoch and raises :class:`~bumarl.experiments.checkpoint.StopRequested`.
+    ``resume``: such a saved state, from which training continues with the next epoch.
     """
     device = torch.device(cfg.device)
     loss, meta_optimize = METHODS[method]
@@ -294,7 +305,11 @@ def run_method(
         seed=seed,
         device=device,
     )
-    for epoch in range(cfg.epochs):
+    if resume is not None:
+        trainer.load_state_dict(resume["trainer"])
+        if trainer.epochs_done != int(resume["epoch"]):
+            raise checkpoint.CheckpointError("the checkpoint's epoch and trainer state disagree")
+    for epoch in range(trainer.epochs_done, cfg.epochs):
         log = trainer.run_epoch()
         epoch_csv.extend(_epoch_rows(method, settings, cfg.trials, epoch, log))
         if bar is not None:
@@ -304,10 +319,18 @@ def run_method(
                 alpha=f"{log.alpha_mean.nanmean():.3f}",
                 val_meta=f"{log.val_meta.mean():.3g}",
             )
+        done = epoch + 1
+        due = done % cfg.checkpoint_every == 0 and done < cfg.epochs
+        if save is not None and (due or stop[0]):
+            save({"epoch": done, "trainer": trainer.state_dict()})
         if stop[0]:
+            how = (
+                "a checkpoint is saved; resume with --resume to continue from the next epoch"
+                if save is not None
+                else "no checkpoint was saved"
+            )
             raise checkpoint.StopRequested(
-                f"stopped in {method} after epoch {epoch + 1} of {cfg.epochs} (a resumed run "
-                "repeats this method's epochs)"
+                f"stopped in {method} after epoch {done} of {cfg.epochs}: {how}"
             )
     if trainer.meta is not None:
         with torch.no_grad():
@@ -451,12 +474,15 @@ class _MetaExperiment(ABC):
         """The meta-objective of every model of the batch, on the data ``part``."""
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
-        """Every (agent, method) in turn; ``resume`` skips those finished before a stop.
+        """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.
 
-        A checkpoint after each (agent, method) records how many are finished and the CSVs'
-        sizes; a resumed run truncates the CSVs to them and redoes the unfinished one, whose
-        seeds do not depend on the others, so it writes the bytes of an uninterrupted run.
-        Ctrl-C stops at the next epoch's end (the unfinished unit's rows are dropped on resume).
+        A checkpoint records how many (agent, method) units are finished, the CSVs' sizes and,
+        inside a unit (every ``checkpoint_every`` epochs and at Ctrl-C), the epochs done and the
+        trainer's state (:meth:`~bumarl.dynamics.trainer.ModelTrainer.state_dict`). A resumed run
+        truncates the CSVs to those sizes, skips the finished units, rebuilds the unfinished
+        unit's trainer (its seeds do not depend on the other units), loads its state and trains
+        on from the next epoch, so it writes the bytes of an uninterrupted run. Ctrl-C stops at
+        the next epoch's end, after saving a checkpoint.
         """
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
@@ -466,6 +492,7 @@ class _MetaExperiment(ABC):
         if saved is None:
             checkpoint.reset_csvs(out, csvs)
         done = 0 if saved is None else int(saved["units"])
+        partial_unit: dict[str, Any] | None = None if saved is None else saved.get("partial")
         agents = load_agents(cfg)
         make = partial(self.objective, cfg)
         units = [(k, agent, m) for k, agent in enumerate(agents) for m in cfg.methods]
@@ -475,7 +502,7 @@ class _MetaExperiment(ABC):
             CsvAppender(out / "scores.csv", SCORE_COLUMNS) as score_csv,
             tqdm(
                 total=len(units) * cfg.epochs,
-                initial=done * cfg.epochs,
+                initial=done * cfg.epochs + (0 if partial_unit is None else partial_unit["epoch"]),
                 desc=self.name,
                 unit="epoch",
                 disable=not progress,
@@ -488,8 +515,22 @@ class _MetaExperiment(ABC):
                 if len(agents) > 1:
                     labels = [f"{s} agent={agent}" for s in labels]
                 seed = derive_seed(cfg.seed, k)
+
+                def save_unit(state: dict[str, Any], units: int = i) -> None:
+                    checkpoint.save(out, {"units": units, "partial": state}, csvs)
+
                 rows = run_method(
-                    cfg, method, agents[agent], labels, make, seed, epoch_csv, bar, stop
+                    cfg,
+                    method,
+                    agents[agent],
+                    labels,
+                    make,
+                    seed,
+                    epoch_csv,
+                    bar,
+                    stop,
+                    save=save_unit,
+                    resume=partial_unit if i == done else None,
                 )
                 score_csv.extend(rows)
                 checkpoint.save(out, {"units": i + 1}, csvs)
