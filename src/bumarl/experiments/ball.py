@@ -430,7 +430,7 @@ class BallExperiment:
         # A few minutes on 2 cores: fewer trials and episodes, a smaller reservoir with a
         # larger learning rate.
         "quick": {
-            "trials": 16,
+            "trials": 32,
             "episodes": 200,
             "shaper": {"predictor": {"reservoir": {"n_res": 200}, "lr": 0.002}},
             "learner": {
