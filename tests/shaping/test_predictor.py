@@ -372,3 +372,24 @@ def test_bad_update_input_names_the_argument() -> None:
 def test_inconsistent_config_is_rejected(cfg: dict[str, float], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         make(**cfg)
+
+
+def test_identical_reward_streams_give_bit_identical_predictions() -> None:
+    """Teammates' rewards are identical; their predictions must be too, to the last bit.
+
+    Otherwise rounding noise, amplified by the streaming SGD, decorrelates them (eq. 2.6).
+    """
+    torch.manual_seed(0)
+    b, g, n = 8, 4, 4
+    cfg = PredictorConfig(reservoir=ReservoirConfig(n_res=120), lr=0.05)
+    p = RewardPredictor(8, n, g, b, cfg, seed=3)
+    ones = torch.ones(b, g, n, dtype=torch.bool)
+    r_prev = torch.zeros(b, g, n)
+    for _ in range(200):
+        cur, _ = p.predict(torch.randn(b, g, 8))
+        p.update(r_prev, ones)
+        c = torch.randn(b, 1, 1) * 0.3
+        r_prev = torch.cat([c, c, -c, -c], -1).expand(b, g, n)
+    assert torch.equal(cur.mu[..., 0], cur.mu[..., 1])
+    assert torch.equal(cur.mu[..., 2], -cur.mu[..., 0])
+    assert torch.equal(cur.sigma[..., 0], cur.sigma[..., 3])

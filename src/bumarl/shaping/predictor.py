@@ -71,8 +71,15 @@ class Prediction(NamedTuple):
 
 
 def _readout(phi: Tensor, head: Tensor) -> Tensor:
-    """Linear readout of feature rows ``phi [R, k, F]`` by ``head [R, O, F]``: ``[R, k, O]``."""
-    return torch.bmm(head, phi.transpose(1, 2)).transpose(1, 2)
+    """Linear readout of feature rows ``phi [R, k, F]`` by ``head [R, O, F]``: ``[R, k, O]``.
+
+    Computed as ``phi @ head^T`` (outputs as the columns of the product): the kernel then
+    treats every output column alike, so two agents with identical rewards (teammates) keep
+    bit-identical predictions. As ``head @ phi^T`` float32 products round identical rows
+    differently, the streaming SGD amplifies that, and the teammates' correlation (eq. 2.6)
+    decays wherever predictions vary little (tests/shaping/test_predictor.py checks this).
+    """
+    return torch.bmm(phi, head.transpose(1, 2))
 
 
 def _inverse_softplus(y: float) -> float:
@@ -118,17 +125,13 @@ class RewardPredictor:
                 bound = 1 / math.sqrt(fan_in + 1)
                 w = torch.rand(fan_in + 1, fan_out, generator=gen, dtype=torch.float64)
                 w = (2 * w - 1) * bound
-                self.hidden.append(w.to(device).expand(rows, -1, -1).clone())
+                self.hidden.append(w.to(dtype=dtype, device=device).expand(rows, -1, -1).clone())
             n_feat = widths[-1]
-        # Readout [R, 2N + 1, features + bias] (outputs mu, pre-sigma, pre-nu), features last so
-        # that products and rank-1 updates run along contiguous memory. Starting from zeros with
-        # biases at the initial scale and nu makes every agent start from the same prediction.
-        # The readout is float64 whatever ``dtype``: float32 batched products round identical
-        # rows differently, the streaming SGD amplifies that, and two agents with identical
-        # rewards (teammates) would get visibly different predictions, which corrupts their
-        # correlation (eq. 2.6) wherever the predictions vary little over the window.
+        # Readout [R, 2N + 1, features + bias] (outputs mu, pre-sigma, pre-nu): features last so
+        # that the rank-1 update runs along contiguous memory. Starting from zeros with biases at
+        # the initial scale and nu makes every agent start from the same prediction.
         self.out_dtype = dtype
-        head = torch.zeros(rows, 2 * n_targets + 1, n_feat + 1, dtype=torch.float64, device=device)
+        head = torch.zeros(rows, 2 * n_targets + 1, n_feat + 1, dtype=dtype, device=device)
         head[:, n_targets : 2 * n_targets, -1] = _inverse_softplus(
             config.sigma_init - config.sigma_min
         )
@@ -181,13 +184,13 @@ class RewardPredictor:
             )
         if not bool(torch.isfinite(x).all()):
             raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
-        x_rows = x.reshape(-1, 1, x.shape[-1]).double()
+        x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.out_dtype)
         self._x_prev, self._x = self._x, x_rows
         if self.reservoir is None:
             out = _readout(self._features(x_rows, self.params), self.head)[:, 0]
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return self._distribution(out), self._distribution(out_old[:, 0])
-        h = self.reservoir.step(x).reshape(-1, 1, self.reservoir.n_features).double()
+        h = self.reservoir.step(x).reshape(-1, 1, self.reservoir.n_features)
         if self.config.normalize_features:
             h = h * self._feature_scale
         self._phi_prev, self._phi = self._phi, F.pad(h, (0, 1), value=1.0)
@@ -207,10 +210,10 @@ class RewardPredictor:
 
     # -- learning ------------------------------------------------------------------------------
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
-        """Per-row NLL (eq. 2.2) of float64 readout outputs ``[R, 2N + 1]``."""
+        """Per-row NLL (eq. 2.2) of readout outputs ``[R, 2N + 1]``."""
         n = self.n_targets
         sigma = F.softplus(out[:, n : 2 * n]) + self.config.sigma_min
-        r = r_prev.reshape(-1, n).double()
+        r = r_prev.reshape(-1, n).to(out.dtype)
         return student_t_nll(r, out[:, :n], sigma, self._nu(out), mask.reshape(-1, n))
 
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
