@@ -346,3 +346,14 @@ def test_same_seed_same_bytes_different_seed_different(tmp_path: Path) -> None:
         runs[name] = [(tmp_path / name / f).read_bytes() for f in ("epochs.csv", "scores.csv")]
     assert runs["a"] == runs["b"]
     assert runs["a"][0] != runs["c"][0]
+
+
+def test_cuda_without_a_gpu_is_refused_before_anything_is_written(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    out = tmp_path / "never"
+    assert main(["run", "meta-weighted", "--set", "device=cuda", "--out", str(out)]) == 2
+    assert "device='cuda' but torch finds no GPU" in capsys.readouterr().err
+    assert not out.exists()

@@ -162,6 +162,9 @@ def run(
     exp: Experiment, preset: str, cfg: Any, out: Path, *, force: bool = False, progress: bool = True
 ) -> Path:
     """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
+    check = getattr(exp, "check", None)
+    if check is not None:  # machine-dependent checks, before anything is written
+        check(cfg)
     _prepare_out(out, force)
     write_config(out, exp, preset, cfg)
     return _execute(exp, preset, cfg, out, progress, resume=False)

@@ -473,6 +473,11 @@ class _MetaExperiment(ABC):
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
 
+    def check(self, cfg: Any) -> None:
+        """What the config alone cannot know: whether this machine has the device it names."""
+        if cfg.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
+
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
         """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.
 
@@ -484,8 +489,7 @@ class _MetaExperiment(ABC):
         on from the next epoch, so it writes the bytes of an uninterrupted run. Ctrl-C stops at
         the next epoch's end, after saving a checkpoint.
         """
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
+        self.check(cfg)
         torch.set_num_threads(cfg.threads)
         csvs = ["epochs.csv", "scores.csv"]
         saved = checkpoint.load(out) if resume else None

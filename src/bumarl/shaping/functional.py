@@ -253,6 +253,25 @@ def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
     return torch.where(eye, torch.ones_like(zeta), zeta)
 
 
+def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
+    """DerSimonian-Laird between-agent variance ``tau2 [B]`` of values ``y`` with variances ``v``.
+
+    ``tau2 = max(0, (Q - (N - 1)) / (sum(w) - sum(w^2) / sum(w)))`` with ``w = 1 / v`` and
+    ``Q = sum(w (y - y_fe)^2)`` around the fixed-effect mean (eq. 2.8 as corrected in SPEC §5
+    item 3). The denominator is formed as ``sum_j w_j sum_{k != j} w_k / sum(w)`` to avoid
+    cancellation when one weight dominates; it is 0 for ``N = 1``, where ``tau2 = 0``.
+    """
+    n_agents = y.shape[-1]
+    w = 1.0 / v
+    s1 = w.sum(-1)
+    y_fe = (w * y).sum(-1) / s1
+    q = (w * (y - y_fe.unsqueeze(-1)).square()).sum(-1)
+    off = 1.0 - torch.eye(n_agents, dtype=w.dtype, device=w.device)
+    c = (w * (w @ off)).sum(-1) / s1
+    safe_c = torch.where(c > 0, c, torch.ones_like(c))
+    return torch.where(c > 0, ((q - (n_agents - 1)) / safe_c).clamp_min(0.0), torch.zeros_like(c))
+
+
 def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) -> Tensor:
     """Random-effects pooling of the interest-weighted predicted rewards (eq. 2.8, SPEC §1 iv).
 
@@ -264,9 +283,8 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
         u    = sum(w* y) / sum(w*),  w* = 1 / (v + tau2)
 
     The printed eq. 2.8 centres ``Q`` on the unweighted mean and does not truncate; this is the
-    standard estimator (SPEC §5 item 3). The exploration bonus is added by the caller. The
-    denominator ``sum(w) - sum(w^2)/sum(w)`` is formed as ``sum_j w_j sum_{k != j} w_k / sum(w)``
-    to avoid cancellation when one weight dominates; it is 0 for ``N = 1``, where ``tau2 = 0``.
+    standard estimator (SPEC §5 item 3), :func:`random_effects_tau2`. The exploration bonus is
+    added by the caller.
 
     Args:
         mu, sigma: predicted reward locations and scales ``[B, N]``. nu: ``[B]``, > 2.
@@ -278,18 +296,8 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("zeta", zeta, tuple(mu.shape))
     _check_finite("zeta", zeta)
-    n_agents = mu.shape[-1]
     v = sigma.square() * (nu / (nu - 2)).unsqueeze(-1)
-    w = 1.0 / v
     y = zeta * mu
-    s1 = w.sum(-1)
-    y_fe = (w * y).sum(-1) / s1
-    q = (w * (y - y_fe.unsqueeze(-1)).square()).sum(-1)
-    # s1 - w_j suffers cancellation when w_j dominates; sum the other weights directly instead.
-    off = 1.0 - torch.eye(n_agents, dtype=w.dtype, device=w.device)
-    others = w @ off
-    c = (w * others).sum(-1) / s1
-    safe_c = torch.where(c > 0, c, torch.ones_like(c))
-    tau2 = torch.where(c > 0, ((q - (n_agents - 1)) / safe_c).clamp_min(0.0), torch.zeros_like(c))
+    tau2 = random_effects_tau2(v, y)
     w_star = 1.0 / (v + tau2.unsqueeze(-1))
     return (w_star * y).sum(-1) / w_star.sum(-1)
