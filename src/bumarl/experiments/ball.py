@@ -431,7 +431,7 @@ class BallExperiment:
         # larger learning rate.
         "quick": {
             "trials": 32,
-            "episodes": 200,
+            "episodes": 400,
             "shaper": {"predictor": {"reservoir": {"n_res": 200}, "lr": 0.002}},
             "learner": {
                 "reservoir": {"n_res": 200},
