@@ -17,19 +17,9 @@ import time
 
 import torch
 
+from _common import matmul_rate
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
-
-
-def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
-    """Multiply-adds per second of a reservoir-shaped batched GEMM."""
-    h, w = torch.randn(groups, batch, n_res), torch.randn(groups, n_res, n_res)
-    for _ in range(3):
-        torch.bmm(h, w)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        torch.bmm(h, w)
-    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
 
 
 def measure(batch: int, episodes: int, n_res: int) -> dict[str, float]:

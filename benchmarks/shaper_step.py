@@ -16,22 +16,11 @@ import time
 
 import torch
 
+from _common import matmul_rate
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
-
-
-def matmul_rate(batch: int, n_res: int, groups: int, repeats: int) -> float:
-    """Multiply-adds per second of the reservoir-shaped batched GEMM."""
-    h = torch.randn(groups, batch, n_res)
-    w = torch.randn(groups, n_res, n_res)
-    for _ in range(5):
-        torch.bmm(h, w)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        torch.bmm(h, w)
-    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
 
 
 def main() -> None:

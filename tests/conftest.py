@@ -1,7 +1,26 @@
 """Shared test set-up."""
 
+import importlib.util
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
 import torch
 
 # The tests run many tiny tensor operations, for which a second intra-op thread costs more
 # than it gives (and oversubscribes a 2-core CI machine).
 torch.set_num_threads(1)
+
+CHECKER = Path(__file__).resolve().parents[2] / "shared" / "check_results.py"
+
+
+@pytest.fixture(scope="session")
+def contract_problems() -> Callable[[Path], list[str]]:
+    """``../shared/check_results.py``'s ``check(out)``: the problems of a run folder."""
+    if not CHECKER.is_file():
+        pytest.skip("../shared/check_results.py is not present")
+    spec = importlib.util.spec_from_file_location("check_results", CHECKER)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.check

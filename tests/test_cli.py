@@ -1,27 +1,12 @@
 """Smoke tests of every CLI command on tiny budgets (the results contract is checked too)."""
 
-import importlib.util
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from bumarl.cli import main
-
-CHECKER = Path(__file__).resolve().parents[2] / "shared" / "check_results.py"
-
-
-def _contract_problems(out: Path) -> list[str]:
-    if not CHECKER.is_file():
-        pytest.skip("../shared/check_results.py is not present")
-    spec = importlib.util.spec_from_file_location("check_results", CHECKER)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.check(out)
-
 
 TINY = ["--trials", "2", "--episodes", "3", "--no-progress", "--set", "env.max_steps=30"]
 
@@ -42,11 +27,11 @@ def test_config_prints_every_field_with_help(capsys):
     assert "shaper.interests.t_max = 100" in out and "learner.gamma" in out
 
 
-def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys):
+def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, contract_problems):
     out = tmp_path / "run"
     assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0
     assert f"report: {out / 'report.md'}" in capsys.readouterr().out
-    assert _contract_problems(out) == []
+    assert contract_problems(out) == []
     summary = json.loads((out / "summary.json").read_text())
     assert [c["id"] for c in summary["claims"]] == ["C1", "C2", "C3", "C4"]
     rows = (out / "episodes.csv").read_text().splitlines()
@@ -55,7 +40,7 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys):
     for f in [out / "summary.json", out / "report.md", *(out / "figures").glob("*.png")]:
         f.unlink()
     assert main(["report", str(out)]) == 0
-    assert _contract_problems(out) == []
+    assert contract_problems(out) == []
     assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
 
 

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -30,7 +29,6 @@ from bumarl.experiments.meta import (
     weighted_claims,
 )
 
-CHECKER = Path(__file__).resolve().parents[3] / "shared" / "check_results.py"
 # Tiny budget: a few hundred transitions (generated in well under a second), 2 epochs.
 TINY = ["--trials", "2", "--no-progress", "--set", "epochs=2", "--set", "last_epochs=1"]
 
@@ -41,33 +39,23 @@ def _data_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "cache"))
 
 
-def _contract_problems(out: Path) -> list[str]:
-    if not CHECKER.is_file():
-        pytest.skip("../shared/check_results.py is not present")
-    spec = importlib.util.spec_from_file_location("check_results", CHECKER)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.check(out)
-
-
-def _run_and_rebuild(args: list[str], out: Path) -> dict:
+def _run_and_rebuild(args: list[str], out: Path, contract_problems: Callable) -> dict:
     """Run, check the contract, delete the derived files and rebuild them with ``report``."""
     assert main(["run", *args, *TINY, "--out", str(out)]) == 0
-    assert _contract_problems(out) == []
+    assert contract_problems(out) == []
     summary = json.loads((out / "summary.json").read_text())
     for f in [out / "summary.json", out / "report.md", *(out / "figures").glob("*.png")]:
         f.unlink()
     assert main(["report", str(out)]) == 0
-    assert _contract_problems(out) == []
+    assert contract_problems(out) == []
     assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
     return summary
 
 
-def test_meta_weighted_smoke(tmp_path: Path) -> None:
+def test_meta_weighted_smoke(tmp_path: Path, contract_problems: Callable) -> None:
     out = tmp_path / "run"
     args = ["meta-weighted", "--set", "n_transitions=1500", "--set", "w_wm=0,0.5,1"]
-    summary = _run_and_rebuild(args, out)
+    summary = _run_and_rebuild(args, out, contract_problems)
     epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
     assert list(epochs) == EPOCH_COLUMNS and list(scores) == SCORE_COLUMNS
     assert len(epochs["epoch"]) == 2 * 3 * 2 * 2  # methods x settings x trials x epochs
@@ -88,10 +76,12 @@ def test_meta_weighted_smoke(tmp_path: Path) -> None:
     assert bool((scores["test_nll_max"] >= scores["test_nll_mean"]).all())
 
 
-def test_meta_longterm_smoke_on_tag_has_one_setting_per_agent(tmp_path: Path) -> None:
+def test_meta_longterm_smoke_on_tag_has_one_setting_per_agent(
+    tmp_path: Path, contract_problems: Callable
+) -> None:
     out = tmp_path / "run"
     args = ["meta-longterm", "--set", "data=tag", "--set", "n_transitions=400"]
-    summary = _run_and_rebuild(args, out)
+    summary = _run_and_rebuild(args, out, contract_problems)
     scores = read_csv(out / "scores.csv")
     agents = ["adversary_0", "adversary_1", "adversary_2", "agent_0"]
     assert set(scores["setting"]) == {f"H={h} agent={a}" for h in (1, 10) for a in agents}
