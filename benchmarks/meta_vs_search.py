@@ -128,8 +128,8 @@ class FixedAlphaTrainer(ModelTrainer):
     dropped), so that every slot of seed ``t`` starts from seed ``t``'s weights and follows seed
     ``t``'s minibatch order, exactly as trial ``t`` of an unbatched fixed-alpha
     :class:`ModelTrainer` (``tests/test_meta_vs_search.py`` checks this). Training is
-    :meth:`ModelTrainer._train_epoch` with per-row alphas, which the fixed-alpha mode of the
-    trainer does not take (its ``config.alpha`` is one float for all rows).
+    :meth:`ModelTrainer.train_epoch` with one alpha per row (the fixed-alpha mode's
+    ``config.alpha`` is one float for all rows).
     """
 
     def __init__(
@@ -158,7 +158,7 @@ class FixedAlphaTrainer(ModelTrainer):
     def fit(self, n_epochs: int) -> None:
         """Train every row for ``n_epochs`` epochs (no per-epoch validation: only the end's)."""
         for _ in range(n_epochs):
-            self._train_epoch(self.alpha_rows)
+            self.train_epoch(self.alpha_rows)
 
     def scores(self, objective: MetaObjective) -> Tensor:
         """``objective`` of every row after training, ``[S, T]``."""

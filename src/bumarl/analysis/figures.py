@@ -25,7 +25,7 @@ from matplotlib.image import AxesImage
 from matplotlib.ticker import MaxNLocator
 
 from bumarl.analysis.stats import mean_ci
-from bumarl.analysis.tables import Table, atomic_open, read_csv
+from bumarl.analysis.tables import Table, atomic_open, ordered_values, read_csv
 
 SMOOTH_EPISODES = 10
 """Window of the trailing moving average applied to each trial's learning curve."""
@@ -43,8 +43,7 @@ def _conditions(table: Table) -> tuple[list[str], np.ndarray]:
     As strings, because a condition column of numbers alone is read back as floats.
     """
     column = table["condition"].astype(str)
-    names, first = np.unique(column, return_index=True)
-    return [str(c) for c in names[np.argsort(first)]], column
+    return ordered_values(column), column
 
 
 def _panel(k: int) -> str:

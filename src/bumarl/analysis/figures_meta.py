@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
 from bumarl.analysis.stats import mean_ci
-from bumarl.analysis.tables import Table, atomic_open
+from bumarl.analysis.tables import Table, atomic_open, ordered_values, per_trial_mean
 
 # One colour per method across every figure.
 _COLOURS = {"SPMO+MO": "C3", "IDMO+MO": "C0", "Mean": "C2", "Worst": "C7"}
@@ -43,21 +43,15 @@ def parse_setting(label: str) -> dict[str, str]:
     return dict(token.split("=", 1) for token in label.split())
 
 
-def _ordered(column: np.ndarray) -> list[str]:
-    """Distinct values of a column as strings, in order of first appearance."""
-    names, first = np.unique(column.astype(str), return_index=True)
-    return [str(n) for n in names[np.argsort(first)]]
-
-
 def methods(table: Table) -> list[str]:
     """The methods of a table in the order they were run."""
-    return _ordered(table["method"])
+    return ordered_values(table["method"])
 
 
 def settings_by_agent(table: Table) -> dict[str, list[str]]:
     """Setting labels grouped by agent (``""`` on single-agent data), in order of appearance."""
     groups: dict[str, list[str]] = {}
-    for s in _ordered(table["setting"]):
+    for s in ordered_values(table["setting"]):
         groups.setdefault(parse_setting(s).get("agent", ""), []).append(s)
     return groups
 
@@ -72,10 +66,7 @@ def per_trial(
     sel = (table["method"].astype(str) == method) & (table["setting"].astype(str) == setting)
     if rows is not None:
         sel &= rows
-    trials = table["trial"][sel].astype(int)
-    sums = np.bincount(trials, weights=table[column][sel])
-    counts = np.bincount(trials)
-    return sums[counts > 0] / counts[counts > 0]
+    return per_trial_mean(table, column, sel)
 
 
 def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:

@@ -199,3 +199,20 @@ class CsvAppender:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def ordered_values(column: np.ndarray) -> list[str]:
+    """Distinct values of a column as strings, in order of first appearance.
+
+    As strings, because a column of numbers alone is read back as floats.
+    """
+    names, first = np.unique(column.astype(str), return_index=True)
+    return [str(n) for n in names[np.argsort(first)]]
+
+
+def per_trial_mean(table: Table, column: str, rows: np.ndarray) -> np.ndarray:
+    """Per trial (in trial order), the mean of ``column`` over the selected ``rows`` (a mask)."""
+    trials = table["trial"][rows].astype(int)
+    sums = np.bincount(trials, weights=table[column][rows])
+    counts = np.bincount(trials)
+    return sums[counts > 0] / counts[counts > 0]

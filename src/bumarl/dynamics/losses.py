@@ -129,13 +129,19 @@ def spmo_loss(l: Tensor, alpha: float | Tensor, beta: float) -> Tensor:  # noqa:
 
 
 def weighted_meta_objective(
-    l_mean: float | Tensor, l_worst: float | Tensor, w_wm: float
+    l_mean: float | Tensor, l_worst: float | Tensor, w_wm: float | Tensor
 ) -> float | Tensor:
     """``(1 - w_wm) * L_mean(D_val) + w_wm * L_worst(D_val)`` (eq. 3.17), w_wm in [0, 1].
 
-    ``l_mean`` and ``l_worst`` are the statistics over the whole validation set (SPEC §2).
+    ``l_mean`` and ``l_worst`` are the statistics over the whole validation set (SPEC §2);
+    ``w_wm`` may be a tensor broadcasting against them (one weight per model of a sweep).
     """
-    if not 0.0 <= w_wm <= 1.0:
+    in_range = (
+        bool(((w_wm >= 0.0) & (w_wm <= 1.0)).all())
+        if isinstance(w_wm, Tensor)
+        else 0.0 <= w_wm <= 1.0
+    )
+    if not in_range:
         raise ValueError(f"w_wm must lie in [0, 1], got {w_wm}")
     for name, value in (("l_mean", l_mean), ("l_worst", l_worst)):
         if isinstance(value, Tensor):

@@ -37,7 +37,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bumarl.config import param
-from bumarl.dynamics.losses import longterm_meta_objective, mean_loss, utopia_shift, worst_loss
+from bumarl.dynamics.losses import (
+    longterm_meta_objective,
+    mean_loss,
+    utopia_shift,
+    weighted_meta_objective,
+    worst_loss,
+)
 from bumarl.dynamics.model import BatchedLinear, GaussianDynamicsModel
 from bumarl.optim.tadam import TAdam
 
@@ -429,8 +435,8 @@ def weighted_objective(
     ``val_data = (obs, act, next_obs)``, each ``[n, dim]`` (shared by all trials) or
     ``[E, n, dim]`` (per trial). The statistics are over the whole validation set, with the
     utopia point of eq. 3.6 taken over that set. ``w_wm`` is a float in [0, 1] or a tensor
-    ``[E]`` (one per trial, for a vectorised ``w_wm`` sweep; ``losses.weighted_meta_objective``
-    takes a scalar only, hence the formula here). ``chunk_size`` transitions are scored at a time.
+    ``[E]`` (one per trial, for a vectorised ``w_wm`` sweep). ``chunk_size`` transitions are
+    scored at a time.
     """
     obs, act, next_obs = val_data
     w = torch.as_tensor(w_wm, dtype=torch.float64)
@@ -443,7 +449,9 @@ def weighted_objective(
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741
             l_mean, l_worst = mean_loss(l), worst_loss(l)
             w_rows = (w if w.dim() == 0 else w.to(rows.device)[rows]).to(l.dtype)
-            return (1.0 - w_rows) * l_mean + w_rows * l_worst
+            out = weighted_meta_objective(l_mean, l_worst, w_rows)
+            assert isinstance(out, Tensor)
+            return out
 
     return objective
 

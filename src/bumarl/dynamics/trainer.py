@@ -196,8 +196,11 @@ class ModelTrainer:
             return idmo_loss(l, alpha)
         return spmo_loss(l, alpha, self.config.beta)
 
-    def _train_epoch(self, alpha_rows: Tensor) -> Tensor:
+    def train_epoch(self, alpha_rows: Tensor) -> Tensor:
         """One pass over the training set for every row; ``[R, 2]`` epoch-mean L_mean, L_worst.
+
+        ``alpha_rows [R]`` is each row's alpha (e.g. a grid of alphas in one batch). Unlike
+        :meth:`run_epoch` it neither logs nor counts the epoch.
 
         Rows are independent: the per-row losses are summed before ``backward``, so each row's
         parameters receive only their own gradient, and t-Adam is per row (``n_batch_dims=1``).
@@ -227,7 +230,7 @@ class ModelTrainer:
         self.epochs_done += 1
         dtype, device = self.model.output_layer.weight.dtype, self.rows.device
         if self.meta is not None:
-            result = self.meta.epoch(self._train_epoch)
+            result = self.meta.epoch(self.train_epoch)
             return EpochLog(
                 alpha_mean=result.alpha_mean,
                 alpha_sample=result.alpha_sample,
@@ -239,7 +242,7 @@ class ModelTrainer:
         fixed = self.config.alpha if self.config.loss in ("idmo", "spmo") else math.nan
         alpha = torch.full((self.n_trials,), fixed, dtype=dtype, device=device)
         # mean and worst ignore alpha; the NaN is only the log's "not defined".
-        stats = self._train_epoch(alpha.nan_to_num(0.0))
+        stats = self.train_epoch(alpha.nan_to_num(0.0))
         with torch.no_grad():
             val_meta = self.meta_objective(self.model, self.rows)
         return EpochLog(

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
 from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_ttest, welch_ttest
-from bumarl.analysis.tables import CsvAppender, Table, read_csv
+from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
 from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.config import ConfigError, param
 from bumarl.envs.ball import BallConfig, BallGame
@@ -333,10 +333,7 @@ def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: 
         & np.isin(table["agent"], agents)
         & np.isin(table["episode"], eps)
     )
-    trials = table["trial"][sel].astype(int)
-    sums = np.bincount(trials, weights=table[col][sel])
-    counts = np.bincount(trials)
-    return sums[counts > 0] / counts[counts > 0]
+    return per_trial_mean(table, col, sel)
 
 
 def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
