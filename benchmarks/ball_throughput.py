@@ -4,9 +4,12 @@ The loop is the experiment's own (:class:`bumarl.experiments.ball.BallTrials`): 
 reward exchange, four reward shapers and four actor-critic learners per trial. Reports
 agent-steps per second at each batch size, their ratio (target >= 20x), and the fraction of
 this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
-the shaper's and the learner's), both measured in this run.
+the shaper's and the learner's), both measured in this run. ``--modes eager compiled`` (the
+default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
+happens in the warm-up episode and is not timed.
 
     python benchmarks/ball_throughput.py [--batches 1 100] [--episodes 3] [--n-res 700]
+                                         [--modes eager compiled]
 """
 
 from __future__ import annotations
@@ -21,18 +24,21 @@ from _common import matmul_rate
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
+MODES = ("eager", "compiled")
 
-def measure(batch: int, episodes: int, n_res: int) -> dict[str, float]:
+
+def measure(batch: int, episodes: int, n_res: int, compile: bool) -> dict[str, float]:
     cfg = from_dict(
         BallExperimentConfig,
         {
             "trials": batch,
+            "compile": compile,
             "shaper": {"predictor": {"reservoir": {"n_res": n_res}}},
             "learner": {"reservoir": {"n_res": n_res}},
         },
     )
     trials = BallTrials(cfg, ("interests",))
-    trials.episode()  # warm-up (allocations, first-touch)
+    trials.episode()  # warm-up (allocations, first-touch, compilation)
     steps, start = 0.0, time.perf_counter()
     for _ in range(episodes):
         steps += float(trials.episode()["steps"].sum())
@@ -48,23 +54,31 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--n-res", type=int, default=700)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=MODES)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    results = {b: measure(b, args.episodes, args.n_res) for b in args.batches}
     rate = matmul_rate(max(args.batches), args.n_res, 4)
     lo, hi = min(args.batches), max(args.batches)
-    out = {
+    out: dict[str, object] = {
         "n_res": args.n_res,
         "threads": args.threads,
-        "agent_steps_per_s": {str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()},
-        f"ratio_B{hi}_over_B{lo}": round(
-            results[hi]["agent_steps_per_s"] / results[lo]["agent_steps_per_s"], 1
-        ),
         "matmul_gmacs_per_s": round(rate / 1e9, 1),
-        "fraction_of_matmul_rate": {
-            str(b): round(r["reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
-        },
     }
+    for mode in args.modes:
+        results = {
+            b: measure(b, args.episodes, args.n_res, mode == "compiled") for b in args.batches
+        }
+        out[mode] = {
+            "agent_steps_per_s": {
+                str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()
+            },
+            f"ratio_B{hi}_over_B{lo}": round(
+                results[hi]["agent_steps_per_s"] / results[lo]["agent_steps_per_s"], 1
+            ),
+            "fraction_of_matmul_rate": {
+                str(b): round(r["reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
+            },
+        }
     print(json.dumps(out, indent=2))
 
 

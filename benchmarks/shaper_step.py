@@ -3,9 +3,12 @@
 Reports milliseconds per batched step and the fraction of the matmul bound it reaches: the
 reservoir's multiply-adds per step divided by this machine's torch matmul rate, both measured in
 this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_res]`` per agent).
-A fraction of 1 would mean the step costs no more than its reservoir product.
+A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
+modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``); compilation happens
+in the warm-up steps and is not timed.
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
+                                     [--modes eager compiled]
 """
 
 from __future__ import annotations
@@ -22,21 +25,17 @@ from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
+MODES = ("eager", "compiled")
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=100)
-    p.add_argument("--n-res", type=int, default=700)
-    p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    b, n = args.trials, BallGame.n_agents
-    cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=args.n_res)))
-    shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0)
-    env = BallGame(b)
+
+def time_steps(b: int, n_res: int, steps: int, compile: bool) -> tuple[float, int]:
+    """Seconds per shaper + ball step (warm-up excluded) and the reservoir's multiply-adds."""
+    n = BallGame.n_agents
+    cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=n_res)))
+    shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0, compile=compile)
+    env = BallGame(b, compile=compile)
     gen = torch.Generator().manual_seed(0)
-    actions = torch.randn(args.steps, b, n, 2, generator=gen) * 2
+    actions = torch.randn(steps, b, n, 2, generator=gen) * 2
 
     def episode_start() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         shaper.reset()
@@ -46,8 +45,8 @@ def main() -> None:
 
     obs, r_prev, mask = episode_start()
     timed = 0.0
-    for k in range(args.steps + 20):
-        a = actions[k % args.steps]
+    for k in range(steps + 20):
+        a = actions[k % steps]
         start = time.perf_counter()
         x = torch.cat([obs * 0.5, a / 5], -1)
         shaper.shape(x, ~env.done)
@@ -55,25 +54,46 @@ def main() -> None:
         obs, reward, done = env.step(a)
         r_prev = reward[:, None, :].expand(b, n, n)
         mask = torch.ones(b, n, n, dtype=torch.bool)
-        if k >= 20:  # warm-up excluded
+        if k >= 20:  # warm-up (and compilation) excluded
             timed += time.perf_counter() - start
         if bool(done.all()):
             obs, r_prev, mask = episode_start()
-    step_s = timed / args.steps
-    rate = matmul_rate(b, args.n_res, n, repeats=50)
     macs = shaper.predictor.reservoir.multiply_adds_per_step()  # type: ignore[union-attr]
-    bound_s = macs / rate
-    result = {
+    return timed / steps, macs
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--n-res", type=int, default=700)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    b = args.trials
+    result: dict[str, object] = {
         "trials": b,
-        "agents": n,
+        "agents": BallGame.n_agents,
         "n_res": args.n_res,
         "threads": args.threads,
-        "ms_per_step": round(step_s * 1e3, 3),
-        "reservoir_mmacs_per_step": round(macs / 1e6, 1),
-        "matmul_gmacs_per_s": round(rate / 1e9, 1),
-        "matmul_bound_ms": round(bound_s * 1e3, 3),
-        "fraction_of_bound": round(bound_s / step_s, 3),
     }
+    timings = {m: time_steps(b, args.n_res, args.steps, m == "compiled") for m in args.modes}
+    rate = matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50)
+    macs = next(iter(timings.values()))[1]
+    bound_s = macs / rate
+    result.update(
+        {
+            "reservoir_mmacs_per_step": round(macs / 1e6, 1),
+            "matmul_gmacs_per_s": round(rate / 1e9, 1),
+            "matmul_bound_ms": round(bound_s * 1e3, 3),
+        }
+    )
+    for mode, (step_s, _) in timings.items():
+        result[mode] = {
+            "ms_per_step": round(step_s * 1e3, 3),
+            "fraction_of_bound": round(bound_s / step_s, 3),
+        }
     print(json.dumps(result, indent=2))
 
 

@@ -8,7 +8,11 @@ import pytest
 
 from bumarl.cli import main
 
-TINY = ["--trials", "2", "--episodes", "3", "--no-progress", "--set", "env.max_steps=30"]
+# compile=false: a fused step compiles for tens of seconds, far longer than these runs.
+TINY = [
+    "--trials", "2", "--episodes", "3", "--no-progress",
+    "--set", "env.max_steps=30", "--set", "compile=false",
+]  # fmt: skip
 
 
 def test_help_list_version(capsys):

@@ -40,6 +40,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
     r.add_argument("--episodes", type=int, help="episodes per trial (overrides the preset)")
     r.add_argument("--seed", type=int, help="seed (overrides the preset)")
+    r.add_argument("--epochs", type=int, help="chapter 3: training epochs (overrides the preset)")
+    r.add_argument("--data", help="chapter 3: data set, lunar or tag (default lunar)")
+    r.add_argument("--device", help="chapter 3: torch device, cpu or cuda (default cpu)")
     r.add_argument("--out", type=Path, help="output folder (default runs/EXPERIMENT-PRESET-TIME)")
     r.add_argument(
         "--set",
@@ -107,7 +110,11 @@ def _cmd_run(args: argparse.Namespace) -> None:
     from bumarl.experiments import base
 
     if args.resume is not None:
-        given = [a for a in ("trials", "episodes", "seed", "out") if getattr(args, a) is not None]
+        given = [
+            a
+            for a in ("trials", "episodes", "seed", "out", "epochs", "data", "device")
+            if getattr(args, a) is not None
+        ]
         if args.overrides or given or args.force:
             raise RunError("--resume takes the run's own config.yaml; drop the other options")
         exp, _, _ = base.read_config(args.resume)
@@ -125,6 +132,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
         episodes=args.episodes,
         seed=args.seed,
         overrides=args.overrides,
+        more={"epochs": args.epochs, "data": args.data, "device": args.device},
     )
     out = args.out or Path("runs") / f"{exp.name}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     args.out = out

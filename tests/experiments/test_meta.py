@@ -207,6 +207,31 @@ def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
         assert quick.n_transitions is not None and quick.epochs < 200
 
 
+@pytest.mark.parametrize("name", ["meta-weighted", "meta-longterm"])
+def test_quick_preset_depends_on_the_data_and_explicit_values_win(name: str) -> None:
+    exp = get_experiment(name)
+    lunar = resolve_config(exp, "quick")
+    tag = resolve_config(exp, "quick", more={"data": "tag"})
+    assert (lunar.data, tag.data) == ("lunar", "tag")
+    assert tag.n_transitions == 2_500 and lunar.n_transitions == 10_000
+    assert tag.epochs == lunar.epochs
+    same = resolve_config(exp, "quick", overrides=["data=tag"])
+    assert same == tag
+    mine = resolve_config(exp, "quick", more={"data": "tag"}, overrides=["n_transitions=4000"])
+    assert mine.n_transitions == 4_000
+    assert resolve_config(exp, "paper", more={"data": "tag"}).n_transitions is None
+
+
+def test_cli_shortcuts_data_epochs_device_reach_the_config(capsys) -> None:
+    argv = ["run", "meta-longterm", "--data", "nosuch", "--epochs", "2", "--no-progress"]
+    assert main(argv) == 2
+    assert "data='nosuch' is not allowed" in capsys.readouterr().err
+    assert main(["run", "meta-longterm", "--epochs", "0"]) == 2
+    assert "epochs=0 is out of range" in capsys.readouterr().err
+    assert main(["run", "ball", "--data", "tag"]) == 2  # ball has no data set
+    assert "data" in capsys.readouterr().err
+
+
 def _model(n_rows: int) -> GaussianDynamicsModel:
     torch.manual_seed(0)
     return GaussianDynamicsModel(3, 2, n_rows, hidden=(8,))

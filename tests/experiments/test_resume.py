@@ -28,6 +28,8 @@ TINY = [
     "checkpoint_every=2",
     "--set",
     "threads=1",
+    "--set",
+    "compile=false",  # compiling would take longer than these runs
 ]
 CSVS = ("episodes.csv", "interests.csv")
 

@@ -29,6 +29,7 @@ from bumarl.shaping.functional import (
     random_effects_utility,
     student_t_kl,
     student_t_nll,
+    student_t_nll_grad,
 )
 
 F64 = torch.float64
@@ -259,6 +260,41 @@ def test_nll_ignores_masked_entries_values_and_gradients(masked_value: float) ->
         torch.testing.assert_close(gb, ga, rtol=0.0, atol=0.0)
     assert grads_b[0][0, 1].item() == 0.0
     assert grads_b[1][0, 3].item() == 0.0
+
+
+@pytest.mark.parametrize("nu_range", [(2.05, 60.0), (900.0, 3000.0)], ids=["small", "series"])
+def test_nll_grad_matches_autograd_of_torch_distributions(nu_range: tuple[float, float]) -> None:
+    """The closed-form gradient equals autograd of StudentT.log_prob (nu both sides of 1000)."""
+    g = torch.Generator().manual_seed(1)
+    b, n = 6, 5
+    mu = (torch.randn(b, n, generator=g, dtype=F64) * 2).requires_grad_(True)
+    sigma = (torch.rand(b, n, generator=g, dtype=F64) * 2 + 0.05).requires_grad_(True)
+    lo, hi = nu_range
+    nu = (lo + torch.rand(b, generator=g, dtype=F64) * (hi - lo)).requires_grad_(True)
+    r = mu.detach() + sigma.detach() * torch.randn(b, n, generator=g, dtype=F64) * 3
+    mask = torch.rand(b, n, generator=g) < 0.7
+    mask[1] = False
+    r = torch.where(mask, r, t64(1e300))  # unobserved entries may hold any finite value
+    log_p = torch.distributions.StudentT(nu[:, None], mu, sigma).log_prob(torch.where(mask, r, 0))
+    ref = -(log_p * mask).sum(-1)
+    d_mu, d_sigma, d_nu = torch.autograd.grad(ref.sum(), (mu, sigma, nu))
+    out = student_t_nll_grad(r, mu.detach(), sigma.detach(), nu.detach(), mask)
+    torch.testing.assert_close(out.nll, ref.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.d_mu, d_mu, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out.d_sigma, d_sigma, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out.d_nu, d_nu, rtol=1e-7, atol=1e-12)
+    assert out.d_mu[1].abs().sum() == 0 and out.d_nu[1] == 0  # nothing observed
+
+
+def test_nll_grad_hand_values() -> None:
+    """One entry at nu = 3, z = 1: w = 4 / 4 = 1, so d mu = -1 / sigma, d sigma = 0."""
+    out = student_t_nll_grad(t64([[1.5]]), t64([[1.0]]), t64([[0.5]]), t64([3.0]))
+    assert out.d_mu.item() == pytest.approx(-2.0, rel=1e-14)
+    assert out.d_sigma.item() == pytest.approx(0.0, abs=1e-14)
+    # d nu = -c'(3) + 0.5 log(4/3) - 0.5 * 1 / 3, c'(nu) = (psi(2) - psi(1.5)) / 2 - 1 / (2 nu)
+    c_prime = 0.5 * (float(torch.special.digamma(t64(2.0)) - torch.special.digamma(t64(1.5))))
+    expected = -(c_prime - 1 / 6) + 0.5 * math.log(4 / 3) - 1 / 6
+    assert out.d_nu.item() == pytest.approx(expected, rel=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -795,6 +831,9 @@ def _batch_inputs(seed: int = 21, b: int = 7, n: int = 4) -> dict[str, torch.Ten
 
 BATCH_CALLS = {
     "nll": lambda d: student_t_nll(d["r"], d["mu"], d["sigma"], d["nu"], d["mask"]),
+    "nll_grad": lambda d: tuple(
+        student_t_nll_grad(d["r"], d["mu"], d["sigma"], d["nu"], d["mask"])
+    ),
     "kl": lambda d: student_t_kl(d["mu"], d["sigma"], d["nu"], d["mu_q"], d["sigma_q"], d["nu_q"]),
     "bonus": lambda d: exploration_bonus(d["rho"], d["beta_prev"], 0.5, 0.9),
     "corr_update": lambda d: correlation_update(d["m"], d["C"], d["mu"], d["n"]),
@@ -855,6 +894,9 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ("nll r inf", lambda: nll(put(r, math.inf), mu, sig, nu), r"\br\b"),
         ("nll mu nan", lambda: nll(r, put(mu, math.nan), sig, nu), r"\bmu\b"),
         ("nll mu -inf", lambda: nll(r, put(mu, -math.inf), sig, nu), r"\bmu\b"),
+        ("nll_grad nu<2", lambda: student_t_nll_grad(r, mu, sig, t64([4.0, 1.5])), r"\bnu\b"),
+        ("nll_grad r nan", lambda: student_t_nll_grad(put(r, math.nan), mu, sig, nu), r"\br\b"),
+        ("kl nodes=1", lambda: kl(mu, sig, nu, mu, sig, nu, nodes=1), r"\bnodes\b"),
         ("kl sigma_p wide", lambda: kl(mu, wide, nu, mu, sig, nu), r"\b(sigma_p|mu_p)\b"),
         ("kl sigma_q wide", lambda: kl(mu, sig, nu, mu, wide, nu), r"\b(sigma_q|mu_q)\b"),
         ("kl mu_q wide", lambda: kl(mu, sig, nu, wide, wide, nu), r"\b(mu_q|mu_p)\b"),

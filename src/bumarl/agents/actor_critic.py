@@ -74,6 +74,7 @@ from torch import Tensor
 from bumarl.agents.base import check_input
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.config import param, validate
+from bumarl.fusion import fused
 from bumarl.rng import TrialRNG
 
 
@@ -219,6 +220,8 @@ class ActorCritic:
             before it drives the reservoir; None: 1.
         action_scale: c, the bound of the mean and of the returned actions.
         max_steps: the longest episode; the episode's noise is drawn for that many steps.
+        compile: fuse each update's elementwise work with ``torch.compile``
+            (:mod:`bumarl.fusion`).
 
     >>> from bumarl.rng import TrialRNG
     >>> ac = ActorCritic(6, 2, n_groups=4, batch_size=3,
@@ -248,6 +251,7 @@ class ActorCritic:
         max_steps: int = 100,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ) -> None:
         validate(config)
         for name, value in (
@@ -306,6 +310,7 @@ class ActorCritic:
         self._noise = torch.zeros(max_steps, rows, act_dim, **kw)
         self._t = -1  # steps taken in the current episode; -1 before the first reset
         self._pol = self._policy()
+        self._learn = fused(self._learn_step, compile)
 
     # -- internals -----------------------------------------------------------------------------
     def _features(self, obs: Tensor) -> Tensor:
@@ -323,7 +328,10 @@ class ActorCritic:
         Kept in ``self._pol`` (refreshed whenever the features or readouts change), so that
         each step computes the readout once.
         """
-        z = torch.bmm(self._theta, self._phi[:, :, None]).squeeze(-1)  # [R, 2 act_dim]
+        return self._policy_at(self._theta, self._phi)
+
+    def _policy_at(self, theta: Tensor, phi: Tensor) -> GaussianPolicy:
+        z = torch.bmm(theta, phi[:, :, None]).squeeze(-1)  # [R, 2 act_dim]
         return gaussian_policy(z, self.action_scale, self._log_scale_min, self._log_scale_max)
 
     def _check_step(self, caller: str) -> None:
@@ -375,42 +383,88 @@ class ActorCritic:
         check_input("terminated", terminated, (b,), boolean=True)
         check_input("active", active, (b,), boolean=True)
         self._check_step("update")
-        cfg = self.config
-        score = log_prob_grad(self._pol, self._noise[self._t])  # [R, 2 act_dim]
         phi_next = self._features(next_obs)
-        td = true_online_td_update(
+        (
+            self._w,
+            self._e,
+            self._v_old,
+            self._phi,
+            self._e_theta,
+            self._theta,
+            delta,
+            value,
+            self._pol,
+        ) = self._learn(
             self._w,
             self._e,
             self._v_old,
             self._phi,
             phi_next,
+            self._e_theta,
+            self._theta,
+            self._pol,
+            self._noise[self._t],
             reward.reshape(-1),
-            cfg.gamma,
-            cfg.lam,
-            cfg.lr_critic,
             (~terminated).repeat_interleave(g),
+            active.repeat_interleave(g),
         )
-        w, e, v_old, delta = td.w, td.e, td.v_old, td.delta
-        rows = active.repeat_interleave(g)
-        if not bool(active.all()):
-            # Episodes of different lengths end at different steps; an ended row keeps its
-            # state. Its reservoir row moves on but is unused until the next reset zeroes it.
-            w, e = torch.where(rows[:, None], w, self._w), torch.where(rows[:, None], e, self._e)
-            phi_next = torch.where(rows[:, None], phi_next, self._phi)
-            v_old = torch.where(rows, v_old, self._v_old)
-            delta = torch.where(rows, delta, torch.zeros_like(delta))
-        # Actor, in place (its tensors are 2 act_dim times the critic's): ended rows get decay 1,
-        # score 0 and delta 0, so they keep their trace and readouts; for the others this is
-        # e_theta = gamma lam e_theta + score (x) phi ;  theta += lr_actor delta e_theta.
+        self._t += 1
+        return {"td_error": delta.reshape(b, g), "value": value.reshape(b, g)}
+
+    def _learn_step(
+        self,
+        w: Tensor,
+        e: Tensor,
+        v_old: Tensor,
+        phi: Tensor,
+        phi_next: Tensor,
+        e_theta: Tensor,
+        theta: Tensor,
+        pol: GaussianPolicy,
+        eps: Tensor,
+        reward: Tensor,
+        not_terminal: Tensor,
+        rows: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, GaussianPolicy]:
+        """Critic and actor step of :meth:`update` for rows ``[R]`` (what ``compile`` fuses).
+        Rows with ``rows`` False keep their state. ``e_theta`` and ``theta`` are updated in
+        place; the other tensors are left as they are.
+
+        Returns the new ``(w, e, v_old, phi, e_theta, theta)``, the TD error, ``V(s_t)`` and the
+        policy at ``phi_next``.
+        """
+        cfg = self.config
+        score = log_prob_grad(pol, eps)  # [R, 2 act_dim]
+        td = true_online_td_update(
+            w, e, v_old, phi, phi_next, reward, cfg.gamma, cfg.lam, cfg.lr_critic, not_terminal
+        )
+        # Episodes of different lengths end at different steps; an ended row keeps its state.
+        # Its reservoir row moves on but is unused until the next reset zeroes it.
+        keep_row = rows[:, None]
+        w_new, e_new = torch.where(keep_row, td.w, w), torch.where(keep_row, td.e, e)
+        phi_new = torch.where(keep_row, phi_next, phi)
+        v_old_new = torch.where(rows, td.v_old, v_old)
+        delta = torch.where(rows, td.delta, torch.zeros_like(td.delta))
+        # Actor, in place (its tensors are 2 act_dim times the critic's, and fresh buffers of
+        # that size cost page faults every step): ended rows get decay 1, score 0 and delta 0,
+        # so they keep their trace and readouts; for the others
+        # e_theta = gamma lam e_theta + score (x) phi and theta += lr_actor delta e_theta.
         keep = rows.to(score.dtype)
         decay = keep * (cfg.gamma * cfg.lam) + (1 - keep)
-        self._e_theta.mul_(decay[:, None, None])
-        self._e_theta.addcmul_((score * keep[:, None])[:, :, None], self._phi[:, None, :])
-        self._theta.addcmul_(self._e_theta, (cfg.lr_actor * delta)[:, None, None])
-        self._w, self._e, self._v_old, self._phi = w, e, v_old, phi_next
-        self._pol = self._policy()
-        self._t += 1
-        return {"td_error": delta.reshape(b, g), "value": td.v.reshape(b, g)}
+        e_theta.mul_(decay[:, None, None])
+        e_theta.addcmul_((score * keep[:, None])[:, :, None], phi[:, None, :])
+        theta.addcmul_(e_theta, (cfg.lr_actor * delta)[:, None, None])
+        return (
+            w_new,
+            e_new,
+            v_old_new,
+            phi_new,
+            e_theta,
+            theta,
+            delta,
+            td.v,
+            self._policy_at(theta, phi_new),
+        )
 
     def policy(self) -> GaussianPolicy:
         """The policy at the current observation, each field ``[B, G, act_dim]``.

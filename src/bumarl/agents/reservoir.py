@@ -99,12 +99,9 @@ class EchoStateNetwork:
         self.config = config
         self.n_inputs, self.n_groups, self.batch_size = n_inputs, n_groups, batch_size
         w_rec, w_in, bias = _draw_weights(n_inputs, n_groups, config, seed)
-        # One stacked weight [G, n_res + n_inputs, n_res], so a step is a single product of
-        # [h, u] (about 25 % faster than two); w_rec and w_in are views into it. A copy, so that
-        # no reservoir can alter the cached draw that others share.
-        self._w = torch.cat([w_rec, w_in], 1).to(dtype=dtype, device=device)
-        self.w_rec = self._w[:, : config.n_res]
-        self.w_in = self._w[:, config.n_res :]
+        # Copies, so that no reservoir can alter the cached draw that others share.
+        self.w_rec = w_rec.to(dtype=dtype, device=device, copy=True)
+        self.w_in = w_in.to(dtype=dtype, device=device, copy=True)
         self.bias = bias.to(dtype=dtype, device=device, copy=True)
         self._h = torch.zeros(n_groups, batch_size, config.n_res, dtype=dtype, device=device)
 
@@ -126,9 +123,12 @@ class EchoStateNetwork:
         expected = (self.batch_size, self.n_groups, self.n_inputs)
         if tuple(u.shape) != expected:
             raise ValueError(f"u must have shape {list(expected)}, got {list(u.shape)}")
-        pre = torch.bmm(torch.cat([self._h, u.transpose(0, 1)], -1), self._w).add_(self.bias)
+        # The small input product and the bias first, then the recurrent product accumulates
+        # onto them: no concatenation of [h, u] (a copy of the whole state) per step.
+        drive = torch.baddbmm(self.bias, u.transpose(0, 1).to(self._h.dtype), self.w_in)
+        pre = torch.baddbmm(drive, self._h, self.w_rec)
         a = self.config.leak
-        h = torch.tanh(pre)
+        h = pre.tanh_()
         self._h = h if a == 1.0 else (1 - a) * self._h + a * h
         return self.state
 

@@ -163,7 +163,10 @@ class ModelTrainer:
                 uniform_per_trial_(layer.bias, bound, init_rng.generators)
         self.model.set_normalizer(*(t[self._data_row] if per_trial else t[0] for t in self._data))
         self.optimizer = TAdam(
-            self.model.parameters(), lr=config.lr, k_dof=config.k_dof, n_batch_dims=1
+            self.model.parameters(),
+            lr=config.lr,
+            k_dof=config.k_dof,
+            n_batch_dims=1,
         )
         self._order_rng = rng(_STREAM_ORDER)
         self.epochs_done = 0

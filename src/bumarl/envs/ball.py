@@ -76,6 +76,7 @@ from pettingzoo import ParallelEnv
 from torch import Tensor
 
 from bumarl.config import from_dict, param, to_dict, validate
+from bumarl.fusion import fused
 
 FIELD_X = 2.0
 """Half-length of the field: it spans ``x in [-FIELD_X, FIELD_X]``."""
@@ -150,8 +151,12 @@ class BallGame:
         config: BallConfig = BallConfig(),
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
+        compile: bool = False,
     ) -> None:
-        """Set up ``batch_size`` games; call :meth:`reset` before :meth:`step`."""
+        """Set up ``batch_size`` games; call :meth:`reset` before :meth:`step`.
+
+        ``compile`` fuses the physics of a step with ``torch.compile`` (:mod:`bumarl.fusion`).
+        """
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
         validate(config)
@@ -178,6 +183,7 @@ class BallGame:
         m_a, m_b, e = config.agent_mass, config.ball_mass, config.restitution
         self._hit_agent_coef = (1 + e) * m_a / (m_a + m_b)
         self._hit_ball_coef = (m_b - e * m_a) / (m_a + m_b)
+        self._advance = fused(self._physics, compile)
         self._generators: list[torch.Generator] = []
         self._start_state([0.0] * batch_size)
         self._started = False
@@ -245,10 +251,37 @@ class BallGame:
         """
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        cfg = self.config
         a = self._check_actions(actions)
-        pos = self.agent_pos + a * cfg.dt
-        pb, vb = self.ball_pos, self.ball_vel
+        (
+            self.agent_pos,
+            self.ball_pos,
+            self.ball_vel,
+            self.t,
+            self.terminated,
+            self.truncated,
+            self.done,
+            rewards,
+            obs,
+        ) = self._advance(
+            a, self.agent_pos, self.ball_pos, self.ball_vel, self.t, self.done, self.stopped
+        )
+        return obs, rewards, self.done.clone()
+
+    def _physics(
+        self,
+        a: Tensor,
+        agent_pos: Tensor,
+        ball_pos: Tensor,
+        ball_vel: Tensor,
+        t: Tensor,
+        done: Tensor,
+        stopped: Tensor,
+    ) -> tuple[Tensor, ...]:
+        """One step of every game from the given state, as a pure function (what ``compile``
+        fuses): the new state, the rewards and the observations."""
+        cfg = self.config
+        pos = agent_pos + a * cfg.dt
+        pb, vb = ball_pos, ball_vel
         # Sequential over agents: each agent sees the ball as the previous one left it.
         for i in range(self.n_agents):
             pb, vb = self._collide(pb, vb, pos[:, i], a[:, i], i)
@@ -261,17 +294,18 @@ class BallGame:
         pb = torch.clamp(pb, -self._field, self._field)
         vb = vb.clamp(-cfg.ball_speed_max, cfg.ball_speed_max)
 
-        live = ~self.done
-        self.agent_pos = torch.where(live[:, None, None], pos, self.agent_pos)
-        self.ball_pos = torch.where(live[:, None], pb, self.ball_pos)
-        self.ball_vel = torch.where(live[:, None], vb, self.ball_vel)
-        self.t = self.t + live.to(torch.int64)
-        self.terminated = self.ball_pos[:, 0].abs() > cfg.end_x
-        self.truncated = (self.t >= cfg.max_steps) & ~self.terminated
-        self.done = self.terminated | self.truncated | self.stopped
-        rewards = self._reward_sign * (self.ball_pos[:, :1] / FIELD_X)
+        live = ~done
+        agent_pos = torch.where(live[:, None, None], pos, agent_pos)
+        ball_pos = torch.where(live[:, None], pb, ball_pos)
+        ball_vel = torch.where(live[:, None], vb, ball_vel)
+        t = t + live.to(torch.int64)
+        terminated = ball_pos[:, 0].abs() > cfg.end_x
+        truncated = (t >= cfg.max_steps) & ~terminated
+        done = terminated | truncated | stopped
+        rewards = self._reward_sign * (ball_pos[:, :1] / FIELD_X)
         rewards = torch.where(live[:, None], rewards, torch.zeros_like(rewards))
-        return self._obs(), rewards, self.done.clone()
+        obs = _observations(agent_pos, ball_pos, ball_vel)
+        return agent_pos, ball_pos, ball_vel, t, terminated, truncated, done, rewards, obs
 
     def _check_actions(self, actions: Tensor | np.ndarray) -> Tensor:
         """Validate ``actions`` and return them clipped, as a tensor of the game's dtype."""
@@ -320,8 +354,13 @@ class BallGame:
 
     def _obs(self) -> Tensor:
         """Observations ``[B, 4, 6]``: own position, then the ball's position and velocity."""
-        ball = torch.cat([self.ball_pos, self.ball_vel], dim=-1)
-        return torch.cat([self.agent_pos, ball[:, None].expand(-1, self.n_agents, -1)], dim=-1)
+        return _observations(self.agent_pos, self.ball_pos, self.ball_vel)
+
+
+def _observations(agent_pos: Tensor, ball_pos: Tensor, ball_vel: Tensor) -> Tensor:
+    """Observations ``[B, 4, 6]``: own position, then the ball's position and velocity."""
+    ball = torch.cat([ball_pos, ball_vel], dim=-1)
+    return torch.cat([agent_pos, ball[:, None].expand(-1, agent_pos.shape[1], -1)], dim=-1)
 
 
 class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):

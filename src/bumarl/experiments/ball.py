@@ -69,6 +69,11 @@ class BallExperimentConfig:
     learner: ActorCriticConfig = param(ActorCriticConfig(), "actor-critic (SPEC §3)")
     comm: CommConfig = param(CommConfig(), "reward communication")
     threads: int = param(2, "torch CPU threads (results are reproducible for a fixed value)", low=1)
+    compile: bool = param(
+        False,
+        "fuse each step's elementwise work with torch.compile (needs a C++ compiler; about "
+        "1 min of compilation, then ~1.6x faster steps; results equal eager to rounding)",
+    )
     nonfinite: str = param(
         "stop",
         "NaN/inf from the environment: stop, naming trial, agent and step; or drop: end that "
@@ -176,7 +181,7 @@ class BallTrials:
             return TrialRNG(cfg.seed, b, stream=stream, trial_ids=self.row_trial)
 
         agents = list(range(n))
-        self.env = BallGame(b, cfg.env)
+        self.env = BallGame(b, cfg.env, compile=cfg.compile)
         self.env_rng = streams(10)
         self.obs_scale = torch.tensor(OBS_SCALE)
         obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
@@ -190,6 +195,7 @@ class BallTrials:
             cfg.shaper,
             derive_seed(cfg.seed, 1),
             interests_enabled=enabled,
+            compile=cfg.compile,
         )
         self.learner = ActorCritic(
             obs_dim,
@@ -202,6 +208,7 @@ class BallTrials:
             obs_scale=self.obs_scale,
             action_scale=cfg.env.max_speed,
             max_steps=cfg.env.max_steps,
+            compile=cfg.compile,
         )
         self.exchange = RewardExchange(b, agents, n, cfg.env.max_steps, cfg.comm, streams(12))
         self.episodes_done = 0
@@ -422,11 +429,14 @@ class BallExperiment:
     description = "2 v 2 ball game, interests vs no-interests (dissertation §2.5.1, Fig. 2.6-2.8)"
     config_class = BallExperimentConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # Table 2.2 and §2.5.1.2: 50 trials x 500 episodes x <= 100 steps.
-        "paper": {},
+        # Table 2.2 and §2.5.1.2: 50 trials x 500 episodes x <= 100 steps. Both presets fuse
+        # each step with torch.compile (falls back to eager, with a warning, without a C++
+        # compiler).
+        "paper": {"compile": True},
         # A few minutes on 2 cores: fewer trials and episodes, a smaller reservoir with a
         # larger learning rate.
         "quick": {
+            "compile": True,
             "trials": 32,
             "episodes": 400,
             "shaper": {"predictor": {"reservoir": {"n_res": 200}, "lr": 0.002}},

@@ -102,17 +102,25 @@ def resolve_config(
     episodes: int | None = None,
     seed: int | None = None,
     overrides: Sequence[str] = (),
+    more: Mapping[str, Any] | None = None,
 ) -> Any:
-    """Preset, then the command-line shortcuts, then ``--set key=value`` pairs; validated."""
+    """Preset, then the command-line shortcuts, then ``--set key=value`` pairs; validated.
+
+    ``more`` holds further shortcuts (field -> value, None for unset), e.g. ``--data``.
+    """
     if preset not in exp.presets:
         raise RunError(
             f"unknown preset {preset!r} for {exp.name}; allowed: {', '.join(exp.presets)}"
         )
+    shortcuts = {"trials": trials, "episodes": episodes, "seed": seed, **(more or {})}
+    user = merge({k: v for k, v in shortcuts.items() if v is not None}, parse_overrides(overrides))
     data: dict[str, Any] = dict(exp.presets[preset])
-    shortcuts = {"trials": trials, "episodes": episodes, "seed": seed}
-    data = merge(data, {k: v for k, v in shortcuts.items() if v is not None})
-    data = merge(data, parse_overrides(overrides))
-    return from_dict(exp.config_class, data)
+    # A preset may differ by data set (``data_presets[preset][data]``, e.g. a smaller quick
+    # budget for a costlier data set); what the user sets explicitly still wins.
+    by_data = getattr(exp, "data_presets", {}).get(preset, {})
+    if isinstance(user.get("data"), str) and user["data"] in by_data:
+        data = merge(data, by_data[user["data"]])
+    return from_dict(exp.config_class, merge(data, user))
 
 
 def _prepare_out(out: Path, force: bool) -> None:

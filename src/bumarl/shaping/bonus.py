@@ -13,7 +13,12 @@ import torch
 from torch import Tensor
 
 from bumarl.config import param
-from bumarl.shaping.functional import exploration_bonus, student_t_kl
+from bumarl.shaping.functional import (
+    KL_QUADRATURE_NODES,
+    _bonus_kernel,
+    _kl_kernel,
+    kl_quadrature,
+)
 from bumarl.shaping.predictor import Prediction
 
 
@@ -23,6 +28,9 @@ class BonusConfig:
 
     alpha1: float = param(0.5, "scale of the exploration bonus alpha_1", low=0.0)
     alpha2: float = param(0.9, "moving-average weight alpha_2 of beta", low=0.0, high=1.0)
+    kl_nodes: int = param(
+        KL_QUADRATURE_NODES, "quadrature nodes of the Student-t KL (eq. 2.4)", low=2, high=4096
+    )
 
 
 class ExplorationBonus:
@@ -34,13 +42,37 @@ class ExplorationBonus:
 
     def __call__(self, current: Prediction, old: Prediction, active: Tensor) -> Tensor:
         """Bonus ``rho_bar_t [B, G]``; ``beta`` advances only where ``active [B]`` is True."""
-        n = current.mu.shape[-1]
-        flat = [t.reshape(-1, n) for t in (current.mu, current.sigma, old.mu, old.sigma)]
-        rho = student_t_kl(
-            flat[0], flat[1], current.nu.reshape(-1), flat[2], flat[3], old.nu.reshape(-1)
-        ).sum(-1)
-        bonus, beta = exploration_bonus(
-            rho, self.beta.reshape(-1), self.config.alpha1, self.config.alpha2
-        )
-        self.beta = torch.where(active[:, None], beta.reshape(self.beta.shape), self.beta)
-        return bonus.reshape(self.beta.shape)
+        quadrature = kl_quadrature(self.config.kl_nodes, self.beta.dtype, self.beta.device)
+        bonus, self.beta = bonus_step(current, old, self.beta, active, self.config, quadrature)
+        return bonus
+
+
+def bonus_step(
+    current: Prediction,
+    old: Prediction,
+    beta: Tensor,
+    active: Tensor,
+    config: BonusConfig,
+    quadrature: tuple[Tensor, Tensor],
+) -> tuple[Tensor, Tensor]:
+    """Eq. 2.3-2.5 for ``[B, G]`` agents as a pure function: ``(bonus, beta after the step)``.
+
+    ``rho`` sums the KL of eq. 2.4 over the N predicted rewards (on the nodes ``quadrature``
+    of :func:`~bumarl.shaping.functional.kl_quadrature`); ``beta`` advances only where
+    ``active [B]`` is True. Unchecked kernels: the predictor's links guarantee ``sigma > 0``
+    and ``nu > 2``, and the shaper checks that the utility these feed is finite.
+    """
+    n = current.mu.shape[-1]
+    flat = [t.reshape(-1, n) for t in (current.mu, current.sigma, old.mu, old.sigma)]
+    rho = _kl_kernel(
+        flat[0],
+        flat[1],
+        current.nu.reshape(-1),
+        flat[2],
+        flat[3],
+        old.nu.reshape(-1),
+        quadrature,
+    ).sum(-1)
+    bonus, beta_new = _bonus_kernel(rho, beta.reshape(-1), config.alpha1, config.alpha2)
+    beta_new = torch.where(active[:, None], beta_new.reshape(beta.shape), beta)
+    return bonus.reshape(beta.shape), beta_new

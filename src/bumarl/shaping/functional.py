@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from functools import cache
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -80,11 +81,23 @@ def student_t_nll(
     Returns:
         ``[B]`` summed NLL over observed entries (0 for a row with none observed).
     """
+    _check_nll_inputs(r, mu, sigma, nu, mask)
+    return _nll_kernel(r, mu, sigma, nu, mask)
+
+
+def _check_nll_inputs(
+    r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None
+) -> None:
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("r", r, tuple(mu.shape))
     _check_finite("r", r)
     if mask is not None:
         _check_shape("mask", mask, tuple(mu.shape))
+
+
+def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
+    """:func:`student_t_nll` without the input checks (for callers that checked once)."""
+    if mask is not None:
         # A huge unobserved value would overflow z^2 and turn the masked gradient into NaN.
         r = torch.where(mask.bool(), r, mu.detach())
     z = (r - mu) / sigma
@@ -97,14 +110,91 @@ def student_t_nll(
     return nll.sum(-1)
 
 
+def _t_log_normaliser_grad(nu: Tensor) -> Tensor:
+    """d/d nu of :func:`_t_log_normaliser`, with the same switch to the series above 1000."""
+    x = nu / 2
+    exact = 0.5 * (torch.digamma(x + 0.5) - torch.digamma(x))
+    series = 0.5 * (0.5 / x + 1 / (8 * x**2) - 1 / (64 * x**4))
+    return torch.where(nu > 1000, series, exact) - 0.5 / nu
+
+
+class StudentTNLLGrad(NamedTuple):
+    """:func:`student_t_nll_grad`: the summed NLL and its derivatives."""
+
+    nll: Tensor  # [B]
+    d_mu: Tensor  # [B, N]
+    d_sigma: Tensor  # [B, N]
+    d_nu: Tensor  # [B]
+
+
+def student_t_nll_grad(
+    r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None = None
+) -> StudentTNLLGrad:
+    """:func:`student_t_nll` and its gradient in ``(mu, sigma, nu)``, in closed form (eq. 2.2).
+
+    With ``z = (r - mu) / sigma`` and ``w = (nu + 1) / (nu + z^2)``, per observed entry::
+
+        d/d mu    = -w z / sigma
+        d/d sigma = (1 - w z^2) / sigma
+        d/d nu    = -c'(nu) + 0.5 log1p(z^2 / nu) - 0.5 (nu + 1) z^2 / (nu (nu + z^2))
+
+    where ``c`` is the log normaliser of the standard t (``c'`` via digamma). The streaming
+    update of the predictor needs one gradient per step; this costs a handful of elementwise
+    operations instead of an autograd pass. Checked against autograd in the tests.
+
+    Args:
+        as :func:`student_t_nll`.
+
+    Returns:
+        :class:`StudentTNLLGrad`; ``d_nu`` sums over the observed entries (``nu`` is shared).
+    """
+    _check_nll_inputs(r, mu, sigma, nu, mask)
+    return _nll_grad_kernel(r, mu, sigma, nu, mask)
+
+
+def _nll_grad_kernel(
+    r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None
+) -> StudentTNLLGrad:
+    """:func:`student_t_nll_grad` without the input checks."""
+    observed = torch.ones_like(mu) if mask is None else mask.to(mu.dtype)
+    if mask is not None:
+        r = torch.where(mask.bool(), r, mu)
+    z = (r - mu) / sigma
+    z2 = z.square()
+    nu_ = nu.unsqueeze(-1)
+    log1p = torch.log1p(z2 / nu_)
+    nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
+    w = (nu_ + 1) / (nu_ + z2)
+    inv_sigma = observed / sigma
+    d_mu = -w * z * inv_sigma
+    d_sigma = (1 - w * z2) * inv_sigma
+    d_nu = (-_t_log_normaliser_grad(nu_) + 0.5 * log1p - 0.5 * w * z2 / nu_) * observed
+    return StudentTNLLGrad(nll.sum(-1), d_mu, d_sigma, d_nu.sum(-1))
+
+
 @cache
 def _angle_quadrature(n: int) -> tuple[np.ndarray, np.ndarray]:
     x, w = np.polynomial.legendre.leggauss(n)
     return x * (math.pi / 2), w * (math.pi / 2)
 
 
+@cache
+def _quadrature_tensors(n: int, dtype: torch.dtype, device: str) -> tuple[Tensor, Tensor]:
+    """Nodes ``z_k = tan(theta_k)`` and weights ``w_k (1 + z_k^2)`` as tensors (cached)."""
+    theta, w = _angle_quadrature(n)
+    z = np.tan(theta)
+    as_t = {"dtype": dtype, "device": device}
+    return torch.as_tensor(z, **as_t), torch.as_tensor(w * (1 + z * z), **as_t)
+
+
 def student_t_kl(
-    mu_p: Tensor, sigma_p: Tensor, nu_p: Tensor, mu_q: Tensor, sigma_q: Tensor, nu_q: Tensor
+    mu_p: Tensor,
+    sigma_p: Tensor,
+    nu_p: Tensor,
+    mu_q: Tensor,
+    sigma_q: Tensor,
+    nu_q: Tensor,
+    nodes: int = KL_QUADRATURE_NODES,
 ) -> Tensor:
     """KL(p || q) between univariate Student-t's, per output (eq. 2.4, SPEC §1 ii).
 
@@ -114,7 +204,10 @@ def student_t_kl(
     ``(1 + z^2) p(z) (log p - log q)`` vanishes at both ends for every ``nu > 2``. The integrand
     is evaluated in the inputs' precision (float64 for the accuracy below; float32 inputs, as in
     the shaper's bonus, lose relative accuracy only where KL < ~1e-6) and the result is clamped
-    at 0 (KL >= 0).
+    at 0 (KL >= 0). Only ``log q`` depends on the output index, so the sum is arranged as
+    ``KL = sum_k c_k log p_k - (log Z_q + log(sigma_p / sigma_q)) sum_k c_k
+    + (nu_q + 1) / 2 sum_k c_k log1p(zq_k^2 / nu_q)``, ``c_k = w_k (1 + z_k^2) p(z_k)``: four
+    elementwise passes and one sum over the ``[B, N, K]`` nodes.
 
     Accuracy against ``scipy.integrate.quad`` (tests/shaping/test_functional.py), with 96
     nodes, measured over 15 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
@@ -125,6 +218,7 @@ def student_t_kl(
     Args:
         mu_p, sigma_p: ``[B, N]``; nu_p: ``[B]`` (the distribution under which we integrate).
         mu_q, sigma_q: ``[B, N]``; nu_q: ``[B]``.
+        nodes: Gauss-Legendre nodes, >= 2 (the accuracy above is that of the default 96).
 
     Returns:
         ``[B, N]`` KL divergences, in the dtype of ``mu_p``.
@@ -132,23 +226,50 @@ def student_t_kl(
     _check_mu_sigma_nu(mu_p, sigma_p, nu_p, "_p")
     _check_mu_sigma_nu(mu_q, sigma_q, nu_q, "_q")
     _check_shape("mu_q", mu_q, tuple(mu_p.shape))
-    theta_np, w_np = _angle_quadrature(KL_QUADRATURE_NODES)
+    if isinstance(nodes, bool) or not isinstance(nodes, int) or nodes < 2:
+        raise ValueError(f"nodes must be an integer >= 2, got {nodes!r}")
     dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
-    theta = torch.as_tensor(theta_np, dtype=dt, device=mu_p.device)
-    weights = torch.as_tensor(w_np, dtype=dt, device=mu_p.device)
-    z = torch.tan(theta)  # [K] standardised under p
-    nup = nu_p.to(dt)[:, None, None]
-    nuq = nu_q.to(dt)[:, None, None]
-    log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)
-    # q evaluated at x = mu_p + sigma_p z, standardised under q.
-    ratio = (sigma_p / sigma_q).to(dt).unsqueeze(-1)
-    shift = ((mu_p - mu_q) / sigma_q).to(dt).unsqueeze(-1)
-    zq = shift + ratio * z
-    log_qz = _t_log_normaliser(nuq) - 0.5 * (nuq + 1) * torch.log1p(zq.square() / nuq)
-    # log p(x) - log q(x) = log p_z(z) - log q_z(zq) - log(sigma_p / sigma_q)
-    log_ratio = log_pz - log_qz - torch.log(ratio)
-    integrand = (1 + z.square()) * torch.exp(log_pz) * log_ratio
-    kl = (integrand * weights).sum(-1)
+    quadrature = kl_quadrature(nodes, dt, mu_p.device)
+    return _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
+
+
+def kl_quadrature(
+    nodes: int, dtype: torch.dtype, device: str | torch.device = "cpu"
+) -> tuple[Tensor, Tensor]:
+    """The nodes ``z_k`` and weights ``w_k (1 + z_k^2)`` of :func:`student_t_kl` (cached)."""
+    return _quadrature_tensors(nodes, dtype, str(torch.device(device)))
+
+
+def _kl_kernel(
+    mu_p: Tensor,
+    sigma_p: Tensor,
+    nu_p: Tensor,
+    mu_q: Tensor,
+    sigma_q: Tensor,
+    nu_q: Tensor,
+    quadrature: tuple[Tensor, Tensor],
+) -> Tensor:
+    """:func:`student_t_kl` without the input checks, on :func:`kl_quadrature`'s nodes."""
+    dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
+    z, cw = quadrature
+    nup = nu_p.to(dt)[:, None]  # [B, 1]
+    nuq = nu_q.to(dt)[:, None, None]  # [B, 1, 1]
+    log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)  # [B, K]
+    c = torch.exp(log_pz) * cw  # [B, K]; sums to ~1 (the density of p integrates to 1)
+    ratio = (sigma_p / sigma_q).to(dt)
+    shift = ((mu_p - mu_q) / sigma_q).to(dt)
+    # q at x = mu_p + sigma_p z, standardised under q: log1p(zq^2 / nu_q) over [B, N, K].
+    t = torch.addcmul(shift.unsqueeze(-1), ratio.unsqueeze(-1), z)
+    t.square_().div_(nuq).log1p_()
+    # An elementwise product and a row sum (not a batched matrix product, whose rounding may
+    # depend on the batch size): a row's KL must not depend on the other rows.
+    tail = t.mul_(c.unsqueeze(1)).sum(-1)  # [B, N]
+    c_sum = c.sum(-1, keepdim=True)
+    kl = (
+        (c * log_pz).sum(-1, keepdim=True)
+        - (_t_log_normaliser(nuq.squeeze(-1)) + torch.log(ratio)) * c_sum
+        + 0.5 * (nuq.squeeze(-1) + 1) * tail
+    )
     return kl.clamp_min(0.0).to(mu_p.dtype)
 
 
@@ -180,6 +301,13 @@ def exploration_bonus(
         raise ValueError(f"alpha1 must be >= 0, got {alpha1}")
     if not 0 <= alpha2 <= 1:
         raise ValueError(f"alpha2 must be in [0, 1], got {alpha2}")
+    return _bonus_kernel(rho, beta_prev, alpha1, alpha2)
+
+
+def _bonus_kernel(
+    rho: Tensor, beta_prev: Tensor, alpha1: float, alpha2: float
+) -> tuple[Tensor, Tensor]:
+    """:func:`exploration_bonus` without the input checks."""
     beta = alpha2 * beta_prev + (1 - alpha2) * rho
     bonus = alpha1 / beta.clamp_min(1.0) * rho
     return bonus, beta
@@ -219,7 +347,12 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
         raise ValueError(f"n must be an int or have shape [B], got {list(n_t.shape)}")
     if not bool((n_t >= 1).all()):
         raise ValueError("n (the window count min(t, t_max)) must be >= 1")
-    n_t = n_t.reshape(-1, 1) if n_t.dim() == 1 else n_t
+    return _correlation_update_kernel(m, C, x, n_t)
+
+
+def _correlation_update_kernel(m: Tensor, C: Tensor, x: Tensor, n: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`correlation_update` without the input checks; ``n`` a 0-d or ``[B]`` tensor."""
+    n_t = n.reshape(-1, 1) if n.dim() == 1 else n
     d_old = x - m
     m_new = m + d_old / n_t
     outer = d_old.unsqueeze(-1) * (x - m_new).unsqueeze(-2)
@@ -243,6 +376,11 @@ def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
     if C.dim() != 3 or C.shape[-1] != C.shape[-2]:
         raise ValueError(f"C must have shape [B, N, N], got {list(C.shape)}")
     _check_finite("C", C)
+    return _correlation_kernel(C, eps)
+
+
+def _correlation_kernel(C: Tensor, eps: float = 1e-12) -> Tensor:
+    """:func:`correlation` without the input checks."""
     var = torch.diagonal(C, dim1=-2, dim2=-1).clamp_min(0.0)
     ok = var > eps
     denom = torch.sqrt(var.unsqueeze(-1) * var.unsqueeze(-2))
@@ -296,6 +434,11 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("zeta", zeta, tuple(mu.shape))
     _check_finite("zeta", zeta)
+    return _utility_kernel(mu, sigma, nu, zeta)
+
+
+def _utility_kernel(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) -> Tensor:
+    """:func:`random_effects_utility` without the input checks."""
     v = sigma.square() * (nu / (nu - 2)).unsqueeze(-1)
     y = zeta * mu
     tau2 = random_effects_tau2(v, y)

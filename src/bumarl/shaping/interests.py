@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from bumarl.config import param
-from bumarl.shaping.functional import correlation, correlation_update
+from bumarl.shaping.functional import _correlation_kernel, _correlation_update_kernel
 
 
 @dataclass(frozen=True)
@@ -64,17 +64,11 @@ class InterestEstimator:
     def matrix(self) -> Tensor:
         """Each observer's full correlation matrix ``[B, G, N, N]``."""
         b, g, n = self.mean.shape
-        return correlation(self.cov.reshape(b * g, n, n)).reshape(b, g, n, n)
+        return _correlation_kernel(self.cov.reshape(b * g, n, n)).reshape(b, g, n, n)
 
     def zeta(self) -> Tensor:
         """Each observer's interests in every agent ``[B, G, N]`` (its own row of the matrix)."""
-        b, g, n = self.mean.shape
-        if not bool(self.enabled.any()):
-            return torch.ones_like(self.mean)
-        zeta = self.matrix()
-        idx = self.self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
-        own = zeta.gather(2, idx).squeeze(2)
-        return torch.where(self.enabled[:, None, None], own, torch.ones_like(own))
+        return own_interests(self.cov, self.self_index, self.enabled)
 
     def state_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean.clone(), "cov": self.cov.clone(), "t": self.t.clone()}
@@ -87,14 +81,42 @@ class InterestEstimator:
 
         Returns the interests after the update ``[B, G, N]``.
         """
-        b, g, n = self.mean.shape
-        t = torch.where(active[:, None], self.t + 1, self.t)
-        count = t.clamp(1, self.config.t_max).to(mu.dtype).reshape(-1)
-        m, c = correlation_update(
-            self.mean.reshape(b * g, n), self.cov.reshape(b * g, n, n), mu.reshape(b * g, n), count
+        zeta, self.mean, self.cov, self.t = interest_step(
+            self.mean, self.cov, self.t, mu, active, self.enabled, self.self_index, self.config
         )
-        keep = active[:, None, None]
-        self.mean = torch.where(keep, m.reshape(b, g, n), self.mean)
-        self.cov = torch.where(keep[..., None], c.reshape(b, g, n, n), self.cov)
-        self.t = t
-        return self.zeta()
+        return zeta
+
+
+def own_interests(cov: Tensor, self_index: Tensor, enabled: Tensor) -> Tensor:
+    """Each observer's row of its correlation matrix, ``[B, G, N]`` (1 where not ``enabled``)."""
+    b, g, n = cov.shape[:3]
+    zeta = _correlation_kernel(cov.reshape(b * g, n, n)).reshape(b, g, n, n)
+    idx = self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
+    own = zeta.gather(2, idx).squeeze(2)
+    return torch.where(enabled[:, None, None], own, torch.ones_like(own))
+
+
+def interest_step(
+    mean: Tensor,
+    cov: Tensor,
+    t: Tensor,
+    mu: Tensor,
+    active: Tensor,
+    enabled: Tensor,
+    self_index: Tensor,
+    config: InterestConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Eq. 2.6 for ``[B, G]`` observers as a pure function: ``(zeta, mean, cov, t)`` after it.
+
+    Unchecked kernels: the shaper checks that the utility computed from these is finite.
+    """
+    b, g, n = mean.shape
+    t_new = torch.where(active[:, None], t + 1, t)
+    count = t_new.clamp(1, config.t_max).to(mu.dtype).reshape(-1)
+    m, c = _correlation_update_kernel(
+        mean.reshape(b * g, n), cov.reshape(b * g, n, n), mu.reshape(b * g, n), count
+    )
+    keep = active[:, None, None]
+    mean = torch.where(keep, m.reshape(b, g, n), mean)
+    cov = torch.where(keep[..., None], c.reshape(b, g, n, n), cov)
+    return own_interests(cov, self_index, enabled), mean, cov, t_new

@@ -24,6 +24,7 @@ a batched matrix product over those rows.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -35,7 +36,8 @@ from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.config import param
-from bumarl.shaping.functional import student_t_nll
+from bumarl.fusion import fused
+from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,46 @@ def _readout(phi: Tensor, head: Tensor) -> Tensor:
     return torch.bmm(phi, head.transpose(1, 2))
 
 
+def prediction_from_output(
+    out: Tensor, batch_size: int, sigma_min: float, nu_eps: float
+) -> Prediction:
+    """Readout outputs ``[R, 2N + 1]`` (rows ``R = B * G``) to ``(mu, sigma, nu)`` ``[B, G, .]``.
+
+    ``sigma = softplus(.) + sigma_min``, ``nu = 2 + nu_eps + softplus(.)`` (SPEC §1 i).
+    """
+    n = (out.shape[-1] - 1) // 2
+    shape = (batch_size, out.shape[0] // batch_size)
+    mu = out[:, :n].reshape(*shape, n)
+    sigma = (F.softplus(out[:, n : 2 * n]) + sigma_min).reshape(*shape, n)
+    nu = (2 + nu_eps + F.softplus(out[:, -1])).reshape(shape)
+    return Prediction(mu, sigma, nu)
+
+
+def readout_nll_grad(
+    out: Tensor, r: Tensor, mask: Tensor, *, sigma_min: float, nu_eps: float
+) -> tuple[Tensor, Tensor]:
+    """Per-row NLL (eq. 2.2) of readout outputs ``out [R, 2N + 1]`` and its gradient in them.
+
+    ``r`` and ``mask`` are ``[B, G, N]`` with ``B * G = R``. Closed form
+    (:func:`~bumarl.shaping.functional.student_t_nll_grad`) through the softplus links of
+    :func:`prediction_from_output`, whose derivative is the logistic function.
+    """
+    n = (out.shape[-1] - 1) // 2
+    pre_sigma, pre_nu = out[:, n : 2 * n], out[:, 2 * n]
+    sigma = F.softplus(pre_sigma) + sigma_min
+    nu = 2 + nu_eps + F.softplus(pre_nu)
+    g = _nll_grad_kernel(r.reshape(-1, n), out[:, :n], sigma, nu, mask.reshape(-1, n))
+    grad = torch.cat(
+        [
+            g.d_mu,
+            g.d_sigma * torch.sigmoid(pre_sigma),
+            (g.d_nu * torch.sigmoid(pre_nu)).unsqueeze(-1),
+        ],
+        -1,
+    )
+    return g.nll, grad
+
+
 def _inverse_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
@@ -103,6 +145,7 @@ class RewardPredictor:
         seed: int,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ) -> None:
         if config.nu_init <= 2 + config.nu_eps:
             raise ValueError(f"nu_init must be > 2 + nu_eps, got {config.nu_init}")
@@ -139,6 +182,10 @@ class RewardPredictor:
         self.head = head
         self._feature_scale = 1 / math.sqrt(n_feat)
         self.params: list[Tensor] = [*self.hidden, self.head]
+        self._nll_grad = fused(
+            functools.partial(readout_nll_grad, sigma_min=config.sigma_min, nu_eps=config.nu_eps),
+            compile,
+        )
         self.params_old: list[Tensor] = list(self.params)
         # Inputs (mlp) or features (reservoir) of the current and the previous step, as rows
         # [R, 1, .]: the update of step t learns at x_{t-1} (Alg. 1 line 19).
@@ -146,9 +193,11 @@ class RewardPredictor:
         self._x_prev: Tensor | None = None
         self._phi: Tensor | None = None
         self._phi_prev: Tensor | None = None
-        # Reservoir only: the readout output at x_{t-1} under the current eta (from predict),
-        # and the rank-1 factors (phi, dL/dy) of the latest update, which give eta_old's
-        # prediction without keeping a second copy of the readout.
+        # Reservoir only: the readout output at the latest input under the current eta (kept
+        # current across updates, so the next update needs no second readout), and the rank-1
+        # factors (phi, dL/dy) of the latest update, which give eta_old's prediction without
+        # keeping a second copy of the readout.
+        self._y: Tensor | None = None
         self._y_prev: Tensor | None = None
         self._last_step: tuple[Tensor, Tensor] | None = None
 
@@ -162,12 +211,9 @@ class RewardPredictor:
 
     def _distribution(self, out: Tensor) -> Prediction:
         """Readout output ``[R, 2N + 1]`` to ``(mu, sigma, nu)`` with the ``[B, G]`` prefix."""
-        n = self.n_targets
-        out = out.to(self.out_dtype)
-        shape = (self.batch_size, self.n_groups)
-        mu = out[:, :n].reshape(*shape, n)
-        sigma = (F.softplus(out[:, n : 2 * n]) + self.config.sigma_min).reshape(*shape, n)
-        return Prediction(mu, sigma, self._nu(out).reshape(shape))
+        return prediction_from_output(
+            out.to(self.out_dtype), self.batch_size, self.config.sigma_min, self.config.nu_eps
+        )
 
     def _nu(self, out: Tensor) -> Tensor:
         return 2 + self.config.nu_eps + F.softplus(out[:, -1])
@@ -177,6 +223,12 @@ class RewardPredictor:
 
         Advances the reservoir by one step. Returns ``(current, old)``.
         """
+        out, out_old = self.predict_outputs(x)
+        return self._distribution(out), self._distribution(out_old)
+
+    def predict_outputs(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`predict` before the links: the readout outputs ``[R, 2N + 1]`` under ``eta``
+        and ``eta_old`` (:func:`prediction_from_output` turns them into predictions)."""
         expected = (self.batch_size, self.n_groups)
         if tuple(x.shape[:2]) != expected or x.dim() != 3:
             raise ValueError(
@@ -189,24 +241,29 @@ class RewardPredictor:
         if self.reservoir is None:
             out = _readout(self._features(x_rows, self.params), self.head)[:, 0]
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
-            return self._distribution(out), self._distribution(out_old[:, 0])
-        h = self.reservoir.step(x).reshape(-1, 1, self.reservoir.n_features)
+            return out, out_old[:, 0]
+        h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
+        b, g, n_feat = h.shape
+        # Feature rows [R, 1, n_res + 1] with a bias column, written in one pass (no pad).
+        phi = h.new_empty(b * g, 1, n_feat + 1)
+        phi[:, 0, n_feat] = 1.0
+        rows = phi[:, 0, :n_feat].view(b, g, n_feat)
         if self.config.normalize_features:
-            h = h * self._feature_scale
-        self._phi_prev, self._phi = self._phi, F.pad(h, (0, 1), value=1.0)
-        # One pass over the readout gives the outputs at x_t and at x_{t-1} (for the update).
-        rows = self._phi if self._phi_prev is None else torch.cat([self._phi, self._phi_prev], 1)
-        y = _readout(rows, self.head)
-        out = y[:, 0]
-        self._y_prev = y[:, 1] if self._phi_prev is not None else None
+            torch.mul(h, self._feature_scale, out=rows)
+        else:
+            rows.copy_(h)
+        self._phi_prev, self._phi = self._phi, phi
+        out = _readout(phi, self.head)[:, 0]
+        # The output at x_{t-1} under the current eta, as the last update left it.
+        self._y_prev, self._y = self._y, out
         out_old = out
         if self._last_step is not None:
             # eta_old = eta + lr phi_u dL/dy_u^T, hence
             # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
             phi_u, grad_u = self._last_step
-            dot = (self._phi.squeeze(1) * phi_u).sum(-1, keepdim=True)
-            out_old = out + self.config.lr * dot * grad_u
-        return self._distribution(out), self._distribution(out_old)
+            dot = torch.linalg.vecdot(phi[:, 0], phi_u)[:, None]
+            out_old = torch.addcmul(out, dot, grad_u, value=self.config.lr)
+        return out, out_old
 
     # -- learning ------------------------------------------------------------------------------
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
@@ -214,7 +271,7 @@ class RewardPredictor:
         n = self.n_targets
         sigma = F.softplus(out[:, n : 2 * n]) + self.config.sigma_min
         r = r_prev.reshape(-1, n).to(out.dtype)
-        return student_t_nll(r, out[:, :n], sigma, self._nu(out), mask.reshape(-1, n))
+        return _nll_kernel(r, out[:, :n], sigma, self._nu(out), mask.reshape(-1, n))
 
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
@@ -239,24 +296,27 @@ class RewardPredictor:
         if self._x_prev is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
         lr = self.config.lr
+        if self.reservoir is not None:
+            # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step in place.
+            assert self._y_prev is not None and self._phi_prev is not None
+            assert self._phi is not None and self._y is not None
+            nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.out_dtype), mask)
+            phi_prev = self._phi_prev
+            self.head.addcmul_(grad_y.unsqueeze(-1), phi_prev, value=-lr)
+            phi_u = phi_prev.squeeze(1)
+            self._last_step = (phi_u, grad_y)
+            # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
+            dot = torch.linalg.vecdot(self._phi[:, 0], phi_u)[:, None]
+            self._y = torch.addcmul(self._y, dot, grad_y, value=-lr)
+            return nll.reshape(shape[:2])
         with torch.enable_grad():
-            if self.reservoir is not None:
-                # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step in place.
-                assert self._y_prev is not None and self._phi_prev is not None
-                out = self._y_prev.detach().requires_grad_(True)
-                nll = self._nll(out, r_prev, mask)
-                (grad_y,) = torch.autograd.grad(nll.sum(), out)
-                phi_prev = self._phi_prev
-                self.head.addcmul_(grad_y.unsqueeze(-1), phi_prev, value=-lr)
-                self._last_step = (phi_prev.squeeze(1), grad_y)
-            else:
-                params = [p.detach().requires_grad_(True) for p in self.params]
-                phi_prev = self._features(self._x_prev, params)
-                nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
-                grads = torch.autograd.grad(nll.sum(), params)
-                self.params_old = self.params
-                self.params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
-                self.hidden, self.head = self.params[:-1], self.params[-1]
+            params = [p.detach().requires_grad_(True) for p in self.params]
+            phi_prev = self._features(self._x_prev, params)
+            nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
+            grads = torch.autograd.grad(nll.sum(), params)
+        self.params_old = self.params
+        self.params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
+        self.hidden, self.head = self.params[:-1], self.params[-1]
         return nll.detach().reshape(shape[:2])
 
     def state_dict(self) -> dict[str, object]:
@@ -270,6 +330,7 @@ class RewardPredictor:
             "x_prev": self._x_prev,
             "phi": self._phi,
             "phi_prev": self._phi_prev,
+            "y": self._y,
             "y_prev": self._y_prev,
         }
 
@@ -281,10 +342,11 @@ class RewardPredictor:
         if self.reservoir is not None:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
-        self._phi, self._phi_prev, self._y_prev = state["phi"], state["phi_prev"], state["y_prev"]
+        self._phi, self._phi_prev = state["phi"], state["phi_prev"]
+        self._y, self._y_prev = state["y"], state["y_prev"]
 
     def reset(self) -> None:
         """Episode start: zero the reservoir and forget the previous input."""
         if self.reservoir is not None:
             self.reservoir.reset()
-        self._x = self._x_prev = self._phi = self._phi_prev = self._y_prev = None
+        self._x = self._x_prev = self._phi = self._phi_prev = self._y = self._y_prev = None

@@ -1,0 +1,84 @@
+"""``bumarl.fusion``: the opt-in torch.compile of a step's elementwise work.
+
+The switch and the fallback, and compiled against eager runs of every fused function (the ball
+experiment's env, shaper and learner): they agree to rounding. A fallback to eager
+inside those runs is an error here (``RuntimeWarning`` raised), so a function that stops
+compiling fails the test instead of silently running slower. Compiling takes about half a
+minute (inductor caches it on disk for later runs).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
+from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.envs.ball import BallGame
+from bumarl.fusion import fused
+from bumarl.rng import TrialRNG
+from bumarl.shaping.predictor import PredictorConfig
+from bumarl.shaping.shaper import RewardShaper, ShaperConfig
+
+
+def _double(x: torch.Tensor) -> torch.Tensor:
+    return 2 * x
+
+
+def test_disabled_returns_the_function_itself() -> None:
+    assert fused(_double, False) is _double
+
+
+def test_a_function_that_cannot_compile_warns_and_runs_eagerly() -> None:
+    calls: list[int] = []
+
+    def data_dependent(x: torch.Tensor) -> torch.Tensor:
+        calls.append(1)  # a Python side effect: traced once, then not at all when compiled
+        if bool(x.sum() > 0):  # data-dependent control flow: no full graph
+            return x + 1
+        return x - 1
+
+    f = fused(data_dependent, True)
+    with pytest.warns(RuntimeWarning, match="running eagerly"):
+        out = f(torch.ones(3))
+    torch.testing.assert_close(out, torch.full((3,), 2.0))
+    torch.testing.assert_close(f(-torch.ones(3)), torch.full((3,), -2.0))  # eager from now on
+
+
+def _run(compile: bool, steps: int = 30) -> list[torch.Tensor]:
+    """A few steps of env + shaper + learner of the ball experiment, B = 3 (no experiment)."""
+    torch.manual_seed(0)
+    b, n = 3, BallGame.n_agents
+    res = ReservoirConfig(n_res=24)
+    env = BallGame(b, compile=compile)
+    shaper = RewardShaper(
+        8, list(range(n)), n, b, ShaperConfig(predictor=PredictorConfig(reservoir=res)), 0,
+        compile=compile,
+    )  # fmt: skip
+    learner = ActorCritic(
+        6, 2, n, b, ActorCriticConfig(reservoir=res), 1, rng=TrialRNG(0, b, stream=1),
+        compile=compile,
+    )  # fmt: skip
+    obs = env.reset(seeds=list(range(b)))
+    shaper.reset()
+    learner.reset(obs)
+    r_prev, mask = torch.zeros(b, n, n), torch.ones(b, n, n, dtype=torch.bool)
+    seen = []
+    for _ in range(steps):
+        actions = learner.act()
+        active = ~env.done
+        next_obs, reward, _ = env.step(actions)
+        out = shaper.shape(torch.cat([obs / 2, actions / 5], -1), active)
+        learner.update(out.utility, next_obs, env.terminated, active)
+        shaper.update(r_prev, mask)
+        r_prev = reward[:, None, :].expand(b, n, n)
+        obs = next_obs
+        seen += [next_obs, out.utility, out.zeta, learner.policy_scale()]
+    return seen
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_compiled_components_equal_eager_to_rounding() -> None:
+    eager, compiled = _run(False), _run(True)
+    for k, (a, c) in enumerate(zip(eager, compiled, strict=True)):
+        torch.testing.assert_close(c, a, rtol=1e-4, atol=1e-5, msg=f"output {k}")
