@@ -183,8 +183,10 @@ def _quadrature_tensors(n: int, dtype: torch.dtype, device: str) -> tuple[Tensor
     """Nodes ``z_k = tan(theta_k)`` and weights ``w_k (1 + z_k^2)`` as tensors (cached)."""
     theta, w = _angle_quadrature(n)
     z = np.tan(theta)
-    as_t = {"dtype": dtype, "device": device}
-    return torch.as_tensor(z, **as_t), torch.as_tensor(w * (1 + z * z), **as_t)
+    return (
+        torch.as_tensor(z, dtype=dtype, device=device),
+        torch.as_tensor(w * (1 + z * z), dtype=dtype, device=device),
+    )
 
 
 def student_t_kl(
