@@ -6,10 +6,12 @@ agent-steps per second at each batch size, their ratio (target >= 20x), and the 
 this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
 the shaper's and the learner's), both measured in this run. ``--modes eager compiled`` (the
 default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
-happens in the warm-up episode and is not timed.
+happens in the warm-up episode and is not timed. ``--repeats`` rounds alternate the batch sizes
+and the fastest round of each batch size counts (interference on a shared machine only adds
+time); the matmul rate is the best of as many measurements.
 
     python benchmarks/ball_throughput.py [--batches 1 100] [--episodes 3] [--n-res 700]
-                                         [--modes eager compiled]
+                                         [--modes eager compiled] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 MODES = ("eager", "compiled")
 
 
-def measure(batch: int, episodes: int, n_res: int, compile: bool) -> dict[str, float]:
+def build(batch: int, n_res: int, compile: bool) -> BallTrials:
     cfg = from_dict(
         BallExperimentConfig,
         {
@@ -39,6 +41,10 @@ def measure(batch: int, episodes: int, n_res: int, compile: bool) -> dict[str, f
     )
     trials = BallTrials(cfg, ("interests",))
     trials.episode()  # warm-up (allocations, first-touch, compilation)
+    return trials
+
+
+def measure(trials: BallTrials, episodes: int, n_res: int) -> dict[str, float]:
     steps, start = 0.0, time.perf_counter()
     for _ in range(episodes):
         steps += float(trials.episode()["steps"].sum())
@@ -55,9 +61,10 @@ def main() -> None:
     p.add_argument("--n-res", type=int, default=700)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=MODES)
+    p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    rate = matmul_rate(max(args.batches), args.n_res, 4)
+    rate = max(matmul_rate(max(args.batches), args.n_res, 4) for _ in range(args.repeats))
     lo, hi = min(args.batches), max(args.batches)
     out: dict[str, object] = {
         "n_res": args.n_res,
@@ -65,9 +72,15 @@ def main() -> None:
         "matmul_gmacs_per_s": round(rate / 1e9, 1),
     }
     for mode in args.modes:
-        results = {
-            b: measure(b, args.episodes, args.n_res, mode == "compiled") for b in args.batches
-        }
+        built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
+        # Rounds alternate the batch sizes and the fastest round of each counts: on a shared
+        # machine interference only ever adds time, and it must not fall on one side alone.
+        results: dict[int, dict[str, float]] = {}
+        for _ in range(args.repeats):
+            for b, trials in built.items():
+                r = measure(trials, args.episodes, args.n_res)
+                if b not in results or r["agent_steps_per_s"] > results[b]["agent_steps_per_s"]:
+                    results[b] = r
         out[mode] = {
             "agent_steps_per_s": {
                 str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()

@@ -4,11 +4,12 @@ Reports milliseconds per batched step and the fraction of the matmul bound it re
 reservoir's multiply-adds per step divided by this machine's torch matmul rate, both measured in
 this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_res]`` per agent).
 A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
-modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``); compilation happens
-in the warm-up steps and is not timed.
+modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``), in ``--repeats``
+alternating rounds of which the fastest counts; compilation happens in the warm-up steps and is
+not timed. The matmul rate is the best of as many measurements.
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
-                                     [--modes eager compiled]
+                                     [--modes eager compiled] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     b = args.trials
@@ -78,8 +80,16 @@ def main() -> None:
         "n_res": args.n_res,
         "threads": args.threads,
     }
-    timings = {m: time_steps(b, args.n_res, args.steps, m == "compiled") for m in args.modes}
-    rate = matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50)
+    # Rounds alternate the modes and the fastest round of each counts (interference on a
+    # shared machine only adds time).
+    timings: dict[str, tuple[float, int]] = {}
+    for _ in range(args.repeats):
+        for m in args.modes:
+            t = time_steps(b, args.n_res, args.steps, m == "compiled")
+            timings[m] = min(timings.get(m, t), t)
+    rate = max(
+        matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50) for _ in range(args.repeats)
+    )
     macs = next(iter(timings.values()))[1]
     bound_s = macs / rate
     result.update(
