@@ -343,7 +343,9 @@ class RewardPredictor:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
         self._phi, self._phi_prev = state["phi"], state["phi_prev"]
-        self._y, self._y_prev = state["y"], state["y_prev"]
+        # "y" is absent from checkpoints of earlier versions, all taken at episode boundaries,
+        # where the next reset() clears it anyway.
+        self._y, self._y_prev = state.get("y"), state["y_prev"]
 
     def reset(self) -> None:
         """Episode start: zero the reservoir and forget the previous input."""
