@@ -32,8 +32,8 @@ demo: $(STAMP)
 	@echo "report: $(CURDIR)/runs/demo/report.md"
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/shaper_step.py
-	$(BIN)/python benchmarks/ball_throughput.py
+	$(BIN)/python benchmarks/shaper_step.py --save
+	$(BIN)/python benchmarks/ball_throughput.py --save
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

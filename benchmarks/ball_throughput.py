@@ -11,18 +11,17 @@ and the fastest round of each batch size counts (interference on a shared machin
 time); the matmul rate is the best of as many measurements.
 
     python benchmarks/ball_throughput.py [--batches 1 100] [--episodes 3] [--n-res 700]
-                                         [--modes eager compiled] [--repeats 3]
+                                         [--modes eager compiled] [--repeats 3] [--save [PATH]]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import torch
 
-from _common import matmul_rate
+from _common import matmul_rate, save_result
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
@@ -62,6 +61,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=MODES)
     p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
+    p.add_argument(
+        "--save",
+        nargs="?",
+        const="default",
+        metavar="PATH",
+        help="also write the JSON (default PATH: benchmarks/results/ball_throughput.json)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rate = max(matmul_rate(max(args.batches), args.n_res, 4) for _ in range(args.repeats))
@@ -92,7 +98,7 @@ def main() -> None:
                 str(b): round(r["reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
             },
         }
-    print(json.dumps(out, indent=2))
+    save_result(out, "ball_throughput", args.save)
 
 
 if __name__ == "__main__":

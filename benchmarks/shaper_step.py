@@ -9,18 +9,17 @@ alternating rounds of which the fastest counts; compilation happens in the warm-
 not timed. The matmul rate is the best of as many measurements.
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
-                                     [--modes eager compiled] [--repeats 3]
+                                     [--modes eager compiled] [--repeats 3] [--save [PATH]]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import torch
 
-from _common import matmul_rate
+from _common import matmul_rate, save_result
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
@@ -71,6 +70,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
+    p.add_argument(
+        "--save",
+        nargs="?",
+        const="default",
+        metavar="PATH",
+        help="also write the JSON (default PATH: benchmarks/results/shaper_step.json)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     b = args.trials
@@ -104,7 +110,7 @@ def main() -> None:
             "ms_per_step": round(step_s * 1e3, 3),
             "fraction_of_bound": round(bound_s / step_s, 3),
         }
-    print(json.dumps(result, indent=2))
+    save_result(result, "shaper_step", args.save)
 
 
 if __name__ == "__main__":
