@@ -266,3 +266,14 @@ def test_interests_recover_the_team_structure_of_a_2v2_game(seed: int) -> None:
     teammates = same_team > 0
     assert bool((zeta[:, teammates & off_diag] > 0.5).all()), zeta
     assert bool((zeta[:, ~teammates] < -0.5).all()), zeta
+
+
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_a_diverged_predictor_raises_instead_of_returning_nan(backbone: str) -> None:
+    """The components run unchecked kernels; the shaper's one check names the divergence."""
+    shaper = make(2, backbone=backbone)
+    shaper.reset()
+    shaper.shape(torch.zeros(2, len(SELF), K))
+    shaper.predictor.head[0, 0, -1] = float("inf")  # trial 0's first predicted mean overflows
+    with pytest.raises(ValueError, match="diverged"):
+        shaper.shape(torch.zeros(2, len(SELF), K))
