@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TypeVar
 
 import torch
+
+K = TypeVar("K")
+R = TypeVar("R")
+
+MODES = ("eager", "compiled")
+"""Execution modes of :mod:`bumarl.fusion` that the step benchmarks compare."""
 
 
 def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
@@ -18,15 +30,39 @@ def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float
     return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
 
 
+def add_run_options(p: argparse.ArgumentParser, name: str) -> None:
+    """The options every step benchmark takes: threads, modes, rounds and where to save."""
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
+    p.add_argument(
+        "--save",
+        nargs="?",
+        const="default",
+        metavar="PATH",
+        help=f"also write the JSON (default PATH: benchmarks/results/{name}.json)",
+    )
+
+
+def fastest_of_rounds(
+    runs: Mapping[K, Callable[[], R]], repeats: int, cost: Callable[[R], float]
+) -> dict[K, R]:
+    """Call every run ``repeats`` times, alternating between them, and keep for each the
+    result of least ``cost``: on a shared machine interference only ever adds time, and
+    alternating keeps it from falling on one side of a comparison alone."""
+    best: dict[K, R] = {}
+    for _ in range(repeats):
+        for key, run in runs.items():
+            result = run()
+            if key not in best or cost(result) < cost(best[key]):
+                best[key] = result
+    return best
+
+
 def save_result(result: dict[str, object], name: str, out: str | None) -> None:
     """Print ``result`` as JSON and, with ``out`` (a path, or ``"default"`` for
     ``benchmarks/results/NAME.json``), write it there with the time and load it was taken at."""
-    import json
-    import os
-    from pathlib import Path
-
-    text = json.dumps(result, indent=2)
-    print(text)
+    print(json.dumps(result, indent=2))
     if out is None:
         return
     path = Path(__file__).parent / "results" / f"{name}.json" if out == "default" else Path(out)

@@ -17,15 +17,14 @@ time); the matmul rate is the best of as many measurements.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import torch
 
-from _common import matmul_rate, save_result
+from _common import add_run_options, fastest_of_rounds, matmul_rate, save_result
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
-
-MODES = ("eager", "compiled")
 
 
 def build(batch: int, n_res: int, compile: bool) -> BallTrials:
@@ -58,16 +57,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 100])
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--n-res", type=int, default=700)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=MODES)
-    p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
-    p.add_argument(
-        "--save",
-        nargs="?",
-        const="default",
-        metavar="PATH",
-        help="also write the JSON (default PATH: benchmarks/results/ball_throughput.json)",
-    )
+    add_run_options(p, "ball_throughput")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rate = max(matmul_rate(max(args.batches), args.n_res, 4) for _ in range(args.repeats))
@@ -79,14 +69,11 @@ def main() -> None:
     }
     for mode in args.modes:
         built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
-        # Rounds alternate the batch sizes and the fastest round of each counts: on a shared
-        # machine interference only ever adds time, and it must not fall on one side alone.
-        results: dict[int, dict[str, float]] = {}
-        for _ in range(args.repeats):
-            for b, trials in built.items():
-                r = measure(trials, args.episodes, args.n_res)
-                if b not in results or r["agent_steps_per_s"] > results[b]["agent_steps_per_s"]:
-                    results[b] = r
+        runs = {
+            b: functools.partial(measure, trials, args.episodes, args.n_res)
+            for b, trials in built.items()
+        }
+        results = fastest_of_rounds(runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"])
         out[mode] = {
             "agent_steps_per_s": {
                 str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()

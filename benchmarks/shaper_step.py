@@ -15,17 +15,16 @@ not timed. The matmul rate is the best of as many measurements.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import torch
 
-from _common import matmul_rate, save_result
+from _common import add_run_options, fastest_of_rounds, matmul_rate, save_result
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
-
-MODES = ("eager", "compiled")
 
 
 def time_steps(b: int, n_res: int, steps: int, compile: bool) -> tuple[float, int]:
@@ -67,16 +66,7 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--n-res", type=int, default=700)
     p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
-    p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
-    p.add_argument(
-        "--save",
-        nargs="?",
-        const="default",
-        metavar="PATH",
-        help="also write the JSON (default PATH: benchmarks/results/shaper_step.json)",
-    )
+    add_run_options(p, "shaper_step")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     b = args.trials
@@ -86,13 +76,11 @@ def main() -> None:
         "n_res": args.n_res,
         "threads": args.threads,
     }
-    # Rounds alternate the modes and the fastest round of each counts (interference on a
-    # shared machine only adds time).
-    timings: dict[str, tuple[float, int]] = {}
-    for _ in range(args.repeats):
-        for m in args.modes:
-            t = time_steps(b, args.n_res, args.steps, m == "compiled")
-            timings[m] = min(timings.get(m, t), t)
+    runs = {
+        m: functools.partial(time_steps, b, args.n_res, args.steps, m == "compiled")
+        for m in args.modes
+    }
+    timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
     rate = max(
         matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50) for _ in range(args.repeats)
     )

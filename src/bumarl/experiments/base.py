@@ -46,7 +46,11 @@ class RunError(ValueError):
 
 
 class Experiment(Protocol):
-    """What an experiment module provides to the runner."""
+    """What an experiment module provides to the runner.
+
+    Optionally also ``data_presets``: ``{preset: {data set: overrides}}``, merged over a preset
+    when the run chooses that ``data`` (see :func:`resolve_config`).
+    """
 
     @property
     def name(self) -> str: ...

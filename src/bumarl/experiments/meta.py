@@ -464,6 +464,12 @@ class _MetaExperiment(ABC):
     description: ClassVar[str]
     config_class: ClassVar[type[MetaExperimentConfig]]
     presets: ClassVar[dict[str, dict[str, Any]]]
+    # tag trains one model set per agent (4) at half lunar's minibatch size: ~8x the work per
+    # transition, so its quick budget has a quarter of the transitions (measured: 5 min 22 s
+    # for meta-weighted, 5 min 28 s for meta-longterm, run side by side on 2 cores).
+    data_presets: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {
+        "quick": {"tag": {"n_transitions": 2_500}}
+    }
 
     @abstractmethod
     def settings(self, cfg: Any) -> list[str]:
@@ -562,13 +568,6 @@ class MetaWeightedExperiment(_MetaExperiment):
         },
     }
 
-    # tag trains one model set per agent (4) at half lunar's minibatch size: ~8x the work per
-    # transition, so its quick budget has a quarter of the transitions (measured: 5 min 22 s
-    # for meta-weighted, 5 min 28 s for meta-longterm, run side by side on 2 cores).
-    data_presets: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {
-        "quick": {"tag": {"n_transitions": 2_500}}
-    }
-
     def settings(self, cfg: MetaWeightedConfig) -> list[str]:
         return [f"w_wm={w:g}" for w in cfg.w_wm]
 
@@ -606,10 +605,6 @@ class MetaLongtermExperiment(_MetaExperiment):
         # Under 10 minutes on 2 cores: measured 4 min 17 s on lunar (tag: see data_presets);
         # less data and time; 5 trials for the Welch tests; the tables' hyper-parameters.
         "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
-    }
-
-    data_presets: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {
-        "quick": {"tag": {"n_transitions": 2_500}}  # see MetaWeightedExperiment
     }
 
     def settings(self, cfg: MetaLongtermConfig) -> list[str]:
