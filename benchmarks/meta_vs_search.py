@@ -74,7 +74,6 @@ from bumarl.experiments.meta import (
     load_agents,
     run_method,
 )
-from bumarl.experiments.meta import _tensors as split_tensors
 from bumarl.rng import derive_seed
 
 GRID = tuple(round(0.1 * k, 1) for k in range(11))
@@ -206,7 +205,7 @@ def run_grid(
     alphas = torch.tensor(GRID, dtype=torch.float64).unsqueeze(1).expand(-1, cfg.trials)
     val_objective = make(split.val, device)
     trainer = FixedAlphaTrainer(
-        split_tensors(split.train, device), val_objective, config, alphas, seed, device
+        split.train.tensors(device), val_objective, config, alphas, seed, device
     )
     trainer.fit(cfg.epochs)
     val = trainer.scores(val_objective).numpy()
@@ -250,7 +249,7 @@ def run_tpe(
         for t in range(cfg.trials)
     ]
     val_objective, test_objective = make(split.val, device), make(split.test, device)
-    train = split_tensors(split.train, device)
+    train = split.train.tensors(device)
     history: list[list[dict[str, float]]] = [[] for _ in range(cfg.trials)]
     for _ in range(n_steps):
         asked = [study.ask() for study in studies]

@@ -62,7 +62,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import sys
 import time
 from collections.abc import Sequence
@@ -80,6 +79,7 @@ from bumarl.dynamics.data import (
     Split,
     Transitions,
     cache_dir,
+    cached_sizes,
     load,
     split_by_episode,
 )
@@ -98,19 +98,12 @@ SYNTHETIC_EPISODE = 200
 # -- data ----------------------------------------------------------------------------------------
 def cached_lunar(n: int, seed: int) -> tuple[Transitions, Path] | None:
     """The cached lunar data set of ``n`` rows, or a larger cached one cut to ``n``; else None."""
-    folder = cache_dir() / "data"
-    exact = folder / f"lunar-seed{seed}-n{n}.npz"
-    if exact.exists():
-        return load(exact)["lander"], exact
-    sizes = []
-    for path in folder.glob(f"lunar-seed{seed}-n*.npz"):
-        match = re.fullmatch(rf"lunar-seed{seed}-n(\d+)\.npz", path.name)
-        if match and int(match.group(1)) >= n:
-            sizes.append((int(match.group(1)), path))
+    sizes = {size: path for size, path in cached_sizes("lunar", seed=seed).items() if size >= n}
     if not sizes:
         return None
-    _, path = min(sizes)
-    return load(path)["lander"].select(slice(0, n)), path
+    size = min(sizes)
+    data = load(sizes[size])["lander"]
+    return (data if size == n else data.select(slice(0, n))), sizes[size]
 
 
 def synthetic(n: int, seed: int) -> Transitions:
@@ -157,13 +150,6 @@ def load_split(n: int, seed: int) -> tuple[Split, dict[str, Any]]:
         act_dim=int(data.act.shape[1]),
     )
     return split, info
-
-
-def tensors(part: Transitions, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    obs, act, next_obs = (
-        torch.as_tensor(x, device=device) for x in (part.obs, part.act, part.next_obs)
-    )
-    return obs, act, next_obs
 
 
 # -- timing --------------------------------------------------------------------------------------
@@ -283,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     started = time.perf_counter()
 
     split, data_info = load_split(args.n_transitions, args.data_seed)
-    train, val = tensors(split.train, device), tensors(split.val, device)
+    train, val = split.train.tensors(device), split.val.tensors(device)
     config = replace(TrainerConfig(), loss=args.loss, meta_optimize=False)
     grid = torch.linspace(0.0, 1.0, m_total, dtype=torch.float64)  # alpha_m = w_wm_m = m/(M-1)
     alphas = grid.to(device=device, dtype=torch.float32)

@@ -302,6 +302,16 @@ def test_dataset_generates_once_then_loads(tmp_path: Path, monkeypatch: pytest.M
         dataset("lunar", seed=2, n_transitions=300, cache=tmp_path, regenerate=True)
 
 
+def test_cached_sizes_lists_what_dataset_wrote(tmp_path: Path) -> None:
+    assert D.cached_sizes("lunar", seed=2, cache=tmp_path) == {}
+    dataset("lunar", seed=2, n_transitions=300, cache=tmp_path)
+    path = D.dataset_path("lunar", seed=2, n_transitions=300, cache=tmp_path)
+    assert D.cached_sizes("lunar", seed=2, cache=tmp_path) == {300: path}
+    assert D.cached_sizes("lunar", seed=3, cache=tmp_path) == {}
+    obs, act, next_obs = D.load(path)["lander"].tensors()
+    assert obs.shape == next_obs.shape and act.shape[0] == obs.shape[0]
+
+
 def test_dataset_uses_the_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("BUMARL_CACHE", str(tmp_path))
     assert D.cache_dir() == tmp_path

@@ -20,6 +20,7 @@ consecutive-state windows.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
@@ -27,8 +28,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium.envs.box2d.lunar_lander import heuristic
 from mpe2 import simple_tag_v3
+from torch import Tensor
 
 LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
@@ -89,6 +92,13 @@ class Transitions:
     def select(self, mask_or_index: np.ndarray | slice) -> Transitions:
         """The rows picked by a boolean mask, an index array or a slice."""
         return Transitions(**{f.name: getattr(self, f.name)[mask_or_index] for f in fields(self)})
+
+    def tensors(self, device: str | torch.device = "cpu") -> tuple[Tensor, Tensor, Tensor]:
+        """``(obs, act, next_obs)`` as tensors on ``device`` (what the model trainer takes)."""
+        obs, act, next_obs = (
+            torch.as_tensor(x, device=device) for x in (self.obs, self.act, self.next_obs)
+        )
+        return obs, act, next_obs
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Episode]) -> Transitions:
@@ -320,6 +330,27 @@ _GENERATORS: dict[str, tuple[Callable[[int, int], dict[str, Transitions]], int]]
 }
 
 
+def dataset_path(
+    name: str, *, seed: int = 0, n_transitions: int | None = None, cache: Path | None = None
+) -> Path:
+    """Where :func:`dataset` caches ``name``: ``{cache}/data/{name}-seed{seed}-n{n}.npz``."""
+    if name not in _GENERATORS:
+        raise ValueError(f"unknown dataset {name!r}; allowed: {', '.join(sorted(_GENERATORS))}")
+    n = _GENERATORS[name][1] if n_transitions is None else n_transitions
+    return (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
+
+
+def cached_sizes(name: str, *, seed: int = 0, cache: Path | None = None) -> dict[int, Path]:
+    """The sizes of ``name`` at ``seed`` already in the cache, each with its file."""
+    folder = dataset_path(name, seed=seed, n_transitions=1, cache=cache).parent
+    pattern = re.compile(rf"{re.escape(name)}-seed{seed}-n(\d+)\.npz")
+    return {
+        int(m.group(1)): path
+        for path in folder.glob(f"{name}-seed{seed}-n*.npz")
+        if (m := pattern.fullmatch(path.name))
+    }
+
+
 def dataset(
     name: str,
     *,
@@ -334,11 +365,9 @@ def dataset(
     defaults to :func:`cache_dir`, ``n`` to the dissertation's size); ``regenerate`` rebuilds
     the file.
     """
-    if name not in _GENERATORS:
-        raise ValueError(f"unknown dataset {name!r}; allowed: {', '.join(sorted(_GENERATORS))}")
+    path = dataset_path(name, seed=seed, n_transitions=n_transitions, cache=cache)
     generate, default_n = _GENERATORS[name]
     n = default_n if n_transitions is None else n_transitions
-    path = (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
     if path.exists() and not regenerate:
         return load(path)
     data = generate(n, seed)

@@ -198,13 +198,6 @@ def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
     return {name: split_by_episode(t, cfg.data_seed) for name, t in data.items()}
 
 
-def _tensors(part: Transitions, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    obs, act, next_obs = (
-        torch.as_tensor(x, device=device) for x in (part.obs, part.act, part.next_obs)
-    )
-    return obs, act, next_obs
-
-
 def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Tensor, Tensor]:
     obs, act = windows(part, horizon)
     if len(obs) == 0:
@@ -298,7 +291,7 @@ def run_method(
     config = replace(base, loss=loss, meta_optimize=meta_optimize)
     n_models = len(settings) * cfg.trials
     trainer = ModelTrainer(
-        _tensors(split.train, device),
+        split.train.tensors(device),
         make_objective(split.val, device),
         config,
         n_trials=n_models,
@@ -337,8 +330,8 @@ def run_method(
             alpha = trainer.meta.policy.mean().cpu().numpy()
     else:
         alpha = np.full(n_models, math.nan)
-    test = trainer.evaluate(nll_statistics(_tensors(split.test, device))).cpu().numpy()
-    train = trainer.evaluate(nll_statistics(_tensors(split.train, device))).cpu().numpy()
+    test = trainer.evaluate(nll_statistics(split.test.tensors(device))).cpu().numpy()
+    train = trainer.evaluate(nll_statistics(split.train.tensors(device))).cpu().numpy()
     test_meta = trainer.evaluate(make_objective(split.test, device)).cpu().numpy()
     return [
         [
@@ -575,7 +568,7 @@ class MetaWeightedExperiment(_MetaExperiment):
         self, cfg: MetaWeightedConfig, part: Transitions, device: torch.device
     ) -> MetaObjective:
         w = torch.tensor(cfg.w_wm, dtype=torch.float64).repeat_interleave(cfg.trials)
-        return weighted_objective(_tensors(part, device), w.to(device))
+        return weighted_objective(part.tensors(device), w.to(device))
 
     def claims(self, cfg: MetaWeightedConfig, out: Path) -> list[Claim]:
         return weighted_claims(cfg, read_csv(out / "epochs.csv"), read_csv(out / "scores.csv"))
