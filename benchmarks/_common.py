@@ -19,15 +19,19 @@ MODES = ("eager", "compiled")
 """Execution modes of :mod:`bumarl.fusion` that the step benchmarks compare."""
 
 
-def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
-    """Multiply-adds per second of a reservoir-shaped batched GEMM ``[G, B, n] x [G, n, n]``."""
+def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: int = 1) -> float:
+    """Multiply-adds per second of a reservoir-shaped batched GEMM ``[G, B, n] x [G, n, n]``:
+    the best of ``rounds`` measurements of ``repeats`` products each."""
     h, w = torch.randn(groups, batch, n_res), torch.randn(groups, n_res, n_res)
     for _ in range(3):
         torch.bmm(h, w)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        torch.bmm(h, w)
-    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
+    best = 0.0
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            torch.bmm(h, w)
+        best = max(best, groups * batch * n_res * n_res * repeats / (time.perf_counter() - start))
+    return best
 
 
 def add_run_options(p: argparse.ArgumentParser, name: str) -> None:

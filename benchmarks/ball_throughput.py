@@ -42,13 +42,18 @@ def build(batch: int, n_res: int, compile: bool) -> BallTrials:
     return trials
 
 
-def measure(trials: BallTrials, episodes: int, n_res: int) -> dict[str, float]:
+def measure(trials: BallTrials, episodes: int) -> dict[str, float]:
     steps, start = 0.0, time.perf_counter()
     for _ in range(episodes):
         steps += float(trials.episode()["steps"].sum())
     wall = time.perf_counter() - start
     agent_steps = steps * 4
-    macs = 2 * 4 * n_res * (n_res + 8) * steps  # two reservoirs per agent, per trial-step
+    # Two reservoirs per agent, the shaper's and the learner's; their counts are for all B.
+    per_step = (
+        trials.shaper.predictor.reservoir.multiply_adds_per_step()
+        + trials.learner.reservoir.multiply_adds_per_step()
+    ) / trials.batch_size
+    macs = per_step * steps
     return {"agent_steps_per_s": agent_steps / wall, "reservoir_macs_per_s": macs / wall}
 
 
@@ -60,7 +65,7 @@ def main() -> None:
     add_run_options(p, "ball_throughput")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    rate = max(matmul_rate(max(args.batches), args.n_res, 4) for _ in range(args.repeats))
+    rate = matmul_rate(max(args.batches), args.n_res, 4, rounds=args.repeats)
     lo, hi = min(args.batches), max(args.batches)
     out: dict[str, object] = {
         "n_res": args.n_res,
@@ -69,10 +74,7 @@ def main() -> None:
     }
     for mode in args.modes:
         built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
-        runs = {
-            b: functools.partial(measure, trials, args.episodes, args.n_res)
-            for b, trials in built.items()
-        }
+        runs = {b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()}
         results = fastest_of_rounds(runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"])
         out[mode] = {
             "agent_steps_per_s": {

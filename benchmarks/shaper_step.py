@@ -81,9 +81,7 @@ def main() -> None:
         for m in args.modes
     }
     timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
-    rate = max(
-        matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50) for _ in range(args.repeats)
-    )
+    rate = matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats)
     macs = next(iter(timings.values()))[1]
     bound_s = macs / rate
     result.update(

@@ -389,8 +389,6 @@ class ActorCritic:
             self._e,
             self._v_old,
             self._phi,
-            self._e_theta,
-            self._theta,
             delta,
             value,
             self._pol,
@@ -425,12 +423,12 @@ class ActorCritic:
         reward: Tensor,
         not_terminal: Tensor,
         rows: Tensor,
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, GaussianPolicy]:
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, GaussianPolicy]:
         """Critic and actor step of :meth:`update` for rows ``[R]`` (what ``compile`` fuses).
         Rows with ``rows`` False keep their state. ``e_theta`` and ``theta`` are updated in
         place; the other tensors are left as they are.
 
-        Returns the new ``(w, e, v_old, phi, e_theta, theta)``, the TD error, ``V(s_t)`` and the
+        Returns the new ``(w, e, v_old, phi)``, the TD error, ``V(s_t)`` and the
         policy at ``phi_next``.
         """
         cfg = self.config
@@ -459,8 +457,6 @@ class ActorCritic:
             e_new,
             v_old_new,
             phi_new,
-            e_theta,
-            theta,
             delta,
             td.v,
             self._policy_at(theta, phi_new),

@@ -91,12 +91,16 @@ def prediction_from_output(
 
     ``sigma = softplus(.) + sigma_min``, ``nu = 2 + nu_eps + softplus(.)`` (SPEC §1 i).
     """
-    n = (out.shape[-1] - 1) // 2
+    mu, sigma, nu = _links(out, sigma_min, nu_eps)
     shape = (batch_size, out.shape[0] // batch_size)
-    mu = out[:, :n].reshape(*shape, n)
-    sigma = (F.softplus(out[:, n : 2 * n]) + sigma_min).reshape(*shape, n)
-    nu = (2 + nu_eps + F.softplus(out[:, -1])).reshape(shape)
-    return Prediction(mu, sigma, nu)
+    return Prediction(mu.reshape(*shape, -1), sigma.reshape(*shape, -1), nu.reshape(shape))
+
+
+def _links(out: Tensor, sigma_min: float, nu_eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Rows ``[R, 2N + 1]`` to ``mu [R, N]``, ``sigma [R, N]`` and ``nu [R]`` (SPEC §1 i)."""
+    n = (out.shape[-1] - 1) // 2
+    sigma = F.softplus(out[:, n : 2 * n]) + sigma_min
+    return out[:, :n], sigma, 2 + nu_eps + F.softplus(out[:, 2 * n])
 
 
 def readout_nll_grad(
@@ -110,9 +114,8 @@ def readout_nll_grad(
     """
     n = (out.shape[-1] - 1) // 2
     pre_sigma, pre_nu = out[:, n : 2 * n], out[:, 2 * n]
-    sigma = F.softplus(pre_sigma) + sigma_min
-    nu = 2 + nu_eps + F.softplus(pre_nu)
-    g = _nll_grad_kernel(r.reshape(-1, n), out[:, :n], sigma, nu, mask.reshape(-1, n))
+    mu, sigma, nu = _links(out, sigma_min, nu_eps)
+    g = _nll_grad_kernel(r.reshape(-1, n), mu, sigma, nu, mask.reshape(-1, n))
     grad = torch.cat(
         [
             g.d_mu,
@@ -173,7 +176,6 @@ class RewardPredictor:
         # Readout [R, 2N + 1, features + bias] (outputs mu, pre-sigma, pre-nu): features last so
         # that the rank-1 update runs along contiguous memory. Starting from zeros with biases at
         # the initial scale and nu makes every agent start from the same prediction.
-        self.out_dtype = dtype
         head = torch.zeros(rows, 2 * n_targets + 1, n_feat + 1, dtype=dtype, device=device)
         head[:, n_targets : 2 * n_targets, -1] = _inverse_softplus(
             config.sigma_init - config.sigma_min
@@ -209,14 +211,16 @@ class RewardPredictor:
             h = torch.relu(torch.baddbmm(w[:, -1:, :], h, w[:, :-1, :]))
         return F.pad(h, (0, 1), value=1.0)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The predictor's floating-point type (that of its readout)."""
+        return self.head.dtype
+
     def _distribution(self, out: Tensor) -> Prediction:
         """Readout output ``[R, 2N + 1]`` to ``(mu, sigma, nu)`` with the ``[B, G]`` prefix."""
         return prediction_from_output(
-            out.to(self.out_dtype), self.batch_size, self.config.sigma_min, self.config.nu_eps
+            out, self.batch_size, self.config.sigma_min, self.config.nu_eps
         )
-
-    def _nu(self, out: Tensor) -> Tensor:
-        return 2 + self.config.nu_eps + F.softplus(out[:, -1])
 
     def predict(self, x: Tensor) -> tuple[Prediction, Prediction]:
         """Predict at ``x [B, G, n_inputs]`` with ``eta`` and with ``eta_old`` (eq. 2.1, 2.4).
@@ -236,9 +240,9 @@ class RewardPredictor:
             )
         if not bool(torch.isfinite(x).all()):
             raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
-        x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.out_dtype)
-        self._x_prev, self._x = self._x, x_rows
         if self.reservoir is None:
+            x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.dtype)
+            self._x_prev, self._x = self._x, x_rows
             out = _readout(self._features(x_rows, self.params), self.head)[:, 0]
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return out, out_old[:, 0]
@@ -269,9 +273,9 @@ class RewardPredictor:
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
         """Per-row NLL (eq. 2.2) of readout outputs ``[R, 2N + 1]``."""
         n = self.n_targets
-        sigma = F.softplus(out[:, n : 2 * n]) + self.config.sigma_min
+        mu, sigma, nu = _links(out, self.config.sigma_min, self.config.nu_eps)
         r = r_prev.reshape(-1, n).to(out.dtype)
-        return _nll_kernel(r, out[:, :n], sigma, self._nu(out), mask.reshape(-1, n))
+        return _nll_kernel(r, mu, sigma, nu, mask.reshape(-1, n))
 
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
@@ -293,14 +297,14 @@ class RewardPredictor:
             raise ValueError(f"mask must have shape {list(shape)}, got {list(mask.shape)}")
         if not bool(torch.isfinite(r_prev).all()):
             raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
-        if self._x_prev is None:
+        if (self._x_prev if self.reservoir is None else self._phi_prev) is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
         lr = self.config.lr
         if self.reservoir is not None:
             # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step in place.
             assert self._y_prev is not None and self._phi_prev is not None
             assert self._phi is not None and self._y is not None
-            nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.out_dtype), mask)
+            nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.dtype), mask)
             phi_prev = self._phi_prev
             self.head.addcmul_(grad_y.unsqueeze(-1), phi_prev, value=-lr)
             phi_u = phi_prev.squeeze(1)
@@ -309,6 +313,7 @@ class RewardPredictor:
             dot = torch.linalg.vecdot(self._phi[:, 0], phi_u)[:, None]
             self._y = torch.addcmul(self._y, dot, grad_y, value=-lr)
             return nll.reshape(shape[:2])
+        assert self._x_prev is not None
         with torch.enable_grad():
             params = [p.detach().requires_grad_(True) for p in self.params]
             phi_prev = self._features(self._x_prev, params)

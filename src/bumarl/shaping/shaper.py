@@ -148,11 +148,10 @@ class RewardShaper:
             else active
         )
         out, out_old = self.predictor.predict_outputs(x)
-        dt = self.predictor.out_dtype
         est = self.interests
         utility, bonus, zeta, current, self.bonus.beta, est.mean, est.cov, est.t = self._tail(
-            out.to(dt),
-            out_old.to(dt),
+            out,
+            out_old,
             self.bonus.beta,
             est.mean,
             est.cov,
