@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -32,6 +31,8 @@ import torch
 from gymnasium.envs.box2d.lunar_lander import heuristic
 from mpe2 import simple_tag_v3
 from torch import Tensor
+
+from bumarl.analysis.tables import atomic_open
 
 LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
@@ -294,19 +295,12 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
 def save(path: Path, data: dict[str, Transitions]) -> None:
     """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``), atomically.
 
-    The file is written beside ``path`` under a temporary name and moved into place with
-    ``os.replace``, so that a reader never sees a half-written cache file.
+    Through :func:`~bumarl.analysis.tables.atomic_open`: a reader never sees a half-written
+    cache file.
     """
-    path = Path(path)
     arrays = {f"{name}/{f.name}": getattr(t, f.name) for name, t in data.items() for f in fields(t)}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def load(path: Path) -> dict[str, Transitions]:
@@ -334,10 +328,18 @@ def dataset_path(
     name: str, *, seed: int = 0, n_transitions: int | None = None, cache: Path | None = None
 ) -> Path:
     """Where :func:`dataset` caches ``name``: ``{cache}/data/{name}-seed{seed}-n{n}.npz``."""
+    _, n = _generator(name, n_transitions)
+    return (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
+
+
+def _generator(
+    name: str, n_transitions: int | None
+) -> tuple[Callable[[int, int], dict[str, Transitions]], int]:
+    """The generator of data set ``name`` and the size to generate (default: the paper's)."""
     if name not in _GENERATORS:
         raise ValueError(f"unknown dataset {name!r}; allowed: {', '.join(sorted(_GENERATORS))}")
-    n = _GENERATORS[name][1] if n_transitions is None else n_transitions
-    return (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
+    generate, default_n = _GENERATORS[name]
+    return generate, default_n if n_transitions is None else n_transitions
 
 
 def cached_sizes(name: str, *, seed: int = 0, cache: Path | None = None) -> dict[int, Path]:
@@ -365,13 +367,11 @@ def dataset(
     defaults to :func:`cache_dir`, ``n`` to the dissertation's size); ``regenerate`` rebuilds
     the file.
     """
-    path = dataset_path(name, seed=seed, n_transitions=n_transitions, cache=cache)
-    generate, default_n = _GENERATORS[name]
-    n = default_n if n_transitions is None else n_transitions
+    generate, n = _generator(name, n_transitions)
+    path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
     if path.exists() and not regenerate:
         return load(path)
     data = generate(n, seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
     save(path, data)
     return data
 

@@ -49,7 +49,8 @@ class Experiment(Protocol):
     """What an experiment module provides to the runner.
 
     Optionally also ``data_presets``: ``{preset: {data set: overrides}}``, merged over a preset
-    when the run chooses that ``data`` (see :func:`resolve_config`).
+    when the run chooses that ``data`` (see :func:`resolve_config`), and ``check(cfg)``, which
+    raises a ConfigError for what this machine cannot run (called before a run or resume).
     """
 
     @property
@@ -174,9 +175,7 @@ def run(
     exp: Experiment, preset: str, cfg: Any, out: Path, *, force: bool = False, progress: bool = True
 ) -> Path:
     """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
-    check = getattr(exp, "check", None)
-    if check is not None:  # machine-dependent checks, before anything is written
-        check(cfg)
+    _check_machine(exp, cfg)
     _prepare_out(out, force)
     write_config(out, exp, preset, cfg)
     return _execute(exp, preset, cfg, out, progress, resume=False)
@@ -187,10 +186,19 @@ def resume(out: Path, *, progress: bool = True) -> Path:
     exp, preset, cfg = read_config(out)
     if (out / "summary.json").is_file() and not (out / checkpoint.CHECKPOINT).is_file():
         raise RunError(f"{out} holds a finished run (summary.json exists); nothing to resume")
+    _check_machine(exp, cfg)
     try:
         return _execute(exp, preset, cfg, out, progress, resume=True)
     except checkpoint.CheckpointError as e:
         raise RunError(str(e)) from None
+
+
+def _check_machine(exp: Experiment, cfg: Any) -> None:
+    """The experiment's machine-dependent checks (an optional ``check(cfg)``, e.g. that a GPU
+    it names exists), before anything is written or resumed."""
+    check = getattr(exp, "check", None)
+    if check is not None:
+        check(cfg)
 
 
 def _execute(
@@ -203,8 +211,8 @@ def _execute(
         exp.run(cfg, out, progress, resume)
     finally:
         # Wall time accumulates over interrupted and resumed sessions.
-        elapsed_file.write_text(repr(before + time.perf_counter() - start))
-    wall_s = float(elapsed_file.read_text())
+        wall_s = before + time.perf_counter() - start
+        elapsed_file.write_text(repr(wall_s))
     report_path = finish(out, exp, preset, cfg, wall_s)
     elapsed_file.unlink()
     (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import os
 import signal
-import tempfile
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from bumarl.analysis.tables import atomic_open
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -49,17 +50,8 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
             finally:
                 os.close(fd)
     target = out / CHECKPOINT
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{CHECKPOINT}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"state": state, "csv_sizes": sizes}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(target, "wb") as f:
+        torch.save({"state": state, "csv_sizes": sizes}, f)
     return target
 
 

@@ -488,7 +488,6 @@ class _MetaExperiment(ABC):
         on from the next epoch, so it writes the bytes of an uninterrupted run. Ctrl-C stops at
         the next epoch's end, after saving a checkpoint.
         """
-        self.check(cfg)
         torch.set_num_threads(cfg.threads)
         csvs = ["epochs.csv", "scores.csv"]
         saved = checkpoint.load(out) if resume else None
