@@ -122,11 +122,10 @@ class FixedAlphaTrainer(ModelTrainer):
     """``S`` fixed alphas for each of ``T`` seeds, ``S * T`` models in one batched pass.
 
     ``alphas [S, T]``: row ``s * T + t`` of the batched model trains the configured loss (idmo
-    or spmo) at ``alphas[s, t]``. The rows are laid out as the trainer's twin slots: the trainer
-    is built with ``S - 1`` sample slots (``meta_optimize``, whose meta-optimiser is then
-    dropped), so that every slot of seed ``t`` starts from seed ``t``'s weights and follows seed
-    ``t``'s minibatch order, exactly as trial ``t`` of an unbatched fixed-alpha
-    :class:`ModelTrainer` (``tests/test_meta_vs_search.py`` checks this). Training is
+    or spmo) at ``alphas[s, t]``. The rows are the trainer's ``S`` slots per trial
+    (``ModelTrainer(n_slots=S)``), so that every slot of seed ``t`` starts from seed ``t``'s
+    weights and follows seed ``t``'s minibatch order, exactly as trial ``t`` of an unbatched
+    fixed-alpha :class:`ModelTrainer` (``tests/test_meta_vs_search.py`` checks this). Training is
     :meth:`ModelTrainer.train_epoch` with one alpha per row (the fixed-alpha mode's
     ``config.alpha`` is one float for all rows).
     """
@@ -143,13 +142,10 @@ class FixedAlphaTrainer(ModelTrainer):
         if alphas.dim() != 2 or config.loss not in ("idmo", "spmo"):
             raise ValueError("alphas must be [S, T] and the loss idmo or spmo")
         n_slots, n_trials = alphas.shape
-        if n_slots > 1:
-            meta = replace(config.meta, n_alpha_samples=n_slots - 1)
-            config = replace(config, meta_optimize=True, meta=meta)
-        else:
-            config = replace(config, meta_optimize=False)
-        super().__init__(train_data, meta_objective, config, n_trials, seed=seed, device=device)
-        self.meta = None
+        config = replace(config, meta_optimize=False)
+        super().__init__(
+            train_data, meta_objective, config, n_trials, seed=seed, device=device, n_slots=n_slots
+        )
         self.n_slots = n_slots
         dtype = self.model.output_layer.weight.dtype
         self.alpha_rows = alphas.reshape(-1).to(dtype=dtype, device=device)

@@ -123,6 +123,20 @@ def test_per_trial_training_data_and_invalid_settings() -> None:
     assert math.isclose(TrainerConfig().beta, 1e-4)
 
 
+def test_slots_per_trial_and_their_bad_values() -> None:
+    data = _linear_gaussian(64)
+    objective = weighted_objective(_linear_gaussian(20, seed=1), 1.0)
+    slots = ModelTrainer(data, objective, TrainerConfig(**TINY), n_trials=2, n_slots=3)
+    assert slots.model.n_models == 6 and slots.rows.tolist() == [0, 1, 0, 1, 0, 1]
+    log = slots.run_epoch()  # logs each trial's first slot
+    assert log.val_meta.shape == log.train_mean.shape == (2,)
+    meta = TrainerConfig(loss="spmo", meta_optimize=True, **TINY)
+    with pytest.raises(ValueError, match="n_slots=3"):
+        ModelTrainer(data, objective, meta, n_trials=2, n_slots=3)
+    with pytest.raises(ValueError, match="n_slots must be >= 1"):
+        ModelTrainer(data, objective, TrainerConfig(**TINY), n_trials=2, n_slots=0)
+
+
 @pytest.mark.parametrize(
     "config",
     [

@@ -110,6 +110,10 @@ class ModelTrainer:
         seed, trial_offset: trial ``e`` uses the streams of trial ``trial_offset + e`` (module
             docstring), so trials can be split over several batches.
         dtype, device: of the model, the meta-policy and the data.
+        n_slots: rows per trial, each starting from the trial's weights and following its
+            minibatch order (trained with one alpha per row through :meth:`train_epoch`, e.g.
+            a grid of alphas). None: the twins' ``1 + n_alpha_samples`` when meta-optimising,
+            else 1; meta-optimising needs exactly that.
     """
 
     def __init__(
@@ -122,9 +126,20 @@ class ModelTrainer:
         trial_offset: int = 0,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
+        n_slots: int | None = None,
     ) -> None:
         if config.meta_optimize and config.loss not in ("idmo", "spmo"):
             raise ValueError(f"meta_optimize needs loss idmo or spmo, got {config.loss!r}")
+        twins = 1 + config.meta.n_alpha_samples if config.meta_optimize else 1
+        if n_slots is None:
+            n_slots = twins
+        elif config.meta_optimize and n_slots != twins:
+            raise ValueError(
+                f"meta-optimising trains 1 + n_alpha_samples = {twins} rows per trial; "
+                f"got n_slots={n_slots}"
+            )
+        elif n_slots < 1:
+            raise ValueError(f"n_slots must be >= 1, got {n_slots}")
         obs, act, next_obs = (torch.as_tensor(t, dtype=dtype, device=device) for t in train_data)
         per_trial = obs.dim() == 3
         if obs.dim() not in (2, 3) or (per_trial and obs.shape[0] != n_trials):
@@ -136,7 +151,6 @@ class ModelTrainer:
             raise ValueError(f"{n} transitions do not fill one minibatch of {config.batch_size}")
         self.config, self.meta_objective, self.n_trials = config, meta_objective, n_trials
         self.n_batches = n // config.batch_size
-        n_slots = 1 + config.meta.n_alpha_samples if config.meta_optimize else 1
         n_rows = n_slots * n_trials
         self.rows = torch.arange(n_rows, device=device) % n_trials
         # Shared data are one "trial" of data that every row indexes.
@@ -244,10 +258,11 @@ class ModelTrainer:
             )
         fixed = self.config.alpha if self.config.loss in ("idmo", "spmo") else math.nan
         alpha = torch.full((self.n_trials,), fixed, dtype=dtype, device=device)
-        # mean and worst ignore alpha; the NaN is only the log's "not defined".
-        stats = self.train_epoch(alpha.nan_to_num(0.0))
+        # mean and worst ignore alpha; the NaN is only the log's "not defined". The log is of
+        # each trial's first slot.
+        stats = self.train_epoch(alpha.nan_to_num(0.0)[self.rows])[: self.n_trials]
         with torch.no_grad():
-            val_meta = self.meta_objective(self.model, self.rows)
+            val_meta = self.meta_objective(self.model, self.rows)[: self.n_trials]
         return EpochLog(
             alpha_mean=alpha,
             alpha_sample=alpha.clone(),
