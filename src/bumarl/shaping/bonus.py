@@ -17,7 +17,6 @@ from bumarl.shaping.functional import (
     KL_QUADRATURE_NODES,
     _bonus_kernel,
     _kl_kernel,
-    kl_quadrature,
 )
 from bumarl.shaping.predictor import Prediction
 
@@ -34,17 +33,12 @@ class BonusConfig:
 
 
 class ExplorationBonus:
-    """Holds ``beta`` per (trial, agent) and turns predictor updates into bonuses."""
+    """The bonus's state, ``beta`` per (trial, agent), and its config; :func:`bonus_step`
+    advances it (the shaper calls it inside its fused step)."""
 
     def __init__(self, batch_size: int, n_groups: int, config: BonusConfig, **tensor_kw) -> None:
         self.config = config
         self.beta = torch.zeros(batch_size, n_groups, **tensor_kw)
-
-    def __call__(self, current: Prediction, old: Prediction, active: Tensor) -> Tensor:
-        """Bonus ``rho_bar_t [B, G]``; ``beta`` advances only where ``active [B]`` is True."""
-        quadrature = kl_quadrature(self.config.kl_nodes, self.beta.dtype, self.beta.device)
-        bonus, self.beta = bonus_step(current, old, self.beta, active, self.config, quadrature)
-        return bonus
 
 
 def bonus_step(

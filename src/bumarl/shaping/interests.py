@@ -27,7 +27,9 @@ class InterestConfig:
 
 
 class InterestEstimator:
-    """Windowed correlation matrices ``[B, G, N, N]``; row ``self_index[g]`` is agent g's view.
+    """The state of the windowed correlations, ``mean [B, G, N]``, ``cov [B, G, N, N]`` and the
+    count ``t [B, G]``; :func:`interest_step` advances it (the shaper calls it inside its fused
+    step). Row ``self_index[g]`` of observer g's matrix is its view of the others.
 
     Args:
         self_index: for each of the ``G`` observers, the index of its own reward among the N.
@@ -63,12 +65,7 @@ class InterestEstimator:
 
     def matrix(self) -> Tensor:
         """Each observer's full correlation matrix ``[B, G, N, N]``."""
-        b, g, n = self.mean.shape
-        return _correlation_kernel(self.cov.reshape(b * g, n, n)).reshape(b, g, n, n)
-
-    def zeta(self) -> Tensor:
-        """Each observer's interests in every agent ``[B, G, N]`` (its own row of the matrix)."""
-        return own_interests(self.cov, self.self_index, self.enabled)
+        return correlation_matrices(self.cov)
 
     def state_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean.clone(), "cov": self.cov.clone(), "t": self.t.clone()}
@@ -76,21 +73,17 @@ class InterestEstimator:
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.mean, self.cov, self.t = (state[k].clone() for k in ("mean", "cov", "t"))
 
-    def update(self, mu: Tensor, active: Tensor) -> Tensor:
-        """Fold this step's predicted means ``mu [B, G, N]`` in (rows where ``active [B]``).
 
-        Returns the interests after the update ``[B, G, N]``.
-        """
-        zeta, self.mean, self.cov, self.t = interest_step(
-            self.mean, self.cov, self.t, mu, active, self.enabled, self.self_index, self.config
-        )
-        return zeta
+def correlation_matrices(cov: Tensor) -> Tensor:
+    """The correlation matrices ``[B, G, N, N]`` of covariances ``[B, G, N, N]``."""
+    b, g, n = cov.shape[:3]
+    return _correlation_kernel(cov.reshape(b * g, n, n)).reshape(b, g, n, n)
 
 
 def own_interests(cov: Tensor, self_index: Tensor, enabled: Tensor) -> Tensor:
     """Each observer's row of its correlation matrix, ``[B, G, N]`` (1 where not ``enabled``)."""
     b, g, n = cov.shape[:3]
-    zeta = _correlation_kernel(cov.reshape(b * g, n, n)).reshape(b, g, n, n)
+    zeta = correlation_matrices(cov)
     idx = self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
     own = zeta.gather(2, idx).squeeze(2)
     return torch.where(enabled[:, None, None], own, torch.ones_like(own))
