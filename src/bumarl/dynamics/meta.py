@@ -427,6 +427,24 @@ def _chunked_nll(fn: Callable[..., Tensor], tensors: Sequence[Tensor], chunk: in
     )
 
 
+def nll_statistics(data: Sequence[Tensor], chunk_size: int = 4096) -> MetaObjective:
+    """Per model row ``[R, 4]``: raw NLL mean and max, utopia-shifted ``L_mean`` and ``L_worst``.
+
+    Over the whole set ``data = (obs, act, next_obs)``, each ``[n, dim]`` (shared) or
+    ``[E, n, dim]`` (per trial); the utopia point of eq. 3.6 is the set's minimum NLL of each row
+    (as in eq. 3.17). ``chunk_size`` transitions are scored at a time.
+    """
+
+    def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
+        with torch.no_grad():
+            per_row = [_row_data(t, rows, 2, model) for t in data]
+            nll = _chunked_nll(model.nll, per_row, chunk_size)
+            lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
+            return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
+
+    return statistics
+
+
 def weighted_objective(
     val_data: Sequence[Tensor], w_wm: float | Tensor, chunk_size: int = 4096
 ) -> MetaObjective:

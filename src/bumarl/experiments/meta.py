@@ -76,7 +76,12 @@ from bumarl.analysis.stats import Claim, spearman, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.config import ConfigError, param
 from bumarl.dynamics.data import Split, Transitions, dataset, split_by_episode, windows
-from bumarl.dynamics.meta import MetaObjective, longterm_objective, weighted_objective
+from bumarl.dynamics.meta import (
+    MetaObjective,
+    longterm_objective,
+    nll_statistics,
+    weighted_objective,
+)
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
 from bumarl.experiments import checkpoint
@@ -117,8 +122,6 @@ SCORE_COLUMNS = [
 ]
 W_WM_PAPER = tuple(round(0.05 * k, 2) for k in range(21))
 """w_wm = 0, 0.05, ..., 1 (§3.5.2)."""
-# Transitions scored at a time in the end-of-run statistics (bounds the activations' memory).
-_CHUNK = 4096
 
 
 @dataclass(frozen=True)
@@ -203,29 +206,6 @@ def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Ten
     if len(obs) == 0:
         raise ValueError(f"no episode of {len(part)} transitions holds a window of H={horizon}")
     return torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device)
-
-
-def nll_statistics(data: Sequence[Tensor]) -> MetaObjective:
-    """Per model row ``[R, 4]``: raw NLL mean and max, utopia-shifted ``L_mean`` and ``L_worst``.
-
-    Over the whole set ``data = (obs, act, next_obs)``, each ``[n, dim]``; the utopia point of
-    eq. 3.6 is the set's minimum NLL of each row (as in eq. 3.17).
-    """
-
-    def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        r, n = rows.shape[0], data[0].shape[0]
-        with torch.no_grad():
-            nll = torch.cat(
-                [
-                    model.nll(*(t[i : i + _CHUNK].expand(r, -1, -1) for t in data))
-                    for i in range(0, n, _CHUNK)
-                ],
-                dim=1,
-            )
-            lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
-            return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
-
-    return statistics
 
 
 def per_setting(objectives: Sequence[MetaObjective], n_trials: int) -> MetaObjective:
