@@ -452,9 +452,7 @@ class BallExperiment:
         """All conditions as one batch; checkpoints in ``out``; ``resume`` continues from one."""
         torch.set_num_threads(cfg.threads)
         csvs = ["episodes.csv", "interests.csv"]
-        saved = checkpoint.load(out) if resume else None
-        if saved is None:
-            checkpoint.reset_csvs(out, csvs)
+        saved = checkpoint.start(out, csvs, resume)
         start = (saved["episode"], saved["trials"]) if saved is not None else None
 
         def save(next_episode: int, trials: BallTrials) -> None:

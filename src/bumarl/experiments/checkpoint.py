@@ -58,7 +58,7 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
 def load(out: Path) -> dict[str, Any] | None:
     """The saved state, with every CSV truncated back to its size at that checkpoint.
 
-    Returns None (and empties the CSVs) if the run never reached a checkpoint.
+    Returns None if the run never reached a checkpoint (:func:`start` then empties the CSVs).
     """
     path = out / CHECKPOINT
     if not path.is_file():
@@ -78,10 +78,15 @@ def load(out: Path) -> dict[str, Any] | None:
     return state
 
 
-def reset_csvs(out: Path, csvs: Sequence[str]) -> None:
-    """A resumed run that had no checkpoint yet starts its CSVs afresh."""
-    for name in csvs:
-        (out / name).unlink(missing_ok=True)
+def start(out: Path, csvs: Sequence[str], resume: bool) -> dict[str, Any] | None:
+    """Where a run starts: the state of its last checkpoint when resuming (the CSVs cut to the
+    sizes it recorded, by :func:`load`), else None with the CSVs removed, so that a fresh run,
+    or a resumed one that had no checkpoint yet, starts them afresh."""
+    saved = load(out) if resume else None
+    if saved is None:
+        for name in csvs:
+            (out / name).unlink(missing_ok=True)
+    return saved
 
 
 @contextmanager

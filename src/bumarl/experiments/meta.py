@@ -470,9 +470,7 @@ class _MetaExperiment(ABC):
         """
         torch.set_num_threads(cfg.threads)
         csvs = ["epochs.csv", "scores.csv"]
-        saved = checkpoint.load(out) if resume else None
-        if saved is None:
-            checkpoint.reset_csvs(out, csvs)
+        saved = checkpoint.start(out, csvs, resume)
         done = 0 if saved is None else int(saved["units"])
         partial_unit: dict[str, Any] | None = None if saved is None else saved.get("partial")
         agents = load_agents(cfg)
