@@ -58,6 +58,7 @@ from numpy.typing import ArrayLike
 from torch import Tensor
 
 from bumarl.analysis.stats import mean_ci
+from bumarl.config import from_dict
 from bumarl.dynamics.data import Split
 from bumarl.dynamics.meta import MetaObjective
 from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
@@ -99,13 +100,14 @@ def experiment_config(
         "n_transitions": args.n_transitions,
         "methods": MO_METHODS,
     }
+    # from_dict validates every field against its declared range (ConfigError is a ValueError).
     if sep and key == "H":
-        return MetaLongtermExperiment(), MetaLongtermConfig(**common, horizons=(int(value),))
+        cfg = from_dict(MetaLongtermConfig, {**common, "horizons": (int(value),)})
+        return MetaLongtermExperiment(), cfg
     if sep and key == "w_wm":
-        w = float(value)
-        if not 0.0 <= w <= 1.0:
-            raise ValueError(f"w_wm must lie in [0, 1], got {w}")
-        return MetaWeightedExperiment(), MetaWeightedConfig(**common, w_wm=(w,))
+        return MetaWeightedExperiment(), from_dict(
+            MetaWeightedConfig, {**common, "w_wm": (float(value),)}
+        )
     raise ValueError(f"setting {label!r} is neither H=<int> nor w_wm=<float>")
 
 
