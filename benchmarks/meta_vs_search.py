@@ -163,6 +163,21 @@ class FixedAlphaTrainer(ModelTrainer):
             return objective(self.model, self.rows).view(self.n_slots, self.n_trials).cpu()
 
 
+def fit_and_score(
+    train: Sequence[Tensor],
+    objectives: tuple[MetaObjective, MetaObjective],
+    config: TrainerConfig,
+    alphas: Tensor,
+    seed: int,
+    epochs: int,
+) -> tuple[Tensor, Tensor]:
+    """Train every ``alphas[s, t]`` row for ``epochs`` and score it: ``(val, test)`` ``[S, T]``."""
+    val_objective, test_objective = objectives
+    trainer = FixedAlphaTrainer(train, val_objective, config, alphas, seed, train[0].device)
+    trainer.fit(epochs)
+    return trainer.scores(val_objective), trainer.scores(test_objective)
+
+
 # -- methods -------------------------------------------------------------------------------------
 def run_mo(
     cfg: MetaExperimentConfig,
@@ -201,13 +216,11 @@ def run_grid(
     """Grid search: the 11 alphas x ``trials`` seeds in one batched pass."""
     start = time.perf_counter()
     alphas = torch.tensor(GRID, dtype=torch.float64).unsqueeze(1).expand(-1, cfg.trials)
-    val_objective = make(split.val, device)
-    trainer = FixedAlphaTrainer(
-        split.train.tensors(device), val_objective, config, alphas, seed, device
+    objectives = make(split.val, device), make(split.test, device)
+    scores = fit_and_score(
+        split.train.tensors(device), objectives, config, alphas, seed, cfg.epochs
     )
-    trainer.fit(cfg.epochs)
-    val = trainer.scores(val_objective).numpy()
-    test = trainer.scores(make(split.test, device)).numpy()
+    val, test = (x.numpy() for x in scores)
     wall = time.perf_counter() - start
     pick = val.argmin(axis=0)
     best = test.argmin(axis=0)
@@ -246,17 +259,15 @@ def run_tpe(
         )
         for t in range(cfg.trials)
     ]
-    val_objective, test_objective = make(split.val, device), make(split.test, device)
+    objectives = make(split.val, device), make(split.test, device)
     train = split.train.tensors(device)
     history: list[list[dict[str, float]]] = [[] for _ in range(cfg.trials)]
     for _ in range(n_steps):
         asked = [study.ask() for study in studies]
         alpha = [trial.suggest_float("alpha", 0.0, 1.0) for trial in asked]
         alphas = torch.tensor(alpha, dtype=torch.float64).unsqueeze(0)
-        trainer = FixedAlphaTrainer(train, val_objective, config, alphas, seed, device)
-        trainer.fit(cfg.epochs)
-        val = trainer.scores(val_objective)[0].tolist()
-        test = trainer.scores(test_objective)[0].tolist()
+        scores = fit_and_score(train, objectives, config, alphas, seed, cfg.epochs)
+        val, test = (x[0].tolist() for x in scores)
         for t, (study, trial) in enumerate(zip(studies, asked, strict=True)):
             study.tell(trial, val[t])
             history[t].append({"alpha": alpha[t], "val": val[t], "test": test[t]})
