@@ -46,6 +46,10 @@ the ratio may be off in either direction and the run is best repeated on an idle
 the first K sequential trainers are timed and the sequential seconds are extrapolated linearly
 to M (``sequential_extrapolated`` in the JSON); the default times all M.
 
+After the timing, one more epoch of the batched trainer and of the first one-model trainer
+runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
+that epoch spent in t-Adam's step.
+
 Output: the JSON below on stdout; it is written to ``--out`` (default
 ``benchmarks/results/model_sweep.json``) when every option is at its default (the reference run
 ``python benchmarks/model_sweep.py``) or with ``--save``; other runs only print.
@@ -166,6 +170,16 @@ def train_timed(trainer: ModelTrainer, alphas: Tensor, epochs: int, device: torc
         trainer.train_epoch(alphas)
     sync(device)
     return time.perf_counter() - start
+
+
+def optimizer_share(trainer: ModelTrainer, alphas: Tensor) -> float:
+    """Fraction of one epoch's time that t-Adam's step takes (torch profiler; one more epoch)."""
+    with torch.profiler.profile() as prof:
+        trainer.train_epoch(alphas)
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    step = sum(e.cpu_time_total for e in events if e.key.startswith("Optimizer.step#"))
+    return step / total
 
 
 def warm_up(
@@ -329,6 +343,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     spread = max(max(rounds) / min(rounds) - 1.0 for rounds in (rounds_batched, rounds_sequential))
     model_epochs = m_total * epochs
     weight_diff = max_weight_diff(batched, singles)
+    share_batched = optimizer_share(batched, alphas)
+    share_single = optimizer_share(singles[0], alphas[:1])
     wall = time.perf_counter() - started
 
     result: dict[str, Any] = {
@@ -362,6 +378,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "setup_batched_s": round(setup_batched, 4),
         "setup_sequential_s": round(setup_sequential, 4),
         "max_abs_weight_diff": weight_diff,
+        # Measured after the timing, on one more epoch of each (profiling slows it down).
+        "optimizer_share_batched": round(share_batched, 3),
+        "optimizer_share_single": round(share_single, 3),
         "loss": args.loss,
         "alphas": f"linspace(0, 1, {m_total}), one per model",
         "minibatches_per_epoch": batched.n_batches,

@@ -6,7 +6,9 @@ this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_
 A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
 modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``), in ``--repeats``
 alternating rounds of which the fastest counts; compilation happens in the warm-up steps and is
-not timed. The matmul rate is the best of as many measurements.
+not timed. The matmul rate is the best of as many measurements. Each mode also reports its
+milliseconds per part of the step (``shape``, ``update``, ``env``), and the predictor's
+reservoir is timed alone (``reservoir_alone_ms``, its share of ``shape``).
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
                                      [--modes eager compiled] [--repeats 3] [--save [PATH]]
@@ -21,14 +23,20 @@ import time
 import torch
 
 from _common import add_run_options, fastest_of_rounds, matmul_rate, save_result
-from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
+PARTS = ("shape", "update", "env")
 
-def time_steps(b: int, n_res: int, steps: int, compile: bool) -> tuple[float, int]:
-    """Seconds per shaper + ball step (warm-up excluded) and the reservoir's multiply-adds."""
+
+def time_steps(
+    b: int, n_res: int, steps: int, compile: bool
+) -> tuple[float, int, dict[str, float]]:
+    """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
+    seconds per step of each part: ``shape`` (reservoir, readout and the shaper's tail),
+    ``update`` (NLL gradient and rank-1 step) and ``env`` (the ball game)."""
     n = BallGame.n_agents
     cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=n_res)))
     shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0, compile=compile)
@@ -43,22 +51,39 @@ def time_steps(b: int, n_res: int, steps: int, compile: bool) -> tuple[float, in
         return obs, r, torch.zeros(b, n, n, dtype=torch.bool)
 
     obs, r_prev, mask = episode_start()
-    timed = 0.0
+    parts = dict.fromkeys(PARTS, 0.0)
     for k in range(steps + 20):
         a = actions[k % steps]
-        start = time.perf_counter()
+        t0 = time.perf_counter()
         x = torch.cat([obs * 0.5, a / 5], -1)
         shaper.shape(x, ~env.done)
+        t1 = time.perf_counter()
         shaper.update(r_prev, mask)
+        t2 = time.perf_counter()
         obs, reward, done = env.step(a)
         r_prev = reward[:, None, :].expand(b, n, n)
         mask = torch.ones(b, n, n, dtype=torch.bool)
+        t3 = time.perf_counter()
         if k >= 20:  # warm-up (and compilation) excluded
-            timed += time.perf_counter() - start
+            for part, seconds in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+                parts[part] += seconds / steps
         if bool(done.all()):
             obs, r_prev, mask = episode_start()
     macs = shaper.predictor.reservoir.multiply_adds_per_step()  # type: ignore[union-attr]
-    return timed / steps, macs
+    return sum(parts.values()), macs, parts
+
+
+def time_reservoir(b: int, n_res: int, steps: int) -> float:
+    """Seconds per step of the predictor's reservoir alone (its share of ``shape``)."""
+    n = BallGame.n_agents
+    esn = EchoStateNetwork(8, n, b, ReservoirConfig(n_res=n_res), seed=0)
+    u = torch.randn(b, n, 8, generator=torch.Generator().manual_seed(0))
+    for _ in range(5):
+        esn.step(u)
+    start = time.perf_counter()
+    for _ in range(steps):
+        esn.step(u)
+    return (time.perf_counter() - start) / steps
 
 
 def main() -> None:
@@ -81,6 +106,7 @@ def main() -> None:
         for m in args.modes
     }
     timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
+    reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
     rate = matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats)
     macs = next(iter(timings.values()))[1]
     bound_s = macs / rate
@@ -89,12 +115,14 @@ def main() -> None:
             "reservoir_mmacs_per_step": round(macs / 1e6, 1),
             "matmul_gmacs_per_s": round(rate / 1e9, 1),
             "matmul_bound_ms": round(bound_s * 1e3, 3),
+            "reservoir_alone_ms": round(reservoir_s * 1e3, 3),
         }
     )
-    for mode, (step_s, _) in timings.items():
+    for mode, (step_s, _, parts) in timings.items():
         result[mode] = {
             "ms_per_step": round(step_s * 1e3, 3),
             "fraction_of_bound": round(bound_s / step_s, 3),
+            "ms_per_part": {part: round(sec * 1e3, 3) for part, sec in parts.items()},
         }
     save_result(result, "shaper_step", args.save)
 
