@@ -12,6 +12,8 @@ from typing import TypeVar
 
 import torch
 
+from bumarl.allocator import retain_freed_memory
+
 K = TypeVar("K")
 R = TypeVar("R")
 
@@ -34,8 +36,24 @@ def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: 
     return best
 
 
+def add_allocator_option(p: argparse.ArgumentParser) -> None:
+    """``--system-allocator``: measure without :func:`bumarl.allocator.retain_freed_memory`."""
+    p.add_argument(
+        "--system-allocator",
+        action="store_true",
+        help="keep glibc's default thresholds (the bumarl command raises them)",
+    )
+
+
+def apply_allocator(args: argparse.Namespace) -> bool:
+    """Raise the allocator's thresholds as the ``bumarl`` command does, unless told not to;
+    whether they were raised (the JSON's ``retain_freed_memory``)."""
+    return False if args.system_allocator else retain_freed_memory()
+
+
 def add_run_options(p: argparse.ArgumentParser, name: str) -> None:
     """The options every step benchmark takes: threads, modes, rounds and where to save."""
+    add_allocator_option(p)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")

@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from _common import add_run_options, fastest_of_rounds, matmul_rate, save_result
+from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
@@ -65,11 +65,13 @@ def main() -> None:
     add_run_options(p, "ball_throughput")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    retained = apply_allocator(args)
     rate = matmul_rate(max(args.batches), args.n_res, 4, rounds=args.repeats)
     lo, hi = min(args.batches), max(args.batches)
     out: dict[str, object] = {
         "n_res": args.n_res,
         "threads": args.threads,
+        "retain_freed_memory": retained,
         "matmul_gmacs_per_s": round(rate / 1e9, 1),
     }
     for mode in args.modes:

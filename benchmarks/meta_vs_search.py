@@ -57,6 +57,7 @@ import torch
 from numpy.typing import ArrayLike
 from torch import Tensor
 
+from bumarl.allocator import retain_freed_memory
 from bumarl.analysis.stats import mean_ci
 from bumarl.config import from_dict
 from bumarl.dynamics.data import Split
@@ -390,6 +391,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     torch.set_num_threads(1)
+    retain_freed_memory()  # as the bumarl command does
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     device = torch.device("cpu")
     settings = [experiment_config(label, args) for label in args.setting]

@@ -46,6 +46,11 @@ the ratio may be off in either direction and the run is best repeated on an idle
 the first K sequential trainers are timed and the sequential seconds are extrapolated linearly
 to M (``sequential_extrapolated`` in the JSON); the default times all M.
 
+Like the ``bumarl`` command, the script first raises glibc's allocator thresholds
+(:func:`bumarl.allocator.retain_freed_memory`, ``retain_freed_memory`` in the JSON), so that
+the step's large temporaries are reused instead of page-faulted back in every step;
+``--system-allocator`` measures with glibc's defaults.
+
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
 that epoch spent in t-Adam's step.
@@ -57,7 +62,7 @@ Output: the JSON below on stdout; it is written to ``--out`` (default
     python benchmarks/model_sweep.py [--models 42] [--epochs 2] [--threads 2]
         [--n-transitions 10000] [--device cpu|cuda] [--loss spmo|idmo] [--repeats 3]
         [--sequential-models K] [--warmup-batches 10] [--seed 0] [--data-seed 0]
-        [--save] [--out benchmarks/results/model_sweep.json]
+        [--system-allocator] [--save] [--out benchmarks/results/model_sweep.json]
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from _common import add_allocator_option, apply_allocator
 from bumarl.dynamics.data import (
     LUNAR_N,
     Episode,
@@ -237,6 +243,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup-batches", type=int, default=10, help="minibatches of the warm-up")
     p.add_argument("--seed", type=int, default=0, help="seed of the models and minibatch order")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the data and its split")
+    add_allocator_option(p)
     p.add_argument("--save", action="store_true", help="write --out even with non-default args")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     return p
@@ -277,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    retained = apply_allocator(args)
     device = torch.device(args.device)
     m_total, m_seq, epochs = args.models, args.sequential_models, args.epochs
     load_before = os.getloadavg()
@@ -351,6 +359,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "models": m_total,
         "epochs": epochs,
         "threads": args.threads,
+        "retain_freed_memory": retained,
         "device": args.device,
         "seconds_batched": round(seconds_batched, 4),
         "seconds_sequential": round(seconds_sequential, 4),

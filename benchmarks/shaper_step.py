@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from _common import add_run_options, fastest_of_rounds, matmul_rate, save_result
+from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
@@ -100,6 +100,7 @@ def main() -> None:
         "agents": BallGame.n_agents,
         "n_res": args.n_res,
         "threads": args.threads,
+        "retain_freed_memory": apply_allocator(args),
     }
     runs = {
         m: functools.partial(time_steps, b, args.n_res, args.steps, m == "compiled")

@@ -107,7 +107,10 @@ def _cmd_config(args: argparse.Namespace) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
+    from bumarl.allocator import retain_freed_memory
     from bumarl.experiments import base
+
+    retain_freed_memory()
 
     if args.resume is not None:
         given = [

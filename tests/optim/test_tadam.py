@@ -107,6 +107,11 @@ def test_state_dict_round_trip() -> None:
     saved_params = [p.detach().clone() for p in params]
     # state_dict() holds references to the live state tensors.
     saved_state = copy.deepcopy(opt.state_dict())
+    # The step's scratch tensors are derived storage, not state.
+    assert all(
+        set(s) == {"step", "exp_avg", "exp_avg_sq", "weight_sum"}
+        for s in saved_state["state"].values()
+    )
 
     run(opt, params, range(3, 6))
 

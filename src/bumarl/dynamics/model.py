@@ -26,6 +26,7 @@ one-step NLL (eq. 3.18 as printed would score ``s_{H+1}``).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -77,7 +78,9 @@ class GaussianDynamicsModel(nn.Module):
         act_dim: action dimension (>= 1; one-hot for discrete actions).
         n_models: number ``E`` of independent models held in the batch dimension.
         hidden: widths of the hidden layers (default three layers of 100, §3.5.1).
-        activation: factory of the hidden activation module (default ``nn.ReLU``).
+        activation: factory of the hidden activation module (default ``nn.ReLU`` in place:
+            it overwrites the fresh output of its ``baddbmm``, which no gradient needs, and so
+            saves one ``[E, n, width]`` buffer per layer and step).
         min_log_var, max_log_var: initial soft bounds of the log-variance in normalised delta
             units (PETS / mbrl-lib defaults -10 and 0.5); learnable, one per model and dimension.
     """
@@ -88,7 +91,7 @@ class GaussianDynamicsModel(nn.Module):
         act_dim: int,
         n_models: int = 1,
         hidden: Sequence[int] = (100, 100, 100),
-        activation: Callable[[], nn.Module] = nn.ReLU,
+        activation: Callable[[], nn.Module] = functools.partial(nn.ReLU, inplace=True),
         min_log_var: float = -10.0,
         max_log_var: float = 0.5,
     ) -> None:

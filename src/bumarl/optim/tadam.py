@@ -35,6 +35,13 @@ declares that the first ``n_batch_dims`` dimensions of every parameter in a grou
 independent models (as in :class:`bumarl.dynamics.model.GaussianDynamicsModel`, whose
 parameters are ``[E, ...]``). ``d``, ``nu``, ``w`` and ``W`` are then computed per model slice,
 so a batch of E models steps exactly as E separately optimised models would.
+
+Memory: every elementwise result of the step is written into one of two scratch tensors of the
+parameter's shape, kept between steps (not in ``state_dict``). A sweep's parameters are large
+(M = 42 dynamics models: 1M entries, 4 MB per tensor), and fresh temporaries of that size are
+returned to the operating system when freed and page-faulted back in at the next step; measured
+on the model sweep (``benchmarks/model_sweep.py``), the step of 42 models took about twice as
+long with them, for bit-identical results. Small parameters cost the same either way.
 """
 
 from __future__ import annotations
@@ -105,6 +112,16 @@ class TAdam(Optimizer):
         }
         _validate(defaults)
         super().__init__(params, defaults)
+        # Per-parameter scratch of the step's temporaries (see the module docstring); derived
+        # storage, so it is neither saved nor restored with the state.
+        self._scratch: dict[torch.Tensor, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _scratch_for(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pair = self._scratch.get(p)
+        if pair is None or pair[0].shape != p.shape or pair[0].dtype != p.dtype:
+            pair = (torch.empty_like(p), torch.empty_like(p))
+            self._scratch[p] = pair
+        return pair
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Add a group; its hyperparameters (defaults or overrides) are validated."""
@@ -147,6 +164,7 @@ class TAdam(Optimizer):
                 state["step"] += 1
                 grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
                 exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
+                scratch, denom = self._scratch_for(p)
 
                 if math.isinf(k_dof):
                     exp_avg.lerp_(grad, 1.0 - beta1)
@@ -155,7 +173,8 @@ class TAdam(Optimizer):
                     d = math.prod(p.shape[n_batch_dims:])
                     nu = k_dof * d
                     # Uses the previous m and v: see the module docstring.
-                    mahalanobis = (grad - exp_avg).square_().div_(exp_avg_sq + eps)
+                    mahalanobis = torch.sub(grad, exp_avg, out=scratch).square_()
+                    mahalanobis.div_(torch.add(exp_avg_sq, eps, out=denom))
                     if n_batch_dims == 0:
                         dist = mahalanobis.sum()
                     else:
@@ -171,6 +190,7 @@ class TAdam(Optimizer):
                 step = state["step"].item()
                 bias_correction1 = 1.0 - beta1**step
                 bias_correction2_sqrt = (1.0 - beta2**step) ** 0.5
-                denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+                # torch.optim.Adam's operations, in place: the same rounding.
+                torch.sqrt(exp_avg_sq, out=denom).div_(bias_correction2_sqrt).add_(eps)
                 p.addcdiv_(exp_avg, denom, value=-lr / bias_correction1)
         return loss
