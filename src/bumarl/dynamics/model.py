@@ -26,7 +26,6 @@ one-step NLL (eq. 3.18 as printed would score ``s_{H+1}``).
 
 from __future__ import annotations
 
-import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -70,6 +69,10 @@ def _check_shape(name: str, t: Tensor, shape: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
 
 
+def _relu_in_place() -> nn.Module:
+    return nn.ReLU(inplace=True)
+
+
 class GaussianDynamicsModel(nn.Module):
     """``E`` independent diagonal-Gaussian models of ``s' | s, a`` predicting ``s' - s``.
 
@@ -91,7 +94,7 @@ class GaussianDynamicsModel(nn.Module):
         act_dim: int,
         n_models: int = 1,
         hidden: Sequence[int] = (100, 100, 100),
-        activation: Callable[[], nn.Module] = functools.partial(nn.ReLU, inplace=True),
+        activation: Callable[[], nn.Module] = _relu_in_place,
         min_log_var: float = -10.0,
         max_log_var: float = 0.5,
     ) -> None:
