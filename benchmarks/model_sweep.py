@@ -49,7 +49,9 @@ to M (``sequential_extrapolated`` in the JSON); the default times all M.
 Like the ``bumarl`` command, the script first raises glibc's allocator thresholds
 (:func:`bumarl.allocator.retain_freed_memory`, ``retain_freed_memory`` in the JSON), so that
 the step's large temporaries are reused instead of page-faulted back in every step;
-``--system-allocator`` measures with glibc's defaults.
+``--system-allocator`` measures with glibc's defaults. ``--compile`` runs both ways with
+t-Adam's step fused (``ModelTrainer(compile=True)``, :class:`~bumarl.optim.tadam.TAdam`
+``fused=True``); the warm-up then also compiles it, for both shapes.
 
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
@@ -62,7 +64,7 @@ Output: the JSON below on stdout; it is written to ``--out`` (default
     python benchmarks/model_sweep.py [--models 42] [--epochs 2] [--threads 2]
         [--n-transitions 10000] [--device cpu|cuda] [--loss spmo|idmo] [--repeats 3]
         [--sequential-models K] [--warmup-batches 10] [--seed 0] [--data-seed 0]
-        [--system-allocator] [--save] [--out benchmarks/results/model_sweep.json]
+        [--system-allocator] [--compile] [--save] [--out benchmarks/results/model_sweep.json]
 """
 
 from __future__ import annotations
@@ -195,8 +197,10 @@ def warm_up(
     n_models: int,
     n_batches: int,
     device: torch.device,
+    compile: bool,
 ) -> None:
-    """One epoch of throwaway trainers of M and of 1 model(s) on ``n_batches`` minibatches."""
+    """One epoch of throwaway trainers of M and of 1 model(s) on ``n_batches`` minibatches
+    (with ``compile``, this also compiles t-Adam's step for both shapes)."""
     rows = min(n_batches * config.batch_size, train[0].shape[0])
     head = [t[:rows] for t in train]
     for m in sorted({n_models, 1}):
@@ -208,6 +212,7 @@ def warm_up(
             m,
             seed=1,
             device=device,
+            compile=compile,
         )
         train_timed(trainer, w.to(device=device, dtype=torch.float32), 1, device)
 
@@ -244,6 +249,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the models and minibatch order")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the data and its split")
     add_allocator_option(p)
+    p.add_argument(
+        "--compile", action="store_true", help="both ways with t-Adam fused (TAdam(fused=True))"
+    )
     p.add_argument("--save", action="store_true", help="write --out even with non-default args")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     return p
@@ -297,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     alphas = grid.to(device=device, dtype=torch.float32)
     w_wm = grid.to(device)
 
-    warm_up(train, val, config, m_total, args.warmup_batches, device)
+    warm_up(train, val, config, m_total, args.warmup_batches, device, args.compile)
     _log(f"warm-up done; {data_info['source']}, {data_info['n_train']} training transitions")
 
     sync(device)
@@ -309,6 +317,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         m_total,
         seed=args.seed,
         device=device,
+        compile=args.compile,
     )
     sync(device)
     setup_batched = time.perf_counter() - t0
@@ -322,6 +331,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             seed=args.seed,
             trial_offset=m,
             device=device,
+            compile=args.compile,
         )
         for m in range(m_seq)
     ]
@@ -360,6 +370,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "epochs": epochs,
         "threads": args.threads,
         "retain_freed_memory": retained,
+        "compiled_tadam": args.compile,
         "device": args.device,
         "seconds_batched": round(seconds_batched, 4),
         "seconds_sequential": round(seconds_sequential, 4),

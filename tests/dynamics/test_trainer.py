@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -190,3 +191,31 @@ def test_state_dict_round_trip_continues_the_same_run(config: TrainerConfig) -> 
         ModelTrainer(train, objective, other, 2, seed=3, dtype=torch.float64).load_state_dict(
             whole.state_dict()
         )
+
+
+def test_compiled_tadam_trains_the_same_models_to_rounding() -> None:
+    train, val = _linear_gaussian(200), _linear_gaussian(60, seed=1)
+    config = TrainerConfig(loss="spmo", meta_optimize=True, beta=0.1, **TINY)
+
+    def run(compile: bool) -> tuple[list[EpochLog], ModelTrainer]:
+        trainer = ModelTrainer(
+            train,
+            weighted_objective(val, 0.5),
+            config,
+            2,
+            seed=3,
+            dtype=torch.float64,
+            compile=compile,
+        )
+        return trainer.train(2), trainer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager fails the test
+        (logs_c, compiled), (logs_e, eager) = run(True), run(False)
+    for a, b in zip(logs_c, logs_e, strict=True):
+        torch.testing.assert_close(a.alpha_sample, b.alpha_sample, rtol=1e-9, atol=0)
+        torch.testing.assert_close(a.val_meta, b.val_meta, rtol=1e-9, atol=0)
+    for (name, p), q in zip(
+        compiled.model.named_parameters(), eager.model.parameters(), strict=True
+    ):
+        torch.testing.assert_close(p, q, rtol=1e-9, atol=1e-12, msg=name)

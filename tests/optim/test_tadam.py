@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 
 import pytest
 import torch
@@ -157,3 +158,31 @@ def test_bad_arguments_name_the_argument(kwargs: dict[str, object], name: str) -
 def test_bad_group_override_is_rejected() -> None:
     with pytest.raises(ValueError, match="k_dof"):
         TAdam([{"params": [torch.nn.Parameter(torch.zeros(3))], "k_dof": -1.0}])
+
+
+@pytest.mark.parametrize(
+    ("k_dof", "weight_decay", "n_batch_dims"),
+    [(1.0, 0.0, 0), (math.inf, 0.1, 0), (0.5, 0.0, 1)],
+)
+def test_fused_step_equals_eager_step(k_dof: float, weight_decay: float, n_batch_dims: int) -> None:
+    shapes = SHAPES if n_batch_dims == 0 else [(3, 4), (3, 2, 5)]
+    g = torch.Generator().manual_seed(5)
+    start = [torch.randn(s, generator=g, dtype=torch.float64) for s in shapes]
+    eager = [torch.nn.Parameter(t.clone()) for t in start]
+    fused = [torch.nn.Parameter(t.clone()) for t in start]
+    kw = {"lr": 0.05, "k_dof": k_dof, "weight_decay": weight_decay, "n_batch_dims": n_batch_dims}
+    opt_e, opt_f = TAdam(eager, **kw), TAdam(fused, fused=True, **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager fails the test
+        for step in range(12):
+            for p, q in zip(eager, fused, strict=True):
+                grad = torch.randn(p.shape, generator=g, dtype=torch.float64) * (1 + step)
+                grad.view(-1)[:1] *= 50.0 if step == 6 else 1.0  # an outlier step
+                p.grad, q.grad = grad, grad.clone()
+            opt_e.step()
+            opt_f.step()
+    for p, q in zip(eager, fused, strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-12, atol=1e-14)
+    for p, q in zip(eager, fused, strict=True):
+        for key in ("exp_avg", "exp_avg_sq", "weight_sum"):
+            torch.testing.assert_close(opt_f.state[q][key], opt_e.state[p][key], rtol=1e-12, atol=0)

@@ -126,7 +126,7 @@ class EchoStateNetwork:
         # The small input product and the bias first, then the recurrent product accumulates
         # onto them: no concatenation of [h, u] (a copy of the whole state) per step.
         drive = torch.baddbmm(self.bias, u.transpose(0, 1).to(self._h.dtype), self.w_in)
-        pre = torch.baddbmm(drive, self._h, self.w_rec)
+        pre = drive.baddbmm_(self._h, self.w_rec)  # in place: no copy of drive
         a = self.config.leak
         h = pre.tanh_()
         self._h = h if a == 1.0 else (1 - a) * self._h + a * h

@@ -114,6 +114,8 @@ class ModelTrainer:
             minibatch order (trained with one alpha per row through :meth:`train_epoch`, e.g.
             a grid of alphas). None: the twins' ``1 + n_alpha_samples`` when meta-optimising,
             else 1; meta-optimising needs exactly that.
+        compile: t-Adam's step fused with ``torch.compile`` (``TAdam(fused=True)``,
+            :mod:`bumarl.fusion`); equal to the eager step to rounding.
     """
 
     def __init__(
@@ -127,6 +129,7 @@ class ModelTrainer:
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
         n_slots: int | None = None,
+        compile: bool = False,
     ) -> None:
         if config.meta_optimize and config.loss not in ("idmo", "spmo"):
             raise ValueError(f"meta_optimize needs loss idmo or spmo, got {config.loss!r}")
@@ -181,6 +184,7 @@ class ModelTrainer:
             lr=config.lr,
             k_dof=config.k_dof,
             n_batch_dims=1,
+            fused=compile,
         )
         self._order_rng = rng(_STREAM_ORDER)
         self.epochs_done = 0

@@ -149,6 +149,11 @@ class MetaExperimentConfig:
     device: str = param(
         "cpu", "torch device (cuda only where torch finds a GPU)", choices=("cpu", "cuda")
     )
+    compile: bool = param(
+        False,
+        "fuse t-Adam's step with torch.compile (needs a C++ compiler; see "
+        "benchmarks/model_sweep.py --compile for what it gains)",
+    )
     threads: int = param(
         1,
         "torch CPU threads (measured on 2 cores: a second thread gains ~20 % when the machine "
@@ -277,6 +282,7 @@ def run_method(
         n_trials=n_models,
         seed=seed,
         device=device,
+        compile=cfg.compile,
     )
     if resume is not None:
         trainer.load_state_dict(resume["trainer"])

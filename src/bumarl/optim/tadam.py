@@ -42,6 +42,12 @@ parameter's shape, kept between steps (not in ``state_dict``). A sweep's paramet
 returned to the operating system when freed and page-faulted back in at the next step; measured
 on the model sweep (``benchmarks/model_sweep.py``), the step of 42 models took about twice as
 long with them, for bit-identical results. Small parameters cost the same either way.
+
+``fused=True`` runs each group's whole step as one ``torch.compile``-d function
+(:func:`bumarl.fusion.fused`, the analogue of ``torch.optim.Adam(fused=True)``): the twelve
+elementwise passes per parameter become about two loops. The results equal the eager step's
+to rounding (the bias corrections are computed in the parameters' dtype); if compiling fails,
+a warning says so and the eager step runs.
 """
 
 from __future__ import annotations
@@ -51,7 +57,10 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+from torch import Tensor
 from torch.optim.optimizer import Optimizer, ParamsT
+
+from bumarl.fusion import fused as _fused
 
 
 def _validate(hp: dict[str, Any]) -> None:
@@ -77,6 +86,54 @@ def _validate(hp: dict[str, Any]) -> None:
         raise ValueError(f"n_batch_dims must be an int >= 0, got {n_batch_dims!r}")
 
 
+def fused_step(
+    params: list[Tensor],
+    grads: list[Tensor],
+    exp_avgs: list[Tensor],
+    exp_avg_sqs: list[Tensor],
+    weight_sums: list[Tensor],
+    steps: list[Tensor],
+    *,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    eps: float,
+    k_dof: float,
+    weight_decay: float,
+    n_batch_dims: int,
+) -> None:
+    """One t-Adam step of a group, in place, as one pure function (what ``fused`` compiles).
+
+    The same update as :meth:`TAdam.step` (module docstring); ``steps`` are the step counts
+    after this step, as 0-dim tensors, so that a new count needs no new compilation.
+    """
+    for p, g, m, v, big_w, t in zip(
+        params, grads, exp_avgs, exp_avg_sqs, weight_sums, steps, strict=True
+    ):
+        if p.dim() == 0:
+            # Measured with torch 2.13: the compiled step lost its in-place updates of a
+            # 0-dim parameter. A 1-element view of each is updated like any other tensor.
+            p, g, m, v, big_w = (x.view(1) for x in (p, g, m, v, big_w))
+        if weight_decay != 0.0:
+            g = g + weight_decay * p
+        if math.isinf(k_dof):
+            m.lerp_(g, 1.0 - beta1)
+        else:
+            d = math.prod(p.shape[n_batch_dims:])
+            nu = k_dof * d
+            mahalanobis = (g - m).square() / (v + eps)
+            if p.dim() > n_batch_dims:
+                mahalanobis = mahalanobis.sum(dim=tuple(range(n_batch_dims, p.dim())), keepdim=True)
+            w = (d + nu) / (nu + mahalanobis)
+            m.lerp_(g, w / (big_w + w))
+            big_w.mul_(2.0 - 1.0 / beta1).add_(w)
+        v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
+        t = t.to(p.dtype)
+        bias_correction1 = 1.0 - beta1**t
+        bias_correction2_sqrt = (1.0 - beta2**t).sqrt()
+        p.sub_(m * (lr / bias_correction1) / (v.sqrt() / bias_correction2_sqrt + eps))
+
+
 class TAdam(Optimizer):
     """t-Adam (SPEC §3): Adam whose first moment is a Student-t weighted running mean.
 
@@ -90,6 +147,7 @@ class TAdam(Optimizer):
         weight_decay: >= 0, coupled L2 penalty as in ``torch.optim.Adam``.
         n_batch_dims: >= 0; leading parameter dimensions that index independent models
             (see the module docstring). Every parameter of the group needs at least that many.
+        fused: run each group's step as one compiled function (see the module docstring).
     """
 
     def __init__(
@@ -101,6 +159,7 @@ class TAdam(Optimizer):
         k_dof: float = 1.0,
         weight_decay: float = 0.0,
         n_batch_dims: int = 0,
+        fused: bool = False,
     ) -> None:
         defaults: dict[str, Any] = {
             "lr": lr,
@@ -115,6 +174,7 @@ class TAdam(Optimizer):
         # Per-parameter scratch of the step's temporaries (see the module docstring); derived
         # storage, so it is neither saved nor restored with the state.
         self._scratch: dict[torch.Tensor, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._fused_step = _fused(fused_step, True) if fused else None
 
     def _scratch_for(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pair = self._scratch.get(p)
@@ -162,6 +222,8 @@ class TAdam(Optimizer):
                         w_shape, beta1 / (1.0 - beta1), dtype=p.dtype, device=p.device
                     )
                 state["step"] += 1
+                if self._fused_step is not None:
+                    continue  # the whole group steps below
                 grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
                 exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
                 scratch, denom = self._scratch_for(p)
@@ -193,4 +255,22 @@ class TAdam(Optimizer):
                 # torch.optim.Adam's operations, in place: the same rounding.
                 torch.sqrt(exp_avg_sq, out=denom).div_(bias_correction2_sqrt).add_(eps)
                 p.addcdiv_(exp_avg, denom, value=-lr / bias_correction1)
+            if self._fused_step is not None:
+                stepped = [p for p in group["params"] if p.grad is not None]
+                states = [self.state[p] for p in stepped]
+                self._fused_step(
+                    stepped,
+                    [p.grad for p in stepped],
+                    [st["exp_avg"] for st in states],
+                    [st["exp_avg_sq"] for st in states],
+                    [st["weight_sum"] for st in states],
+                    [st["step"] for st in states],
+                    lr=lr,
+                    beta1=beta1,
+                    beta2=beta2,
+                    eps=eps,
+                    k_dof=k_dof,
+                    weight_decay=weight_decay,
+                    n_batch_dims=n_batch_dims,
+                )
         return loss
