@@ -13,6 +13,7 @@ from bumarl.dynamics.losses import (
     longterm_meta_objective,
     mean_loss,
     spmo_loss,
+    training_loss,
     utopia_shift,
     weighted_meta_objective,
     worst_loss,
@@ -134,3 +135,22 @@ def test_bad_inputs_name_the_argument() -> None:
         weighted_meta_objective(1.0, math.nan, 0.5)
     with pytest.raises(ValueError, match="l_mean contains NaN"):
         weighted_meta_objective(torch.tensor(math.nan), 1.0, 0.5)
+
+
+def test_training_loss_equals_the_checked_functions() -> None:
+    g = torch.Generator().manual_seed(0)
+    nll = torch.randn(3, 7, generator=g, dtype=torch.float64)
+    alpha = torch.tensor([0.0, 0.3, 1.0], dtype=torch.float64)
+    l = utopia_shift(nll)  # noqa: E741
+    expected = {
+        "mean": mean_loss(l),
+        "worst": worst_loss(l),
+        "idmo": idmo_loss(l, alpha),
+        "spmo": spmo_loss(l, alpha, 0.1),
+    }
+    for name, want in expected.items():
+        loss, shifted = training_loss(name, nll, alpha, 0.1)
+        torch.testing.assert_close(loss, want, rtol=0, atol=0)
+        torch.testing.assert_close(shifted, l, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="loss must be mean, worst, idmo or spmo"):
+        training_loss("median", nll, alpha, 0.1)

@@ -219,3 +219,14 @@ def test_compiled_tadam_trains_the_same_models_to_rounding() -> None:
         compiled.model.named_parameters(), eager.model.parameters(), strict=True
     ):
         torch.testing.assert_close(p, q, rtol=1e-9, atol=1e-12, msg=name)
+
+
+def test_a_diverged_model_stops_the_epoch_with_a_clear_error() -> None:
+    train, val = _linear_gaussian(200), _linear_gaussian(60, seed=1)
+    trainer = ModelTrainer(train, weighted_objective(val, 0.5), TrainerConfig(**TINY), 2)
+    with torch.no_grad():
+        trainer.model.output_layer.weight[1] = math.nan  # trial 1 diverged
+    with pytest.raises(ValueError, match="diverged"):
+        trainer.train_epoch(torch.zeros(2))
+    with pytest.raises(ValueError, match=r"alpha must lie in \[0, 1\]"):
+        trainer.train_epoch(torch.full((2,), 1.5))

@@ -79,6 +79,10 @@ def gaussian_nll(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
             f"{tuple(mean.shape)}, {tuple(log_var.shape)}, {tuple(target.shape)}"
         )
     _reject_nan(mean=mean, log_var=log_var, target=target)
+    return _gaussian_nll_kernel(mean, log_var, target)
+
+
+def _gaussian_nll_kernel(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
     sq = (target - mean).square() * torch.exp(-log_var)
     return (0.5 * (log_var + sq) + _HALF_LOG_2PI).sum(dim=-1)
 
@@ -90,6 +94,10 @@ def utopia_shift(nll: Tensor) -> Tensor:
     gradient flows through the minimising sample's second appearance. ``l >= 0``.
     """
     _check_losses(nll)
+    return _utopia_shift_kernel(nll)
+
+
+def _utopia_shift_kernel(nll: Tensor) -> Tensor:
     return nll - nll.detach().amin(dim=-1, keepdim=True)
 
 
@@ -109,6 +117,10 @@ def idmo_loss(l: Tensor, alpha: float | Tensor) -> Tensor:  # noqa: E741
     """Inter-data MOO loss ``L_mean + alpha * L_worst`` (eq. 3.7), alpha in [0, 1]."""
     _check_losses(l)
     _check_alpha(alpha, l.shape[:-1])
+    return _idmo_kernel(l, alpha)
+
+
+def _idmo_kernel(l: Tensor, alpha: float | Tensor) -> Tensor:  # noqa: E741
     return l.mean(dim=-1) + alpha * l.amax(dim=-1)
 
 
@@ -123,9 +135,41 @@ def spmo_loss(l: Tensor, alpha: float | Tensor, beta: float) -> Tensor:  # noqa:
     _check_alpha(alpha, l.shape[:-1])
     if not beta >= 0.0:
         raise ValueError(f"beta must be >= 0, got {beta}")
+    return _spmo_kernel(l, alpha, beta)
+
+
+def _spmo_kernel(l: Tensor, alpha: float | Tensor, beta: float) -> Tensor:  # noqa: E741
     l_mean = l.mean(dim=-1)
     weighted_worst = alpha * l.amax(dim=-1)
     return torch.maximum(l_mean, weighted_worst) + beta * (l_mean + weighted_worst)
+
+
+def training_loss(
+    loss: str, nll: Tensor, alpha: float | Tensor, beta: float
+) -> tuple[Tensor, Tensor]:
+    """The per-sample NLLs ``[..., n]`` of a minibatch to ``(loss [...], l [..., n])`` without
+    checks, for a training loop whose inputs are valid by construction.
+
+    ``loss`` is ``mean``, ``worst``, ``idmo`` or ``spmo`` (alpha, beta as in their functions,
+    validated by the caller once); ``l`` is the utopia-shifted ``nll`` (eq. 3.6). The checks of
+    the public functions read every tensor back from the device (a synchronisation on a GPU)
+    several times a step; the loop checks its epoch statistics for NaN instead.
+    """
+    l = _utopia_shift_kernel(nll)  # noqa: E741
+    if loss == "mean":
+        return l.mean(dim=-1), l
+    if loss == "worst":
+        return l.amax(dim=-1), l
+    if loss == "idmo":
+        return _idmo_kernel(l, alpha), l
+    if loss == "spmo":
+        return _spmo_kernel(l, alpha, beta), l
+    raise ValueError(f"loss must be mean, worst, idmo or spmo, got {loss!r}")
+
+
+def check_alpha(alpha: float | Tensor, lead: torch.Size | tuple[int, ...]) -> None:
+    """Raise ValueError unless ``alpha`` lies in [0, 1] and broadcasts to ``lead`` exactly."""
+    _check_alpha(alpha, torch.Size(lead))
 
 
 def weighted_meta_objective(

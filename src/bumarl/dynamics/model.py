@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.dynamics.losses import gaussian_nll
+from bumarl.dynamics.losses import _gaussian_nll_kernel, gaussian_nll
 
 # Standard deviations below this are treated as constant features and left unscaled (the
 # PETS / mbrl-lib normaliser rule): dividing by ~0 would blow up any value unseen in the fit.
@@ -166,9 +166,10 @@ class GaussianDynamicsModel(nn.Module):
             )
         _check_shape("act", act, (*obs.shape[:-1], self.act_dim))
 
-    def _predict_delta(self, obs: Tensor, act: Tensor) -> tuple[Tensor, Tensor]:
+    def _predict_delta(self, obs: Tensor, act: Tensor, check: bool = True) -> tuple[Tensor, Tensor]:
         """Mean and log-variance of ``s' - s`` in original units, both ``[E, n, obs_dim]``."""
-        self._check_batch(obs, act)
+        if check:
+            self._check_batch(obs, act)
         h = (torch.cat([obs, act], dim=-1) - self.input_mean) / self.input_std
         for layer in self.hidden_layers:
             h = self.activation(layer(h))
@@ -198,6 +199,12 @@ class GaussianDynamicsModel(nn.Module):
         delta_mean, log_var = self._predict_delta(obs, act)
         _check_shape("next_obs", next_obs, tuple(obs.shape))
         return gaussian_nll(delta_mean, log_var, next_obs - obs)
+
+    def nll_unchecked(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
+        """:meth:`nll` without its shape and NaN checks, for a training loop whose batches
+        are valid by construction (the checks read tensors back from the device)."""
+        delta_mean, log_var = self._predict_delta(obs, act, check=False)
+        return _gaussian_nll_kernel(delta_mean, log_var, next_obs - obs)
 
     def rollout_nll(self, obs_window: Tensor, act_window: Tensor) -> Tensor:
         """NLL of the true ``s_H`` after an ``H - 1``-step open-loop mean rollout (eq. 3.18).

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from bumarl.config import param
-from bumarl.dynamics.losses import idmo_loss, mean_loss, spmo_loss, utopia_shift, worst_loss
+from bumarl.dynamics.losses import check_alpha, training_loss
 from bumarl.dynamics.meta import (
     BetaMetaPolicy,
     MetaConfig,
@@ -206,17 +206,6 @@ class ModelTrainer:
                 generators=rng(_STREAM_ALPHA).generators,
             )
 
-    def _batch_loss(self, l: Tensor, alpha: Tensor) -> Tensor:  # noqa: E741
-        """The configured loss of every row, ``[R]``, from shifted per-sample losses ``[R, b]``."""
-        loss = self.config.loss
-        if loss == "mean":
-            return mean_loss(l)
-        if loss == "worst":
-            return worst_loss(l)
-        if loss == "idmo":
-            return idmo_loss(l, alpha)
-        return spmo_loss(l, alpha, self.config.beta)
-
     def train_epoch(self, alpha_rows: Tensor) -> Tensor:
         """One pass over the training set for every row; ``[R, 2]`` epoch-mean L_mean, L_worst.
 
@@ -233,17 +222,30 @@ class ModelTrainer:
                 for g in self._order_rng.generators
             ]
         ).to(self.rows.device)
+        check_alpha(alpha_rows, self.rows.shape)
         order = perms[:, : n_batches * b].view(self.n_trials, n_batches, b)[self.rows]
         stats = torch.zeros(self.rows.shape[0], 2, dtype=alpha_rows.dtype, device=self.rows.device)
         data_row = self._data_row.unsqueeze(1)
         for j in range(n_batches):
             obs, act, next_obs = (t[data_row, order[:, j]] for t in self._data)
-            l = utopia_shift(self.model.nll(obs, act, next_obs))  # noqa: E741
+            # Unchecked: the batches are valid by construction, and each check would read a
+            # tensor back from the device; the epoch's statistics are checked once below.
+            loss, l = training_loss(  # noqa: E741
+                self.config.loss,
+                self.model.nll_unchecked(obs, act, next_obs),
+                alpha_rows,
+                self.config.beta,
+            )
             self.optimizer.zero_grad(set_to_none=True)
-            self._batch_loss(l, alpha_rows).sum().backward()
+            loss.sum().backward()
             self.optimizer.step()
             with torch.no_grad():
                 stats += torch.stack([l.mean(dim=-1), l.amax(dim=-1)], dim=-1)
+        if not bool(torch.isfinite(stats).all()):
+            raise ValueError(
+                "the training loss is not finite: a dynamics model has diverged (its NLL "
+                "overflowed or became NaN); lower the learning rate (lr)"
+            )
         return stats / n_batches
 
     def run_epoch(self) -> EpochLog:

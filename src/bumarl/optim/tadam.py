@@ -264,7 +264,8 @@ class TAdam(Optimizer):
                     [st["exp_avg"] for st in states],
                     [st["exp_avg_sq"] for st in states],
                     [st["weight_sum"] for st in states],
-                    [st["step"] for st in states],
+                    # On the parameters' device, so the compiled graph sees no CPU scalar.
+                    [st["step"].to(p.device) for st, p in zip(states, stepped, strict=True)],
                     lr=lr,
                     beta1=beta1,
                     beta2=beta2,
