@@ -66,18 +66,29 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     retained = apply_allocator(args)
-    rate = matmul_rate(max(args.batches), args.n_res, 4, rounds=args.repeats)
+
+    def rate_now() -> float:
+        return matmul_rate(max(args.batches), args.n_res, 4, rounds=args.repeats)
+
+    rate_before = rate_now()
     lo, hi = min(args.batches), max(args.batches)
+    measured: dict[str, dict[int, dict[str, float]]] = {}
+    for mode in args.modes:
+        built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
+        runs = {b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()}
+        measured[mode] = fastest_of_rounds(
+            runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"]
+        )
+    # The higher of the rates before and after: a slowed moment during one measurement would
+    # understate the rate and flatter the fractions.
+    rate = max(rate_before, rate_now())
     out: dict[str, object] = {
         "n_res": args.n_res,
         "threads": args.threads,
         "retain_freed_memory": retained,
         "matmul_gmacs_per_s": round(rate / 1e9, 1),
     }
-    for mode in args.modes:
-        built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
-        runs = {b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()}
-        results = fastest_of_rounds(runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"])
+    for mode, results in measured.items():
         out[mode] = {
             "agent_steps_per_s": {
                 str(b): round(r["agent_steps_per_s"], 1) for b, r in results.items()

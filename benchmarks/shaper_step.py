@@ -106,9 +106,16 @@ def main() -> None:
         m: functools.partial(time_steps, b, args.n_res, args.steps, m == "compiled")
         for m in args.modes
     }
+
+    def rate_now() -> float:
+        return matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats)
+
+    # The rate before and after the steps, the higher counting: a slowed moment during one
+    # measurement would lengthen the bound and flatter the fraction.
+    rate = rate_now()
     timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
     reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
-    rate = matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats)
+    rate = max(rate, rate_now())
     macs = next(iter(timings.values()))[1]
     bound_s = macs / rate
     result.update(

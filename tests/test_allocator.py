@@ -16,8 +16,13 @@ def test_sets_thresholds_under_glibc() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"largest_reused": 0}, {"kept_free": -1}, {"largest_reused": 2**31}]
+    ("kwargs", "name"),
+    [
+        ({"largest_reused": 0}, "largest_reused"),
+        ({"kept_free": -1}, "kept_free"),
+        ({"largest_reused": 2**31}, "largest_reused"),
+    ],
 )
-def test_rejects_sizes_outside_range(kwargs: dict[str, int]) -> None:
-    with pytest.raises(ValueError, match=r"\(0, 2\*\*31\)"):
+def test_rejects_sizes_outside_range(kwargs: dict[str, int], name: str) -> None:
+    with pytest.raises(ValueError, match=rf"^{name} must lie in \(0, 2\*\*31\)"):
         retain_freed_memory(**kwargs)

@@ -21,6 +21,7 @@ import ctypes
 import ctypes.util
 import platform
 import sys
+import warnings
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -32,23 +33,29 @@ KEPT_FREE = 2**30
 
 
 def retain_freed_memory(largest_reused: int = LARGEST_REUSED, kept_free: int = KEPT_FREE) -> bool:
-    """Set glibc's mmap and trim thresholds; return whether they were set.
+    """Set glibc's mmap and trim thresholds; return whether both were set.
 
-    A no-op returning False where the C library is not glibc (macOS, musl, Windows).
+    A no-op returning False where the C library is not glibc (macOS, musl, Windows). If glibc
+    refuses one of the two, the other is still set and a RuntimeWarning names the refused one.
     """
-    if not 0 < largest_reused < 2**31 or not 0 < kept_free < 2**31:
-        raise ValueError(
-            f"largest_reused and kept_free must lie in (0, 2**31) bytes, "
-            f"got {largest_reused} and {kept_free}"
-        )
+    for name, value in (("largest_reused", largest_reused), ("kept_free", kept_free)):
+        if not 0 < value < 2**31:
+            raise ValueError(f"{name} must lie in (0, 2**31) bytes, got {value}")
     if sys.platform != "linux" or platform.libc_ver()[0] != "glibc":
         return False
-    name = ctypes.util.find_library("c")
-    if name is None:
+    path = ctypes.util.find_library("c")
+    if path is None:
         return False
-    libc = ctypes.CDLL(name)
+    libc = ctypes.CDLL(path)
     # mallopt returns 1 on success; setting either threshold turns off glibc's own adjustment.
-    return bool(
-        libc.mallopt(_M_MMAP_THRESHOLD, largest_reused)
-        and libc.mallopt(_M_TRIM_THRESHOLD, kept_free)
-    )
+    refused = [
+        name
+        for name, option, value in (
+            ("largest_reused (M_MMAP_THRESHOLD)", _M_MMAP_THRESHOLD, largest_reused),
+            ("kept_free (M_TRIM_THRESHOLD)", _M_TRIM_THRESHOLD, kept_free),
+        )
+        if libc.mallopt(option, value) != 1
+    ]
+    if refused:
+        warnings.warn(f"glibc refused {' and '.join(refused)}", RuntimeWarning, stacklevel=2)
+    return not refused

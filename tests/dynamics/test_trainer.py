@@ -228,5 +228,7 @@ def test_a_diverged_model_stops_the_epoch_with_a_clear_error() -> None:
         trainer.model.output_layer.weight[1] = math.nan  # trial 1 diverged
     with pytest.raises(ValueError, match="diverged"):
         trainer.train_epoch(torch.zeros(2))
-    with pytest.raises(ValueError, match=r"alpha must lie in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"alpha_rows must lie in \[0, 1\]"):
         trainer.train_epoch(torch.full((2,), 1.5))
+    with pytest.raises(ValueError, match=r"alpha_rows must have shape \[2\]"):
+        trainer.train_epoch(torch.zeros(3))

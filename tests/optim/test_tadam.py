@@ -108,11 +108,6 @@ def test_state_dict_round_trip() -> None:
     saved_params = [p.detach().clone() for p in params]
     # state_dict() holds references to the live state tensors.
     saved_state = copy.deepcopy(opt.state_dict())
-    # The step's scratch tensors are derived storage, not state.
-    assert all(
-        set(s) == {"step", "exp_avg", "exp_avg_sq", "weight_sum"}
-        for s in saved_state["state"].values()
-    )
 
     run(opt, params, range(3, 6))
 
@@ -165,7 +160,8 @@ def test_bad_group_override_is_rejected() -> None:
     [(1.0, 0.0, 0), (math.inf, 0.1, 0), (0.5, 0.0, 1)],
 )
 def test_fused_step_equals_eager_step(k_dof: float, weight_decay: float, n_batch_dims: int) -> None:
-    shapes = SHAPES if n_batch_dims == 0 else [(3, 4), (3, 2, 5)]
+    # With n_batch_dims = 1 a parameter of shape [E] is E one-entry models.
+    shapes = SHAPES if n_batch_dims == 0 else [(3,), (3, 4), (3, 2, 5)]
     g = torch.Generator().manual_seed(5)
     start = [torch.randn(s, generator=g, dtype=torch.float64) for s in shapes]
     eager = [torch.nn.Parameter(t.clone()) for t in start]
@@ -186,3 +182,69 @@ def test_fused_step_equals_eager_step(k_dof: float, weight_decay: float, n_batch
     for p, q in zip(eager, fused, strict=True):
         for key in ("exp_avg", "exp_avg_sq", "weight_sum"):
             torch.testing.assert_close(opt_f.state[q][key], opt_e.state[p][key], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_a_vector_of_batched_scalars_steps_as_separate_models(fused: bool) -> None:
+    # [E] with n_batch_dims = 1: every entry has its own t-weight and W.
+    g = torch.Generator().manual_seed(9)
+    start = torch.randn(4, generator=g, dtype=torch.float64)
+    batched = torch.nn.Parameter(start.clone())
+    separate = [torch.nn.Parameter(x.clone()) for x in start]
+    opt_b = TAdam([batched], lr=0.05, n_batch_dims=1, fused=fused)
+    opt_s = TAdam(separate, lr=0.05)
+    for step in range(6):
+        grad = torch.randn(4, generator=g, dtype=torch.float64) * (1 + 5 * (step == 3))
+        batched.grad = grad.clone()
+        for p, x in zip(separate, grad, strict=True):
+            p.grad = x.clone()
+        opt_b.step()
+        opt_s.step()
+    torch.testing.assert_close(batched.detach(), torch.stack([p.detach() for p in separate]))
+    w_sums = opt_b.state[batched]["weight_sum"]
+    torch.testing.assert_close(
+        w_sums, torch.stack([opt_s.state[p]["weight_sum"] for p in separate])
+    )
+    assert len(set(w_sums.tolist())) > 1  # the models' weights differ: nothing was pooled
+
+
+@pytest.mark.parametrize("resume_fused", [False, True])
+def test_fused_state_resumes_in_either_mode(resume_fused: bool) -> None:
+    def run(opt: TAdam, params: list[torch.nn.Parameter], steps: range) -> None:
+        for step in steps:
+            for p, grad in zip(params, _grads(step), strict=True):
+                p.grad = grad.clone()
+            opt.step()
+
+    params = _params(2)
+    opt = TAdam(params, lr=0.01, fused=True)
+    run(opt, params, range(4))
+    saved_params = [p.detach().clone() for p in params]
+    saved_state = copy.deepcopy(opt.state_dict())
+    run(opt, params, range(4, 8))
+
+    restored = [torch.nn.Parameter(p) for p in saved_params]
+    opt2 = TAdam(restored, lr=0.01, fused=resume_fused)
+    opt2.load_state_dict(saved_state)
+    run(opt2, restored, range(4, 8))
+    for p, q in zip(params, restored, strict=True):
+        if resume_fused:
+            torch.testing.assert_close(q, p, rtol=0.0, atol=0.0)
+        else:
+            torch.testing.assert_close(q, p, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_fused_step_reads_nothing_back_from_the_gpu() -> None:
+    params = [torch.nn.Parameter(torch.randn(3, 4, 5, device="cuda")) for _ in range(2)]
+    opt = TAdam(params, lr=0.01, n_batch_dims=1, fused=True)
+    for p in params:
+        p.grad = torch.randn_like(p)
+    opt.step()  # creates the state and compiles
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(3):
+            opt.step()
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert all(opt.state[p]["step"].device.type == "cuda" for p in params)

@@ -79,10 +79,11 @@ def gaussian_nll(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
             f"{tuple(mean.shape)}, {tuple(log_var.shape)}, {tuple(target.shape)}"
         )
     _reject_nan(mean=mean, log_var=log_var, target=target)
-    return _gaussian_nll_kernel(mean, log_var, target)
+    return gaussian_nll_unchecked(mean, log_var, target)
 
 
-def _gaussian_nll_kernel(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
+def gaussian_nll_unchecked(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
+    """:func:`gaussian_nll` without its shape and NaN checks (inputs valid by construction)."""
     sq = (target - mean).square() * torch.exp(-log_var)
     return (0.5 * (log_var + sq) + _HALF_LOG_2PI).sum(dim=-1)
 
@@ -167,9 +168,15 @@ def training_loss(
     raise ValueError(f"loss must be mean, worst, idmo or spmo, got {loss!r}")
 
 
-def check_alpha(alpha: float | Tensor, lead: torch.Size | tuple[int, ...]) -> None:
-    """Raise ValueError unless ``alpha`` lies in [0, 1] and broadcasts to ``lead`` exactly."""
-    _check_alpha(alpha, torch.Size(lead))
+def check_alpha(alpha: Tensor, rows: int, name: str = "alpha") -> None:
+    """Raise ValueError naming ``name`` unless ``alpha`` has shape ``[rows]`` and lies in
+    [0, 1] (no NaN)."""
+    if tuple(alpha.shape) != (rows,):
+        raise ValueError(
+            f"{name} must have shape [{rows}] (one alpha per row), got {list(alpha.shape)}"
+        )
+    if not bool(((alpha >= 0.0) & (alpha <= 1.0)).all()):
+        raise ValueError(f"{name} must lie in [0, 1] (no NaN)")
 
 
 def weighted_meta_objective(

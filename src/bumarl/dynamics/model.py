@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.dynamics.losses import _gaussian_nll_kernel, gaussian_nll
+from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
 
 # Standard deviations below this are treated as constant features and left unscaled (the
 # PETS / mbrl-lib normaliser rule): dividing by ~0 would blow up any value unseen in the fit.
@@ -204,7 +204,7 @@ class GaussianDynamicsModel(nn.Module):
         """:meth:`nll` without its shape and NaN checks, for a training loop whose batches
         are valid by construction (the checks read tensors back from the device)."""
         delta_mean, log_var = self._predict_delta(obs, act, check=False)
-        return _gaussian_nll_kernel(delta_mean, log_var, next_obs - obs)
+        return gaussian_nll_unchecked(delta_mean, log_var, next_obs - obs)
 
     def rollout_nll(self, obs_window: Tensor, act_window: Tensor) -> Tensor:
         """NLL of the true ``s_H`` after an ``H - 1``-step open-loop mean rollout (eq. 3.18).

@@ -215,6 +215,8 @@ class ModelTrainer:
         Rows are independent: the per-row losses are summed before ``backward``, so each row's
         parameters receive only their own gradient, and t-Adam is per row (``n_batch_dims=1``).
         """
+        # Before anything advances the trainer's state (its order generators).
+        check_alpha(alpha_rows, self.rows.shape[0], "alpha_rows")
         b, n_batches = self.config.batch_size, self.n_batches
         perms = torch.stack(
             [
@@ -222,7 +224,6 @@ class ModelTrainer:
                 for g in self._order_rng.generators
             ]
         ).to(self.rows.device)
-        check_alpha(alpha_rows, self.rows.shape)
         order = perms[:, : n_batches * b].view(self.n_trials, n_batches, b)[self.rows]
         stats = torch.zeros(self.rows.shape[0], 2, dtype=alpha_rows.dtype, device=self.rows.device)
         data_row = self._data_row.unsqueeze(1)

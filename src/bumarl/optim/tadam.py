@@ -36,18 +36,21 @@ independent models (as in :class:`bumarl.dynamics.model.GaussianDynamicsModel`, 
 parameters are ``[E, ...]``). ``d``, ``nu``, ``w`` and ``W`` are then computed per model slice,
 so a batch of E models steps exactly as E separately optimised models would.
 
-Memory: every elementwise result of the step is written into one of two scratch tensors of the
-parameter's shape, kept between steps (not in ``state_dict``). A sweep's parameters are large
+Memory: the step writes its parameter-sized intermediates into scratch tensors that it keeps
+between steps (not in ``state_dict``): one with ``k_dof = inf``, two otherwise (a
+``weight_decay > 0`` still allocates the decayed gradient). A sweep's parameters are large
 (M = 42 dynamics models: 1M entries, 4 MB per tensor), and fresh temporaries of that size are
 returned to the operating system when freed and page-faulted back in at the next step; measured
 on the model sweep (``benchmarks/model_sweep.py``), the step of 42 models took about twice as
 long with them, for bit-identical results. Small parameters cost the same either way.
 
 ``fused=True`` runs each group's whole step as one ``torch.compile``-d function
-(:func:`bumarl.fusion.fused`, the analogue of ``torch.optim.Adam(fused=True)``): the twelve
-elementwise passes per parameter become about two loops. The results equal the eager step's
-to rounding (the bias corrections are computed in the parameters' dtype); if compiling fails,
-a warning says so and the eager step runs.
+(:func:`fused_step` through :func:`bumarl.fusion.fused`, the analogue of
+``torch.optim.Adam(fused=True)``): the twelve elementwise passes per parameter become about two
+loops. Its step counts live on the parameters' device, as in ``torch.optim.Adam(fused=True)``,
+so that the bias corrections are computed there and nothing is read back to the host. The
+results equal the eager step's to rounding; if compiling fails, a warning says so and the same
+function runs eagerly.
 """
 
 from __future__ import annotations
@@ -86,6 +89,20 @@ def _validate(hp: dict[str, Any]) -> None:
         raise ValueError(f"n_batch_dims must be an int >= 0, got {n_batch_dims!r}")
 
 
+def _student_t_weight(mahalanobis: Tensor, d: int, nu: float, n_batch_dims: int) -> Tensor:
+    """``w_t = (d + nu) / (nu + sum_j (g - m)_j^2 / (v + eps)_j)`` per model slice, from the
+    per-element terms ``mahalanobis`` (shaped like the parameter)."""
+    if n_batch_dims == 0:
+        dist = mahalanobis.sum()
+    elif mahalanobis.dim() > n_batch_dims:
+        dist = mahalanobis.sum(dim=tuple(range(n_batch_dims, mahalanobis.dim())), keepdim=True)
+    else:
+        # Every entry is a model of its own (a parameter of shape [E]); an empty dim tuple
+        # would make torch sum over all of them.
+        dist = mahalanobis
+    return (d + nu) / (nu + dist)
+
+
 def fused_step(
     params: list[Tensor],
     grads: list[Tensor],
@@ -102,10 +119,11 @@ def fused_step(
     weight_decay: float,
     n_batch_dims: int,
 ) -> None:
-    """One t-Adam step of a group, in place, as one pure function (what ``fused`` compiles).
+    """One t-Adam step of a group: a stateless function that updates its arguments in place
+    (what ``fused`` compiles).
 
-    The same update as :meth:`TAdam.step` (module docstring); ``steps`` are the step counts
-    after this step, as 0-dim tensors, so that a new count needs no new compilation.
+    The update of :meth:`TAdam.step` (module docstring). ``steps`` are the 0-dim step counts,
+    on the parameters' device, which it advances: a new count needs no new compilation.
     """
     for p, g, m, v, big_w, t in zip(
         params, grads, exp_avgs, exp_avg_sqs, weight_sums, steps, strict=True
@@ -120,17 +138,14 @@ def fused_step(
             m.lerp_(g, 1.0 - beta1)
         else:
             d = math.prod(p.shape[n_batch_dims:])
-            nu = k_dof * d
-            mahalanobis = (g - m).square() / (v + eps)
-            if p.dim() > n_batch_dims:
-                mahalanobis = mahalanobis.sum(dim=tuple(range(n_batch_dims, p.dim())), keepdim=True)
-            w = (d + nu) / (nu + mahalanobis)
+            w = _student_t_weight((g - m).square() / (v + eps), d, k_dof * d, n_batch_dims)
             m.lerp_(g, w / (big_w + w))
             big_w.mul_(2.0 - 1.0 / beta1).add_(w)
         v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-        t = t.to(p.dtype)
-        bias_correction1 = 1.0 - beta1**t
-        bias_correction2_sqrt = (1.0 - beta2**t).sqrt()
+        t.add_(1.0)
+        count = t.to(p.dtype)
+        bias_correction1 = 1.0 - beta1**count
+        bias_correction2_sqrt = (1.0 - beta2**count).sqrt()
         p.sub_(m * (lr / bias_correction1) / (v.sqrt() / bias_correction2_sqrt + eps))
 
 
@@ -173,15 +188,38 @@ class TAdam(Optimizer):
         super().__init__(params, defaults)
         # Per-parameter scratch of the step's temporaries (see the module docstring); derived
         # storage, so it is neither saved nor restored with the state.
-        self._scratch: dict[torch.Tensor, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._scratch: dict[Tensor, tuple[Tensor, ...]] = {}
         self._fused_step = _fused(fused_step, True) if fused else None
 
-    def _scratch_for(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        pair = self._scratch.get(p)
-        if pair is None or pair[0].shape != p.shape or pair[0].dtype != p.dtype:
-            pair = (torch.empty_like(p), torch.empty_like(p))
-            self._scratch[p] = pair
-        return pair
+    def _scratch_for(self, p: Tensor, n: int) -> tuple[Tensor, ...]:
+        """``n`` scratch tensors like ``p``, kept across steps (made anew if ``p`` changed)."""
+        kept = self._scratch.get(p, ())
+        if len(kept) < n or any(
+            (k.shape, k.dtype, k.device) != (p.shape, p.dtype, p.device) for k in kept
+        ):
+            kept = tuple(torch.empty_like(p) for _ in range(n))
+            self._scratch[p] = kept
+        return kept
+
+    def _state_for(self, p: Tensor, group: dict[str, Any]) -> dict[str, Any]:
+        """The state of ``p``, created at the first step; its step count on the device that
+        the mode computes on (the host for the eager step, ``p``'s device fused)."""
+        state = self.state[p]
+        count_device = p.device if self._fused_step is not None else torch.device("cpu")
+        if not state:
+            n_batch_dims, beta1 = group["n_batch_dims"], group["betas"][0]
+            state["step"] = torch.zeros((), dtype=torch.float32, device=count_device)
+            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            # One W per model slice, shaped to broadcast against p.
+            w_shape = p.shape[:n_batch_dims] + (1,) * (p.dim() - n_batch_dims)
+            state["weight_sum"] = torch.full(
+                w_shape, beta1 / (1.0 - beta1), dtype=p.dtype, device=p.device
+            )
+        elif state["step"].device != count_device:
+            # A state saved by the other mode: moved once, not read back every step.
+            state["step"] = state["step"].to(count_device)
+        return state
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Add a group; its hyperparameters (defaults or overrides) are validated."""
@@ -195,6 +233,37 @@ class TAdam(Optimizer):
                     f"parameter of shape {tuple(p.shape)}"
                 )
 
+    def _eager_step(self, p: Tensor, state: dict[str, Any], group: dict[str, Any]) -> None:
+        """One t-Adam step of ``p`` in place (module docstring), temporaries in scratch."""
+        beta1, beta2 = group["betas"]
+        lr, eps, k_dof = group["lr"], group["eps"], group["k_dof"]
+        weight_decay, n_batch_dims = group["weight_decay"], group["n_batch_dims"]
+        assert p.grad is not None
+        state["step"] += 1
+        grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
+        exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
+        if math.isinf(k_dof):
+            (denom,) = self._scratch_for(p, 1)[:1]
+            exp_avg.lerp_(grad, 1.0 - beta1)
+        else:
+            denom, scratch = self._scratch_for(p, 2)[:2]
+            weight_sum = state["weight_sum"]
+            d = math.prod(p.shape[n_batch_dims:])
+            # Uses the previous m and v: see the module docstring.
+            mahalanobis = torch.sub(grad, exp_avg, out=scratch).square_()
+            mahalanobis.div_(torch.add(exp_avg_sq, eps, out=denom))
+            w = _student_t_weight(mahalanobis, d, k_dof * d, n_batch_dims)
+            # m + w/(W+w) (g - m) is the printed W/(W+w) m + w/(W+w) g.
+            exp_avg.lerp_(grad, w / (weight_sum + w))
+            weight_sum.mul_(2.0 - 1.0 / beta1).add_(w)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+        step = state["step"].item()
+        bias_correction1 = 1.0 - beta1**step
+        bias_correction2_sqrt = (1.0 - beta2**step) ** 0.5
+        # torch.optim.Adam's operations, in place: the same rounding.
+        torch.sqrt(exp_avg_sq, out=denom).div_(bias_correction2_sqrt).add_(eps)
+        p.addcdiv_(exp_avg, denom, value=-lr / bias_correction1)
+
     @torch.no_grad()
     def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
         """Perform one t-Adam step; ``closure`` re-evaluates the loss if given."""
@@ -203,75 +272,28 @@ class TAdam(Optimizer):
             with torch.enable_grad():
                 loss = closure()
         for group in self.param_groups:
+            stepped = [p for p in group["params"] if p.grad is not None]
+            if any(p.grad.is_sparse for p in stepped):
+                raise RuntimeError("TAdam does not support sparse gradients")
+            states = [self._state_for(p, group) for p in stepped]
+            if self._fused_step is None:
+                for p, state in zip(stepped, states, strict=True):
+                    self._eager_step(p, state, group)
+                continue
             beta1, beta2 = group["betas"]
-            lr, eps, k_dof = group["lr"], group["eps"], group["k_dof"]
-            weight_decay, n_batch_dims = group["weight_decay"], group["n_batch_dims"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                if p.grad.is_sparse:
-                    raise RuntimeError("TAdam does not support sparse gradients")
-                state = self.state[p]
-                if not state:
-                    state["step"] = torch.tensor(0.0)
-                    state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                    state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                    # One W per model slice, shaped to broadcast against p.
-                    w_shape = p.shape[:n_batch_dims] + (1,) * (p.dim() - n_batch_dims)
-                    state["weight_sum"] = torch.full(
-                        w_shape, beta1 / (1.0 - beta1), dtype=p.dtype, device=p.device
-                    )
-                state["step"] += 1
-                if self._fused_step is not None:
-                    continue  # the whole group steps below
-                grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
-                exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
-                scratch, denom = self._scratch_for(p)
-
-                if math.isinf(k_dof):
-                    exp_avg.lerp_(grad, 1.0 - beta1)
-                else:
-                    weight_sum = state["weight_sum"]
-                    d = math.prod(p.shape[n_batch_dims:])
-                    nu = k_dof * d
-                    # Uses the previous m and v: see the module docstring.
-                    mahalanobis = torch.sub(grad, exp_avg, out=scratch).square_()
-                    mahalanobis.div_(torch.add(exp_avg_sq, eps, out=denom))
-                    if n_batch_dims == 0:
-                        dist = mahalanobis.sum()
-                    else:
-                        dist = mahalanobis.sum(
-                            dim=tuple(range(n_batch_dims, p.dim())), keepdim=True
-                        )
-                    w = (d + nu) / (nu + dist)
-                    # m + w/(W+w) (g - m) is the printed W/(W+w) m + w/(W+w) g.
-                    exp_avg.lerp_(grad, w / (weight_sum + w))
-                    weight_sum.mul_(2.0 - 1.0 / beta1).add_(w)
-
-                exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
-                step = state["step"].item()
-                bias_correction1 = 1.0 - beta1**step
-                bias_correction2_sqrt = (1.0 - beta2**step) ** 0.5
-                # torch.optim.Adam's operations, in place: the same rounding.
-                torch.sqrt(exp_avg_sq, out=denom).div_(bias_correction2_sqrt).add_(eps)
-                p.addcdiv_(exp_avg, denom, value=-lr / bias_correction1)
-            if self._fused_step is not None:
-                stepped = [p for p in group["params"] if p.grad is not None]
-                states = [self.state[p] for p in stepped]
-                self._fused_step(
-                    stepped,
-                    [p.grad for p in stepped],
-                    [st["exp_avg"] for st in states],
-                    [st["exp_avg_sq"] for st in states],
-                    [st["weight_sum"] for st in states],
-                    # On the parameters' device, so the compiled graph sees no CPU scalar.
-                    [st["step"].to(p.device) for st, p in zip(states, stepped, strict=True)],
-                    lr=lr,
-                    beta1=beta1,
-                    beta2=beta2,
-                    eps=eps,
-                    k_dof=k_dof,
-                    weight_decay=weight_decay,
-                    n_batch_dims=n_batch_dims,
-                )
+            self._fused_step(
+                stepped,
+                [p.grad for p in stepped],
+                [st["exp_avg"] for st in states],
+                [st["exp_avg_sq"] for st in states],
+                [st["weight_sum"] for st in states],
+                [st["step"] for st in states],
+                lr=group["lr"],
+                beta1=beta1,
+                beta2=beta2,
+                eps=group["eps"],
+                k_dof=group["k_dof"],
+                weight_decay=group["weight_decay"],
+                n_batch_dims=group["n_batch_dims"],
+            )
         return loss
