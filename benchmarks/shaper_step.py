@@ -10,8 +10,14 @@ not timed. The matmul rate is the best of as many measurements. Each mode also r
 milliseconds per part of the step (``shape``, ``update``, ``env``), and the predictor's
 reservoir is timed alone (``reservoir_alone_ms``, its share of ``shape``).
 
+``--in-place`` adds one more compiled run in which the step's functions are timed where they
+run, inside the loop, with whatever the rest of the step left in the caches (``in_place_ms``:
+the reservoir, the readout, the fused tail, the feature dot products and the NLL gradient, per
+step). The wrappers add a little time of their own; this run is not part of the fraction.
+
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
-                                     [--modes eager compiled] [--repeats 3] [--save [PATH]]
+                                     [--modes eager compiled] [--repeats 3] [--in-place]
+                                     [--save [PATH]]
 """
 
 from __future__ import annotations
@@ -19,20 +25,28 @@ from __future__ import annotations
 import argparse
 import functools
 import time
+from collections.abc import Callable
+from typing import Any
 
 import torch
 
 from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.envs.ball import BallGame
+from bumarl.shaping import predictor as predictor_module
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 PARTS = ("shape", "update", "env")
+IN_PLACE_PARTS = ("reservoir", "readout", "tail", "feature_dots", "nll_grad")
 
 
 def time_steps(
-    b: int, n_res: int, steps: int, compile: bool
+    b: int,
+    n_res: int,
+    steps: int,
+    compile: bool,
+    instrument: Callable[[RewardShaper], None] | None = None,
 ) -> tuple[float, int, dict[str, float]]:
     """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
     seconds per step of each part: ``shape`` (reservoir, readout and the shaper's tail),
@@ -40,6 +54,8 @@ def time_steps(
     n = BallGame.n_agents
     cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=n_res)))
     shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0, compile=compile)
+    if instrument is not None:
+        instrument(shaper)
     env = BallGame(b, compile=compile)
     gen = torch.Generator().manual_seed(0)
     actions = torch.randn(steps, b, n, 2, generator=gen) * 2
@@ -86,11 +102,57 @@ def time_reservoir(b: int, n_res: int, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
+def time_in_place(b: int, n_res: int, steps: int) -> dict[str, float]:
+    """Seconds per step of each of the step's main functions, timed inside a compiled run."""
+    totals: dict[str, float] = dict.fromkeys(IN_PLACE_PARTS, 0.0)
+    timing = [False]  # only the timed steps count, not the warm-up
+
+    def timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            out = fn(*args, **kwargs)
+            if timing[0]:
+                totals[name] += time.perf_counter() - start
+            return out
+
+        return call
+
+    def instrument(shaper: RewardShaper) -> None:
+        predictor = shaper.predictor
+        assert predictor.reservoir is not None
+        reservoir = predictor.reservoir
+        reservoir.step = timed("reservoir", reservoir.step)
+        shaper._tail = timed("tail", shaper._tail)
+        predictor._nll_grad = timed("nll_grad", predictor._nll_grad)
+        start_timing = shaper.shape
+        count = [0]
+
+        def shape(*args: Any, **kwargs: Any) -> Any:
+            count[0] += 1
+            timing[0] = count[0] > 20  # time_steps' warm-up
+            return start_timing(*args, **kwargs)
+
+        shaper.shape = shape
+
+    # Module-level functions the predictor calls: patched for this run only.
+    saved = predictor_module._readout, torch.linalg.vecdot
+    predictor_module._readout = timed("readout", predictor_module._readout)
+    torch.linalg.vecdot = timed("feature_dots", torch.linalg.vecdot)
+    try:
+        time_steps(b, n_res, steps, True, instrument)
+    finally:
+        predictor_module._readout, torch.linalg.vecdot = saved
+    return {name: total / steps for name, total in totals.items()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--n-res", type=int, default=700)
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument(
+        "--in-place", action="store_true", help="also time the step's functions inside the loop"
+    )
     add_run_options(p, "shaper_step")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -131,6 +193,11 @@ def main() -> None:
             "ms_per_step": round(step_s * 1e3, 3),
             "fraction_of_bound": round(bound_s / step_s, 3),
             "ms_per_part": {part: round(sec * 1e3, 3) for part, sec in parts.items()},
+        }
+    if args.in_place:
+        result["in_place_ms"] = {
+            part: round(sec * 1e3, 3)
+            for part, sec in time_in_place(b, args.n_res, args.steps).items()
         }
     save_result(result, "shaper_step", args.save)
 
