@@ -222,9 +222,7 @@ def max_weight_diff(batched: ModelTrainer, singles: Sequence[ModelTrainer]) -> f
     """Largest ``|theta_batched[m] - theta_m|`` over every parameter of the timed models."""
     worst = 0.0
     for m, single in enumerate(singles):
-        for (_, p_b), (_, p_s) in zip(
-            batched.model.named_parameters(), single.model.named_parameters(), strict=True
-        ):
+        for p_b, p_s in zip(batched.model.parameters(), single.model.parameters(), strict=True):
             worst = max(worst, float((p_b[m] - p_s[0]).abs().max()))
     return worst
 

@@ -27,6 +27,7 @@ import functools
 import time
 from collections.abc import Callable
 from typing import Any
+from unittest import mock
 
 import torch
 
@@ -39,6 +40,8 @@ from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 PARTS = ("shape", "update", "env")
 IN_PLACE_PARTS = ("reservoir", "readout", "tail", "feature_dots", "nll_grad")
+WARMUP_STEPS = 20
+"""Steps before the clock starts (compilation happens in them)."""
 
 
 def time_steps(
@@ -47,10 +50,14 @@ def time_steps(
     steps: int,
     compile: bool,
     instrument: Callable[[RewardShaper], None] | None = None,
+    on_step: Callable[[bool], None] | None = None,
 ) -> tuple[float, int, dict[str, float]]:
     """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
     seconds per step of each part: ``shape`` (reservoir, readout and the shaper's tail),
-    ``update`` (NLL gradient and rank-1 step) and ``env`` (the ball game)."""
+    ``update`` (NLL gradient and rank-1 step) and ``env`` (the ball game).
+
+    ``instrument`` is called with the shaper once it is built; ``on_step`` before every step,
+    with whether the step is timed (past the warm-up)."""
     n = BallGame.n_agents
     cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=n_res)))
     shaper = RewardShaper(8, list(range(n)), n, b, cfg, seed=0, compile=compile)
@@ -68,7 +75,10 @@ def time_steps(
 
     obs, r_prev, mask = episode_start()
     parts = dict.fromkeys(PARTS, 0.0)
-    for k in range(steps + 20):
+    for k in range(steps + WARMUP_STEPS):
+        is_timed = k >= WARMUP_STEPS  # warm-up (and compilation) excluded
+        if on_step is not None:
+            on_step(is_timed)
         a = actions[k % steps]
         t0 = time.perf_counter()
         x = torch.cat([obs * 0.5, a / 5], -1)
@@ -80,7 +90,7 @@ def time_steps(
         r_prev = reward[:, None, :].expand(b, n, n)
         mask = torch.ones(b, n, n, dtype=torch.bool)
         t3 = time.perf_counter()
-        if k >= 20:  # warm-up (and compilation) excluded
+        if is_timed:
             for part, seconds in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2), strict=True):
                 parts[part] += seconds / steps
         if bool(done.all()):
@@ -124,24 +134,18 @@ def time_in_place(b: int, n_res: int, steps: int) -> dict[str, float]:
         reservoir.step = timed("reservoir", reservoir.step)
         shaper._tail = timed("tail", shaper._tail)
         predictor._nll_grad = timed("nll_grad", predictor._nll_grad)
-        start_timing = shaper.shape
-        count = [0]
 
-        def shape(*args: Any, **kwargs: Any) -> Any:
-            count[0] += 1
-            timing[0] = count[0] > 20  # time_steps' warm-up
-            return start_timing(*args, **kwargs)
-
-        shaper.shape = shape
+    def on_step(is_timed: bool) -> None:
+        timing[0] = is_timed
 
     # Module-level functions the predictor calls: patched for this run only.
-    saved = predictor_module._readout, torch.linalg.vecdot
-    predictor_module._readout = timed("readout", predictor_module._readout)
-    torch.linalg.vecdot = timed("feature_dots", torch.linalg.vecdot)
-    try:
-        time_steps(b, n_res, steps, True, instrument)
-    finally:
-        predictor_module._readout, torch.linalg.vecdot = saved
+    with (
+        mock.patch.object(
+            predictor_module, "_readout", timed("readout", predictor_module._readout)
+        ),
+        mock.patch.object(torch.linalg, "vecdot", timed("feature_dots", torch.linalg.vecdot)),
+    ):
+        time_steps(b, n_res, steps, True, instrument, on_step)
     return {name: total / steps for name, total in totals.items()}
 
 

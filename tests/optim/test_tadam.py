@@ -95,26 +95,28 @@ def test_batched_slices_step_like_separate_tensors() -> None:
     assert opt_b.state[batched]["weight_sum"].shape == (3, 1, 1)
 
 
-def test_state_dict_round_trip() -> None:
-    def run(opt: TAdam, params: list[torch.nn.Parameter], steps: range) -> None:
-        for step in steps:
-            for p, grad in zip(params, _grads(step), strict=True):
-                p.grad = grad.clone()
-            opt.step()
+def _run(opt: TAdam, params: list[torch.nn.Parameter], steps: range) -> None:
+    """Steps of ``opt`` on the gradients ``_grads(step)`` of each step."""
+    for step in steps:
+        for p, grad in zip(params, _grads(step), strict=True):
+            p.grad = grad.clone()
+        opt.step()
 
+
+def test_state_dict_round_trip() -> None:
     params = _params(1)
     opt = TAdam(params, lr=0.01)
-    run(opt, params, range(3))
+    _run(opt, params, range(3))
     saved_params = [p.detach().clone() for p in params]
     # state_dict() holds references to the live state tensors.
     saved_state = copy.deepcopy(opt.state_dict())
 
-    run(opt, params, range(3, 6))
+    _run(opt, params, range(3, 6))
 
     restored = [torch.nn.Parameter(p.clone()) for p in saved_params]
     opt2 = TAdam(restored, lr=0.01)
     opt2.load_state_dict(saved_state)
-    run(opt2, restored, range(3, 6))
+    _run(opt2, restored, range(3, 6))
     for p, q in zip(params, restored, strict=True):
         torch.testing.assert_close(p, q, rtol=0.0, atol=0.0)
 
@@ -210,23 +212,17 @@ def test_a_vector_of_batched_scalars_steps_as_separate_models(fused: bool) -> No
 
 @pytest.mark.parametrize("resume_fused", [False, True])
 def test_fused_state_resumes_in_either_mode(resume_fused: bool) -> None:
-    def run(opt: TAdam, params: list[torch.nn.Parameter], steps: range) -> None:
-        for step in steps:
-            for p, grad in zip(params, _grads(step), strict=True):
-                p.grad = grad.clone()
-            opt.step()
-
     params = _params(2)
     opt = TAdam(params, lr=0.01, fused=True)
-    run(opt, params, range(4))
+    _run(opt, params, range(4))
     saved_params = [p.detach().clone() for p in params]
     saved_state = copy.deepcopy(opt.state_dict())
-    run(opt, params, range(4, 8))
+    _run(opt, params, range(4, 8))
 
     restored = [torch.nn.Parameter(p) for p in saved_params]
     opt2 = TAdam(restored, lr=0.01, fused=resume_fused)
     opt2.load_state_dict(saved_state)
-    run(opt2, restored, range(4, 8))
+    _run(opt2, restored, range(4, 8))
     for p, q in zip(params, restored, strict=True):
         if resume_fused:
             torch.testing.assert_close(q, p, rtol=0.0, atol=0.0)

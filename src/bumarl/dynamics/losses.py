@@ -45,11 +45,11 @@ def _check_losses(l: Tensor) -> None:  # noqa: E741 (l: the dissertation's symbo
     _reject_nan(l=l)
 
 
-def _check_alpha(alpha: float | Tensor, lead: torch.Size) -> None:
+def _check_alpha(alpha: float | Tensor, lead: torch.Size, name: str = "alpha") -> None:
     if isinstance(alpha, Tensor):
         # NaN fails both comparisons, so it is rejected here too.
         if not bool(((alpha >= 0.0) & (alpha <= 1.0)).all()):
-            raise ValueError("alpha must lie in [0, 1] (no NaN)")
+            raise ValueError(f"{name} must lie in [0, 1] (no NaN)")
         try:
             shape = torch.broadcast_shapes(alpha.shape, lead)
         except RuntimeError as err:
@@ -175,8 +175,7 @@ def check_alpha(alpha: Tensor, rows: int, name: str = "alpha") -> None:
         raise ValueError(
             f"{name} must have shape [{rows}] (one alpha per row), got {list(alpha.shape)}"
         )
-    if not bool(((alpha >= 0.0) & (alpha <= 1.0)).all()):
-        raise ValueError(f"{name} must lie in [0, 1] (no NaN)")
+    _check_alpha(alpha, torch.Size([rows]), name)
 
 
 def weighted_meta_objective(

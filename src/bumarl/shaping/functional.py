@@ -251,9 +251,10 @@ def _kl_kernel(
     nu_q: Tensor,
     quadrature: tuple[Tensor, Tensor],
 ) -> Tensor:
-    """:func:`student_t_kl` without the input checks, on :func:`kl_quadrature`'s nodes."""
-    dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
+    """:func:`student_t_kl` without the input checks, on :func:`kl_quadrature`'s nodes (whose
+    dtype is the one the integrand is evaluated in)."""
     z, cw = quadrature
+    dt = z.dtype
     nup = nu_p.to(dt)[:, None]  # [B, 1]
     nuq = nu_q.to(dt)[:, None, None]  # [B, 1, 1]
     log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)  # [B, K]
