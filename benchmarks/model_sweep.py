@@ -55,7 +55,8 @@ t-Adam's step fused (``ModelTrainer(compile=True)``, :class:`~bumarl.optim.tadam
 
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
-that epoch spent in t-Adam's step.
+that epoch spent in t-Adam's step. ``page_faults_per_step_batched`` counts the process's minor
+page faults per minibatch step of the batched rounds (``getrusage``).
 
 Output: the JSON below on stdout; it is written to ``--out`` (default
 ``benchmarks/results/model_sweep.json``) when every option is at its default (the reference run
@@ -73,6 +74,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import time
 from collections.abc import Sequence
@@ -338,8 +340,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     rounds_batched: list[float] = []
     rounds_sequential: list[float] = []  # the timed K models, not extrapolated
+    faults_batched = 0  # minor page faults during the batched rounds
     for r in range(args.repeats):
+        faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         rounds_batched.append(train_timed(batched, alphas, epochs, device))
+        faults_batched += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before
         rounds_sequential.append(
             sum(
                 train_timed(single, alphas[m : m + 1], epochs, device)
@@ -397,6 +402,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "setup_sequential_s": round(setup_sequential, 4),
         "max_abs_weight_diff": weight_diff,
         # Measured after the timing, on one more epoch of each (profiling slows it down).
+        # Memory handed back to the system and touched again shows as minor page faults.
+        "page_faults_per_step_batched": round(
+            faults_batched / (args.repeats * epochs * batched.n_batches), 1
+        ),
         "optimizer_share_batched": round(share_batched, 3),
         "optimizer_share_single": round(share_single, 3),
         "loss": args.loss,

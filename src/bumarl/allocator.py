@@ -4,9 +4,10 @@ A training step allocates and frees the same large temporaries again and again: 
 dynamics models has 4 MB gradients and autograd buffers. glibc's allocator hands blocks above
 its mmap threshold (128 KB, adjusted upwards at run time) straight back to the operating system
 when they are freed, and trims the top of its heap once more than a few MB lie free there; the
-next step then page-faults the same memory back in, zero-filled. Measured on
-``benchmarks/model_sweep.py`` (42 models, 2 threads): about 1,500 page faults per training step,
-and the batched epoch 10-15 % faster without them.
+next step then page-faults the same memory back in, zero-filled. Measured by
+``benchmarks/model_sweep.py`` (42 models, 2 threads, t-Adam's temporaries already kept): 388
+page faults per training step with glibc's defaults, 11.6 with the thresholds raised, and the
+batched epochs 20 % faster (1.63 s against 2.02 s for two).
 
 :func:`retain_freed_memory` raises both thresholds, as the allocators that PyTorch's CPU
 performance guides recommend (jemalloc, tcmalloc) do by default. The ``bumarl`` command calls it
