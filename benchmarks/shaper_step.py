@@ -12,8 +12,9 @@ reservoir is timed alone (``reservoir_alone_ms``, its share of ``shape``).
 
 ``--in-place`` adds one more compiled run in which the step's functions are timed where they
 run, inside the loop, with whatever the rest of the step left in the caches (``in_place_ms``:
-the reservoir, the readout, the fused tail, the feature dot products and the NLL gradient, per
-step). The wrappers add a little time of their own; this run is not part of the fraction.
+the reservoir, the readout with the deferred SGD step and the feature dot products, the fused
+tail and the NLL gradient, per step). The wrappers add a little time of their own; this run is
+not part of the fraction.
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
                                      [--modes eager compiled] [--repeats 3] [--in-place]
@@ -27,19 +28,17 @@ import functools
 import time
 from collections.abc import Callable
 from typing import Any
-from unittest import mock
 
 import torch
 
 from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.envs.ball import BallGame
-from bumarl.shaping import predictor as predictor_module
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 PARTS = ("shape", "update", "env")
-IN_PLACE_PARTS = ("reservoir", "readout", "tail", "feature_dots", "nll_grad")
+IN_PLACE_PARTS = ("reservoir", "readout_step", "tail", "nll_grad")
 WARMUP_STEPS = 20
 """Steps before the clock starts (compilation happens in them)."""
 
@@ -132,20 +131,14 @@ def time_in_place(b: int, n_res: int, steps: int) -> dict[str, float]:
         assert predictor.reservoir is not None
         reservoir = predictor.reservoir
         reservoir.step = timed("reservoir", reservoir.step)
+        predictor._readout_step = timed("readout_step", predictor._readout_step)
         shaper._tail = timed("tail", shaper._tail)
         predictor._nll_grad = timed("nll_grad", predictor._nll_grad)
 
     def on_step(is_timed: bool) -> None:
         timing[0] = is_timed
 
-    # Module-level functions the predictor calls: patched for this run only.
-    with (
-        mock.patch.object(
-            predictor_module, "_readout", timed("readout", predictor_module._readout)
-        ),
-        mock.patch.object(torch.linalg, "vecdot", timed("feature_dots", torch.linalg.vecdot)),
-    ):
-        time_steps(b, n_res, steps, True, instrument, on_step)
+    time_steps(b, n_res, steps, True, instrument, on_step)
     return {name: total / steps for name, total in totals.items()}
 
 

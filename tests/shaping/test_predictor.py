@@ -33,7 +33,11 @@ def _one_thread():
 
 
 def make(
-    backbone: str = "reservoir", dtype: torch.dtype = F64, seed: int = 0, **cfg: object
+    backbone: str = "reservoir",
+    dtype: torch.dtype = F64,
+    seed: int = 0,
+    compile: bool = False,
+    **cfg: object,
 ) -> RewardPredictor:
     config = PredictorConfig(
         **{
@@ -44,7 +48,7 @@ def make(
             **cfg,
         }
     )
-    return RewardPredictor(K, N, G, B, config, seed=seed, dtype=dtype)
+    return RewardPredictor(K, N, G, B, config, seed=seed, dtype=dtype, compile=compile)
 
 
 def stream(seed: int, steps: int, dtype: torch.dtype = F64):
@@ -314,8 +318,19 @@ def test_sigma_above_sigma_min_and_nu_above_two(backbone: str, dtype: torch.dtyp
 # -- checkpoints --------------------------------------------------------------------------------
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_state_dict_round_trip(backbone: str) -> None:
+    _check_round_trip(backbone, compile=False)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a fallback to eager would test nothing
+def test_state_dict_round_trip_of_the_compiled_readout() -> None:
+    """The fused readout applies each update's step at the next prediction: a checkpoint taken
+    in between holds that step as pending and resumes exactly where the run would have gone."""
+    _check_round_trip("reservoir", compile=True)
+
+
+def _check_round_trip(backbone: str, compile: bool) -> None:
     data = list(stream(11, 14))
-    p = make(backbone)
+    p = make(backbone, compile=compile)
     for x, r, mask in data[:6]:
         p.predict(x)
         p.update(r, mask)
@@ -324,7 +339,7 @@ def test_state_dict_round_trip(backbone: str) -> None:
     for x, r, mask in data[6:]:
         expected.append(p.predict(x))
         p.update(r, mask)
-    q = make(backbone)  # same seed: the reservoir is part of the construction, not the state
+    q = make(backbone, compile=compile)  # same seed: the reservoir is built, not loaded
     for x, r, mask in data[:2]:  # some unrelated progress, to be overwritten
         q.predict(x)
         q.update(r, mask)
@@ -374,15 +389,18 @@ def test_inconsistent_config_is_rejected(cfg: dict[str, float], match: str) -> N
         make(**cfg)
 
 
-def test_identical_reward_streams_give_bit_identical_predictions() -> None:
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+@pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
+def test_identical_reward_streams_give_bit_identical_predictions(compile: bool) -> None:
     """Teammates' rewards are identical; their predictions must be too, to the last bit.
 
     Otherwise rounding noise, amplified by the streaming SGD, decorrelates them (eq. 2.6).
+    The compiled readout (a row sum fused with the step) must treat every output alike too.
     """
     torch.manual_seed(0)
     b, g, n = 8, 4, 4
     cfg = PredictorConfig(reservoir=ReservoirConfig(n_res=120), lr=0.05)
-    p = RewardPredictor(8, n, g, b, cfg, seed=3)
+    p = RewardPredictor(8, n, g, b, cfg, seed=3, compile=compile)
     ones = torch.ones(b, g, n, dtype=torch.bool)
     r_prev = torch.zeros(b, g, n)
     for _ in range(200):

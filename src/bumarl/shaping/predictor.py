@@ -84,6 +84,55 @@ def _readout(phi: Tensor, head: Tensor) -> Tensor:
     return torch.bmm(phi, head.transpose(1, 2))
 
 
+def feature_rows(h: Tensor, scale: float) -> Tensor:
+    """Reservoir states ``h [B, G, n_res]`` as feature rows ``[R, 1, n_res + 1]``: scaled by
+    ``scale`` (1 / sqrt(n_res) with ``normalize_features``, see the module doc), with a bias
+    column of ones, written into one new tensor (no pad, no second copy).
+
+    Eager even when compiling: traced into :func:`readout_step`'s loop, the bias column costs
+    inductor a masked load per vector, and the fused step ran slower than this function and the
+    step with these rows as its input together (measured at Table 2.2's sizes).
+    """
+    b, g, n = h.shape
+    phi = h.new_empty(b * g, 1, n + 1)
+    phi[:, 0, n] = 1.0
+    torch.mul(h, scale, out=phi[:, 0, :n].view(b, g, n))
+    return phi
+
+
+def readout_step(
+    phi: Tensor,
+    head: Tensor,
+    phi_u: Tensor,
+    grad_u: Tensor,
+    phi_prev: Tensor | None,
+    *,
+    lr: float,
+    one_pass: bool,
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """The pending SGD step of eq. 2.2 applied to ``head`` (in place), then the readout at
+    feature rows ``phi [R, 1, F]``, in one pass over the readout when ``one_pass`` (what
+    ``compile`` fuses).
+
+    The step ``head -= lr dL/dy_u phi_u^T`` (``grad_u [R, O]``, ``phi_u [R, F]``) is the one
+    :meth:`RewardPredictor.update` deferred, so that the readout is read and written once per
+    time step instead of read twice and written once: it dominates the step's memory traffic
+    (``R (2N + 1) (n_res + 1)`` entries, 10 MB at Table 2.2's sizes). Returns the readout
+    ``[R, O]`` and the dot products ``phi . phi_u`` and ``phi . phi_prev`` ``[R]`` (None
+    without ``phi_prev``), which carry the step over to ``eta_old``'s prediction and to the
+    output kept for the next update.
+
+    ``one_pass`` computes the readout as a row sum of ``head * phi`` (inductor fuses it with the
+    step into one loop over the readout); otherwise as :func:`_readout`'s product. Both treat
+    every output alike, so identical rows stay bit-identical.
+    """
+    head.addcmul_(grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-lr)
+    out = (head * phi).sum(-1) if one_pass else _readout(phi, head)[:, 0]
+    rows = phi[:, 0]
+    dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
+    return out, torch.linalg.vecdot(rows, phi_u), dot_prev
+
+
 def prediction_from_output(
     out: Tensor, batch_size: int, sigma_min: float, nu_eps: float
 ) -> Prediction:
@@ -181,14 +230,16 @@ class RewardPredictor:
             config.sigma_init - config.sigma_min
         )
         head[:, -1, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
-        self.head = head
-        self._feature_scale = 1 / math.sqrt(n_feat)
-        self.params: list[Tensor] = [*self.hidden, self.head]
+        self._feature_scale = 1 / math.sqrt(n_feat) if config.normalize_features else 1.0
+        self._params: list[Tensor] = [*self.hidden, head]
         self._nll_grad = fused(
             functools.partial(readout_nll_grad, sigma_min=config.sigma_min, nu_eps=config.nu_eps),
             compile,
         )
-        self.params_old: list[Tensor] = list(self.params)
+        self._readout_step = fused(
+            functools.partial(readout_step, lr=config.lr, one_pass=compile), compile
+        )
+        self.params_old: list[Tensor] = list(self._params)
         # Inputs (mlp) or features (reservoir) of the current and the previous step, as rows
         # [R, 1, .]: the update of step t learns at x_{t-1} (Alg. 1 line 19).
         self._x: Tensor | None = None
@@ -198,10 +249,13 @@ class RewardPredictor:
         # Reservoir only: the readout output at the latest input under the current eta (kept
         # current across updates, so the next update needs no second readout), and the rank-1
         # factors (phi, dL/dy) of the latest update, which give eta_old's prediction without
-        # keeping a second copy of the readout.
+        # keeping a second copy of the readout. The update only records its step (``_pending``):
+        # the next readout applies it in the same pass over the readout (readout_step).
         self._y: Tensor | None = None
         self._y_prev: Tensor | None = None
         self._last_step: tuple[Tensor, Tensor] | None = None
+        self._pending = False
+        self._dot_prev: Tensor | None = None  # phi_t . phi_{t-1}, for the update of step t
 
     # -- forward -------------------------------------------------------------------------------
     def _features(self, x_rows: Tensor, params: list[Tensor]) -> Tensor:
@@ -212,9 +266,31 @@ class RewardPredictor:
         return F.pad(h, (0, 1), value=1.0)
 
     @property
+    def params(self) -> list[Tensor]:
+        """The trained parameters ``eta`` (hidden layers of the mlp backbone, then the readout),
+        with every update applied."""
+        self._apply_pending()
+        return self._params
+
+    @property
+    def head(self) -> Tensor:
+        """The readout ``[R, 2N + 1, F + 1]``, with every update applied."""
+        return self.params[-1]
+
+    def _apply_pending(self) -> None:
+        """Apply the recorded step to the readout now (the eager half of readout_step)."""
+        if self._pending:
+            assert self._last_step is not None
+            phi_u, grad_u = self._last_step
+            self._params[-1].addcmul_(
+                grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-self.config.lr
+            )
+            self._pending = False
+
+    @property
     def dtype(self) -> torch.dtype:
         """The predictor's floating-point type (that of its readout)."""
-        return self.head.dtype
+        return self._params[-1].dtype
 
     def _distribution(self, out: Tensor) -> Prediction:
         """Readout output ``[R, 2N + 1]`` to ``(mu, sigma, nu)`` with the ``[B, G]`` prefix."""
@@ -243,31 +319,35 @@ class RewardPredictor:
         if self.reservoir is None:
             x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.dtype)
             self._x_prev, self._x = self._x, x_rows
-            out = _readout(self._features(x_rows, self.params), self.head)[:, 0]
+            out = _readout(self._features(x_rows, self._params), self._params[-1])[:, 0]
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return out, out_old[:, 0]
         h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
-        b, g, n_feat = h.shape
-        # Feature rows [R, 1, n_res + 1] with a bias column, written in one pass (no pad).
-        phi = h.new_empty(b * g, 1, n_feat + 1)
-        phi[:, 0, n_feat] = 1.0
-        rows = phi[:, 0, :n_feat].view(b, g, n_feat)
-        if self.config.normalize_features:
-            torch.mul(h, self._feature_scale, out=rows)
-        else:
-            rows.copy_(h)
-        self._phi_prev, self._phi = self._phi, phi
-        out = _readout(phi, self.head)[:, 0]
+        phi = feature_rows(h, self._feature_scale)
+        phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
-        self._y_prev, self._y = self._y, out
-        out_old = out
-        if self._last_step is not None:
-            # eta_old = eta + lr phi_u dL/dy_u^T, hence
-            # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
+        self._y_prev = self._y
+        dot_u: Tensor | None = None  # phi_t . phi_u, phi_u the features of the latest update
+        if self._pending:
+            assert self._last_step is not None
             phi_u, grad_u = self._last_step
-            dot = torch.linalg.vecdot(phi[:, 0], phi_u)[:, None]
-            out_old = torch.addcmul(out, dot, grad_u, value=self.config.lr)
-        return out, out_old
+            self._y, dot_u, self._dot_prev = self._readout_step(
+                phi, self._params[-1], phi_u, grad_u, phi_prev
+            )
+            self._pending = False
+        else:  # nothing learned yet, or the step was applied already (the readout was read)
+            self._y = _readout(phi, self._params[-1])[:, 0]
+            rows = phi[:, 0]
+            self._dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
+            if self._last_step is not None:
+                dot_u = torch.linalg.vecdot(rows, self._last_step[0])
+        self._phi_prev, self._phi = self._phi, phi
+        if self._last_step is None or dot_u is None:
+            return self._y, self._y
+        # eta_old = eta + lr phi_u dL/dy_u^T, hence
+        # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
+        grad_u = self._last_step[1]
+        return self._y, torch.addcmul(self._y, dot_u[:, None], grad_u, value=self.config.lr)
 
     # -- learning ------------------------------------------------------------------------------
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
@@ -301,35 +381,38 @@ class RewardPredictor:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
         lr = self.config.lr
         if self.reservoir is not None:
-            # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step in place.
+            # Linear readout on fixed features: dL/dW = phi^T dL/dy, a rank-1 step, recorded
+            # here and applied to the readout by the next readout (readout_step).
             assert self._y_prev is not None and self._phi_prev is not None
-            assert self._phi is not None and self._y is not None
+            assert self._y is not None and self._dot_prev is not None
             nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.dtype), mask)
-            phi_prev = self._phi_prev
-            self.head.addcmul_(grad_y.unsqueeze(-1), phi_prev, value=-lr)
-            phi_u = phi_prev.squeeze(1)
-            self._last_step = (phi_u, grad_y)
+            self._apply_pending()  # an update without a prediction in between
+            self._last_step = (self._phi_prev.squeeze(1), grad_y)
+            self._pending = True
             # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
-            dot = torch.linalg.vecdot(self._phi[:, 0], phi_u)[:, None]
-            self._y = torch.addcmul(self._y, dot, grad_y, value=-lr)
+            self._y = torch.addcmul(self._y, self._dot_prev[:, None], grad_y, value=-lr)
             return nll.reshape(shape[:2])
         assert self._x_prev is not None
         with torch.enable_grad():
-            params = [p.detach().requires_grad_(True) for p in self.params]
+            params = [p.detach().requires_grad_(True) for p in self._params]
             phi_prev = self._features(self._x_prev, params)
             nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
             grads = torch.autograd.grad(nll.sum(), params)
-        self.params_old = self.params
-        self.params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
-        self.hidden, self.head = self.params[:-1], self.params[-1]
+        self.params_old = self._params
+        self._params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
+        self.hidden = self._params[:-1]
         return nll.detach().reshape(shape[:2])
 
     def state_dict(self) -> dict[str, object]:
         """Learned parameters and streaming state, for checkpoints."""
         return {
-            "params": [p.clone() for p in self.params],
+            # As they stand: a step still pending is saved as such (applying it here would
+            # round it differently from the fused readout that applies it otherwise).
+            "params": [p.clone() for p in self._params],
             "params_old": [p.clone() for p in self.params_old],
             "last_step": self._last_step,
+            "pending": self._pending,
+            "dot_prev": self._dot_prev,
             "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
             "x": self._x,
             "x_prev": self._x_prev,
@@ -340,10 +423,12 @@ class RewardPredictor:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.params = [p.clone() for p in state["params"]]
+        self._params = [p.clone() for p in state["params"]]
         self.params_old = [p.clone() for p in state["params_old"]]
-        self.hidden, self.head = self.params[:-1], self.params[-1]
+        self.hidden = self._params[:-1]
         self._last_step = state["last_step"]
+        # Absent from checkpoints of earlier versions, which applied every step at once.
+        self._pending, self._dot_prev = state.get("pending", False), state.get("dot_prev")
         if self.reservoir is not None:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
@@ -357,3 +442,4 @@ class RewardPredictor:
         if self.reservoir is not None:
             self.reservoir.reset()
         self._x = self._x_prev = self._phi = self._phi_prev = self._y = self._y_prev = None
+        self._dot_prev = None
