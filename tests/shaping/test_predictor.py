@@ -119,6 +119,22 @@ def test_eta_old_equals_an_explicit_copy_of_the_readout(dtype: torch.dtype) -> N
         p.update(r, mask)
 
 
+def test_reading_the_readout_between_steps_changes_nothing() -> None:
+    """An update's step is applied by the next prediction, or by reading ``head`` before it:
+    the predictions are the same either way, to the last bit, across an episode start too."""
+    a, b = make(), make()
+    for t, (x, r, mask) in enumerate(stream(5, 14)):
+        if t == 7:
+            a.reset()
+            b.reset()
+        for u, v in zip(a.predict(x), b.predict(x), strict=True):
+            assert_prediction_close(u, v, 0.0)
+        a.update(r, mask)
+        b.update(r, mask)
+        read = b.head.clone()  # b applies its recorded step here, a at its next prediction
+    assert torch.equal(a.head, read)
+
+
 def test_eta_old_of_the_mlp_backbone_is_the_parameters_before_the_update() -> None:
     p = make("mlp", lr=5e-2)
     twin = None

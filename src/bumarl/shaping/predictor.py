@@ -361,7 +361,9 @@ class RewardPredictor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
 
         Call after :meth:`predict` of step t. At the first step of an episode there is no
-        ``x_{t-1}`` and nothing is learned.
+        ``x_{t-1}`` and nothing is learned. With the reservoir backbone the step is recorded
+        and the next prediction applies it to the readout (:func:`readout_step`); ``head`` and
+        ``params`` apply it first when read.
 
         Args:
             r_prev: communicated rewards of the previous step ``[B, G, N]``.
