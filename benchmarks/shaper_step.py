@@ -53,7 +53,8 @@ def time_steps(
 ) -> tuple[float, int, dict[str, float]]:
     """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
     seconds per step of each part: ``shape`` (reservoir, readout and the shaper's tail),
-    ``update`` (NLL gradient and rank-1 step) and ``env`` (the ball game).
+    ``update`` (NLL gradient; it records the SGD step, which the next readout applies) and
+    ``env`` (the ball game).
 
     ``instrument`` is called with the shaper once it is built; ``on_step`` before every step,
     with whether the step is timed (past the warm-up)."""

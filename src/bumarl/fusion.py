@@ -26,7 +26,9 @@ F = TypeVar("F", bound=Callable[..., Any])
 def fused(fn: F, enabled: bool) -> F:
     """``fn`` itself, or ``fn`` compiled with ``torch.compile`` when ``enabled``.
 
-    ``fn`` must be a pure tensor function without data-dependent Python control flow. If
+    ``fn`` must be a tensor function without data-dependent Python control flow and without
+    side effects other than in-place updates of its tensor arguments (the predictor's
+    ``readout_step`` and t-Adam's ``fused_step`` update theirs). If
     compiling fails (no C++ compiler, an unsupported operation), a warning names the error and
     ``fn`` runs eagerly from then on, with the same results up to rounding.
     """

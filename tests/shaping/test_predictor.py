@@ -119,20 +119,37 @@ def test_eta_old_equals_an_explicit_copy_of_the_readout(dtype: torch.dtype) -> N
         p.update(r, mask)
 
 
-def test_reading_the_readout_between_steps_changes_nothing() -> None:
-    """An update's step is applied by the next prediction, or by reading ``head`` before it:
-    the predictions are the same either way, to the last bit, across an episode start too."""
-    a, b = make(), make()
+def _irregular_run(p: RewardPredictor, read_head: bool) -> list[torch.Tensor]:
+    """Predictions, NLLs and the final readout of a stream with an episode start, two updates
+    without a prediction in between, and (``read_head``) the readout read after each update."""
+    seen: list[torch.Tensor] = []
     for t, (x, r, mask) in enumerate(stream(5, 14)):
         if t == 7:
-            a.reset()
-            b.reset()
-        for u, v in zip(a.predict(x), b.predict(x), strict=True):
-            assert_prediction_close(u, v, 0.0)
-        a.update(r, mask)
-        b.update(r, mask)
-        read = b.head.clone()  # b applies its recorded step here, a at its next prediction
-    assert torch.equal(a.head, read)
+            p.reset()
+        seen += [v for prediction in p.predict(x) for v in prediction]  # current, old
+        seen.append(p.update(r, mask))
+        if read_head:
+            p.head  # noqa: B018 (applies the recorded step now, not at the next prediction)
+        if t == 4:
+            seen.append(p.update(r * 0.5, mask))  # a second step at the same x_{t-1}
+    return [*seen, p.head.clone()]
+
+
+def test_reading_the_readout_between_steps_changes_nothing() -> None:
+    """An update's step is applied by the next prediction, or by reading ``head`` before it:
+    in eager mode the results are the same either way, to the last bit."""
+    plain, read = _irregular_run(make(), False), _irregular_run(make(), True)
+    for k, (u, v) in enumerate(zip(plain, read, strict=True)):
+        assert torch.equal(u, v), f"output {k}"
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a fallback to eager would test nothing
+def test_compiled_readout_step_equals_eager() -> None:
+    """The fused pass applies each recorded step exactly once, in place (a lost in-place write
+    or a step applied twice would show far above float64 rounding)."""
+    eager, compiled = _irregular_run(make(), False), _irregular_run(make(compile=True), False)
+    for k, (u, v) in enumerate(zip(eager, compiled, strict=True)):
+        torch.testing.assert_close(v, u, rtol=0.0, atol=1e-12, msg=f"output {k}")
 
 
 def test_eta_old_of_the_mlp_backbone_is_the_parameters_before_the_update() -> None:
@@ -333,41 +350,64 @@ def test_sigma_above_sigma_min_and_nu_above_two(backbone: str, dtype: torch.dtyp
 
 # -- checkpoints --------------------------------------------------------------------------------
 @pytest.mark.parametrize("backbone", BACKBONES)
-def test_state_dict_round_trip(backbone: str) -> None:
-    _check_round_trip(backbone, compile=False)
+@pytest.mark.parametrize("between", [False, True], ids=["after-update", "before-update"])
+def test_state_dict_round_trip(backbone: str, between: bool) -> None:
+    _check_round_trip(backbone, compile=False, between=between)
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")  # a fallback to eager would test nothing
-def test_state_dict_round_trip_of_the_compiled_readout() -> None:
+@pytest.mark.parametrize("between", [False, True], ids=["after-update", "before-update"])
+def test_state_dict_round_trip_of_the_compiled_readout(between: bool) -> None:
     """The fused readout applies each update's step at the next prediction: a checkpoint taken
-    in between holds that step as pending and resumes exactly where the run would have gone."""
-    _check_round_trip("reservoir", compile=True)
+    in between holds that step as recorded and resumes exactly where the run would have gone."""
+    _check_round_trip("reservoir", compile=True, between=between)
 
 
-def _check_round_trip(backbone: str, compile: bool) -> None:
+def test_a_checkpoint_of_an_earlier_version_resumes_exactly() -> None:
+    """Earlier versions applied each step in the update and saved neither ``pending`` nor
+    ``dot_prev``; such a checkpoint, taken between a prediction and its update, resumes."""
+    _check_round_trip("reservoir", compile=False, between=True, earlier_version=True)
+
+
+def _check_round_trip(
+    backbone: str, compile: bool, between: bool, earlier_version: bool = False
+) -> None:
+    """Checkpoint after 6 steps (``between``: after the 7th prediction, before its update),
+    resume in a predictor with progress of its own, and compare with the run that went on."""
     data = list(stream(11, 14))
     p = make(backbone, compile=compile)
     for x, r, mask in data[:6]:
         p.predict(x)
         p.update(r, mask)
+    if between:
+        p.predict(data[6][0])
+    if earlier_version:
+        p.head  # noqa: B018 (applies the recorded step, as the earlier update did)
     saved = p.state_dict()
-    expected = []
-    for x, r, mask in data[6:]:
-        expected.append(p.predict(x))
-        p.update(r, mask)
+    if earlier_version:
+        del saved["pending"], saved["dot_prev"]
+
+    def go_on(pred: RewardPredictor) -> list[torch.Tensor]:
+        seen: list[torch.Tensor] = []
+        if between:
+            seen.append(pred.update(*data[6][1:]))
+        for x, r, mask in data[7 if between else 6 :]:
+            seen += [t for prediction in pred.predict(x) for t in prediction]  # current, old
+            seen.append(pred.update(r, mask))
+        return [*seen, pred.head.clone()]
+
+    expected = go_on(p)
     q = make(backbone, compile=compile)  # same seed: the reservoir is built, not loaded
     for x, r, mask in data[:2]:  # some unrelated progress, to be overwritten
         q.predict(x)
         q.update(r, mask)
+    q.predict(data[2][0])  # and a step of its own recorded, not yet applied
     q.load_state_dict(saved)
-    for (x, r, mask), (cur, old) in zip(data[6:], expected, strict=True):
-        got_cur, got_old = q.predict(x)
-        assert_prediction_close(got_cur, cur, 0.0)
-        assert_prediction_close(got_old, old, 0.0)
-        q.update(r, mask)
+    for k, (got, want) in enumerate(zip(go_on(q), expected, strict=True)):
+        assert torch.equal(got, want), f"output {k}"
     # Loading into the original predictor rewinds it too.
     p.load_state_dict(saved)
-    assert_prediction_close(p.predict(data[6][0])[0], expected[0][0], 0.0)
+    assert torch.equal(go_on(p)[-1], expected[-1])
 
 
 # -- input checks -------------------------------------------------------------------------------

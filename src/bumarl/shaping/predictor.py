@@ -108,11 +108,9 @@ def readout_step(
     phi_prev: Tensor | None,
     *,
     lr: float,
-    one_pass: bool,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
     """The pending SGD step of eq. 2.2 applied to ``head`` (in place), then the readout at
-    feature rows ``phi [R, 1, F]``, in one pass over the readout when ``one_pass`` (what
-    ``compile`` fuses).
+    feature rows ``phi [R, 1, F]``; compiled (``compile``), both in one pass over the readout.
 
     The step ``head -= lr dL/dy_u phi_u^T`` (``grad_u [R, O]``, ``phi_u [R, F]``) is the one
     :meth:`RewardPredictor.update` deferred, so that the readout is read and written once per
@@ -122,12 +120,16 @@ def readout_step(
     without ``phi_prev``), which carry the step over to ``eta_old``'s prediction and to the
     output kept for the next update.
 
-    ``one_pass`` computes the readout as a row sum of ``head * phi`` (inductor fuses it with the
-    step into one loop over the readout); otherwise as :func:`_readout`'s product. Both treat
-    every output alike, so identical rows stay bit-identical.
+    Traced by ``torch.compile``, the readout is a row sum of ``head * phi``, which inductor
+    fuses with the step into one loop over the readout; run eagerly (also when compiling
+    failed) it is :func:`_readout`'s product, since eagerly ``head * phi`` would be a 10 MB
+    temporary. Both treat every output alike, so identical rows stay bit-identical.
     """
     head.addcmul_(grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-lr)
-    out = (head * phi).sum(-1) if one_pass else _readout(phi, head)[:, 0]
+    if torch.compiler.is_compiling():
+        out = (head * phi).sum(-1)
+    else:
+        out = _readout(phi, head)[:, 0]
     rows = phi[:, 0]
     dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
     return out, torch.linalg.vecdot(rows, phi_u), dot_prev
@@ -236,10 +238,10 @@ class RewardPredictor:
             functools.partial(readout_nll_grad, sigma_min=config.sigma_min, nu_eps=config.nu_eps),
             compile,
         )
-        self._readout_step = fused(
-            functools.partial(readout_step, lr=config.lr, one_pass=compile), compile
-        )
-        self.params_old: list[Tensor] = list(self._params)
+        self._readout_step = fused(functools.partial(readout_step, lr=config.lr), compile)
+        # mlp only: the parameters before the latest update, eta_old (the reservoir backbone
+        # derives eta_old's prediction from the rank-1 factors below instead).
+        self.params_old: list[Tensor] = list(self._params) if self.reservoir is None else []
         # Inputs (mlp) or features (reservoir) of the current and the previous step, as rows
         # [R, 1, .]: the update of step t learns at x_{t-1} (Alg. 1 line 19).
         self._x: Tensor | None = None
@@ -274,7 +276,11 @@ class RewardPredictor:
 
     @property
     def head(self) -> Tensor:
-        """The readout ``[R, 2N + 1, F + 1]``, with every update applied."""
+        """The readout ``[R, 2N + 1, F + 1]``, with every update applied.
+
+        A step still recorded is applied here, eagerly: in compiled mode that rounds it
+        differently from the fused pass that would have applied it (equal to rounding).
+        """
         return self.params[-1]
 
     def _apply_pending(self) -> None:
@@ -335,7 +341,8 @@ class RewardPredictor:
                 phi, self._params[-1], phi_u, grad_u, phi_prev
             )
             self._pending = False
-        else:  # nothing learned yet, or the step was applied already (the readout was read)
+        else:  # no step recorded since the last prediction: the second step of every episode
+            # (the first learns nothing), a run's first steps, or the readout was read since
             self._y = _readout(phi, self._params[-1])[:, 0]
             rows = phi[:, 0]
             self._dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
@@ -426,10 +433,12 @@ class RewardPredictor:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self._params = [p.clone() for p in state["params"]]
-        self.params_old = [p.clone() for p in state["params_old"]]
+        # Checkpoints of earlier versions held a copy of the readout for the reservoir backbone.
+        self.params_old = [p.clone() for p in state["params_old"]] if self.reservoir is None else []
         self.hidden = self._params[:-1]
         self._last_step = state["last_step"]
-        # Absent from checkpoints of earlier versions, which applied every step at once.
+        # Absent from checkpoints of earlier versions, which applied every step at once and
+        # computed phi_t . phi_{t-1} in the update.
         self._pending, self._dot_prev = state.get("pending", False), state.get("dot_prev")
         if self.reservoir is not None:
             self.reservoir.load_state_dict(state["reservoir"])
@@ -438,6 +447,8 @@ class RewardPredictor:
         # "y" is absent from checkpoints of earlier versions, all taken at episode boundaries,
         # where the next reset() clears it anyway.
         self._y, self._y_prev = state.get("y"), state["y_prev"]
+        if self._dot_prev is None and self._phi is not None and self._phi_prev is not None:
+            self._dot_prev = torch.linalg.vecdot(self._phi[:, 0], self._phi_prev[:, 0])
 
     def reset(self) -> None:
         """Episode start: zero the reservoir and forget the previous input."""
