@@ -9,6 +9,8 @@ minute (inductor caches it on disk for later runs).
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 
@@ -43,6 +45,34 @@ def test_a_function_that_cannot_compile_warns_and_runs_eagerly() -> None:
         out = f(torch.ones(3))
     torch.testing.assert_close(out, torch.full((3,), 2.0))
     torch.testing.assert_close(f(-torch.ones(3)), torch.full((3,), -2.0))  # eager from now on
+
+
+def _scaled(x: torch.Tensor, *, scale: float) -> torch.Tensor:
+    return x * scale
+
+
+def _shifted(x: torch.Tensor, *, shift: float) -> torch.Tensor:
+    return x + shift
+
+
+def _clamped(x: torch.Tensor, *, low: float) -> torch.Tensor:
+    return x.clamp_min(low)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_partials_of_different_functions_do_not_share_a_recompilation_budget() -> None:
+    """Dynamo traces every ``functools.partial`` through one shared wrapper: compiled as such,
+    the shapers' partials of a process exhausted its budget and fell back to eager."""
+    x = torch.arange(4.0)
+    partials = [
+        functools.partial(_scaled, scale=2.0),
+        functools.partial(_shifted, shift=1.0),
+        functools.partial(_clamped, low=1.5),
+    ]
+    with torch._dynamo.config.patch(recompile_limit=2):
+        outs = [fused(f, True)(x) for f in partials]
+    for f, out in zip(partials, outs, strict=True):
+        torch.testing.assert_close(out, f(x))
 
 
 def _run(compile: bool, steps: int = 30) -> list[torch.Tensor]:

@@ -14,6 +14,7 @@ trials; both are in eager mode.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -37,7 +38,7 @@ def fused(fn: F, enabled: bool) -> F:
     # Inductor's own use of a deprecated torch helper warns on every compilation; it is not
     # the caller's to act on.
     warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\._inductor")
-    compiled = torch.compile(fn, dynamic=False, fullgraph=True)
+    compiled = _compile(fn)
     current: list[Callable[..., Any]] = [compiled]
 
     def call(*args: Any, **kwargs: Any) -> Any:
@@ -57,3 +58,24 @@ def fused(fn: F, enabled: bool) -> F:
             return fn(*args, **kwargs)
 
     return call  # type: ignore[return-value]
+
+
+def _compile(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``torch.compile`` of ``fn``; of a ``functools.partial``'s function, with its bound
+    arguments passed at each call.
+
+    Dynamo traces every partial through one wrapper function of its own, so all partials in a
+    process would share that wrapper's recompilation budget (``torch._dynamo.config.
+    recompile_limit``, 8 graphs): a process with a few shapers of different shapes ran out of
+    it, and every fused function compiled after that fell back to eager. Compiled as itself,
+    each function has a budget of its own.
+    """
+    if not isinstance(fn, functools.partial):
+        return torch.compile(fn, dynamic=False, fullgraph=True)
+    inner = torch.compile(fn.func, dynamic=False, fullgraph=True)
+    bound, keywords = fn.args, fn.keywords
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        return inner(*bound, *args, **{**keywords, **kwargs})
+
+    return call
