@@ -61,21 +61,28 @@ def fused(fn: F, enabled: bool) -> F:
 
 
 def _compile(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """``torch.compile`` of ``fn``; of a ``functools.partial``'s function, with its bound
-    arguments passed at each call.
+    """``torch.compile`` of ``fn``; a ``functools.partial`` through a frame of its own.
 
-    Dynamo traces every partial through one wrapper function of its own, so all partials in a
-    process would share that wrapper's recompilation budget (``torch._dynamo.config.
-    recompile_limit``, 8 graphs): a process with a few shapers of different shapes ran out of
-    it, and every fused function compiled after that fell back to eager. Compiled as itself,
-    each function has a budget of its own.
+    Dynamo keeps compiled graphs, and counts recompilations against
+    ``torch._dynamo.config.recompile_limit`` (8), per code object, and it traces every partial
+    through one shared wrapper function: all partials of a process shared one budget, and a
+    process with a few shapers of different shapes ran out of it, after which every fused
+    function compiled later fell back to eager. A wrapper with a code object of its own gives
+    each partial a budget of its own. (Compiling the partial's function with its bound
+    arguments passed as keywords at each call avoids the shared wrapper too, but its calls were
+    slower: Dynamo then checks the keyword values, a config among them, as inputs every call.)
     """
-    if not isinstance(fn, functools.partial):
-        return torch.compile(fn, dynamic=False, fullgraph=True)
-    inner = torch.compile(fn.func, dynamic=False, fullgraph=True)
-    bound, keywords = fn.args, fn.keywords
+    if isinstance(fn, functools.partial):
+        fn = _own_frame(fn)
+    return torch.compile(fn, dynamic=False, fullgraph=True)
+
+
+def _own_frame(fn: functools.partial[Any]) -> Callable[..., Any]:
+    """A function calling ``fn`` whose code object is its own (named after ``fn``'s function)."""
 
     def call(*args: Any, **kwargs: Any) -> Any:
-        return inner(*bound, *args, **{**keywords, **kwargs})
+        return fn(*args, **kwargs)
 
+    name = getattr(fn.func, "__name__", "partial")
+    call.__code__ = call.__code__.replace(co_name=f"fused_{name}")
     return call
