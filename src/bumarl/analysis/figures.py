@@ -115,11 +115,14 @@ def learning_curves(
     fig, axes = _panels(len(conditions), 5.0, 3.6, sharey=True)
     for k, (ax, cond) in enumerate(zip(axes, conditions, strict=True)):
         in_cond = condition == cond
-        for agent in agents:
+        for j, agent in enumerate(agents):
             rows = np.flatnonzero(in_cond & (table["agent"] == agent))
             curves, _, eps = _pivot(table, rows, "return")
             mean, lo, hi = mean_ci(moving_average(curves, smooth), axis=0)
-            (line,) = ax.plot(eps, mean, label=_agent_label(agent), lw=1.2)
+            # Every other agent dashed: agents with identical returns (teammates of the ball
+            # game) would otherwise hide one another's curves.
+            style = "--" if j % 2 else "-"
+            (line,) = ax.plot(eps, mean, style, label=_agent_label(agent), lw=1.2)
             ax.fill_between(eps, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_title(f"{_panel(k)} {cond}")
