@@ -36,6 +36,17 @@ def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: 
     return best
 
 
+def with_matmul_rate(
+    work: Callable[[], R], batch: int, n_res: int, groups: int, repeats: int = 30, rounds: int = 1
+) -> tuple[R, float]:
+    """``work()`` and the :func:`matmul_rate` measured before and after it, the higher of the
+    two: a slowed moment during one measurement would understate the rate and flatter every
+    fraction of it."""
+    before = matmul_rate(batch, n_res, groups, repeats, rounds)
+    out = work()
+    return out, max(before, matmul_rate(batch, n_res, groups, repeats, rounds))
+
+
 def add_allocator_option(p: argparse.ArgumentParser) -> None:
     """``--system-allocator``: measure without :func:`bumarl.allocator.retain_freed_memory`."""
     p.add_argument(

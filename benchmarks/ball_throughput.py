@@ -22,7 +22,13 @@ import time
 
 import torch
 
-from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
+from _common import (
+    add_run_options,
+    apply_allocator,
+    fastest_of_rounds,
+    save_result,
+    with_matmul_rate,
+)
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
@@ -66,22 +72,21 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     retained = apply_allocator(args)
-
-    def rate_now() -> float:
-        return matmul_rate(max(args.batches), args.n_res, 4, rounds=args.repeats)
-
-    rate_before = rate_now()
     lo, hi = min(args.batches), max(args.batches)
-    measured: dict[str, dict[int, dict[str, float]]] = {}
-    for mode in args.modes:
-        built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
-        runs = {b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()}
-        measured[mode] = fastest_of_rounds(
-            runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"]
-        )
-    # The higher of the rates before and after: a slowed moment during one measurement would
-    # understate the rate and flatter the fractions.
-    rate = max(rate_before, rate_now())
+
+    def measure_modes() -> dict[str, dict[int, dict[str, float]]]:
+        measured = {}
+        for mode in args.modes:
+            built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
+            runs = {
+                b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()
+            }
+            measured[mode] = fastest_of_rounds(
+                runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"]
+            )
+        return measured
+
+    measured, rate = with_matmul_rate(measure_modes, hi, args.n_res, 4, rounds=args.repeats)
     out: dict[str, object] = {
         "n_res": args.n_res,
         "threads": args.threads,

@@ -31,7 +31,13 @@ from typing import Any
 
 import torch
 
-from _common import add_run_options, apply_allocator, fastest_of_rounds, matmul_rate, save_result
+from _common import (
+    add_run_options,
+    apply_allocator,
+    fastest_of_rounds,
+    save_result,
+    with_matmul_rate,
+)
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
@@ -167,15 +173,14 @@ def main() -> None:
         for m in args.modes
     }
 
-    def rate_now() -> float:
-        return matmul_rate(b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats)
+    def measure() -> tuple[dict[str, tuple[float, int, dict[str, float]]], float]:
+        timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
+        reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
+        return timings, reservoir_s
 
-    # The rate before and after the steps, the higher counting: a slowed moment during one
-    # measurement would lengthen the bound and flatter the fraction.
-    rate = rate_now()
-    timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
-    reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
-    rate = max(rate, rate_now())
+    (timings, reservoir_s), rate = with_matmul_rate(
+        measure, b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats
+    )
     macs = next(iter(timings.values()))[1]
     bound_s = macs / rate
     result.update(

@@ -125,14 +125,32 @@ def readout_step(
     failed) it is :func:`_readout`'s product, since eagerly ``head * phi`` would be a 10 MB
     temporary. Both treat every output alike, so identical rows stay bit-identical.
     """
+    _sgd_step(head, phi_u, grad_u, lr)
+    out, dot_u, dot_prev = readout_and_dots(phi, head, phi_u, phi_prev)
+    assert dot_u is not None
+    return out, dot_u, dot_prev
+
+
+def _sgd_step(head: Tensor, phi_u: Tensor, grad_u: Tensor, lr: float) -> None:
+    """The rank-1 step ``head -= lr dL/dy_u phi_u^T`` of eq. 2.2, in place."""
     head.addcmul_(grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-lr)
+
+
+def readout_and_dots(
+    phi: Tensor, head: Tensor, phi_u: Tensor | None, phi_prev: Tensor | None
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """The readout ``[R, O]`` of ``head`` at feature rows ``phi [R, 1, F]`` and the feature dot
+    products ``phi . phi_u`` and ``phi . phi_prev`` ``[R]`` (None for a None argument)."""
     if torch.compiler.is_compiling():
         out = (head * phi).sum(-1)
     else:
         out = _readout(phi, head)[:, 0]
     rows = phi[:, 0]
-    dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
-    return out, torch.linalg.vecdot(rows, phi_u), dot_prev
+
+    def dot(other: Tensor | None) -> Tensor | None:
+        return None if other is None else torch.linalg.vecdot(rows, other)
+
+    return out, dot(phi_u), dot(phi_prev)
 
 
 def prediction_from_output(
@@ -287,10 +305,7 @@ class RewardPredictor:
         """Apply the recorded step to the readout now (the eager half of readout_step)."""
         if self._pending:
             assert self._last_step is not None
-            phi_u, grad_u = self._last_step
-            self._params[-1].addcmul_(
-                grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-self.config.lr
-            )
+            _sgd_step(self._params[-1], *self._last_step, self.config.lr)
             self._pending = False
 
     @property
@@ -333,7 +348,7 @@ class RewardPredictor:
         phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
         self._y_prev = self._y
-        dot_u: Tensor | None = None  # phi_t . phi_u, phi_u the features of the latest update
+        dot_u: Tensor | None  # phi_t . phi_u, phi_u the features of the latest update
         if self._pending:
             assert self._last_step is not None
             phi_u, grad_u = self._last_step
@@ -343,11 +358,10 @@ class RewardPredictor:
             self._pending = False
         else:  # no step recorded since the last prediction: the second step of every episode
             # (the first learns nothing), a run's first steps, or the readout was read since
-            self._y = _readout(phi, self._params[-1])[:, 0]
-            rows = phi[:, 0]
-            self._dot_prev = None if phi_prev is None else torch.linalg.vecdot(rows, phi_prev)
-            if self._last_step is not None:
-                dot_u = torch.linalg.vecdot(rows, self._last_step[0])
+            last_phi = None if self._last_step is None else self._last_step[0]
+            self._y, dot_u, self._dot_prev = readout_and_dots(
+                phi, self._params[-1], last_phi, phi_prev
+            )
         self._phi_prev, self._phi = self._phi, phi
         if self._last_step is None or dot_u is None:
             return self._y, self._y
