@@ -6,7 +6,7 @@ agent-steps per second at each batch size, their ratio (target >= 20x), and the 
 this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
 the shaper's and the learner's), both measured in this run. ``--modes eager compiled`` (the
 default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
-happens in the warm-up episode and is not timed. ``--repeats`` rounds alternate the batch sizes
+happens in the warm-up episodes and is not timed. ``--repeats`` rounds alternate the batch sizes
 and the fastest round of each batch size counts (interference on a shared machine only adds
 time); the matmul rate is the best of as many measurements.
 
@@ -32,6 +32,8 @@ from _common import (
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
+WARMUP_EPISODES = 2
+
 
 def build(batch: int, n_res: int, compile: bool) -> BallTrials:
     cfg = from_dict(
@@ -44,7 +46,10 @@ def build(batch: int, n_res: int, compile: bool) -> BallTrials:
         },
     )
     trials = BallTrials(cfg, ("interests",))
-    trials.episode()  # warm-up (allocations, first-touch, compilation)
+    # Warm-up (allocations, first-touch, compilation): two episodes, since the first step of
+    # a later episode compiles a variant of its own (a step to apply, no previous features).
+    for _ in range(WARMUP_EPISODES):
+        trials.episode()
     return trials
 
 

@@ -45,8 +45,10 @@ from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 PARTS = ("shape", "update", "env")
 IN_PLACE_PARTS = ("reservoir", "readout_step", "tail", "nll_grad")
-WARMUP_STEPS = 20
-"""Steps before the clock starts (compilation happens in them)."""
+WARMUP_STEPS = 10
+"""Steps of each warm-up episode (compilation happens in them)."""
+WARMUP_EPISODES = 2
+"""Episodes before the clock starts: the second compiles an episode start after a first."""
 
 
 def time_steps(
@@ -79,10 +81,15 @@ def time_steps(
         r = torch.zeros(b, n, n)
         return obs, r, torch.zeros(b, n, n, dtype=torch.bool)
 
-    obs, r_prev, mask = episode_start()
     parts = dict.fromkeys(PARTS, 0.0)
-    for k in range(steps + WARMUP_STEPS):
-        is_timed = k >= WARMUP_STEPS  # warm-up (and compilation) excluded
+    # Warm-up: WARMUP_EPISODES short episodes, so that every variant of the step is compiled
+    # before the clock starts, the first steps of a later episode included (whose readout has a
+    # step to apply but no previous features); then the timed steps from an episode's start.
+    schedule = [False] * WARMUP_STEPS * WARMUP_EPISODES + [True] * steps
+    obs, r_prev, mask = episode_start()
+    for k, is_timed in enumerate(schedule):
+        if k > 0 and k % WARMUP_STEPS == 0 and k <= WARMUP_STEPS * WARMUP_EPISODES:
+            obs, r_prev, mask = episode_start()
         if on_step is not None:
             on_step(is_timed)
         a = actions[k % steps]

@@ -73,6 +73,7 @@ from torch import Tensor
 
 from bumarl.agents.base import check_input
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.checks import all_finite
 from bumarl.config import param, validate
 from bumarl.fusion import fused
 from bumarl.rng import TrialRNG
@@ -282,7 +283,7 @@ class ActorCritic:
             raise ValueError(
                 f"obs_scale must be a tensor of shape [{obs_dim}] or [{n_groups}, {obs_dim}]"
             )
-        if not bool(torch.isfinite(obs_scale).all()):
+        if not all_finite(obs_scale):
             raise ValueError("obs_scale must be finite; got NaN or inf")
         self.config = config
         self.obs_dim, self.act_dim = obs_dim, act_dim

@@ -23,6 +23,8 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from bumarl.checks import all_finite
+
 
 @runtime_checkable
 class Learner(Protocol):
@@ -82,6 +84,6 @@ def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = F
     if boolean:
         if x.dtype != torch.bool:
             raise ValueError(f"{name} must be a bool tensor, got {x.dtype}")
-    elif not bool(torch.isfinite(x).all()):
+    elif not all_finite(x):
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return x

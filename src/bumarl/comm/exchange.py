@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from bumarl.checks import all_finite
 from bumarl.config import param
 from bumarl.rng import TrialRNG
 
@@ -80,7 +81,7 @@ class RewardExchange:
         b, _, n = self.shape
         if tuple(rewards.shape) != (b, n):
             raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
-        if not bool(torch.isfinite(rewards).all()):
+        if not all_finite(rewards):
             bad = (~torch.isfinite(rewards)).nonzero()[0].tolist()
             raise ValueError(
                 f"rewards must be finite: trial {bad[0]}, agent {bad[1]} published "

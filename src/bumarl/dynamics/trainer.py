@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from bumarl.checks import all_finite
 from bumarl.config import param
 from bumarl.dynamics.losses import check_alpha, training_loss
 from bumarl.dynamics.meta import (
@@ -242,7 +243,7 @@ class ModelTrainer:
             self.optimizer.step()
             with torch.no_grad():
                 stats += torch.stack([l.mean(dim=-1), l.amax(dim=-1)], dim=-1)
-        if not bool(torch.isfinite(stats).all()):
+        if not all_finite(stats):
             raise ValueError(
                 "the training loss is not finite: a dynamics model has diverged (its NLL "
                 "overflowed or became NaN); lower the learning rate (lr)"

@@ -75,6 +75,7 @@ from gymnasium.spaces import Box
 from pettingzoo import ParallelEnv
 from torch import Tensor
 
+from bumarl.checks import all_finite
 from bumarl.config import from_dict, param, to_dict, validate
 from bumarl.fusion import fused
 
@@ -316,7 +317,7 @@ class BallGame:
                 f"actions must have shape (batch_size, n_agents, act_dim) = {expected}, "
                 f"got {tuple(a.shape)}"
             )
-        if not bool(torch.isfinite(a).all()):
+        if not all_finite(a):
             raise ValueError(f"actions of shape {expected} must be finite (no NaN or inf)")
         # Clip before the cast so that huge finite values cannot overflow to inf.
         max_speed = self.config.max_speed

@@ -21,12 +21,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from bumarl.checks import all_finite
+
 # Gauss-Legendre nodes on the angle of z = tan(theta); see student_t_kl.
 KL_QUADRATURE_NODES = 96
 
 
 def _check_finite(name: str, x: Tensor) -> None:
-    if not bool(torch.isfinite(x).all()):
+    if not all_finite(x):
         raise ValueError(f"{name} must be finite; got NaN or inf")
 
 

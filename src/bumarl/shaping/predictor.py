@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.checks import all_finite
 from bumarl.config import param
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
@@ -335,7 +336,7 @@ class RewardPredictor:
             raise ValueError(
                 f"x must have shape [{expected[0]}, {expected[1]}, n_inputs], got {list(x.shape)}"
             )
-        if not bool(torch.isfinite(x).all()):
+        if not all_finite(x):
             raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
         if self.reservoir is None:
             x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.dtype)
@@ -398,7 +399,7 @@ class RewardPredictor:
             raise ValueError(f"r_prev must have shape {list(shape)}, got {list(r_prev.shape)}")
         if tuple(mask.shape) != shape:
             raise ValueError(f"mask must have shape {list(shape)}, got {list(mask.shape)}")
-        if not bool(torch.isfinite(r_prev).all()):
+        if not all_finite(r_prev):
             raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
         if (self._x_prev if self.reservoir is None else self._phi_prev) is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)

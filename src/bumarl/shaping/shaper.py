@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
+from bumarl.checks import all_finite
 from bumarl.config import param
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
@@ -163,7 +164,7 @@ class RewardShaper:
         )
         # The components run unchecked kernels (their inputs are valid by construction); one
         # check here catches a predictor that has diverged, whatever it broke downstream.
-        if not bool(torch.isfinite(utility).all()):
+        if not all_finite(utility):
             raise ValueError(
                 "the utility is not finite: the reward predictor has diverged (its prediction "
                 "overflowed); lower shaper.predictor.lr"
