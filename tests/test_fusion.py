@@ -31,6 +31,14 @@ def test_disabled_returns_the_function_itself() -> None:
     assert fused(_double, False) is _double
 
 
+def test_options_reach_the_compiler_only_when_enabled() -> None:
+    assert fused(_double, False, {"no_such_inductor_option": 1}) is _double
+    with pytest.raises(RuntimeError, match="no_such_inductor_option"):
+        fused(_double, True, {"no_such_inductor_option": 1})
+    f = fused(functools.partial(_scaled, scale=3.0), True, {"realize_reads_threshold": 1})
+    torch.testing.assert_close(f(torch.ones(2)), torch.full((2,), 3.0))
+
+
 def test_a_function_that_cannot_compile_warns_and_runs_eagerly() -> None:
     calls: list[int] = []
 

@@ -24,8 +24,11 @@ import torch
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-def fused(fn: F, enabled: bool) -> F:
+def fused(fn: F, enabled: bool, options: dict[str, Any] | None = None) -> F:
     """``fn`` itself, or ``fn`` compiled with ``torch.compile`` when ``enabled``.
+
+    ``options`` are inductor settings for this function alone (``torch.compile``'s
+    ``options``), for a function whose loops the defaults arrange badly.
 
     ``fn`` must be a tensor function without data-dependent Python control flow and without
     side effects other than in-place updates of its tensor arguments (the predictor's
@@ -38,7 +41,7 @@ def fused(fn: F, enabled: bool) -> F:
     # Inductor's own use of a deprecated torch helper warns on every compilation; it is not
     # the caller's to act on.
     warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\._inductor")
-    compiled = _compile(fn)
+    compiled = _compile(fn, options)
     current: list[Callable[..., Any]] = [compiled]
 
     def call(*args: Any, **kwargs: Any) -> Any:
@@ -60,7 +63,7 @@ def fused(fn: F, enabled: bool) -> F:
     return call  # type: ignore[return-value]
 
 
-def _compile(fn: Callable[..., Any]) -> Callable[..., Any]:
+def _compile(fn: Callable[..., Any], options: dict[str, Any] | None = None) -> Callable[..., Any]:
     """``torch.compile`` of ``fn``; a ``functools.partial`` through a frame of its own.
 
     Dynamo keeps compiled graphs, and counts recompilations against
@@ -74,7 +77,7 @@ def _compile(fn: Callable[..., Any]) -> Callable[..., Any]:
     """
     if isinstance(fn, functools.partial):
         fn = _own_frame(fn)
-    return torch.compile(fn, dynamic=False, fullgraph=True)
+    return torch.compile(fn, dynamic=False, fullgraph=True, options=options)
 
 
 def _own_frame(fn: functools.partial[Any]) -> Callable[..., Any]:

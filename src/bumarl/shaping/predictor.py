@@ -132,6 +132,14 @@ def readout_step(
     return out, dot_u, dot_prev
 
 
+READOUT_STEP_OPTIONS = {"realize_reads_threshold": 1}
+"""Inductor's setting for :func:`readout_step`. The stepped readout is read twice, by the store
+back into ``head`` and by the readout's dot products. By default inductor inlines the step into
+both, which puts a second loop over every row after the dot product's, to compute the step again
+and store it; realized, the step is stored and read in one loop, with the same results bit for
+bit (0.48-0.50 ms against 0.58-0.59 ms per call at Table 2.2's sizes, standalone, 2 threads)."""
+
+
 def _sgd_step(head: Tensor, phi_u: Tensor, grad_u: Tensor, lr: float) -> None:
     """The rank-1 step ``head -= lr dL/dy_u phi_u^T`` of eq. 2.2, in place."""
     head.addcmul_(grad_u.unsqueeze(-1), phi_u.unsqueeze(1), value=-lr)
@@ -257,7 +265,9 @@ class RewardPredictor:
             functools.partial(readout_nll_grad, sigma_min=config.sigma_min, nu_eps=config.nu_eps),
             compile,
         )
-        self._readout_step = fused(functools.partial(readout_step, lr=config.lr), compile)
+        self._readout_step = fused(
+            functools.partial(readout_step, lr=config.lr), compile, READOUT_STEP_OPTIONS
+        )
         # mlp only: the parameters before the latest update, eta_old (the reservoir backbone
         # derives eta_old's prediction from the rank-1 factors below instead).
         self.params_old: list[Tensor] = list(self._params) if self.reservoir is None else []
