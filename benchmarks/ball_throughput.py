@@ -33,6 +33,7 @@ from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
 
 WARMUP_EPISODES = 2
+"""Episodes before the clock starts: the second compiles an episode start after a first."""
 
 
 def build(batch: int, n_res: int, compile: bool) -> BallTrials:

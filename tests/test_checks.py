@@ -1,61 +1,81 @@
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
 from bumarl.checks import all_finite
 
+BAD = (float("nan"), float("inf"), float("-inf"))
+
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
-def test_agrees_with_the_elementwise_test(dtype):
+def test_agrees_with_the_elementwise_test(dtype: torch.dtype) -> None:
     gen = torch.Generator().manual_seed(0)
     for trial in range(200):
         x = torch.randn(7, 5, generator=gen).to(dtype)
-        n_bad = trial % 4  # 0 to 3 entries replaced
-        for _ in range(n_bad):
+        for _ in range(trial % 4):  # 0 to 3 entries replaced
             i, j = torch.randint(7, (1,), generator=gen), torch.randint(5, (1,), generator=gen)
-            x[i, j] = [float("nan"), float("inf"), float("-inf")][int(torch.randint(3, (1,)))]
+            x[i, j] = BAD[int(torch.randint(3, (1,), generator=gen))]
         assert all_finite(x) == bool(torch.isfinite(x).all())
 
 
-@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
-def test_one_bad_entry_anywhere(bad):
+@pytest.mark.parametrize("bad", BAD)
+def test_one_bad_entry_anywhere(bad: float) -> None:
     for k in range(12):
         x = torch.ones(3, 4)
         x.view(-1)[k] = bad
         assert not all_finite(x)
 
 
-def test_inf_and_minus_inf_together():
+def test_inf_and_minus_inf_together() -> None:
     # Their sum is NaN, not finite: still caught.
     assert not all_finite(torch.tensor([float("inf"), float("-inf"), 1.0]))
 
 
-@pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
-def test_finite_entries_whose_sum_overflows(dtype):
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_finite_entries_whose_sum_overflows(dtype: torch.dtype) -> None:
     big = torch.finfo(dtype).max
     x = torch.tensor([big, big, big], dtype=dtype)
     assert torch.isinf(x.sum())  # the premise: the sum alone would say "not finite"
     assert all_finite(x)
 
 
-def test_integers_bools_empty_and_complex():
+def test_integers_bools_empty_complex_and_float8() -> None:
     assert all_finite(torch.arange(5))
     assert all_finite(torch.ones(3, dtype=torch.bool))
     assert all_finite(torch.empty(0, 3))
     assert all_finite(torch.tensor([1 + 2j]))
     assert not all_finite(torch.tensor([complex(float("nan"), 0.0)]))
     assert not all_finite(torch.tensor([complex(0.0, float("inf"))]))
+    assert all_finite(torch.tensor([1.0, -2.0]).to(torch.float8_e5m2))
+    assert not all_finite(torch.tensor([1.0, float("inf")]).to(torch.float8_e5m2))
+    assert not all_finite(torch.tensor([1.0, float("nan")]).to(torch.float8_e4m3fn))
 
 
-def test_zero_dim_and_non_contiguous():
+def test_zero_dim_and_non_contiguous() -> None:
     assert all_finite(torch.tensor(3.0))
     assert not all_finite(torch.tensor(float("nan")))
     x = torch.ones(4, 6)
     x[1, 0] = float("nan")
     assert not all_finite(x.t())
     assert all_finite(x[2:].t())
+    assert not all_finite(x[1:2].expand(5, 6))  # stride 0
 
 
-def test_a_tensor_that_requires_grad_is_checked_without_a_graph_or_warning(recwarn):
-    x = torch.ones(3, requires_grad=True)
-    assert all_finite(x * 2)
-    assert not [w for w in recwarn if "requires_grad" in str(w.message)]
+class _SumInputs(TorchFunctionMode):
+    """Records whether each tensor summed requires grad."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.requires_grad: list[bool] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        if func in (torch.Tensor.sum, torch.sum):
+            self.requires_grad.append(bool(args[0].requires_grad))
+        return func(*args, **(kwargs or {}))
+
+
+def test_a_tensor_that_requires_grad_is_summed_outside_any_graph() -> None:
+    x = torch.ones(3, requires_grad=True) * 2
+    with _SumInputs() as mode:
+        assert all_finite(x)
+    assert mode.requires_grad == [False]

@@ -10,6 +10,7 @@ minute (inductor caches it on disk for later runs).
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import pytest
 import torch
@@ -19,6 +20,7 @@ from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.envs.ball import BallGame
 from bumarl.fusion import fused
 from bumarl.rng import TrialRNG
+from bumarl.shaping import predictor
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
@@ -33,10 +35,32 @@ def test_disabled_returns_the_function_itself() -> None:
 
 def test_options_reach_the_compiler_only_when_enabled() -> None:
     assert fused(_double, False, {"no_such_inductor_option": 1}) is _double
-    with pytest.raises(RuntimeError, match="no_such_inductor_option"):
-        fused(_double, True, {"no_such_inductor_option": 1})
+    for fn in (_double, functools.partial(_scaled, scale=2.0)):
+        # An option this torch does not know is dropped with a warning; fn still compiles.
+        with pytest.warns(RuntimeWarning, match="no_such_inductor_option"):
+            f = fused(fn, True, {"no_such_inductor_option": 1})
+        torch.testing.assert_close(f(torch.ones(2)), torch.full((2,), 2.0))
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no fallback to eager
+def test_a_partial_compiles_with_known_options() -> None:
     f = fused(functools.partial(_scaled, scale=3.0), True, {"realize_reads_threshold": 1})
     torch.testing.assert_close(f(torch.ones(2)), torch.full((2,), 3.0))
+
+
+def test_the_predictor_compiles_its_readout_step_with_its_options(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    seen: dict[str, object] = {}
+
+    def record(fn: Any, enabled: bool, options: dict[str, Any] | None = None) -> Any:
+        seen[getattr(fn, "func", fn).__name__] = options
+        return fn
+
+    monkeypatch.setattr(predictor, "fused", record)
+    cfg = PredictorConfig(reservoir=ReservoirConfig(n_res=32))
+    predictor.RewardPredictor(3, 2, 1, 2, cfg, seed=0, compile=True)
+    assert seen["readout_step"] == predictor.READOUT_STEP_OPTIONS
 
 
 def test_a_function_that_cannot_compile_warns_and_runs_eagerly() -> None:

@@ -28,7 +28,9 @@ def fused(fn: F, enabled: bool, options: dict[str, Any] | None = None) -> F:
     """``fn`` itself, or ``fn`` compiled with ``torch.compile`` when ``enabled``.
 
     ``options`` are inductor settings for this function alone (``torch.compile``'s
-    ``options``), for a function whose loops the defaults arrange badly.
+    ``options``), for a function whose loops the defaults arrange badly. Settings this torch
+    does not accept (renamed in a later version, say) are dropped with a warning: they only
+    arrange loops, so ``fn`` compiles without them, with the same results.
 
     ``fn`` must be a tensor function without data-dependent Python control flow and without
     side effects other than in-place updates of its tensor arguments (the predictor's
@@ -77,7 +79,17 @@ def _compile(fn: Callable[..., Any], options: dict[str, Any] | None = None) -> C
     """
     if isinstance(fn, functools.partial):
         fn = _own_frame(fn)
-    return torch.compile(fn, dynamic=False, fullgraph=True, options=options)
+    if options:
+        try:
+            return torch.compile(fn, dynamic=False, fullgraph=True, options=options)
+        except RuntimeError as err:  # torch checks the settings' names and types here
+            warnings.warn(
+                f"inductor options {options} not accepted ({str(err)[:200]}); "
+                "compiling without them",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return torch.compile(fn, dynamic=False, fullgraph=True)
 
 
 def _own_frame(fn: functools.partial[Any]) -> Callable[..., Any]:
