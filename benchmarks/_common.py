@@ -19,6 +19,9 @@ R = TypeVar("R")
 
 MODES = ("eager", "compiled")
 """Execution modes of :mod:`bumarl.fusion` that the step benchmarks compare."""
+WARMUP_EPISODES = 2
+"""Episodes before the clock starts: the second compiles the first step of a later episode,
+a variant of its own (the readout has a step to apply but no previous features)."""
 
 
 def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: int = 1) -> float:

@@ -23,6 +23,7 @@ import time
 import torch
 
 from _common import (
+    WARMUP_EPISODES,
     add_run_options,
     apply_allocator,
     fastest_of_rounds,
@@ -31,9 +32,6 @@ from _common import (
 )
 from bumarl.config import from_dict
 from bumarl.experiments.ball import BallExperimentConfig, BallTrials
-
-WARMUP_EPISODES = 2
-"""Episodes before the clock starts: the second compiles an episode start after a first."""
 
 
 def build(batch: int, n_res: int, compile: bool) -> BallTrials:
@@ -47,9 +45,7 @@ def build(batch: int, n_res: int, compile: bool) -> BallTrials:
         },
     )
     trials = BallTrials(cfg, ("interests",))
-    # Warm-up (allocations, first-touch, compilation): two episodes, since the first step of
-    # a later episode compiles a variant of its own (a step to apply, no previous features).
-    for _ in range(WARMUP_EPISODES):
+    for _ in range(WARMUP_EPISODES):  # allocations, first-touch, compilation
         trials.episode()
     return trials
 

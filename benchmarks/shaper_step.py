@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from _common import (
+    WARMUP_EPISODES,
     add_run_options,
     apply_allocator,
     fastest_of_rounds,
@@ -47,8 +48,6 @@ PARTS = ("shape", "update", "env")
 IN_PLACE_PARTS = ("reservoir", "readout_step", "tail", "nll_grad")
 WARMUP_STEPS = 10
 """Steps of each warm-up episode (compilation happens in them)."""
-WARMUP_EPISODES = 2
-"""Episodes before the clock starts: the second compiles an episode start after a first."""
 
 
 def time_steps(
@@ -83,12 +82,13 @@ def time_steps(
 
     parts = dict.fromkeys(PARTS, 0.0)
     # Warm-up: WARMUP_EPISODES short episodes, so that every variant of the step is compiled
-    # before the clock starts, the first steps of a later episode included (whose readout has a
-    # step to apply but no previous features); then the timed steps from an episode's start.
-    schedule = [False] * WARMUP_STEPS * WARMUP_EPISODES + [True] * steps
+    # before the clock starts; then the timed steps, from an episode's start.
+    warmup = WARMUP_STEPS * WARMUP_EPISODES
+    restarts = set(range(WARMUP_STEPS, warmup + 1, WARMUP_STEPS))
     obs, r_prev, mask = episode_start()
-    for k, is_timed in enumerate(schedule):
-        if k > 0 and k % WARMUP_STEPS == 0 and k <= WARMUP_STEPS * WARMUP_EPISODES:
+    for k in range(warmup + steps):
+        is_timed = k >= warmup
+        if k in restarts:
             obs, r_prev, mask = episode_start()
         if on_step is not None:
             on_step(is_timed)

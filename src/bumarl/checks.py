@@ -18,11 +18,11 @@ def all_finite(x: Tensor) -> bool:
     at the sizes of the shaper's per-step inputs (``[100, 4, 8]``) it took 12.7 us against
     1.7 us for this (warm caches, 2 threads).
     """
-    if not (x.is_floating_point() or x.is_complex()) or x.numel() == 0:
+    if x.is_complex():
+        return bool(torch.isfinite(x).all())
+    if not x.is_floating_point() or x.numel() == 0:
         return True  # integers and bools are always finite, and an empty tensor has no entry
     x = x.detach()  # a check, not part of any graph
-    if x.is_floating_point() and x.element_size() == 1:
+    if x.element_size() == 1:
         x = x.float()  # float8 types have neither sum nor isfinite; float32 holds them exactly
-    if x.is_floating_point() and math.isfinite(float(x.sum())):
-        return True
-    return bool(torch.isfinite(x).all())  # complex, or a sum that is not finite
+    return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())

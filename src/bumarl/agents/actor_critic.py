@@ -72,7 +72,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.base import check_input
-from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
 from bumarl.checks import all_finite
 from bumarl.config import param, validate
 from bumarl.fusion import fused
@@ -316,12 +316,7 @@ class ActorCritic:
     # -- internals -----------------------------------------------------------------------------
     def _features(self, obs: Tensor) -> Tensor:
         """Advance the reservoirs with ``obs [B, G, obs_dim]``; ``[h, 1]`` rows ``[R, F]``."""
-        h = self.reservoir.step(obs * self._obs_scale)
-        b, g, n = h.shape
-        phi = h.new_empty(b * g, n + 1)
-        phi[:, n] = 1.0
-        phi[:, :n].view(b, g, n).copy_(h)  # one copy out of the reservoir's [G, B, n] layout
-        return phi
+        return feature_rows(self.reservoir.step(obs * self._obs_scale))
 
     def _policy(self) -> GaussianPolicy:
         """The policy at the current features and readouts, rows ``[R, act_dim]``.

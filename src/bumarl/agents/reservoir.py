@@ -142,3 +142,14 @@ class EchoStateNetwork:
         """Multiply-adds of one :meth:`step` (recurrent plus input products), for benchmarks."""
         n = self.config.n_res
         return self.n_groups * self.batch_size * n * (n + self.n_inputs)
+
+
+def feature_rows(h: Tensor, scale: float = 1.0) -> Tensor:
+    """Reservoir states ``h [B, G, n_res]`` as the readouts' feature rows ``[B * G, n_res + 1]``:
+    ``scale * h`` and a bias column of ones, written into one new tensor (no pad, no second
+    copy; the one copy out of the reservoir's ``[G, B]`` layout)."""
+    b, g, n = h.shape
+    phi = h.new_empty(b * g, n + 1)
+    phi[:, n] = 1.0
+    torch.mul(h, scale, out=phi[:, :n].view(b, g, n))
+    return phi

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
 from bumarl.checks import all_finite
 from bumarl.config import param
 from bumarl.fusion import fused
@@ -83,22 +83,6 @@ def _readout(phi: Tensor, head: Tensor) -> Tensor:
     decays wherever predictions vary little (tests/shaping/test_predictor.py checks this).
     """
     return torch.bmm(phi, head.transpose(1, 2))
-
-
-def feature_rows(h: Tensor, scale: float) -> Tensor:
-    """Reservoir states ``h [B, G, n_res]`` as feature rows ``[R, 1, n_res + 1]``: scaled by
-    ``scale`` (1 / sqrt(n_res) with ``normalize_features``, see the module doc), with a bias
-    column of ones, written into one new tensor (no pad, no second copy).
-
-    Eager even when compiling: traced into :func:`readout_step`'s loop, the bias column costs
-    inductor a masked load per vector, and the fused step ran slower than this function and the
-    step with these rows as its input together (measured at Table 2.2's sizes).
-    """
-    b, g, n = h.shape
-    phi = h.new_empty(b * g, 1, n + 1)
-    phi[:, 0, n] = 1.0
-    torch.mul(h, scale, out=phi[:, 0, :n].view(b, g, n))
-    return phi
 
 
 def readout_step(
@@ -355,7 +339,10 @@ class RewardPredictor:
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return out, out_old[:, 0]
         h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
-        phi = feature_rows(h, self._feature_scale)
+        # Feature rows [R, 1, F + 1]; eager even when compiling: traced into readout_step's
+        # loop, the bias column costs inductor a masked load per vector, and the fused step ran
+        # slower than the two apart (measured at Table 2.2's sizes).
+        phi = feature_rows(h, self._feature_scale).unsqueeze(1)
         phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
         self._y_prev = self._y
