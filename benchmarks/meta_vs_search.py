@@ -102,13 +102,12 @@ def experiment_config(
         "methods": MO_METHODS,
     }
     # from_dict validates every field against its declared range (ConfigError is a ValueError).
+    # from_dict coerces the value (ConfigError for one that is no number).
     if sep and key == "H":
-        cfg = from_dict(MetaLongtermConfig, {**common, "horizons": (int(value),)})
+        cfg = from_dict(MetaLongtermConfig, {**common, "horizons": (value,)})
         return MetaLongtermExperiment(), cfg
     if sep and key == "w_wm":
-        return MetaWeightedExperiment(), from_dict(
-            MetaWeightedConfig, {**common, "w_wm": (float(value),)}
-        )
+        return MetaWeightedExperiment(), from_dict(MetaWeightedConfig, {**common, "w_wm": (value,)})
     raise ValueError(f"setting {label!r} is neither H=<int> nor w_wm=<float>")
 
 
@@ -379,6 +378,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.setting = ["H=10"]
     if min(args.trials, args.epochs, args.n_transitions, args.tpe_trials) < 1:
         p.error("--trials, --epochs, --n-transitions and --tpe-trials must be >= 1")
+    for label in args.setting:
+        try:
+            experiment_config(label, args)
+        except ValueError as e:  # a ConfigError names the field and its allowed range
+            p.error(f"--setting {label}: {e}")
     return args
 
 

@@ -88,6 +88,7 @@ from torch import Tensor
 
 from _common import add_allocator_option, apply_allocator
 from bumarl.dynamics.data import (
+    LAYOUTS,
     LUNAR_N,
     Episode,
     Split,
@@ -116,7 +117,7 @@ def cached_lunar(n: int, seed: int) -> tuple[Transitions, Path] | None:
     if not sizes:
         return None
     size = min(sizes)
-    data = load(sizes[size])["lander"]
+    data = load(sizes[size], layout=LAYOUTS["lunar"], n_transitions=size)["lander"]
     return (data if size == n else data.select(slice(0, n))), sizes[size]
 
 

@@ -67,6 +67,26 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
         (["run", "ball", "--set", "conditions=interests,interests"], "at most once"),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
         (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
+        (
+            ["run", "meta-weighted", "--set", "w_wm=0.5,1.5"],
+            "w_wm=(0.5, 1.5) is out of range; allowed: >= 0.0 and <= 1.0",
+        ),
+        (
+            ["run", "meta-weighted", "--set", "w_wm=nan"],
+            "w_wm: NaN is not allowed; allowed: >= 0.0 and <= 1.0",
+        ),
+        (
+            ["run", "meta-longterm", "--set", "horizons=1,0"],
+            "horizons=(1, 0) is out of range; allowed: >= 1",
+        ),
+        (
+            ["run", "meta-longterm", "--set", "lunar.alpha=1.5"],
+            "lunar.alpha=1.5 is out of range; allowed: >= 0.0 and <= 1.0",
+        ),
+        (
+            ["run", "meta-weighted", "--set", "tag.alpha=-0.1"],
+            "tag.alpha=-0.1 is out of range; allowed: >= 0.0 and <= 1.0",
+        ),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
@@ -115,6 +135,30 @@ def test_data_bad_input(tmp_path, capsys):
     assert "unknown data set 'mars'; allowed: lunar, tag" in capsys.readouterr().err
     assert main(["data", "lunar", "--n", "1", "--cache", str(tmp_path)]) == 2
     assert not (tmp_path / "data").exists()
+
+
+def test_broken_data_file_exits_2_and_is_left_alone(tmp_path, capsys):
+    cache = tmp_path / "cache"
+    path = cache / "data" / "lunar-seed0-n300.npz"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not an npz")
+    assert main(["data", "lunar", "--n", "300", "--cache", str(cache)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot read data file {path}" in err and "--regenerate" in err
+    assert "Traceback" not in err
+    assert path.read_bytes() == b"not an npz"
+
+
+def test_run_on_a_broken_data_file_exits_2_before_writing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "cache" / "data" / "lunar-seed0-n300.npz"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"truncated")
+    out = tmp_path / "run"
+    argv = ["run", "meta-longterm", "--preset", "quick", "--set", "n_transitions=300"]
+    assert main([*argv, "--out", str(out)]) == 2
+    assert f"cannot read data file {path}" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys):

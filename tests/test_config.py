@@ -78,3 +78,67 @@ def test_describe_lists_every_leaf_with_help_and_range():
 def test_override_syntax_errors():
     with pytest.raises(ConfigError, match="expects key=value"):
         parse_overrides(["novalue"])
+
+
+def test_validate_rejects_nan_given_directly():
+    from bumarl.config import validate
+
+    with pytest.raises(ConfigError, match=r"inner\.lr=nan: NaN is not allowed; allowed: > 0\.0"):
+        validate(Outer(inner=Inner(lr=float("nan"))))
+
+
+def _components():
+    """Each component built from a config given directly (not through from_dict), with a bad
+    field and the message it must raise."""
+    import torch
+
+    from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+    from bumarl.comm.exchange import CommConfig, RewardExchange
+    from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
+    from bumarl.rng import TrialRNG
+    from bumarl.shaping.bonus import BonusConfig, ExplorationBonus
+    from bumarl.shaping.interests import InterestConfig, InterestEstimator
+    from bumarl.shaping.predictor import PredictorConfig, RewardPredictor
+    from bumarl.shaping.shaper import RewardShaper, ShaperConfig
+
+    data = [torch.zeros(8, 3), torch.zeros(8, 1), torch.zeros(8, 3)]
+    return [
+        (
+            lambda: EchoStateNetwork(2, 1, 1, ReservoirConfig(spectral_radius=1.5), seed=0),
+            r"spectral_radius=1\.5 is out of range; allowed: >= 0\.0 and < 1\.0",
+        ),
+        (
+            lambda: EchoStateNetwork(2, 1, 1, ReservoirConfig(n_res=0), seed=0),
+            r"n_res=0 is out of range; allowed: >= 1",
+        ),
+        (
+            lambda: RewardPredictor(2, 2, 1, 1, PredictorConfig(backbone="foo"), seed=0),
+            r"backbone='foo' is not allowed; allowed: one of 'reservoir', 'mlp'",
+        ),
+        (
+            lambda: RewardShaper(
+                2, [0], 2, 1, ShaperConfig(predictor=PredictorConfig(lr=-1.0)), seed=0
+            ),
+            r"predictor\.lr=-1\.0 is out of range; allowed: > 0\.0",
+        ),
+        (lambda: ExplorationBonus(1, 1, BonusConfig(alpha2=2.0)), r"alpha2=2\.0 is out of range"),
+        (
+            lambda: InterestEstimator(1, [0], 2, InterestConfig(t_max=0)),
+            r"t_max=0 is out of range; allowed: >= 1",
+        ),
+        (
+            lambda: RewardExchange(1, [0], 2, 5, CommConfig(noise=-1.0), TrialRNG(0, 1, 0)),
+            r"noise=-1\.0 is out of range; allowed: >= 0\.0",
+        ),
+        (
+            lambda: ModelTrainer(data, None, TrainerConfig(alpha=1.5)),  # type: ignore[arg-type]
+            r"alpha=1\.5 is out of range; allowed: >= 0\.0 and <= 1\.0",
+        ),
+    ]
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_components_validate_configs_given_directly(case):
+    build, message = _components()[case]
+    with pytest.raises(ConfigError, match=message):
+        build()

@@ -96,6 +96,25 @@ def test_setting_parsing(bench: ModuleType) -> None:
             bench.experiment_config(bad, args)
 
 
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ("w_wm=2", "--setting w_wm=2: w_wm=(2.0,) is out of range; allowed: >= 0.0 and <= 1.0"),
+        ("H=0", "--setting H=0: horizons=(0,) is out of range; allowed: >= 1"),
+        ("H=ten", "--setting H=ten: horizons: expected an integer, got 'ten'"),
+        ("w_wm=nan", "--setting w_wm=nan: w_wm: NaN is not allowed; allowed: >= 0.0 and <= 1.0"),
+        ("alpha=0.5", "is neither H=<int> nor w_wm=<float>"),
+    ],
+)
+def test_bad_setting_exits_2_with_the_allowed_range(
+    bench: ModuleType, capsys: pytest.CaptureFixture[str], setting: str, message: str
+) -> None:
+    with pytest.raises(SystemExit) as done:
+        bench.parse_args(["--setting", setting])
+    assert done.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 def test_batched_grid_equals_separate_fixed_alpha_runs(bench: ModuleType, cache: Path) -> None:
     """Slot s of seed t in the batch is the unbatched fixed-alpha run of seed t at alphas[s]."""
     split = split_by_episode(dataset("lunar", n_transitions=N_TRANSITIONS)["lander"])

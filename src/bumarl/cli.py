@@ -150,7 +150,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
 
 
 def _cmd_data(args: argparse.Namespace) -> None:
-    from bumarl.dynamics.data import dataset
+    from bumarl.dynamics.data import DataFileError, dataset
 
     if args.name not in ("lunar", "tag"):
         raise RunError(f"unknown data set {args.name!r}; allowed: lunar, tag")
@@ -159,13 +159,16 @@ def _cmd_data(args: argparse.Namespace) -> None:
     if args.n is not None and args.n < 2:
         raise RunError(f"--n must be >= 2, got {args.n}")
     start = time.perf_counter()
-    data = dataset(
-        args.name,
-        seed=args.seed,
-        n_transitions=args.n,
-        cache=args.cache,
-        regenerate=args.regenerate,
-    )
+    try:
+        data = dataset(
+            args.name,
+            seed=args.seed,
+            n_transitions=args.n,
+            cache=args.cache,
+            regenerate=args.regenerate,
+        )
+    except DataFileError as e:
+        raise RunError(str(e)) from None
     for agent, t in data.items():
         episodes = len(set(t.episode.tolist()))
         print(

@@ -94,8 +94,9 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    """Convert ``value`` (possibly a string from the command line) to the field type ``tp``."""
+def _coerce(value: Any, tp: Any, key: str, allowed: str = "a number") -> Any:
+    """Convert ``value`` (possibly a string from the command line) to the field type ``tp``;
+    ``allowed`` describes the field's range for the message on NaN."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
@@ -107,7 +108,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, key)
+                return _coerce(value, a, key, allowed)
             except ConfigError as e:
                 errors.append(str(e))
         raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
@@ -118,7 +119,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         elem = args[0] if args else Any
-        return tuple(_coerce(v, elem, key) for v in value)
+        return tuple(_coerce(v, elem, key, allowed) for v in value)
     if tp is Any:
         return value
     if tp is bool:
@@ -148,7 +149,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         except (TypeError, ValueError):
             raise ConfigError(f"{key}: expected a number, got {value!r}") from None
         if math.isnan(out):
-            raise ConfigError(f"{key}: NaN is not allowed")
+            raise ConfigError(f"{key}: NaN is not allowed; allowed: {allowed}")
         return out
     if tp is str:
         if not isinstance(value, str):
@@ -166,6 +167,8 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
     for v in items:
         if not isinstance(v, int | float) or isinstance(v, bool):
             continue
+        if math.isnan(v):
+            raise ConfigError(f"{key}={value!r}: NaN is not allowed; allowed: {_allowed(meta)}")
         low, high = meta.get("low"), meta.get("high")
         bad_low = low is not None and (v <= low if meta["low_open"] else v < low)
         bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
@@ -206,7 +209,10 @@ def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
         if dataclasses.is_dataclass(tp):
             kwargs[k] = from_dict(typing.cast(type, tp), v, prefix + k + ".")
         else:
-            kwargs[k] = _coerce(v, tp, prefix + k)
+            allowed = _allowed(fields[k].metadata)
+            kwargs[k] = _coerce(
+                v, tp, prefix + k, allowed.replace("any value of its type", "a number")
+            )
     cfg = cls(**kwargs)
     validate(cfg, prefix)
     return cfg

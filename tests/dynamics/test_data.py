@@ -13,9 +13,11 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 from bumarl.dynamics import data as D
 from bumarl.dynamics.data import (
     DOWN,
+    LAYOUTS,
     LEFT,
     RIGHT,
     UP,
+    DataFileError,
     Transitions,
     dataset,
     generate_lunar,
@@ -325,6 +327,121 @@ def test_dataset_uses_the_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 def test_dataset_rejects_unknown_names(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"'cartpole'.*lunar, tag"):
         dataset("cartpole", cache=tmp_path)
+
+
+def _arrays(t: Transitions, name: str = "lander") -> dict[str, np.ndarray]:
+    return {f"{name}/{f.name}": getattr(t, f.name) for f in fields(t)}
+
+
+def _write(path: Path, **arrays: np.ndarray) -> Path:
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Broken data files, each with (a part of) the message it must raise."""
+    good = _arrays(_toy([4, 3], obs_dim=8))
+    full = _write(tmp_path / "full.npz", **good)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+    noise = tmp_path / "noise.npz"
+    noise.write_bytes(np.random.default_rng(0).bytes(4096))
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, **{**good, "lander/obs": np.array([{"a": 1}], dtype=object)})
+    return {
+        "missing": (tmp_path / "absent.npz", "does not exist"),
+        "truncated": (cut, "cannot read data file"),
+        "not a zip": (noise, "cannot read data file"),
+        "pickled": (pickled, "cannot read data file"),
+        "empty": (_write(tmp_path / "empty.npz"), "holds no arrays"),
+        "no field": (
+            _write(tmp_path / "nofield.npz", **{k: v for k, v in good.items() if "step" not in k}),
+            "holds the arrays ['act', 'episode', 'next_obs', 'obs']",
+        ),
+        "no agent": (_write(tmp_path / "noagent.npz", obs=good["lander/obs"]), "holds the arrays"),
+        "rows": (
+            _write(tmp_path / "rows.npz", **{**good, "lander/step": good["lander/step"][:-1]}),
+            "differ in rows",
+        ),
+        "ndim": (
+            _write(tmp_path / "ndim.npz", **{**good, "lander/act": good["lander/act"][:, 0]}),
+            "'act' has shape (7,)",
+        ),
+        "dtype": (
+            _write(
+                tmp_path / "dtype.npz", **{**good, "lander/episode": good["lander/episode"] + 0.5}
+            ),
+            "'episode' has shape (7,) and dtype float64; expected a 1-dimensional integer",
+        ),
+        "next_obs": (
+            _write(tmp_path / "next.npz", **{**good, "lander/next_obs": good["lander/obs"][:, :3]}),
+            "'next_obs' has shape (7, 3); expected that of 'obs', (7, 8)",
+        ),
+    }
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing",
+        "truncated",
+        "not a zip",
+        "pickled",
+        "empty",
+        "no field",
+        "no agent",
+        "rows",
+        "ndim",
+        "dtype",
+        "next_obs",
+    ],
+)
+def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) -> None:
+    path, message = _broken_files(tmp_path)[case]
+    with pytest.raises(DataFileError, match="data file") as err:
+        load(path)
+    assert str(path) in str(err.value) and message in str(err.value)
+    assert isinstance(err.value, ValueError)
+
+
+def test_load_checks_agents_widths_and_rows_when_given(tmp_path: Path) -> None:
+    path = _write(tmp_path / "x.npz", **_arrays(_toy([4, 3], obs_dim=8)))
+    assert len(load(path, layout=LAYOUTS["lunar"], n_transitions=7)["lander"]) == 7
+    with pytest.raises(DataFileError, match=r"has 7 transitions; expected 9"):
+        load(path, layout=LAYOUTS["lunar"], n_transitions=9)
+    with pytest.raises(DataFileError, match=r"holds the agents \['lander'\]; expected \['adv"):
+        load(path, layout=LAYOUTS["tag"])
+    narrow = _write(tmp_path / "narrow.npz", **_arrays(_toy([4, 3], obs_dim=3)))
+    with pytest.raises(DataFileError, match=r"\(obs_dim, act_dim\) = \(3, 2\); expected \(8, 2\)"):
+        load(narrow, layout=LAYOUTS["lunar"])
+
+
+def test_layouts_match_what_the_generators_write(
+    lunar: Transitions, tag: dict[str, Transitions]
+) -> None:
+    got = {"lunar": {"lander": lunar}, "tag": tag}
+    for name, layout in LAYOUTS.items():
+        assert {a: (t.obs.shape[1], t.act.shape[1]) for a, t in got[name].items()} == layout
+
+
+def test_dataset_reports_a_broken_cache_file_and_regenerate_rebuilds_it(tmp_path: Path) -> None:
+    path = D.dataset_path("lunar", seed=0, n_transitions=300, cache=tmp_path)
+    path.parent.mkdir(parents=True)
+    _write(path, **_arrays(_toy([4, 3], obs_dim=3)))  # a file of the wrong width
+    before = path.read_bytes()
+    for call in (
+        lambda: dataset("lunar", n_transitions=300, cache=tmp_path),
+        lambda: D.check_cached("lunar", n_transitions=300, cache=tmp_path),
+    ):
+        with pytest.raises(DataFileError, match="bumarl data lunar --regenerate") as err:
+            call()
+        assert str(path) in str(err.value)
+    assert path.read_bytes() == before  # nothing overwritten
+    D.check_cached("lunar", n_transitions=301, cache=tmp_path)  # no file: nothing to check
+    assert (
+        len(dataset("lunar", n_transitions=300, cache=tmp_path, regenerate=True)["lander"]) == 300
+    )
+    D.check_cached("lunar", n_transitions=300, cache=tmp_path)
 
 
 # ----------------------------------------------------------------------------- recorder

@@ -949,6 +949,23 @@ def _bad_cases() -> list[tuple[str, object, str]]:
             r"\bn\b",
         ),
         ("correlation not square", lambda: correlation(torch.zeros(b, n, n + 1)), r"\bC\b"),
+        (
+            "corr_update m nan",
+            lambda: correlation_update(put(mu, math.nan), torch.zeros(b, n, n, dtype=F64), mu, 1),
+            r"\bm must be finite",
+        ),
+        (
+            "corr_update C inf",
+            lambda: correlation_update(mu, torch.full((b, n, n), math.inf, dtype=F64), mu, 1),
+            r"\bC must be finite",
+        ),
+        (
+            "bonus alpha1 inf",
+            lambda: exploration_bonus(t64([0.0, 1.0]), t64([0.0, 0.0]), math.inf, 0.5),
+            r"\balpha1 must be finite",
+        ),
+        ("util zeta > 1", lambda: util(mu, sig, nu, put(z, 5.0)), r"\bzeta\b.*\[-1, 1\]"),
+        ("util zeta < -1", lambda: util(mu, sig, nu, put(z, -1.5)), r"\bzeta\b.*\[-1, 1\]"),
     ]
     return cases
 

@@ -411,10 +411,11 @@ def _check_round_trip(
 
 
 # -- input checks -------------------------------------------------------------------------------
-def test_bad_predict_input_names_x() -> None:
-    p = make()
-    for shape in [(B, G), (B, G + 1, K), (B + 1, G, K), (B, G, K, 1)]:
-        with pytest.raises(ValueError, match="x must have shape"):
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_bad_predict_input_names_x(backbone: str) -> None:
+    p = make(backbone)
+    for shape in [(B, G), (B, G + 1, K), (B + 1, G, K), (B, G, K, 1), (B, G, K + 1)]:
+        with pytest.raises(ValueError, match=rf"x must have shape .* = \[{B}, {G}, {K}\]"):
             p.predict(torch.zeros(shape, dtype=F64))
     bad = torch.zeros(B, G, K, dtype=F64)
     bad[1, 0, 1] = float("nan")

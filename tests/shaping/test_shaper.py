@@ -277,3 +277,20 @@ def test_a_diverged_predictor_raises_instead_of_returning_nan(backbone: str) -> 
     shaper.predictor.head[0, 0, -1] = float("inf")  # trial 0's first predicted mean overflows
     with pytest.raises(ValueError, match="diverged"):
         shaper.shape(torch.zeros(2, len(SELF), K))
+
+
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_bad_shape_input_names_the_argument(backbone: str) -> None:
+    shaper = make(2, backbone=backbone)
+    shaper.reset()
+    with pytest.raises(ValueError, match=rf"x must have shape .* = \[2, {len(SELF)}, {K}\]"):
+        shaper.shape(torch.zeros(2, len(SELF), K + 2))
+    x = torch.zeros(2, len(SELF), K)
+    for active in (
+        torch.ones(3, dtype=torch.bool),
+        torch.ones(2),
+        torch.ones(2, 1, dtype=torch.bool),
+    ):
+        with pytest.raises(ValueError, match=r"active must be a bool tensor of shape \[2\]"):
+            shaper.shape(x, active)
+    assert shaper.shape(x, torch.tensor([True, False])).utility.shape == (2, len(SELF))

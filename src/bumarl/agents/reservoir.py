@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.config import param
+from bumarl.config import param, validate
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,7 @@ class EchoStateNetwork:
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
     ) -> None:
+        validate(config)
         if n_inputs < 1 or n_groups < 1 or batch_size < 1:
             raise ValueError(
                 f"n_inputs, n_groups and batch_size must be >= 1, got {n_inputs}, {n_groups}, "

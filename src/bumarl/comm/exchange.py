@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from bumarl.checks import all_finite
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.rng import TrialRNG
 
 
@@ -51,6 +51,7 @@ class RewardExchange:
         config: CommConfig,
         rng: TrialRNG,
     ) -> None:
+        validate(config)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
         self.config, self.rng = config, rng

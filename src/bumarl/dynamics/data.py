@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import os
 import re
+import zipfile
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -303,14 +305,103 @@ def save(path: Path, data: dict[str, Transitions]) -> None:
         np.savez_compressed(fh, **arrays)
 
 
-def load(path: Path) -> dict[str, Transitions]:
-    """Read a file written by :func:`save`."""
-    with np.load(path, allow_pickle=False) as npz:
-        grouped: dict[str, dict[str, np.ndarray]] = {}
-        for key in npz.files:
-            name, field = key.rsplit("/", 1)
-            grouped.setdefault(name, {})[field] = npz[key]
+class DataFileError(ValueError):
+    """A data file that is missing, unreadable or not what it should be; the message names the
+    file and what was expected."""
+
+
+FIELD_DIMS = {"obs": 2, "act": 2, "next_obs": 2, "episode": 1, "step": 1}
+"""The arrays :func:`save` writes per data set, with their number of dimensions."""
+
+LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
+    "lunar": {"lander": (8, 2)},
+    "tag": {
+        **{f"adversary_{i}": (16, N_TAG_ACTIONS) for i in range(3)},
+        "agent_0": (14, N_TAG_ACTIONS),
+    },
+}
+"""``(obs_dim, act_dim)`` of every agent's data set, per data set name."""
+
+
+def load(
+    path: Path,
+    *,
+    layout: dict[str, tuple[int, int]] | None = None,
+    n_transitions: int | None = None,
+) -> dict[str, Transitions]:
+    """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked.
+
+    Raises :class:`DataFileError`, naming the file, when it is missing or cannot be read (not a
+    ``.npz``, truncated, holding pickled objects), when an agent lacks one of the arrays of
+    :data:`FIELD_DIMS` or they differ in rows or shape, or, where given, when the agents and
+    their ``(obs_dim, act_dim)`` differ from ``layout`` (see :data:`LAYOUTS`) or an agent's
+    rows from ``n_transitions``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataFileError(f"data file {path} does not exist")
+    expected = (
+        "a compressed .npz written by bumarl (arrays '<agent>/"
+        + "', '<agent>/".join(FIELD_DIMS)
+        + "')"
+    )
+    grouped: dict[str, dict[str, np.ndarray]] = {}
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            for key in npz.files:
+                name, _, field = key.rpartition("/")
+                grouped.setdefault(name, {})[field] = npz[key]
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise DataFileError(
+            f"cannot read data file {path} ({type(e).__name__}: {e}); expected {expected}"
+        ) from None
+    if not grouped:
+        raise DataFileError(f"data file {path} holds no arrays; expected {expected}")
+    for name, arrays in grouped.items():
+        _check_arrays(path, name, arrays, expected)
+    if layout is not None:
+        if set(grouped) != set(layout):
+            raise DataFileError(
+                f"data file {path} holds the agents {sorted(grouped)}; expected {sorted(layout)}"
+            )
+        for name, (obs_dim, act_dim) in layout.items():
+            got = (grouped[name]["obs"].shape[1], grouped[name]["act"].shape[1])
+            if got != (obs_dim, act_dim):
+                raise DataFileError(
+                    f"data file {path}: agent {name!r} has (obs_dim, act_dim) = {got}; "
+                    f"expected {(obs_dim, act_dim)}"
+                )
+    if n_transitions is not None:
+        for name, arrays in grouped.items():
+            if len(arrays["obs"]) != n_transitions:
+                raise DataFileError(
+                    f"data file {path}: agent {name!r} has {len(arrays['obs'])} transitions; "
+                    f"expected {n_transitions} (the n in its name)"
+                )
     return {name: Transitions(**arrays) for name, arrays in grouped.items()}
+
+
+def _check_arrays(path: Path, name: str, arrays: dict[str, np.ndarray], expected: str) -> None:
+    """The arrays of one agent: every field, of its number of dimensions, numeric, rows alike."""
+    where = f"data file {path}, agent {name!r}"
+    if not name or set(arrays) != set(FIELD_DIMS):
+        raise DataFileError(f"{where} holds the arrays {sorted(arrays)}; expected {expected}")
+    for field, ndim in FIELD_DIMS.items():
+        a = arrays[field]
+        kind = "i" if ndim == 1 else "f"
+        if a.ndim != ndim or a.dtype.kind not in (kind, "u" if kind == "i" else kind):
+            raise DataFileError(
+                f"{where}: '{field}' has shape {a.shape} and dtype {a.dtype}; expected a "
+                f"{ndim}-dimensional {'integer' if kind == 'i' else 'float'} array"
+            )
+    if arrays["next_obs"].shape != arrays["obs"].shape:
+        raise DataFileError(
+            f"{where}: 'next_obs' has shape {arrays['next_obs'].shape}; expected that of 'obs', "
+            f"{arrays['obs'].shape}"
+        )
+    rows = {field: len(a) for field, a in arrays.items()}
+    if len(set(rows.values())) != 1:
+        raise DataFileError(f"{where}: the arrays differ in rows {rows}; expected one count")
 
 
 def cache_dir() -> Path:
@@ -370,10 +461,33 @@ def dataset(
     generate, n = _generator(name, n_transitions)
     path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
     if path.exists() and not regenerate:
-        return load(path)
+        return load_cached(name, path, n)
     data = generate(n, seed)
     save(path, data)
     return data
+
+
+def check_cached(
+    name: str, *, seed: int = 0, n_transitions: int | None = None, cache: Path | None = None
+) -> None:
+    """Raise :class:`DataFileError` if the cache file that :func:`dataset` would read is there
+    but broken (a run checks this before it writes anything); a missing file is fine."""
+    _, n = _generator(name, n_transitions)
+    path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
+    if path.exists():
+        load_cached(name, path, n)
+
+
+def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transitions]:
+    """:func:`load` of a cache file of data set ``name``, checked against its layout; an error
+    says how to rebuild the file."""
+    try:
+        return load(path, layout=LAYOUTS[name], n_transitions=n_transitions)
+    except DataFileError as e:
+        raise DataFileError(
+            f"{e}. Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed), "
+            "or delete the file"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- split, windows

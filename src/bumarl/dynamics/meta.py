@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.dynamics.losses import (
     longterm_meta_objective,
     mean_loss,
@@ -277,6 +277,7 @@ class TwinMetaOptimizer:
         config: MetaConfig,
         generators: Sequence[torch.Generator] | None = None,
     ) -> None:
+        validate(config)
         self.n_trials = policy.n_policies
         self.n_slots = 1 + config.n_alpha_samples
         if model.n_models != self.n_slots * self.n_trials:

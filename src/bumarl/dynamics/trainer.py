@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from bumarl.checks import all_finite
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.dynamics.losses import check_alpha, training_loss
 from bumarl.dynamics.meta import (
     BetaMetaPolicy,
@@ -132,6 +132,7 @@ class ModelTrainer:
         n_slots: int | None = None,
         compile: bool = False,
     ) -> None:
+        validate(config)
         if config.meta_optimize and config.loss not in ("idmo", "spmo"):
             raise ValueError(f"meta_optimize needs loss idmo or spmo, got {config.loss!r}")
         twins = 1 + config.meta.n_alpha_samples if config.meta_optimize else 1

@@ -75,7 +75,15 @@ from bumarl.analysis import figures_meta as figs
 from bumarl.analysis.stats import Claim, spearman, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.config import ConfigError, param
-from bumarl.dynamics.data import Split, Transitions, dataset, split_by_episode, windows
+from bumarl.dynamics.data import (
+    DataFileError,
+    Split,
+    Transitions,
+    check_cached,
+    dataset,
+    split_by_episode,
+    windows,
+)
 from bumarl.dynamics.meta import (
     MetaObjective,
     longterm_objective,
@@ -85,6 +93,7 @@ from bumarl.dynamics.meta import (
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
 from bumarl.experiments import checkpoint
+from bumarl.experiments.base import RunError
 from bumarl.rng import derive_seed
 
 METHODS: dict[str, tuple[str, bool]] = {
@@ -459,9 +468,15 @@ class _MetaExperiment(ABC):
         """The meta-objective of every model of the batch, on the data ``part``."""
 
     def check(self, cfg: Any) -> None:
-        """What the config alone cannot know: whether this machine has the device it names."""
+        """What the config alone cannot know: whether this machine has the device it names, and
+        that the cached data file the run would read, if there is one, is intact
+        (:class:`~bumarl.dynamics.data.DataFileError` otherwise)."""
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
+        try:
+            check_cached(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
+        except DataFileError as e:
+            raise RunError(str(e)) from None
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
         """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.

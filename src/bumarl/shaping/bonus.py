@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.shaping.functional import (
     KL_QUADRATURE_NODES,
     _bonus_kernel,
@@ -37,6 +37,7 @@ class ExplorationBonus:
     advances it (the shaper calls it inside its fused step)."""
 
     def __init__(self, batch_size: int, n_groups: int, config: BonusConfig, **tensor_kw) -> None:
+        validate(config)
         self.config = config
         self.beta = torch.zeros(batch_size, n_groups, **tensor_kw)
 

@@ -281,7 +281,7 @@ def _kl_kernel(
 def exploration_bonus(
     rho: Tensor, beta_prev: Tensor, alpha1: float, alpha2: float
 ) -> tuple[Tensor, Tensor]:
-    """Scaled exploration bonus (eq. 2.3 and 2.5).
+    """Scaled exploration bonus (eq. 2.3-2.5, SPEC §1 ii), from the KL ``rho`` of eq. 2.4.
 
     ``beta_t = alpha2 * beta_{t-1} + (1 - alpha2) * rho_t`` and
     ``rho_bar_t = alpha1 / max(1, beta_t) * rho_t``: the moving average ``beta`` damps the
@@ -302,8 +302,8 @@ def exploration_bonus(
     _check_finite("beta_prev", beta_prev)
     if bool((rho < 0).any()):
         raise ValueError("rho must be >= 0 (a KL divergence)")
-    if not alpha1 >= 0:
-        raise ValueError(f"alpha1 must be >= 0, got {alpha1}")
+    if not 0 <= alpha1 < math.inf:
+        raise ValueError(f"alpha1 must be finite and >= 0, got {alpha1}")
     if not 0 <= alpha2 <= 1:
         raise ValueError(f"alpha2 must be in [0, 1], got {alpha2}")
     return _bonus_kernel(rho, beta_prev, alpha1, alpha2)
@@ -345,6 +345,8 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
     _check_shape("m", m, (b, k))
     _check_shape("C", C, (b, k, k))
     _check_finite("x", x)
+    _check_finite("m", m)
+    _check_finite("C", C)
     n_t = torch.as_tensor(n, dtype=x.dtype, device=x.device)
     if n_t.dim() == 1:
         _check_shape("n", n_t, (b,))
@@ -366,7 +368,8 @@ def _correlation_update_kernel(m: Tensor, C: Tensor, x: Tensor, n: Tensor) -> tu
 
 
 def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
-    """Pearson correlation ``zeta_jk = C_jk / sqrt(C_jj C_kk)`` of a covariance (SPEC §1 iii).
+    """Pearson correlation ``zeta_jk = C_jk / sqrt(C_jj C_kk)``: the interests of eq. 2.6 (SPEC
+    §1 iii, with the covariance of :func:`correlation_update`; SPEC §5 item 1).
 
     Entries whose variance is ``<= eps`` get 0 (no evidence of a relation); the result is
     clipped to [-1, 1] against rounding and the diagonal is exactly 1.
@@ -439,6 +442,8 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("zeta", zeta, tuple(mu.shape))
     _check_finite("zeta", zeta)
+    if bool((zeta.abs() > 1).any()):
+        raise ValueError("zeta (interests, correlations) must lie in [-1, 1]")
     return _utility_kernel(mu, sigma, nu, zeta)
 
 

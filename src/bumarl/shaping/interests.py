@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.shaping.functional import _correlation_kernel, _correlation_update_kernel
 
 
@@ -44,6 +44,7 @@ class InterestEstimator:
         enabled: Tensor | None = None,
         **tensor_kw,
     ) -> None:
+        validate(config)
         if any(not 0 <= i < n_targets for i in self_index):
             raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
         self.config = config

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
 from bumarl.checks import all_finite
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
 
@@ -212,11 +212,13 @@ class RewardPredictor:
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
+        validate(config)
         if config.nu_init <= 2 + config.nu_eps:
             raise ValueError(f"nu_init must be > 2 + nu_eps, got {config.nu_init}")
         if config.sigma_init <= config.sigma_min:
             raise ValueError(f"sigma_init must be > sigma_min, got {config.sigma_init}")
         self.config = config
+        self.n_inputs = n_inputs
         self.n_targets, self.n_groups, self.batch_size = n_targets, n_groups, batch_size
         rows = batch_size * n_groups
         gen = torch.Generator().manual_seed(seed)
@@ -325,10 +327,10 @@ class RewardPredictor:
     def predict_outputs(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`predict` before the links: the readout outputs ``[R, 2N + 1]`` under ``eta``
         and ``eta_old`` (:func:`prediction_from_output` turns them into predictions)."""
-        expected = (self.batch_size, self.n_groups)
-        if tuple(x.shape[:2]) != expected or x.dim() != 3:
+        expected = (self.batch_size, self.n_groups, self.n_inputs)
+        if tuple(x.shape) != expected:
             raise ValueError(
-                f"x must have shape [{expected[0]}, {expected[1]}, n_inputs], got {list(x.shape)}"
+                f"x must have shape [B, G, n_inputs] = {list(expected)}, got {list(x.shape)}"
             )
         if not all_finite(x):
             raise ValueError("x (the predictor's input) must be finite; got NaN or inf")

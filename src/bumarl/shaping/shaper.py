@@ -36,7 +36,7 @@ from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.checks import all_finite
-from bumarl.config import param
+from bumarl.config import param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
 from bumarl.shaping.functional import _utility_kernel, kl_quadrature
@@ -108,6 +108,7 @@ class RewardShaper:
         interests_enabled: Tensor | None = None,
         compile: bool = False,
     ) -> None:
+        validate(config)
         self.config = config
         self.batch_size, self.n_groups, self.n_targets = batch_size, len(self_index), n_targets
         kw = {"dtype": dtype, "device": device}
@@ -143,11 +144,14 @@ class RewardShaper:
             active: ``[B]`` bool, False for trials whose episode has ended (their interests and
                 ``beta`` are left as they are). None: all active.
         """
-        self._active = (
-            torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
-            if active is None
-            else active
-        )
+        if active is None:
+            active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
+        elif active.shape != (self.batch_size,) or active.dtype != torch.bool:
+            raise ValueError(
+                f"active must be a bool tensor of shape [{self.batch_size}] (one per trial), "
+                f"got {active.dtype} of shape {list(active.shape)}"
+            )
+        self._active = active
         out, out_old = self.predictor.predict_outputs(x)
         est = self.interests
         utility, bonus, zeta, current, self.bonus.beta, est.mean, est.cov, est.t = self._tail(
