@@ -60,7 +60,7 @@ from torch import Tensor
 from bumarl.allocator import retain_freed_memory
 from bumarl.analysis.stats import mean_ci
 from bumarl.config import from_dict
-from bumarl.dynamics.data import Split
+from bumarl.dynamics.data import DataFileError, Split, check_cached
 from bumarl.dynamics.meta import MetaObjective
 from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
 from bumarl.experiments.meta import (
@@ -101,8 +101,8 @@ def experiment_config(
         "n_transitions": args.n_transitions,
         "methods": MO_METHODS,
     }
-    # from_dict validates every field against its declared range (ConfigError is a ValueError).
-    # from_dict coerces the value (ConfigError for one that is no number).
+    # from_dict coerces the value and checks it against the field's range (ConfigError, a
+    # ValueError, naming both).
     if sep and key == "H":
         cfg = from_dict(MetaLongtermConfig, {**common, "horizons": (value,)})
         return MetaLongtermExperiment(), cfg
@@ -383,6 +383,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             experiment_config(label, args)
         except ValueError as e:  # a ConfigError names the field and its allowed range
             p.error(f"--setting {label}: {e}")
+    try:  # a broken cached data file: its message, not a traceback from inside the run
+        check_cached(args.data, seed=args.data_seed, n_transitions=args.n_transitions)
+    except DataFileError as e:
+        p.error(str(e))
     return args
 
 

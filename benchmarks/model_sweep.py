@@ -88,14 +88,13 @@ from torch import Tensor
 
 from _common import add_allocator_option, apply_allocator
 from bumarl.dynamics.data import (
-    LAYOUTS,
     LUNAR_N,
     Episode,
     Split,
     Transitions,
     cache_dir,
     cached_sizes,
-    load,
+    load_cached,
     split_by_episode,
 )
 from bumarl.dynamics.meta import weighted_objective
@@ -117,7 +116,7 @@ def cached_lunar(n: int, seed: int) -> tuple[Transitions, Path] | None:
     if not sizes:
         return None
     size = min(sizes)
-    data = load(sizes[size], layout=LAYOUTS["lunar"], n_transitions=size)["lander"]
+    data = load_cached("lunar", sizes[size], size)["lander"]
     return (data if size == n else data.select(slice(0, n))), sizes[size]
 
 

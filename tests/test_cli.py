@@ -73,7 +73,7 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
         ),
         (
             ["run", "meta-weighted", "--set", "w_wm=nan"],
-            "w_wm: NaN is not allowed; allowed: >= 0.0 and <= 1.0",
+            "w_wm=(nan,): NaN is not allowed; allowed: >= 0.0 and <= 1.0",
         ),
         (
             ["run", "meta-longterm", "--set", "horizons=1,0"],
@@ -144,7 +144,7 @@ def test_broken_data_file_exits_2_and_is_left_alone(tmp_path, capsys):
     path.write_bytes(b"not an npz")
     assert main(["data", "lunar", "--n", "300", "--cache", str(cache)]) == 2
     err = capsys.readouterr().err
-    assert f"cannot read data file {path}" in err and "--regenerate" in err
+    assert f"data file {path} is not a readable .npz archive" in err and "--regenerate" in err
     assert "Traceback" not in err
     assert path.read_bytes() == b"not an npz"
 
@@ -157,7 +157,7 @@ def test_run_on_a_broken_data_file_exits_2_before_writing(tmp_path, capsys, monk
     out = tmp_path / "run"
     argv = ["run", "meta-longterm", "--preset", "quick", "--set", "n_transitions=300"]
     assert main([*argv, "--out", str(out)]) == 2
-    assert f"cannot read data file {path}" in capsys.readouterr().err
+    assert f"data file {path} is not a readable .npz archive" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -55,7 +55,7 @@ def test_strings_from_the_command_line_are_coerced():
             {"inner": {"lrr": 1.0}},
             r"unknown key 'inner\.lrr' in Inner \(did you mean 'inner\.lr'\?\)",
         ),
-        ({"inner": {"lr": "nan"}}, r"inner\.lr: NaN is not allowed"),
+        ({"inner": {"lr": "nan"}}, r"inner\.lr=nan: NaN is not allowed; allowed: > 0\.0"),
     ],
 )
 def test_bad_values_name_the_key_and_what_is_allowed(data, message):
@@ -80,11 +80,20 @@ def test_override_syntax_errors():
         parse_overrides(["novalue"])
 
 
+@dataclass(frozen=True)
+class Unbounded:
+    x: float = param(0.0, "any number")
+
+
 def test_validate_rejects_nan_given_directly():
     from bumarl.config import validate
 
     with pytest.raises(ConfigError, match=r"inner\.lr=nan: NaN is not allowed; allowed: > 0\.0"):
         validate(Outer(inner=Inner(lr=float("nan"))))
+    with pytest.raises(ConfigError, match=r"^x=nan: NaN is not allowed; allowed: any number$"):
+        validate(Unbounded(x=float("nan")))
+    with pytest.raises(ConfigError, match=r"^x=nan: NaN is not allowed; allowed: any number$"):
+        from_dict(Unbounded, {"x": "nan"})
 
 
 def _components():
@@ -137,8 +146,7 @@ def _components():
     ]
 
 
-@pytest.mark.parametrize("case", range(8))
-def test_components_validate_configs_given_directly(case):
-    build, message = _components()[case]
+@pytest.mark.parametrize(("build", "message"), _components())
+def test_components_validate_configs_given_directly(build, message):
     with pytest.raises(ConfigError, match=message):
         build()

@@ -102,7 +102,10 @@ def test_setting_parsing(bench: ModuleType) -> None:
         ("w_wm=2", "--setting w_wm=2: w_wm=(2.0,) is out of range; allowed: >= 0.0 and <= 1.0"),
         ("H=0", "--setting H=0: horizons=(0,) is out of range; allowed: >= 1"),
         ("H=ten", "--setting H=ten: horizons: expected an integer, got 'ten'"),
-        ("w_wm=nan", "--setting w_wm=nan: w_wm: NaN is not allowed; allowed: >= 0.0 and <= 1.0"),
+        (
+            "w_wm=nan",
+            "--setting w_wm=nan: w_wm=(nan,): NaN is not allowed; allowed: >= 0.0 and <= 1.0",
+        ),
         ("alpha=0.5", "is neither H=<int> nor w_wm=<float>"),
     ],
 )
@@ -133,3 +136,19 @@ def test_batched_grid_equals_separate_fixed_alpha_runs(bench: ModuleType, cache:
         single = ModelTrainer(train, objective, replace(config, alpha=alpha), n_trials=2, seed=5)
         single.train(EPOCHS)
         torch.testing.assert_close(scores[s], single.evaluate(objective), rtol=1e-4, atol=1e-5)
+
+
+def test_broken_cached_data_file_exits_2(
+    bench: ModuleType,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+) -> None:
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path))
+    path = tmp_path / "data" / "tag-seed0-n500.npz"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"half a file")
+    with pytest.raises(SystemExit) as done:
+        bench.parse_args(["--data", "tag", "--n-transitions", "500"])
+    assert done.value.code == 2
+    assert f"data file {path} is not a readable .npz archive" in capsys.readouterr().err

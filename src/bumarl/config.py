@@ -63,7 +63,7 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
-def _allowed(meta: Mapping[str, Any]) -> str:
+def _allowed(meta: Mapping[str, Any], unbounded: str = "any value of its type") -> str:
     if meta.get("choices") is not None:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
     parts = []
@@ -71,7 +71,7 @@ def _allowed(meta: Mapping[str, Any]) -> str:
         parts.append(f"{'>' if meta['low_open'] else '>='} {meta['low']}")
     if meta.get("high") is not None:
         parts.append(f"{'<' if meta['high_open'] else '<='} {meta['high']}")
-    return " and ".join(parts) if parts else "any value of its type"
+    return " and ".join(parts) if parts else unbounded
 
 
 def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any, str]]:
@@ -94,9 +94,9 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, key: str, allowed: str = "a number") -> Any:
-    """Convert ``value`` (possibly a string from the command line) to the field type ``tp``;
-    ``allowed`` describes the field's range for the message on NaN."""
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` (possibly a string from the command line) to the field type ``tp``
+    (NaN passes: :func:`validate` rejects it with the field's range)."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
@@ -108,7 +108,7 @@ def _coerce(value: Any, tp: Any, key: str, allowed: str = "a number") -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, key, allowed)
+                return _coerce(value, a, key)
             except ConfigError as e:
                 errors.append(str(e))
         raise ConfigError(errors[0] if errors else f"{key}: invalid value {value!r}")
@@ -119,7 +119,7 @@ def _coerce(value: Any, tp: Any, key: str, allowed: str = "a number") -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         elem = args[0] if args else Any
-        return tuple(_coerce(v, elem, key, allowed) for v in value)
+        return tuple(_coerce(v, elem, key) for v in value)
     if tp is Any:
         return value
     if tp is bool:
@@ -145,12 +145,9 @@ def _coerce(value: Any, tp: Any, key: str, allowed: str = "a number") -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
         try:
-            out = float(value)
+            return float(value)
         except (TypeError, ValueError):
             raise ConfigError(f"{key}: expected a number, got {value!r}") from None
-        if math.isnan(out):
-            raise ConfigError(f"{key}: NaN is not allowed; allowed: {allowed}")
-        return out
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
@@ -168,7 +165,8 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         if not isinstance(v, int | float) or isinstance(v, bool):
             continue
         if math.isnan(v):
-            raise ConfigError(f"{key}={value!r}: NaN is not allowed; allowed: {_allowed(meta)}")
+            allowed = _allowed(meta, unbounded="any number")
+            raise ConfigError(f"{key}={value!r}: NaN is not allowed; allowed: {allowed}")
         low, high = meta.get("low"), meta.get("high")
         bad_low = low is not None and (v <= low if meta["low_open"] else v < low)
         bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
@@ -209,10 +207,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
         if dataclasses.is_dataclass(tp):
             kwargs[k] = from_dict(typing.cast(type, tp), v, prefix + k + ".")
         else:
-            allowed = _allowed(fields[k].metadata)
-            kwargs[k] = _coerce(
-                v, tp, prefix + k, allowed.replace("any value of its type", "a number")
-            )
+            kwargs[k] = _coerce(v, tp, prefix + k)
     cfg = cls(**kwargs)
     validate(cfg, prefix)
     return cfg

@@ -344,21 +344,43 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     full = _write(tmp_path / "full.npz", **good)
     cut = tmp_path / "cut.npz"
     cut.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+    corrupt = tmp_path / "corrupt.npz"  # intact zip directory, damaged compressed data
+    raw = bytearray(full.read_bytes())
+    raw[100:400] = bytes(300)
+    corrupt.write_bytes(bytes(raw))
     noise = tmp_path / "noise.npz"
     noise.write_bytes(np.random.default_rng(0).bytes(4096))
     pickled = tmp_path / "pickled.npz"
     np.savez(pickled, **{**good, "lander/obs": np.array([{"a": 1}], dtype=object)})
+    npy = tmp_path / "array.npz"
+    with npy.open("wb") as fh:
+        np.save(fh, good["lander/obs"])
+    text = tmp_path / "text.npz"
+    text.write_text("obs,act\n1,2\n")
+    nan = good["lander/next_obs"].copy()
+    nan[3, 1] = np.nan
     return {
         "missing": (tmp_path / "absent.npz", "does not exist"),
-        "truncated": (cut, "cannot read data file"),
-        "not a zip": (noise, "cannot read data file"),
+        "folder": (tmp_path, "is not a file"),
+        "npy": (npy, "is not a readable .npz archive"),
+        "text": (text, "is not a readable .npz archive"),
+        "corrupt": (corrupt, "cannot read data file"),
+        "nan": (
+            _write(tmp_path / "nan.npz", **{**good, "lander/next_obs": nan}),
+            "'next_obs' holds NaN or inf; expected finite values",
+        ),
+        "truncated": (cut, "is not a readable .npz archive (truncated, or not a zip file)"),
+        "not a zip": (noise, "is not a readable .npz archive"),
         "pickled": (pickled, "cannot read data file"),
         "empty": (_write(tmp_path / "empty.npz"), "holds no arrays"),
         "no field": (
             _write(tmp_path / "nofield.npz", **{k: v for k, v in good.items() if "step" not in k}),
             "holds the arrays ['act', 'episode', 'next_obs', 'obs']",
         ),
-        "no agent": (_write(tmp_path / "noagent.npz", obs=good["lander/obs"]), "holds the arrays"),
+        "no agent": (
+            _write(tmp_path / "noagent.npz", obs=good["lander/obs"]),
+            "holds the arrays ['obs'] without an agent's name",
+        ),
         "rows": (
             _write(tmp_path / "rows.npz", **{**good, "lander/step": good["lander/step"][:-1]}),
             "differ in rows",
@@ -384,6 +406,11 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     "case",
     [
         "missing",
+        "folder",
+        "npy",
+        "text",
+        "corrupt",
+        "nan",
         "truncated",
         "not a zip",
         "pickled",
@@ -404,11 +431,9 @@ def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) ->
     assert isinstance(err.value, ValueError)
 
 
-def test_load_checks_agents_widths_and_rows_when_given(tmp_path: Path) -> None:
+def test_load_checks_agents_and_widths_against_a_layout(tmp_path: Path) -> None:
     path = _write(tmp_path / "x.npz", **_arrays(_toy([4, 3], obs_dim=8)))
-    assert len(load(path, layout=LAYOUTS["lunar"], n_transitions=7)["lander"]) == 7
-    with pytest.raises(DataFileError, match=r"has 7 transitions; expected 9"):
-        load(path, layout=LAYOUTS["lunar"], n_transitions=9)
+    assert len(load(path, layout=LAYOUTS["lunar"])["lander"]) == 7
     with pytest.raises(DataFileError, match=r"holds the agents \['lander'\]; expected \['adv"):
         load(path, layout=LAYOUTS["tag"])
     narrow = _write(tmp_path / "narrow.npz", **_arrays(_toy([4, 3], obs_dim=3)))
@@ -442,6 +467,27 @@ def test_dataset_reports_a_broken_cache_file_and_regenerate_rebuilds_it(tmp_path
         len(dataset("lunar", n_transitions=300, cache=tmp_path, regenerate=True)["lander"]) == 300
     )
     D.check_cached("lunar", n_transitions=300, cache=tmp_path)
+
+
+def test_a_recording_in_the_cache_is_read_under_its_own_size(tmp_path: Path) -> None:
+    """What bumarl record writes (save of one "lander" set) replaces the generated data when it
+    is named by its size; under another size the message says to rename it, not to rebuild it."""
+    recording = {"lander": _toy([60, 65], obs_dim=8)}  # 125 rows, lunar's widths
+    wrong = D.dataset_path("lunar", seed=0, n_transitions=None, cache=tmp_path)  # -n70394
+    wrong.parent.mkdir(parents=True)
+    save(wrong, recording)
+    before = wrong.read_bytes()
+    with pytest.raises(DataFileError, match=r"holds \[125\] transitions per agent") as err:
+        dataset("lunar", cache=tmp_path)
+    message = str(err.value)
+    assert "rename it to lunar-seed<S>-n125.npz and pass --set n_transitions=125" in message
+    assert "--regenerate" not in message and "delete" not in message
+    assert wrong.read_bytes() == before
+    right = D.dataset_path("lunar", seed=0, n_transitions=125, cache=tmp_path)
+    wrong.rename(right)
+    _assert_equal(
+        dataset("lunar", n_transitions=125, cache=tmp_path)["lander"], recording["lander"]
+    )
 
 
 # ----------------------------------------------------------------------------- recorder

@@ -310,8 +310,9 @@ class DataFileError(ValueError):
     file and what was expected."""
 
 
-FIELD_DIMS = {"obs": 2, "act": 2, "next_obs": 2, "episode": 1, "step": 1}
-"""The arrays :func:`save` writes per data set, with their number of dimensions."""
+FIELD_DIMS = {f.name: 1 if f.name in ("episode", "step") else 2 for f in fields(Transitions)}
+"""The arrays :func:`save` writes per data set (the fields of :class:`Transitions`), with their
+number of dimensions."""
 
 LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
     "lunar": {"lander": (8, 2)},
@@ -322,29 +323,29 @@ LAYOUTS: dict[str, dict[str, tuple[int, int]]] = {
 }
 """``(obs_dim, act_dim)`` of every agent's data set, per data set name."""
 
+_EXPECTED = (
+    "a compressed .npz written by bumarl (arrays '<agent>/" + "', '<agent>/".join(FIELD_DIMS) + "')"
+)
 
-def load(
-    path: Path,
-    *,
-    layout: dict[str, tuple[int, int]] | None = None,
-    n_transitions: int | None = None,
-) -> dict[str, Transitions]:
+
+def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dict[str, Transitions]:
     """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked.
 
     Raises :class:`DataFileError`, naming the file, when it is missing or cannot be read (not a
-    ``.npz``, truncated, holding pickled objects), when an agent lacks one of the arrays of
-    :data:`FIELD_DIMS` or they differ in rows or shape, or, where given, when the agents and
-    their ``(obs_dim, act_dim)`` differ from ``layout`` (see :data:`LAYOUTS`) or an agent's
-    rows from ``n_transitions``.
+    ``.npz`` archive, truncated, holding pickled objects), when an agent lacks one of the arrays
+    of :data:`FIELD_DIMS`, they differ in rows or shape or hold NaN or inf, or, with
+    ``layout`` (see :data:`LAYOUTS`), when the agents or their ``(obs_dim, act_dim)`` differ.
     """
     path = Path(path)
     if not path.is_file():
-        raise DataFileError(f"data file {path} does not exist")
-    expected = (
-        "a compressed .npz written by bumarl (arrays '<agent>/"
-        + "', '<agent>/".join(FIELD_DIMS)
-        + "')"
-    )
+        raise DataFileError(
+            f"data file {path} " + ("is not a file" if path.exists() else "does not exist")
+        )
+    if not zipfile.is_zipfile(path):  # np.load would read a .npy or a pickle as something else
+        raise DataFileError(
+            f"data file {path} is not a readable .npz archive (truncated, or not a zip file); "
+            f"expected {_EXPECTED}"
+        )
     grouped: dict[str, dict[str, np.ndarray]] = {}
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -353,47 +354,47 @@ def load(
                 grouped.setdefault(name, {})[field] = npz[key]
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise DataFileError(
-            f"cannot read data file {path} ({type(e).__name__}: {e}); expected {expected}"
+            f"cannot read data file {path} ({type(e).__name__}: {e}); expected {_EXPECTED}"
         ) from None
     if not grouped:
-        raise DataFileError(f"data file {path} holds no arrays; expected {expected}")
+        raise DataFileError(f"data file {path} holds no arrays; expected {_EXPECTED}")
     for name, arrays in grouped.items():
-        _check_arrays(path, name, arrays, expected)
+        if not name:
+            raise DataFileError(
+                f"data file {path} holds the arrays {sorted(arrays)} without an agent's name; "
+                f"expected {_EXPECTED}"
+            )
+        _check_arrays(f"data file {path}, agent {name!r}", arrays)
     if layout is not None:
         if set(grouped) != set(layout):
             raise DataFileError(
                 f"data file {path} holds the agents {sorted(grouped)}; expected {sorted(layout)}"
             )
-        for name, (obs_dim, act_dim) in layout.items():
+        for name, dims in layout.items():
             got = (grouped[name]["obs"].shape[1], grouped[name]["act"].shape[1])
-            if got != (obs_dim, act_dim):
+            if got != dims:
                 raise DataFileError(
                     f"data file {path}: agent {name!r} has (obs_dim, act_dim) = {got}; "
-                    f"expected {(obs_dim, act_dim)}"
-                )
-    if n_transitions is not None:
-        for name, arrays in grouped.items():
-            if len(arrays["obs"]) != n_transitions:
-                raise DataFileError(
-                    f"data file {path}: agent {name!r} has {len(arrays['obs'])} transitions; "
-                    f"expected {n_transitions} (the n in its name)"
+                    f"expected {dims}"
                 )
     return {name: Transitions(**arrays) for name, arrays in grouped.items()}
 
 
-def _check_arrays(path: Path, name: str, arrays: dict[str, np.ndarray], expected: str) -> None:
-    """The arrays of one agent: every field, of its number of dimensions, numeric, rows alike."""
-    where = f"data file {path}, agent {name!r}"
-    if not name or set(arrays) != set(FIELD_DIMS):
-        raise DataFileError(f"{where} holds the arrays {sorted(arrays)}; expected {expected}")
+def _check_arrays(where: str, arrays: dict[str, np.ndarray]) -> None:
+    """One agent's arrays: every field, of its number of dimensions and kind, rows alike, and
+    finite states and actions (a NaN would otherwise surface deep inside training)."""
+    if set(arrays) != set(FIELD_DIMS):
+        raise DataFileError(f"{where} holds the arrays {sorted(arrays)}; expected {_EXPECTED}")
     for field, ndim in FIELD_DIMS.items():
         a = arrays[field]
-        kind = "i" if ndim == 1 else "f"
-        if a.ndim != ndim or a.dtype.kind not in (kind, "u" if kind == "i" else kind):
+        kinds, kind_name = ("iu", "integer") if ndim == 1 else ("f", "float")
+        if a.ndim != ndim or a.dtype.kind not in kinds:
             raise DataFileError(
                 f"{where}: '{field}' has shape {a.shape} and dtype {a.dtype}; expected a "
-                f"{ndim}-dimensional {'integer' if kind == 'i' else 'float'} array"
+                f"{ndim}-dimensional {kind_name} array"
             )
+        if ndim == 2 and not np.isfinite(a).all():
+            raise DataFileError(f"{where}: '{field}' holds NaN or inf; expected finite values")
     if arrays["next_obs"].shape != arrays["obs"].shape:
         raise DataFileError(
             f"{where}: 'next_obs' has shape {arrays['next_obs'].shape}; expected that of 'obs', "
@@ -479,15 +480,25 @@ def check_cached(
 
 
 def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transitions]:
-    """:func:`load` of a cache file of data set ``name``, checked against its layout; an error
-    says how to rebuild the file."""
+    """:func:`load` of the cache file of data set ``name`` with ``n_transitions`` rows per agent,
+    checked against its layout and row count; an error says how to mend the file."""
     try:
-        return load(path, layout=LAYOUTS[name], n_transitions=n_transitions)
+        data = load(path, layout=LAYOUTS[name])
     except DataFileError as e:
         raise DataFileError(
             f"{e}. Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed), "
             "or delete the file"
         ) from None
+    rows = {len(t) for t in data.values()}
+    if rows != {n_transitions}:
+        # Likely a recording (bumarl record) put in the cache: its own size, not to be rebuilt.
+        k = min(rows)
+        raise DataFileError(
+            f"data file {path} holds {sorted(rows)} transitions per agent, not the "
+            f"{n_transitions} its name says; if that is its size, rename it to "
+            f"{name}-seed<S>-n{k}.npz and pass --set n_transitions={k} (bumarl data: --n {k})"
+        )
+    return data
 
 
 # ----------------------------------------------------------------------------- split, windows

@@ -3,7 +3,10 @@
 The dissertation's lunar data were collected by a human expert (§3.5.1.1); the shipped data
 come from an imperfect heuristic operator instead (:func:`bumarl.dynamics.data.generate_lunar`).
 This recorder lets a person collect their own, in the format of :func:`bumarl.dynamics.data.save`
-(one data set, ``"lander"``), so that it can replace the generated one.
+(one data set, ``"lander"``), so that it can replace the generated one: saved as
+``{cache}/data/lunar-seed{S}-n{K}.npz`` (:func:`bumarl.dynamics.data.dataset_path`), ``K`` its
+number of transitions, it is what a run with ``--set data_seed=S --set n_transitions=K`` reads
+(the row count is checked against the name).
 
 Keys: up arrow = main engine (full throttle), left / right arrow = left / right side engine
 (push the lander left / right and turn it), Escape or closing the window = stop.
