@@ -161,6 +161,24 @@ def test_run_on_a_broken_data_file_exits_2_before_writing(tmp_path, capsys, monk
     assert not out.exists()
 
 
+def test_too_few_episodes_to_split_exits_2_before_writing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    argv = ["run", "meta-weighted", "--preset", "quick", "--set", "n_transitions=300"]
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "n_transitions=300 gives 2 lunar episode(s) for lander" in err
+    assert "needs at least 3: raise n_transitions" in err
+    assert not out.exists()
+
+
+def test_set_takes_several_pairs_and_repeats(capsys):
+    argv = ["config", "ball", "--set", "trials=3", "episodes=7", "--set", "seed=5"]
+    assert main(argv) == 0
+    shown = capsys.readouterr().out
+    assert all(line in shown for line in ("trials = 3", "episodes = 7", "seed = 5"))
+
+
 def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0

@@ -32,7 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("config", help="print an experiment's resolved config with help texts")
     c.add_argument("experiment")
     c.add_argument("--preset", default="quick")
-    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    c.add_argument(
+        "--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE"
+    )
 
     r = sub.add_parser("run", help="run an experiment and write the results contract")
     r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
@@ -47,10 +49,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--set",
         dest="overrides",
-        action="append",
+        action="extend",
+        nargs="+",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config field, e.g. --set shaper.interests.t_max=50 (repeatable)",
+        help="override config fields, e.g. --set shaper.interests.t_max=50 trials=4 (repeatable)",
     )
     r.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     r.add_argument(

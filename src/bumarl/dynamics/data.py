@@ -40,6 +40,8 @@ LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
 TAG_N = 30_000
 """Transitions per agent in the tag data set (§3.5.1.2)."""
+MIN_EPISODES = 3
+"""Episodes that :func:`split_by_episode` needs: one each for training, validation and test."""
 
 # Imperfections of the lunar operator (documented in generate_lunar). At 50 steps per second a
 # step is 20 ms. The heuristic is a pure feedback controller that cannot anticipate as a person
@@ -516,8 +518,8 @@ def split_by_episode(data: Transitions, seed: int = 0) -> Split:
     episode ids) are split alike.
     """
     ids = np.unique(data.episode)
-    if len(ids) < 3:
-        raise ValueError(f"need at least 3 episodes to split, got {len(ids)}")
+    if len(ids) < MIN_EPISODES:
+        raise ValueError(f"need at least {MIN_EPISODES} episodes to split, got {len(ids)}")
     ids = np.random.default_rng(seed).permutation(ids)
     n_train = min(round(0.7 * len(ids)), len(ids) - 2)
     n_val = min(max(round(0.7 * (len(ids) - n_train)), 1), len(ids) - n_train - 1)

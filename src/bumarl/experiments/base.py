@@ -128,7 +128,8 @@ def resolve_config(
     return from_dict(exp.config_class, merge(data, user))
 
 
-def _prepare_out(out: Path, force: bool) -> None:
+def _check_out(out: Path, force: bool) -> None:
+    """Raise RunError if ``out`` cannot take a new run (changes nothing)."""
     if out.exists() and not out.is_dir():
         raise RunError(f"--out {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
@@ -138,6 +139,12 @@ def _prepare_out(out: Path, force: bool) -> None:
             )
         if not (out / "config.yaml").is_file():
             raise RunError(f"--force refuses to clear {out}: it does not hold a bumarl run")
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    """An empty ``out`` for the run, after :func:`_check_out` (``force``: the old run's files
+    are removed)."""
+    if out.is_dir() and any(out.iterdir()):
         for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, ".elapsed_s"):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "figures", ignore_errors=True)
@@ -175,6 +182,7 @@ def run(
     exp: Experiment, preset: str, cfg: Any, out: Path, *, force: bool = False, progress: bool = True
 ) -> Path:
     """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
+    _check_out(out, force)
     _check_machine(exp, cfg)
     _prepare_out(out, force)
     write_config(out, exp, preset, cfg)
@@ -194,8 +202,9 @@ def resume(out: Path, *, progress: bool = True) -> Path:
 
 
 def _check_machine(exp: Experiment, cfg: Any) -> None:
-    """The experiment's machine-dependent checks (an optional ``check(cfg)``, e.g. that a GPU
-    it names exists), before anything is written or resumed."""
+    """The experiment's checks of what the config alone cannot tell (an optional
+    ``check(cfg)``, e.g. that a GPU it names exists or that its data can be split), before
+    anything is written or resumed."""
     check = getattr(exp, "check", None)
     if check is not None:
         check(cfg)

@@ -76,10 +76,10 @@ from bumarl.analysis.stats import Claim, spearman, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.config import ConfigError, param
 from bumarl.dynamics.data import (
+    MIN_EPISODES,
     DataFileError,
     Split,
     Transitions,
-    check_cached,
     dataset,
     split_by_episode,
     windows,
@@ -468,15 +468,24 @@ class _MetaExperiment(ABC):
         """The meta-objective of every model of the batch, on the data ``part``."""
 
     def check(self, cfg: Any) -> None:
-        """What the config alone cannot know: whether this machine has the device it names, and
-        that the cached data file the run would read, if there is one, is intact
-        (:class:`~bumarl.dynamics.data.DataFileError` otherwise)."""
+        """What the config alone cannot know, before the run writes anything: whether this
+        machine has the device it names, and whether the data set can be read (a cached file
+        must be intact, :class:`~bumarl.dynamics.data.DataFileError`) and split by episode (at
+        least 3 episodes). A data set not yet cached is generated here, once."""
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
         try:
-            check_cached(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
+            data = dataset(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
         except DataFileError as e:
             raise RunError(str(e)) from None
+        for agent, part in data.items():
+            episodes = len(np.unique(part.episode))
+            if episodes < MIN_EPISODES:
+                raise RunError(
+                    f"n_transitions={len(part)} gives {episodes} {cfg.data} episode(s) for "
+                    f"{agent}; the split by episode needs at least {MIN_EPISODES}: raise "
+                    "n_transitions"
+                )
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
         """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.
