@@ -1,8 +1,10 @@
-"""The ``>>>`` examples in the package's docstrings run and give what they show."""
+"""The ``>>>`` examples in the docstrings and the README's python examples run as shown."""
 
 import doctest
 import importlib
 import pkgutil
+import re
+from pathlib import Path
 
 import pytest
 
@@ -16,3 +18,14 @@ def test_docstring_examples(name):
     module = importlib.import_module(name)
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_python_examples_run():
+    """Every ```python block of the README runs as written (each in a fresh namespace)."""
+    blocks = re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    assert blocks, "the README has no python example"
+    for code in blocks:
+        exec(compile(code, str(README), "exec"), {})
