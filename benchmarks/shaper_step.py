@@ -95,7 +95,7 @@ def time_steps(
         a = actions[k % steps]
         t0 = time.perf_counter()
         x = torch.cat([obs * 0.5, a / 5], -1)
-        shaper.shape(x, ~env.done)
+        shaper.shape(x, active=~env.done)
         t1 = time.perf_counter()
         shaper.update(r_prev, mask)
         t2 = time.perf_counter()

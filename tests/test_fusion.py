@@ -130,7 +130,7 @@ def _run(compile: bool, steps: int = 30) -> list[torch.Tensor]:
         actions = learner.act()
         active = ~env.done
         next_obs, reward, _ = env.step(actions)
-        out = shaper.shape(torch.cat([obs / 2, actions / 5], -1), active)
+        out = shaper.shape(torch.cat([obs / 2, actions / 5], -1), active=active)
         learner.update(out.utility, next_obs, env.terminated, active)
         shaper.update(r_prev, mask)
         r_prev = reward[:, None, :].expand(b, n, n)

@@ -430,8 +430,10 @@ def test_bad_update_input_names_the_argument() -> None:
     ok_m = torch.ones(B, G, N, dtype=torch.bool)
     with pytest.raises(ValueError, match="r_prev must have shape"):
         p.update(torch.zeros(B, G, N + 1, dtype=F64), ok_m)
-    with pytest.raises(ValueError, match="mask must have shape"):
-        p.update(ok_r, torch.ones(B, G, dtype=torch.bool))
+    expected = rf"mask must be a bool tensor of shape \[{B}, {G}, {N}\]"
+    for mask in (torch.ones(B, G, dtype=torch.bool), torch.ones(B, G, N)):
+        with pytest.raises(ValueError, match=expected):
+            p.update(ok_r, mask)
     bad = ok_r.clone()
     bad[0, 1, 2] = float("inf")
     with pytest.raises(ValueError, match=r"r_prev .* must be finite"):

@@ -83,11 +83,11 @@ def test_batch_equals_single_trials_stacked(backbone: str) -> None:
         if t == 15:
             for shaper in [batch, *singles]:
                 shaper.reset()
-        out = batch.shape(x, active)
+        out = batch.shape(x, active=active)
         batch.update(r, mask)
         refs = []
         for i, s in enumerate(singles):
-            refs.append(s.shape(x[i : i + 1], active[i : i + 1]))
+            refs.append(s.shape(x[i : i + 1], active=active[i : i + 1]))
             s.update(r[i : i + 1], mask[i : i + 1])
         for name, got, *parts in zip(ShapingOutput._fields, out, *refs, strict=True):
             torch.testing.assert_close(
@@ -122,7 +122,7 @@ def test_no_interests_ablation_gives_zeta_one() -> None:
     s = make(3, interests=False)
     s.reset()
     for x, r, mask, active in stream(3, 15, seed=3):
-        out = s.shape(x, active)
+        out = s.shape(x, active=active)
         s.update(r, mask)
         assert torch.equal(out.zeta, torch.ones(3, len(SELF), N))
         ref = random_effects_utility(
@@ -145,7 +145,7 @@ def test_utility_is_random_effects_plus_bonus_by_hand(interests: bool) -> None:
     beta = torch.zeros(b, len(SELF), dtype=F64)
     before = None
     for t, (x, r, mask, active) in enumerate(stream(b, 20, seed=4, dtype=F64)):
-        out = s.shape(x, active)
+        out = s.shape(x, active=active)
         pooled = random_effects_utility(
             out.mu.reshape(-1, N),
             out.sigma.reshape(-1, N),
@@ -215,7 +215,7 @@ def test_inactive_trials_keep_interests_beta_and_readout() -> None:
     assert float(beta[idle].abs().min()) > 0
     head = None
     for x, r, mask, _ in data[10:]:
-        s.shape(x, active)
+        s.shape(x, active=active)
         s.update(r, torch.ones_like(mask))
         head = s.predictor.head.clone() if head is None else head
     assert torch.equal(s.interests.mean[idle], mean[idle])
@@ -292,5 +292,57 @@ def test_bad_shape_input_names_the_argument(backbone: str) -> None:
         torch.ones(2, 1, dtype=torch.bool),
     ):
         with pytest.raises(ValueError, match=r"active must be a bool tensor of shape \[2\]"):
-            shaper.shape(x, active)
-    assert shaper.shape(x, torch.tensor([True, False])).utility.shape == (2, len(SELF))
+            shaper.shape(x, active=active)
+    assert shaper.shape(x, active=torch.tensor([True, False])).utility.shape == (2, len(SELF))
+
+
+# -- the one-call form of Alg. 1 lines 14-19 ----------------------------------------------------
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_one_call_equals_shape_then_update(backbone: str) -> None:
+    """``shape(x, r_prev, mask)`` computes exactly ``shape(x)`` followed by ``update``."""
+    one, two = make(3, backbone=backbone), make(3, backbone=backbone)
+    for t, (x, r, mask, active) in enumerate(stream(3, 25, seed=7)):
+        if t % 12 == 0:
+            one.reset()
+            two.reset()
+        got = one.shape(x, r, mask, active=active)
+        want = two.shape(x, active=active)
+        two.update(r, mask)
+        for name, a, b in zip(ShapingOutput._fields, got, want, strict=True):
+            assert torch.equal(a, b), f"{name} at step {t}"
+    assert torch.equal(one.predictor.head, two.predictor.head)
+    assert float(got.bonus.abs().max()) > 0  # it learned: the comparison is not of constants
+
+
+def test_one_call_without_mask_observes_every_reward() -> None:
+    one, two = make(2), make(2)
+    for shaper in (one, two):
+        shaper.reset()
+    for x, r, _, _ in stream(2, 6, seed=8):
+        got = one.shape(x, r)
+        want = two.shape(x)
+        two.update(r, torch.ones(r.shape, dtype=torch.bool))
+        assert torch.equal(got.utility, want.utility)
+    assert torch.equal(one.predictor.head, two.predictor.head)
+
+
+def test_one_call_bad_rewards_leave_the_shaper_as_it_was() -> None:
+    shaper = make(2)
+    shaper.reset()
+    x, r, mask, _ = next(stream(2, 1, seed=9))
+    shaper.shape(x, r, mask)
+    before = copy.deepcopy(shaper.state_dict())
+    nan_r = r.clone()
+    nan_r[1, 0, 2] = float("nan")
+    cases = [
+        ((x, r[:, :, :2], mask), r"r_prev must have shape \[2, 3, 3\]"),
+        ((x, nan_r, mask), r"r_prev .* must be finite"),
+        ((x, r, mask.float()), r"mask must be a bool tensor of shape \[2, 3, 3\]"),
+        ((x, None, mask), "mask was given without r_prev"),
+        ((x[:, :, :1], r, mask), r"x must have shape"),
+    ]
+    for args, message in cases:
+        with pytest.raises(ValueError, match=message):
+            shaper.shape(*args)
+        after = shaper.state_dict()
+        torch.testing.assert_close(after, before, rtol=0, atol=0, msg=message)

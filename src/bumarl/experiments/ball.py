@@ -266,7 +266,7 @@ class BallTrials:
                 active = active & ~bad
             r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
             exchange.publish(reward)  # r_t (line 8)
-            out = shaper.shape(x, active)  # lines 14-17
+            out = shaper.shape(x, active=active)  # lines 14-17
             learner.update(out.utility, next_obs, env.terminated, active)  # line 18
             shaper.update(r_prev, mask)  # line 19
             ret += reward * active[:, None]

@@ -378,6 +378,20 @@ class RewardPredictor:
         r = r_prev.reshape(-1, n).to(out.dtype)
         return _nll_kernel(r, mu, sigma, nu, mask.reshape(-1, n))
 
+    def check_rewards(self, r_prev: Tensor, mask: Tensor) -> None:
+        """Raise ValueError unless ``r_prev`` is finite ``[B, G, N]`` and ``mask`` bool of that
+        shape (what :meth:`update` accepts)."""
+        shape = [self.batch_size, self.n_groups, self.n_targets]
+        if list(r_prev.shape) != shape:
+            raise ValueError(f"r_prev must have shape {shape}, got {list(r_prev.shape)}")
+        if list(mask.shape) != shape or mask.dtype != torch.bool:
+            raise ValueError(
+                f"mask must be a bool tensor of shape {shape}, got {mask.dtype} of shape "
+                f"{list(mask.shape)}"
+            )
+        if not all_finite(r_prev):
+            raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
+
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
 
@@ -393,13 +407,8 @@ class RewardPredictor:
         Returns:
             The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
         """
+        self.check_rewards(r_prev, mask)
         shape = (self.batch_size, self.n_groups, self.n_targets)
-        if tuple(r_prev.shape) != shape:
-            raise ValueError(f"r_prev must have shape {list(shape)}, got {list(r_prev.shape)}")
-        if tuple(mask.shape) != shape:
-            raise ValueError(f"mask must have shape {list(shape)}, got {list(mask.shape)}")
-        if not all_finite(r_prev):
-            raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
         if (self._x_prev if self.reservoir is None else self._phi_prev) is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
         lr = self.config.lr

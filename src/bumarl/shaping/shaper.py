@@ -5,12 +5,15 @@ others communicate, never their states. A :class:`RewardShaper` serves ``G`` age
 a configuration (their parameters stay separate: every tensor has a ``[B, G]`` prefix), so that
 agents of one kind are advanced together; an agent in its own process is the case ``G = 1``.
 
-Per step::
+Per step, in one call or in two::
 
-    out = shaper.shape(x_t, active)          # lines 14-17: predict, bonus, interests, utility
+    out = shaper.shape(x_t, r_prev, mask)    # lines 14-19
+    out = shaper.shape(x_t, active=active)   # lines 14-17: predict, bonus, interests, utility
     shaper.update(r_prev, mask)              # line 19: learn from r~_{t-1} at x_{t-1}
 
-The learner then trains on ``out.utility`` (line 18); the environment's reward is only
+The two-call form is for rewards that arrive after the shaping step (an agent in its own
+process, a network exchange); both forms compute the same. The learner then trains on
+``out.utility`` (line 18); the environment's reward is only
 communicated, never used directly. As in Alg. 1, the reward of an episode's last step is not
 learned: the next episode starts from ``r~_{-1} = 0`` (lines 9-10), and a trial whose episode
 has ended is inactive, exactly as if it ran alone.
@@ -137,13 +140,34 @@ class RewardShaper:
         """Episode start (Alg. 1 line 3). Interests and ``beta`` persist across episodes."""
         self.predictor.reset()
 
-    def shape(self, x: Tensor, active: Tensor | None = None) -> ShapingOutput:
-        """Alg. 1 lines 14-17 at ``x_t [B, G, n_inputs]``.
+    def shape(
+        self,
+        x: Tensor,
+        r_prev: Tensor | None = None,
+        mask: Tensor | None = None,
+        *,
+        active: Tensor | None = None,
+    ) -> ShapingOutput:
+        """Alg. 1 lines 14-17 at ``x_t [B, G, n_inputs]``; with ``r_prev`` also line 19.
 
         Args:
+            r_prev: the rewards communicated for step t-1, ``[B, G, N]``. Given, the shaper then
+                learns from them as :meth:`update` would (Alg. 1 line 19, after lines 14-17);
+                None: only lines 14-17, and :meth:`update` is called when they arrive.
+            mask: ``[B, G, N]`` bool, True where a reward of ``r_prev`` was received; None: all
+                of them. Only with ``r_prev``.
             active: ``[B]`` bool, False for trials whose episode has ended (their interests and
                 ``beta`` are left as they are). None: all active.
+
+        Every argument is checked before anything advances, so a bad one leaves the shaper as
+        it was.
         """
+        if r_prev is not None:
+            if mask is None:
+                mask = torch.ones(r_prev.shape, dtype=torch.bool, device=r_prev.device)
+            self.predictor.check_rewards(r_prev, mask)
+        elif mask is not None:
+            raise ValueError("mask was given without r_prev: pass the rewards it masks")
         if active is None:
             active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
         elif active.shape != (self.batch_size,) or active.dtype != torch.bool:
@@ -151,8 +175,8 @@ class RewardShaper:
                 f"active must be a bool tensor of shape [{self.batch_size}] (one per trial), "
                 f"got {active.dtype} of shape {list(active.shape)}"
             )
+        out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
         self._active = active
-        out, out_old = self.predictor.predict_outputs(x)
         est = self.interests
         utility, bonus, zeta, current, self.bonus.beta, est.mean, est.cov, est.t = self._tail(
             out,
@@ -173,6 +197,9 @@ class RewardShaper:
                 "the utility is not finite: the reward predictor has diverged (its prediction "
                 "overflowed); lower shaper.predictor.lr"
             )
+        if r_prev is not None:
+            assert mask is not None
+            self.update(r_prev, mask)
         return ShapingOutput(utility, bonus, zeta, *current)
 
     def state_dict(self) -> dict[str, Any]:
