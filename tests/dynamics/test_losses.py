@@ -95,8 +95,14 @@ def test_meta_objectives() -> None:
         weighted_meta_objective(torch.tensor([2.0, 1.0]), torch.tensor([10.0, 3.0]), 1.0),
         torch.tensor([10.0, 3.0]),
     )
-    # eq. 3.18: mean over windows of NLL - min NLL: (3, 1, 2) -> (2, 0, 1) -> 1.
-    assert longterm_meta_objective(torch.tensor([3.0, 1.0, 2.0])).item() == pytest.approx(1.0)
+    # eq. 3.18: the mean NLL over the windows, not shifted by their minimum.
+    assert longterm_meta_objective(torch.tensor([3.0, 1.0, 2.0])).item() == pytest.approx(2.0)
+    # A model worse on every window scores worse, however flat its NLLs (with the per-model
+    # utopia shift (10, 10.5, 11) would score 0.5 and beat (0, 1, 2) at 1).
+    scores = longterm_meta_objective(torch.tensor([[0.0, 1.0, 2.0], [10.0, 10.5, 11.0]]))
+    torch.testing.assert_close(scores, torch.tensor([1.0, 10.5]))
+    with pytest.raises(ValueError, match="window_nll must have a non-empty last"):
+        longterm_meta_objective(torch.zeros(2, 0))
 
 
 @pytest.mark.parametrize("alpha", [-0.1, 1.5, math.nan])

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import Tensor
 
-from bumarl.dynamics.losses import mean_loss, utopia_shift
+from bumarl.dynamics.losses import utopia_shift
 from bumarl.dynamics.meta import (
     BetaMetaPolicy,
     MetaConfig,
@@ -237,15 +237,17 @@ def test_longterm_objective_with_h1_is_the_one_step_nll() -> None:
     rows = torch.arange(4) % 2
     got = longterm_objective((obs, act), horizon=1)(model, rows)
     step = [obs[rows, :, 0], act[rows, :, 0], obs[rows, :, 1]]
-    torch.testing.assert_close(got, mean_loss(utopia_shift(model.nll(*step))))
-    # The same transitions as a weighted objective with w_wm = 0 (per-trial data).
+    one_step = model.nll(*step)
+    torch.testing.assert_close(got, one_step.mean(-1))
+    # The same transitions as a weighted objective with w_wm = 0 (per-trial data), which is
+    # utopia-shifted (eq. 3.17 on L_mean): it is lower by each row's minimum NLL.
     flat = [obs[:, :, 0], act[:, :, 0], obs[:, :, 1]]
-    torch.testing.assert_close(got, weighted_objective(flat, 0.0)(model, rows))
+    torch.testing.assert_close(got - one_step.amin(-1), weighted_objective(flat, 0.0)(model, rows))
     # Chunking does not change the result; H = 3 uses the whole window.
     h3 = longterm_objective((obs, act), horizon=3)(model, rows)
     torch.testing.assert_close(h3, longterm_objective((obs, act), 3, chunk_size=3)(model, rows))
     window = [obs[rows, :, :4], act[rows, :, :3]]
-    torch.testing.assert_close(h3, mean_loss(utopia_shift(model.rollout_nll(*window))))
+    torch.testing.assert_close(h3, model.rollout_nll(*window).mean(-1))
     with pytest.raises(ValueError, match="horizon"):
         longterm_objective((obs, act), horizon=4)
 

@@ -11,9 +11,9 @@ leading shape, so that each model of a sweep has its own trade-off.
 - :func:`idmo_loss`: ``L_mean + alpha * L_worst`` (eq. 3.7).
 - :func:`spmo_loss`: ``max(L_mean, alpha * L_worst) + beta * (L_mean + alpha * L_worst)``
   (eq. 3.8).
-- :func:`weighted_meta_objective` (eq. 3.17) and :func:`longterm_meta_objective` (eq. 3.18,
-  the outer average over validation windows; the windows' NLLs come from
-  :meth:`bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`).
+- :func:`weighted_meta_objective` (eq. 3.17, on the utopia-shifted statistics) and
+  :func:`longterm_meta_objective` (eq. 3.18, the average NLL over validation windows, unshifted;
+  the windows' NLLs come from :meth:`bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`).
 
 ``alpha`` is restricted to [0, 1] as in §3.4.3 (at ``alpha >= 1`` SPMO degenerates to IDMO).
 NaN inputs raise ``ValueError`` naming the argument, so a diverged model fails loudly instead
@@ -202,10 +202,22 @@ def weighted_meta_objective(
 
 
 def longterm_meta_objective(window_nll: Tensor) -> Tensor:
-    """``(1/K) sum_k l^{(H,k)}`` over the last dimension of K window NLLs (eq. 3.18).
+    """``(1/K) sum_k NLL^{(H,k)}`` over the last dimension of K window NLLs (eq. 3.18, SPEC §2).
 
-    ``l^{(H,k)} = NLL^{(H,k)} - u`` as printed in eq. 3.18; ``u`` is read as the utopia point
-    of eq. 3.6 taken over the K windows (their minimum), the same shift as every other loss of
-    the chapter.
+    The mean NLL of the true state at step H: the long-term prediction accuracy that §3.5.3
+    names as the meta-objective. Eq. 3.18 prints ``l^{(H,k)} = NLL^{(H,k)} - u``; ``u`` is not
+    subtracted here, as in SPEC §2 ("score the NLL of the true state at step H; average"). A
+    ``u`` common to the compared models would only shift the objective and cancel in the
+    meta-gradient's ``dL``; read as the utopia point of eq. 3.6 (each model's own minimum over
+    the K windows) it would turn the objective into the windows' spread, ``mean - min``, which
+    ranks a model that is worse on every window above a better one whose NLLs vary more (NLLs
+    (10, 10.5, 11) score 0.5, (0, 1, 2) score 1), and so rewards inflated variances instead of
+    accuracy.
     """
-    return mean_loss(utopia_shift(window_nll))
+    if window_nll.dim() < 1 or window_nll.shape[-1] == 0:
+        raise ValueError(
+            "window_nll must have a non-empty last (window) dimension, got shape "
+            f"{tuple(window_nll.shape)}"
+        )
+    _reject_nan(window_nll=window_nll)
+    return window_nll.mean(dim=-1)

@@ -482,8 +482,8 @@ def longterm_objective(
 
     ``val_windows = (obs [K, L+1, obs_dim], act [K, L, act_dim])`` with ``L >= H`` (the first
     ``H`` steps of each window are used, so one set of windows serves every ``H``), or with a
-    leading per-trial dimension ``E``. Per row: ``(1/K) sum_k (NLL_k - u)``, ``u`` the minimum
-    over the K windows (:func:`~bumarl.dynamics.losses.longterm_meta_objective`); ``H = 1`` is the
+    leading per-trial dimension ``E``. Per row: ``(1/K) sum_k NLL_k``, not utopia-shifted
+    (:func:`~bumarl.dynamics.losses.longterm_meta_objective` says why); ``H = 1`` is the mean
     one-step NLL. Index reading as in
     :meth:`~bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`.
     """

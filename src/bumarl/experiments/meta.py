@@ -37,7 +37,7 @@ unit, at Ctrl-C and after each unit: a stopped or killed run resumes from the la
 Outputs (SPEC §6): ``epochs.csv`` (one row per model and epoch; besides the contract's columns,
 ``delta_meta``, the ``dL`` of eq. 3.13) and ``scores.csv`` (one row per model after training):
 ``alpha`` is the learned ``E[pi]``; ``test_meta`` the setting's meta-objective on the test split
-(eq. 3.17 or 3.18); ``test_mean`` / ``test_worst`` and ``train_mean`` / ``train_worst`` the
+(eq. 3.17, utopia-shifted, or eq. 3.18, the mean NLL at step H); ``test_mean`` / ``test_worst`` and ``train_mean`` / ``train_worst`` the
 utopia-shifted ``L_mean`` / ``L_worst`` (eq. 3.5-3.6) over the whole test / training split;
 ``test_nll_mean`` / ``test_nll_max`` the raw NLL's mean and maximum over the test split. Both
 kinds are kept because the utopia point is each model's own best sample, so shifted losses of
