@@ -87,6 +87,34 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             ["run", "meta-weighted", "--set", "tag.alpha=-0.1"],
             "tag.alpha=-0.1 is out of range; allowed: >= 0.0 and <= 1.0",
         ),
+        # Relations between fields, checked with the ranges (before anything is written).
+        (
+            ["run", "ball", "--set", "shaper.predictor.sigma_init=0.05"],
+            "shaper.predictor.sigma_init=0.05 must be > shaper.predictor.sigma_min=0.1",
+        ),
+        (
+            ["run", "ball", "--set", "shaper.predictor.nu_init=2.0005"],
+            "shaper.predictor.nu_init=2.0005 must be > 2 + shaper.predictor.nu_eps",
+        ),
+        (
+            ["run", "ball", "--set", "learner.min_scale=0.5"],
+            "learner.init_scale=0.4 must lie in [learner.min_scale, learner.max_scale] = "
+            "[0.5, 1.0]",
+        ),
+        (
+            ["run", "meta-longterm", "--set", "lunar.min_log_var=1"],
+            "lunar.min_log_var=1.0 must be < lunar.max_log_var=0.5",
+        ),
+        (
+            ["run", "ball", "--set", "shaper.bonus.alpha1=inf"],
+            "shaper.bonus.alpha1=inf must be finite",
+        ),
+        (["run", "meta-longterm", "--set", "horizons=10,1,10"], "horizons repeats 10; list each"),
+        (["run", "meta-weighted", "--set", "w_wm=0,0.5,0"], "w_wm repeats 0.0; list each"),
+        (
+            ["run", "meta-weighted", "--set", "methods=SPMO+MO,SPMO+MO"],
+            "methods repeats 'SPMO+MO'; list each",
+        ),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):

@@ -150,3 +150,60 @@ def _components():
 def test_components_validate_configs_given_directly(build, message):
     with pytest.raises(ConfigError, match=message):
         build()
+
+
+@dataclass(frozen=True)
+class Related:
+    low: float = param(0.0, "lower end")
+    high: float = param(1.0, "upper end")
+    dof: float = param(1.0, "inf allowed", low=0.0, low_open=True, allow_inf=True)
+    grid: tuple[float, ...] = param((0.0, 1.0), "settings")
+
+    def check_relations(self, prefix: str) -> None:
+        from bumarl.config import check_unique
+
+        if not self.low < self.high:
+            raise ConfigError(f"{prefix}low={self.low} must be < {prefix}high={self.high}")
+        check_unique(self, prefix, "grid")
+
+
+@dataclass(frozen=True)
+class HoldsRelated:
+    part: Related = param(Related(), "nested")
+
+
+def test_relations_are_checked_with_the_nested_key_names():
+    from bumarl.config import validate
+
+    with pytest.raises(ConfigError, match=r"^part\.low=2\.0 must be < part\.high=1\.0$"):
+        from_dict(HoldsRelated, {"part": {"low": 2.0}})
+    with pytest.raises(ConfigError, match=r"^low=1\.0 must be < high=1\.0$"):
+        validate(Related(low=1.0))
+    with pytest.raises(ConfigError, match=r"^part\.grid repeats 0\.5; list each value once$"):
+        from_dict(HoldsRelated, {"part": {"grid": "0.5,1,0.5"}})
+    assert from_dict(HoldsRelated, {"part": {"grid": "0.5,1"}}).part.grid == (0.5, 1.0)
+
+
+def test_infinity_only_where_the_field_allows_it():
+    with pytest.raises(ConfigError, match=r"^inner\.lr=inf must be finite; allowed: > 0\.0$"):
+        from_dict(Outer, {"inner": {"lr": "inf"}})
+    with pytest.raises(ConfigError, match=r"^low=-inf must be finite; allowed: any number$"):
+        from_dict(Related, {"low": "-inf"})
+    assert from_dict(Related, {"dof": "inf"}).dof == float("inf")
+
+
+def test_component_configs_check_their_relations_given_directly():
+    from bumarl.agents.actor_critic import ActorCriticConfig
+    from bumarl.config import validate
+    from bumarl.dynamics.trainer import TrainerConfig
+    from bumarl.shaping.predictor import PredictorConfig
+
+    for cfg, message in (
+        (PredictorConfig(sigma_init=0.1), r"sigma_init=0\.1 must be > sigma_min=0\.1"),
+        (PredictorConfig(nu_init=2.001), r"nu_init=2\.001 must be > 2 \+ nu_eps = 2\.001"),
+        (ActorCriticConfig(max_scale=0.3), r"init_scale=0\.4 must lie in \[min_scale, max_"),
+        (TrainerConfig(min_log_var=0.5), r"min_log_var=0\.5 must be < max_log_var=0\.5"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            validate(cfg)
+    validate(TrainerConfig(k_dof=float("inf")))  # t-Adam's inf is Adam

@@ -46,8 +46,12 @@ def param(
     low_open: bool = False,
     high_open: bool = False,
     choices: Sequence[Any] | None = None,
+    allow_inf: bool = False,
 ) -> Any:
-    """Declare a config field with its help text and allowed range (closed unless ``*_open``)."""
+    """Declare a config field with its help text and allowed range (closed unless ``*_open``).
+
+    Numbers must be finite unless ``allow_inf`` (a field for which infinity means something,
+    e.g. t-Adam's ``k_dof = inf``, which is Adam)."""
     meta = {
         "help": help,
         "low": low,
@@ -55,6 +59,7 @@ def param(
         "low_open": low_open,
         "high_open": high_open,
         "choices": tuple(choices) if choices is not None else None,
+        "allow_inf": allow_inf,
     }
     if dataclasses.is_dataclass(default) and not isinstance(default, type):
         return dataclasses.field(default_factory=lambda: default, metadata=meta)
@@ -167,6 +172,9 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         if math.isnan(v):
             allowed = _allowed(meta, unbounded="any number")
             raise ConfigError(f"{key}={value!r}: NaN is not allowed; allowed: {allowed}")
+        if math.isinf(v) and not meta.get("allow_inf", False):
+            allowed = _allowed(meta, unbounded="any number")
+            raise ConfigError(f"{key}={value!r} must be finite; allowed: {allowed}")
         low, high = meta.get("low"), meta.get("high")
         bad_low = low is not None and (v <= low if meta["low_open"] else v < low)
         bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
@@ -175,13 +183,31 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
 
 
 def validate(cfg: Any, prefix: str = "") -> None:
-    """Check every field of a (nested) config instance against its declared range."""
+    """Check every field of a (nested) config instance against its declared range, then the
+    relations between its fields: a config class may define ``check_relations(prefix)``, which
+    raises :class:`ConfigError` naming the keys (with ``prefix``) and what they must satisfy
+    (e.g. ``sigma_init > sigma_min``)."""
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         if dataclasses.is_dataclass(v):
             validate(v, prefix + f.name + ".")
         else:
             _check_range(v, f.metadata, prefix + f.name)
+    relations = getattr(cfg, "check_relations", None)
+    if relations is not None:
+        relations(prefix)
+
+
+def check_unique(cfg: Any, prefix: str, *names: str) -> None:
+    """Raise :class:`ConfigError` if a tuple field among ``names`` repeats a value: a list of
+    settings (conditions, methods, grid values) names each once, since a repeat would run a
+    second set of trials under the same label and pool them with the first."""
+    for name in names:
+        values = getattr(cfg, name)
+        repeated = sorted({v for v in values if values.count(v) > 1}, key=str)
+        if repeated:
+            shown = ", ".join(repr(v) for v in repeated)
+            raise ConfigError(f"{prefix}{name} repeats {shown}; list each value once")
 
 
 def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:

@@ -74,7 +74,7 @@ from torch import Tensor
 from bumarl.agents.base import check_input
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
 from bumarl.checks import all_finite
-from bumarl.config import param, validate
+from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.rng import TrialRNG
 
@@ -110,6 +110,14 @@ class ActorCriticConfig:
     max_scale: float = param(
         1.0, "upper bound of the policy scale, fraction of action_scale", low=0.0, low_open=True
     )
+
+    def check_relations(self, prefix: str) -> None:
+        """The initial scale must lie within the scale's bounds."""
+        if not self.min_scale <= self.init_scale <= self.max_scale:
+            raise ConfigError(
+                f"{prefix}init_scale={self.init_scale} must lie in [{prefix}min_scale, "
+                f"{prefix}max_scale] = [{self.min_scale}, {self.max_scale}]"
+            )
 
 
 class TrueOnlineTD(NamedTuple):
@@ -268,11 +276,6 @@ class ActorCritic:
             raise ValueError(f"action_scale must be positive and finite, got {action_scale!r}")
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold batch_size={batch_size} generators, got {len(rng)}")
-        if not config.min_scale <= config.init_scale <= config.max_scale:
-            raise ValueError(
-                f"init_scale={config.init_scale} must lie in [min_scale, max_scale] = "
-                f"[{config.min_scale}, {config.max_scale}]"
-            )
         kw: dict[str, Any] = {"dtype": dtype, "device": device}
         if obs_scale is None:
             obs_scale = torch.ones(obs_dim)

@@ -89,6 +89,7 @@ class MetaConfig:
         "t-Adam degrees of freedom per element of the meta-policy (inf = Adam)",
         low=0.0,
         low_open=True,
+        allow_inf=True,
     )
     n_alpha_samples: int = param(
         1,
@@ -463,6 +464,11 @@ def weighted_objective(
         raise ValueError("w_wm must be a float or a 1-d tensor with values in [0, 1]")
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
+        if w.dim() == 1 and int(rows.max()) >= len(w):
+            raise ValueError(
+                f"w_wm holds {len(w)} weights, one per trial, but trial {int(rows.max())} is "
+                "scored: pass a tensor [E] with one w_wm per trial"
+            )
         batch = [_row_data(t, rows, 2, model) for t in (obs, act, next_obs)]
         with torch.no_grad():
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from bumarl.checks import all_finite
-from bumarl.config import param, validate
+from bumarl.config import ConfigError, param, validate
 from bumarl.dynamics.losses import check_alpha, training_loss
 from bumarl.dynamics.meta import (
     BetaMetaPolicy,
@@ -71,11 +71,20 @@ class TrainerConfig:
         "t-Adam degrees of freedom per element of the model (inf = Adam)",
         low=0.0,
         low_open=True,
+        allow_inf=True,
     )
     hidden: tuple[int, ...] = param((100, 100, 100), "hidden widths of the model (§3.5.1)", low=1)
     min_log_var: float = param(-10.0, "initial soft lower bound of the normalised log-variance")
     max_log_var: float = param(0.5, "initial soft upper bound of the normalised log-variance")
     meta: MetaConfig = param(MetaConfig(), "meta-policy and twin meta-optimiser")
+
+    def check_relations(self, prefix: str) -> None:
+        """The log-variance's soft bounds must be ordered."""
+        if not self.min_log_var < self.max_log_var:
+            raise ConfigError(
+                f"{prefix}min_log_var={self.min_log_var} must be < {prefix}max_log_var="
+                f"{self.max_log_var}"
+            )
 
 
 @dataclass(frozen=True)
