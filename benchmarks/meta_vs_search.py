@@ -311,7 +311,9 @@ def summary_rows(result: dict[str, Any], loss: str) -> list[dict[str, Any]]:
     rows = []
     for name, values, run in entries:
         test = np.asarray(values["test"])
-        gap = test / reference - 1.0
+        # Relative to the grid's magnitude: eq. 3.18's mean NLL may be negative, and a positive
+        # gap must mean worse (higher) either way.
+        gap = (test - reference) / np.abs(reference)
         rows.append(
             {
                 "method": name,

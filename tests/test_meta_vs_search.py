@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -60,7 +61,7 @@ def test_main_tiny_budget(
         assert {row["method"]: row["cost"] for row in rows} == expected
         assert [row["method"] for row in rows] == list(expected)
         for row in rows:
-            assert row["test"][0] > 0 and row["wall_s"] >= 0
+            assert math.isfinite(row["test"][0]) and row["wall_s"] >= 0
         grid, tpe = r["grid"], r["tpe"]
         assert len(grid["test"]) == 11 and len(tpe["trials"][0]) == 11
         # Selection by validation, the oracle by test; the gap reference is the grid's pick.
@@ -152,3 +153,22 @@ def test_broken_cached_data_file_exits_2(
         bench.parse_args(["--data", "tag", "--n-transitions", "500"])
     assert done.value.code == 2
     assert f"data file {path} is not a readable .npz archive" in capsys.readouterr().err
+
+
+def test_gap_is_relative_to_the_grids_magnitude_and_positive_when_worse(bench: ModuleType) -> None:
+    """Eq. 3.18's mean NLL may be negative: a gap > 0 must still mean a higher (worse) value."""
+
+    def run(test: list[float], alpha: float = 0.5) -> dict:
+        return {"test": test, "alpha": [alpha] * len(test), "cost": 1, "wall_s": 0.0}
+
+    grid = {**run([-2.0, 4.0]), "selected": run([-2.0, 4.0]), "oracle": run([-2.0, 4.0])}
+    result = {
+        "grid": grid,
+        "tpe": {**run([-1.0, 2.0]), "selected": run([-1.0, 2.0])},
+        "mo": {name: run([-3.0, 5.0]) for name in bench.MO_ORDER},
+    }
+    rows = {r["method"]: r for r in bench.summary_rows(result, "spmo")}
+    # TPE: (-1 - -2) / 2 = +0.5 (worse) and (2 - 4) / 4 = -0.5 (better): mean 0.
+    assert rows["TPE SPMO (val-selected)"]["gap"][0] == pytest.approx(0.0)
+    # SPMO+MO: (-3 - -2) / 2 = -0.5 and (5 - 4) / 4 = +0.25: mean -0.125.
+    assert rows["SPMO+MO"]["gap"][0] == pytest.approx(-0.125)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from bumarl.analysis.tables import read_csv
 from bumarl.config import from_dict
@@ -69,21 +70,28 @@ def test_conditions_in_one_batch_equal_separate_batches():
 
 
 def _fake_tables(left_wins: bool, n_trials=8, n_eps=10):
+    """Tables in which the effects appear only where the claims look: the returns' edge in the
+    last 10 % of episodes (the opposite before), the lower scale and the team interests at the
+    final episode. Claims computed from other episodes come out the other way."""
     rng = np.random.default_rng(0)
     ep_rows, int_rows = [], []
     for cond in ("interests", "no-interests"):
         for t in range(n_trials):
             for e in range(n_eps):
+                last = e == n_eps - 1  # _cfg's last_fraction 0.1 of 10 episodes: the final one
                 edge = (1.0 if left_wins else -1.0) if cond == "interests" else 0.0
+                edge = edge if last else -edge
                 noise = rng.normal(0, 0.1)
                 for a in range(4):
                     sign = 1 if a < 2 else -1
-                    scale = (0.5 if (cond == "interests" and a < 2) else 2.0) + rng.normal(0, 0.01)
+                    lower = cond == "interests" and a < 2 and last
+                    scale = (0.5 if lower else 2.0) + rng.normal(0, 0.01)
                     ep_rows.append([cond, t, e, a, sign * (edge + noise), 50, 0.0, scale, 0])
                     for tgt in range(4):
                         team = (a < 2) == (tgt < 2)
                         z = 1.0 if a == tgt else (0.9 if team else -0.9)
-                        int_rows.append([cond, t, e, a, tgt, z if cond == "interests" else 0.0])
+                        known = cond == "interests" and last
+                        int_rows.append([cond, t, e, a, tgt, z if known or a == tgt else 0.0])
     as_table = lambda cols, rows: {  # noqa: E731
         c: np.array([r[i] for r in rows], dtype=object if i == 0 else float)
         for i, c in enumerate(cols)
@@ -93,8 +101,31 @@ def _fake_tables(left_wins: bool, n_trials=8, n_eps=10):
 
 def test_claims_follow_the_data():
     cfg = _cfg()
-    held = {c.id: c.holds for c in ball_claims(cfg, *_fake_tables(left_wins=True))}
-    assert held == {"C1": True, "C2": True, "C3": True, "C4": True}
+    episodes, interests = _fake_tables(left_wins=True)
+    claims = {c.id: c for c in ball_claims(cfg, episodes, interests)}
+    assert {k: c.holds for k, c in claims.items()} == {
+        "C1": True,
+        "C2": True,
+        "C3": True,
+        "C4": True,
+    }
+    # C1 pairs the teams' returns of each trial (they are exact negatives): a one-sample test
+    # of the per-trial left - right difference over the last episode, not Welch's.
+    final = (episodes["episode"] == 9) & (episodes["condition"] == "interests")
+    per_trial = {
+        team: np.array(
+            [
+                episodes["return"][
+                    final & np.isin(episodes["agent"], agents) & (episodes["trial"] == k)
+                ].mean()
+                for k in range(8)
+            ]
+        )
+        for team, agents in (("left", (0, 1)), ("right", (2, 3)))
+    }
+    diff = per_trial["left"] - per_trial["right"]
+    expected = scipy.stats.ttest_1samp(diff, 0.0, alternative="greater").pvalue
+    assert claims["C1"].value == pytest.approx(expected, rel=1e-9)
     claims = {c.id: c for c in ball_claims(cfg, *_fake_tables(left_wins=False))}
     assert not claims["C1"].holds and not claims["C4"].holds
     assert claims["C2"].value == 1.0 and claims["C3"].holds  # interests and scales unchanged
@@ -171,5 +202,9 @@ def test_non_finite_steps_can_be_dropped_and_counted():
     stats = trials.episode()
     assert stats["dropped_steps"].tolist() == [0, 1, 0]
     assert all(np.isfinite(v).all() for v in stats.values())
-    for key in ("return", "utility_return", "zeta"):  # the other trials are untouched
+    for key in ("return", "utility_return", "policy_scale", "zeta"):  # the others: untouched
         np.testing.assert_array_equal(stats[key][[0, 2]], clean[key][[0, 2]])
+    # Trial 1's policy scale is averaged over the 4 steps it counts, as its steps are; the scale
+    # hardly moves within an episode (summed over 5 steps and divided by 4 it read 25 % high).
+    assert stats["steps"][1] == 4
+    np.testing.assert_allclose(stats["policy_scale"][1], clean["policy_scale"][1], rtol=0.02)

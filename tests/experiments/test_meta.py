@@ -372,3 +372,75 @@ def test_cuda_without_a_gpu_is_refused_before_anything_is_written(
     assert main(["run", "meta-weighted", "--set", "device=cuda", "--out", str(out)]) == 2
     assert "device='cuda' but torch finds no GPU" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["--set", "data=tag", "--set", "n_transitions=400", "--set", "horizons=1,30"],
+            "adversary_0's validation split (100 transitions): no window of H=30 fits in its 4 "
+            "episode(s) (the longest has 25 transitions): lower the horizons or raise "
+            "n_transitions",
+        ),
+        (
+            ["--set", "data=tag", "--set", "n_transitions=75"],
+            "adversary_0's training split holds 25 transitions, fewer than one minibatch "
+            "(tag.batch_size=32)",
+        ),
+        (
+            ["--set", "n_transitions=1000", "--set", "lunar.batch_size=100000"],
+            "lander's training split holds 527 transitions, fewer than one minibatch "
+            "(lunar.batch_size=100000)",
+        ),
+        # The cut last episode is the whole test split: found before training, not after it.
+        (["--set", "n_transitions=641"], "lander's test split (5 transitions): no window of H=10"),
+    ],
+)
+def test_data_too_small_for_the_run_exits_2_before_writing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    out = tmp_path / "never"
+    assert main(["run", "meta-longterm", *args, "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_run_method_trains_on_train_selects_on_val_and_scores_on_test(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each stage of a method sees its own split: the models (and their normaliser) are fitted
+    on the training split, the meta-objective that learns alpha is the validation split's, and
+    ``test_*`` / ``train_*`` are scored on the test / training split."""
+    overrides = ["epochs=1", "trials=1", "n_transitions=1500"]
+    cfg = resolve_config(get_experiment("meta-longterm"), "quick", overrides=overrides)
+    split = meta.load_agents(cfg)["lander"]
+    seen: dict[str, list[int]] = {"objective": [], "trained": [], "scored": []}
+
+    def make_objective(part, device):
+        seen["objective"].append(id(part))
+        return longterm_objective(meta._windows(part, 1, device), 1)
+
+    real_trainer, real_stats = meta.ModelTrainer, meta.nll_statistics
+
+    def trainer(train_data, *args, **kwargs):
+        seen["trained"].append(len(train_data[0]))
+        return real_trainer(train_data, *args, **kwargs)
+
+    def statistics(data):
+        seen["scored"].append(len(data[0]))
+        return real_stats(data)
+
+    monkeypatch.setattr(meta, "ModelTrainer", trainer)
+    monkeypatch.setattr(meta, "nll_statistics", statistics)
+    rows: list[list] = []
+
+    class Rows:  # the epochs.csv appender's one method that run_method uses
+        extend = rows.extend
+
+    meta.run_method(cfg, "SPMO+MO", split, ["H=1"], make_objective, 0, Rows())  # type: ignore[arg-type]
+    assert len(rows) == 1  # one model, one epoch
+    assert seen["objective"] == [id(split.val), id(split.test)]
+    assert seen["trained"] == [len(split.train)]
+    assert seen["scored"] == [len(split.test), len(split.train)]
+    assert len({len(split.train), len(split.val), len(split.test)}) == 3  # the checks can tell

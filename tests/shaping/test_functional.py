@@ -26,6 +26,7 @@ from bumarl.shaping.functional import (
     correlation,
     correlation_update,
     exploration_bonus,
+    random_effects_tau2,
     random_effects_utility,
     student_t_kl,
     student_t_nll,
@@ -966,6 +967,25 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ),
         ("util zeta > 1", lambda: util(mu, sig, nu, put(z, 5.0)), r"\bzeta\b.*\[-1, 1\]"),
         ("util zeta < -1", lambda: util(mu, sig, nu, put(z, -1.5)), r"\bzeta\b.*\[-1, 1\]"),
+        (
+            "nll mask float",
+            lambda: nll(r, mu, sig, nu, torch.ones_like(r)),
+            r"\bmask must be a bool",
+        ),
+        ("tau2 v 1-d", lambda: random_effects_tau2(sig[0], mu[0]), r"\bv must have shape \[B, N\]"),
+        ("tau2 y wide", lambda: random_effects_tau2(sig, wide), r"\by must have shape"),
+        (
+            "tau2 v=0",
+            lambda: random_effects_tau2(put(sig, 0.0), mu),
+            r"\bv \(variances\) must be > 0",
+        ),
+        (
+            "tau2 v<0",
+            lambda: random_effects_tau2(put(sig, -1.0), mu),
+            r"\bv \(variances\) must be > 0",
+        ),
+        ("tau2 y nan", lambda: random_effects_tau2(sig, put(mu, math.nan)), r"\by must be finite"),
+        ("tau2 v inf", lambda: random_effects_tau2(put(sig, math.inf), mu), r"\bv must be finite"),
     ]
     return cases
 

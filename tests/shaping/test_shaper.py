@@ -136,15 +136,23 @@ def test_no_interests_ablation_gives_zeta_one() -> None:
 def test_utility_is_random_effects_plus_bonus_by_hand(interests: bool) -> None:
     """u = random_effects_utility(mu, sigma, nu, zeta) + bonus, and the bonus is eq. 2.3-2.5.
 
-    rho is recomputed with an explicit deep copy of the predictor taken before its latest
-    update, whose current prediction is eta_old's; beta is tracked here.
+    rho is recomputed against eta_old's prediction from readouts kept here: each trial's
+    readout before its latest update as an active trial (an inactive trial's updates are
+    empty and leave its eta_old alone); beta is tracked here.
     """
     b, alpha1, alpha2 = 4, 0.5, 0.9
     s = make(b, dtype=F64, interests=interests)
     s.reset()
     beta = torch.zeros(b, len(SELF), dtype=F64)
-    before = None
+    heads = None  # per trial, the readout before its latest update as an active trial
     for t, (x, r, mask, active) in enumerate(stream(b, 20, seed=4, dtype=F64)):
+        old = None
+        if heads is not None:
+            # eta_old's prediction at x: a copy of the predictor (same reservoir state) whose
+            # readout is replaced by the heads kept here, with no step recorded or pending.
+            ref = copy.deepcopy(s.predictor)
+            ref._params[-1], ref._pending, ref._last_step = heads.clone(), False, None
+            old = ref.predict(x)[0]
         out = s.shape(x, active=active)
         pooled = random_effects_utility(
             out.mu.reshape(-1, N),
@@ -153,10 +161,8 @@ def test_utility_is_random_effects_plus_bonus_by_hand(interests: bool) -> None:
             out.zeta.reshape(-1, N),
         ).reshape(b, len(SELF))
         torch.testing.assert_close(out.utility, pooled + out.bonus, rtol=0, atol=1e-12)
-        if before is None:
+        if old is None:
             old = (out.mu, out.sigma, out.nu)  # no update yet: eta_old = eta
-        else:
-            old = before.predict(x)[0]
         rho = student_t_kl(
             out.mu.reshape(-1, N),
             out.sigma.reshape(-1, N),
@@ -173,7 +179,9 @@ def test_utility_is_random_effects_plus_bonus_by_hand(interests: bool) -> None:
         torch.testing.assert_close(s.bonus.beta, beta, rtol=0, atol=1e-12)
         if t > 1:  # step 0 learns nothing, so rho_1 = 0
             assert float(rho.max()) > 0
-        before = copy.deepcopy(s.predictor)
+        head = s.predictor.head.clone()  # eta before this update
+        rows = active.repeat_interleave(len(SELF))[:, None, None]
+        heads = head if heads is None else torch.where(rows, head, heads)
         s.update(r, mask)
 
 
@@ -346,3 +354,32 @@ def test_one_call_bad_rewards_leave_the_shaper_as_it_was() -> None:
             shaper.shape(*args)
         after = shaper.state_dict()
         torch.testing.assert_close(after, before, rtol=0, atol=0, msg=message)
+
+
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_an_inactive_trial_is_as_if_it_had_not_been_called(backbone: str) -> None:
+    """Trial 1 of a batch ends its episode early and waits, inactive, for the others; the
+    single shaper of that trial is simply not called meanwhile. From the next episode on the
+    two agree: learning, ``beta`` and the bonus, whose ``eta_old`` is the parameters before the
+    trial's latest real update (not the empty updates of its idle steps)."""
+    b = 3
+    batch = make(b, dtype=F64, backbone=backbone)
+    singles = [make(1, dtype=F64, backbone=backbone) for _ in range(b)]
+    data = list(stream(b, 24, seed=10, dtype=F64))
+    for shaper in [batch, *singles]:
+        shaper.reset()
+    for t, (x, r, mask, _) in enumerate(data):
+        if t == 12:  # every trial's next episode
+            for shaper in [batch, *singles]:
+                shaper.reset()
+        active = torch.tensor([True, not 8 <= t < 12, True])
+        out = batch.shape(x, r, mask, active=active)
+        for i, single in enumerate(singles):
+            if not active[i]:
+                continue
+            got = single.shape(x[i : i + 1], r[i : i + 1], mask[i : i + 1])
+            for name, a, ref in zip(ShapingOutput._fields, out, got, strict=True):
+                torch.testing.assert_close(
+                    a[i : i + 1], ref, rtol=1e-12, atol=1e-12, msg=f"{name}, trial {i}, step {t}"
+                )
+    assert float(out.bonus[1].abs().min()) > 0  # the comparison is not of zeros

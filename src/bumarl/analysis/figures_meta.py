@@ -75,6 +75,12 @@ def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:
     return epochs["epoch"] >= n_epochs - last_epochs
 
 
+def final_epoch_count(epochs: Table, last_epochs: int) -> int:
+    """How many epochs :func:`final_rows` spans: ``last_epochs``, or every epoch of a shorter
+    run (the number that the claims and the figures' labels state)."""
+    return min(last_epochs, int(np.nanmax(epochs["epoch"])) + 1)
+
+
 def _weights(settings: list[str]) -> np.ndarray:
     return np.array([float(parse_setting(s)["w_wm"]) for s in settings])
 

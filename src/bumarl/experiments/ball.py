@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
 from bumarl.analysis import figures as figs
-from bumarl.analysis.stats import Claim, paired_ttest, welch_ttest
+from bumarl.analysis.stats import Claim, paired_ttest
 from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
 from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.config import ConfigError, param
@@ -253,7 +253,7 @@ class BallTrials:
             x = obs * self.obs_scale
             if self.use_action:
                 x = torch.cat([x, actions / act_scale], -1)
-            scale_sum += learner.policy_scale() * active[:, None]
+            scale = learner.policy_scale()  # the policy that chose this step's actions
             next_obs, reward, _ = env.step(actions)
             next_obs, reward, bad = check_env_output(
                 next_obs, reward, self.cfg.nonfinite, f"episode {self.episodes_done}, step {t}"
@@ -264,6 +264,8 @@ class BallTrials:
                 # the exchange's next delivery (this step's rewards) is masked by ``active``.
                 env.stop(bad)
                 active = active & ~bad
+            # Counted over the same steps as ``steps``: a dropped step counts in neither.
+            scale_sum += scale * active[:, None]
             r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
             exchange.publish(reward)  # r_t (line 8)
             out = shaper.shape(x, active=active)  # lines 14-17
@@ -355,13 +357,17 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
     if "interests" in conds:
         left = _per_trial(episodes, "interests", LEFT, "return", last)
         right = _per_trial(episodes, "interests", RIGHT, "return", last)
-        _, p = welch_ttest(left, right, alternative="greater")
+        # Paired, not Welch's two-sample test: both teams' returns come from the same trials
+        # and are exact negatives (zero-sum rewards), so the samples are perfectly correlated;
+        # Welch's test would take them as independent and inflate t by sqrt(2) at twice the
+        # degrees of freedom.
+        _, p = paired_ttest(left, right, alternative="greater")
         claims.append(
             Claim(
                 "C1",
                 f"with interests, the left team's mean return over the last {len(last)} "
                 f"episodes ({left.mean():+.3f}) exceeds the right team's ({right.mean():+.3f})",
-                "one-sided Welch t-test p over trials",
+                "one-sided paired t-test p over trials",
                 p,
                 0.05,
                 p < 0.05,

@@ -37,8 +37,9 @@ unit, at Ctrl-C and after each unit: a stopped or killed run resumes from the la
 Outputs (SPEC §6): ``epochs.csv`` (one row per model and epoch; besides the contract's columns,
 ``delta_meta``, the ``dL`` of eq. 3.13) and ``scores.csv`` (one row per model after training):
 ``alpha`` is the learned ``E[pi]``; ``test_meta`` the setting's meta-objective on the test split
-(eq. 3.17, utopia-shifted, or eq. 3.18, the mean NLL at step H); ``test_mean`` / ``test_worst`` and ``train_mean`` / ``train_worst`` the
-utopia-shifted ``L_mean`` / ``L_worst`` (eq. 3.5-3.6) over the whole test / training split;
+(eq. 3.17, utopia-shifted, or eq. 3.18, the mean NLL at step H); ``test_mean`` / ``test_worst``
+and ``train_mean`` / ``train_worst`` the utopia-shifted ``L_mean`` / ``L_worst`` (eq. 3.5-3.6)
+over the whole test / training split;
 ``test_nll_mean`` / ``test_nll_max`` the raw NLL's mean and maximum over the test split. Both
 kinds are kept because the utopia point is each model's own best sample, so shifted losses of
 different models are not on one scale.
@@ -74,7 +75,7 @@ from tqdm import tqdm
 from bumarl.analysis import figures_meta as figs
 from bumarl.analysis.stats import Claim, spearman, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
-from bumarl.config import ConfigError, param
+from bumarl.config import ConfigError, check_unique, param
 from bumarl.dynamics.data import (
     MIN_EPISODES,
     DataFileError,
@@ -199,6 +200,9 @@ class MetaWeightedConfig(MetaExperimentConfig):
         W_WM_PAPER, "priorities of the worst loss in eq. 3.17", low=0.0, high=1.0
     )
 
+    def check_relations(self, prefix: str) -> None:
+        check_unique(self, prefix, "methods", "w_wm")
+
 
 @dataclass(frozen=True)
 class MetaLongtermConfig(MetaExperimentConfig):
@@ -206,6 +210,9 @@ class MetaLongtermConfig(MetaExperimentConfig):
 
     methods: tuple[str, ...] = param(tuple(METHODS), "methods to run", choices=tuple(METHODS))
     horizons: tuple[int, ...] = param((1, 10), "horizons H of eq. 3.18", low=1)
+
+    def check_relations(self, prefix: str) -> None:
+        check_unique(self, prefix, "methods", "horizons")
 
 
 # -- data ----------------------------------------------------------------------------------------
@@ -218,7 +225,12 @@ def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
 def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Tensor, Tensor]:
     obs, act = windows(part, horizon)
     if len(obs) == 0:
-        raise ValueError(f"no episode of {len(part)} transitions holds a window of H={horizon}")
+        _, lengths = np.unique(part.episode, return_counts=True)
+        longest = int(lengths.max()) if lengths.size else 0
+        raise ValueError(
+            f"no window of H={horizon} fits in its {lengths.size} episode(s) (the longest has "
+            f"{longest} transitions): lower the horizons or raise n_transitions"
+        )
     return torch.as_tensor(obs, device=device), torch.as_tensor(act, device=device)
 
 
@@ -358,7 +370,8 @@ def _trend(
 
 def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs."""
-    final = figs.final_rows(epochs, cfg.last_epochs)
+    n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
+    final = figs.final_rows(epochs, n_final)
     claims = []
     for agent, settings in figs.settings_by_agent(epochs).items():
         at = f", agent {agent}" if agent else ""
@@ -369,7 +382,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
             claims.append(
                 Claim(
                     f"alpha_rises_with_w_wm{key}",
-                    f"{method}{at}: the final E[alpha] (mean of the last {cfg.last_epochs} "
+                    f"{method}{at}: the final E[alpha] (mean of the last {n_final} "
                     f"epochs, trial mean) rises with w_wm (Fig. 3.6/3.8): from "
                     f"{alpha[np.argmin(w)]:.3f} at w_wm={w.min():g} to {alpha[np.argmax(w)]:.3f} "
                     f"at w_wm={w.max():g}; Spearman p = {p:.3g}",
@@ -388,7 +401,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                     Claim(
                         f"{column}_loss_{word}_with_w_wm{key}",
                         f"{method}{at}: the {column} loss {word} with w_wm on the training "
-                        f"split (final {cfg.last_epochs} epochs' minibatch L_{column}, Fig. "
+                        f"split (final {n_final} epochs' minibatch L_{column}, Fig. "
                         f"3.7/3.9, SPEC §5 item 5); on the test split (whole-split L_{column}) "
                         f"rho = {rho_test:+.3f}",
                         f"Spearman rho(w_wm, training L_{column}) over {len(w)} settings",
@@ -402,7 +415,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
 
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
-    final = figs.final_rows(epochs, cfg.last_epochs)
+    n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
+    final = figs.final_rows(epochs, n_final)
     present = figs.methods(scores)
     claims: list[Claim] = []
     if "SPMO+MO" not in present:
@@ -434,7 +448,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
             Claim(
                 f"H{horizon}_alpha_above_half{suffix}",
                 f"H = {horizon}{at}: SPMO+MO's final E[alpha] (mean of the last "
-                f"{cfg.last_epochs} epochs) exceeds 0.5 (Fig. 3.10/3.18)",
+                f"{n_final} epochs) exceeds 0.5 (Fig. 3.10/3.18)",
                 f"mean over {alpha.size} trials of the final E[alpha]",
                 float(alpha.mean()),
                 0.5,
@@ -469,15 +483,19 @@ class _MetaExperiment(ABC):
 
     def check(self, cfg: Any) -> None:
         """What the config alone cannot know, before the run writes anything: whether this
-        machine has the device it names, and whether the data set can be read (a cached file
-        must be intact, :class:`~bumarl.dynamics.data.DataFileError`) and split by episode (at
-        least 3 episodes). A data set not yet cached is generated here, once."""
+        machine has the device it names, whether the data set can be read (a cached file must
+        be intact, :class:`~bumarl.dynamics.data.DataFileError`) and split by episode (at least
+        3 episodes), and whether each agent's splits serve the run: a training split that fills
+        a minibatch, and validation and test splits on which the meta-objective is defined
+        (for eq. 3.18, an episode long enough for a window of every horizon). A data set not
+        yet cached is generated here, once."""
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
         try:
             data = dataset(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
         except DataFileError as e:
             raise RunError(str(e)) from None
+        batch_size = getattr(cfg, cfg.data).batch_size
         for agent, part in data.items():
             episodes = len(np.unique(part.episode))
             if episodes < MIN_EPISODES:
@@ -486,6 +504,20 @@ class _MetaExperiment(ABC):
                     f"{agent}; the split by episode needs at least {MIN_EPISODES}: raise "
                     "n_transitions"
                 )
+            split = split_by_episode(part, cfg.data_seed)
+            if len(split.train) < batch_size:
+                raise RunError(
+                    f"{agent}'s training split holds {len(split.train)} transitions, fewer than "
+                    f"one minibatch ({cfg.data}.batch_size={batch_size}): raise n_transitions "
+                    f"or lower {cfg.data}.batch_size"
+                )
+            for name, piece in (("validation", split.val), ("test", split.test)):
+                try:
+                    self.objective(cfg, piece, torch.device("cpu"))
+                except ValueError as e:
+                    raise RunError(
+                        f"{agent}'s {name} split ({len(piece)} transitions): {e}"
+                    ) from None
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
         """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.
@@ -583,9 +615,10 @@ class MetaWeightedExperiment(_MetaExperiment):
     def figures(self, cfg: MetaWeightedConfig, out: Path) -> list[Path]:
         fig_dir = out / "figures"
         epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+        n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
         return [
-            figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", cfg.last_epochs),
-            figs.losses_vs_weight(epochs, scores, fig_dir / "losses_vs_w_wm.png", cfg.last_epochs),
+            figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", n_final),
+            figs.losses_vs_weight(epochs, scores, fig_dir / "losses_vs_w_wm.png", n_final),
             figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="method"),
         ]
 

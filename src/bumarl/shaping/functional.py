@@ -95,6 +95,8 @@ def _check_nll_inputs(
     _check_finite("r", r)
     if mask is not None:
         _check_shape("mask", mask, tuple(mu.shape))
+        if mask.dtype != torch.bool:
+            raise ValueError(f"mask must be a bool tensor (True: received), got {mask.dtype}")
 
 
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
@@ -406,7 +408,22 @@ def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
     ``Q = sum(w (y - y_fe)^2)`` around the fixed-effect mean (eq. 2.8 as corrected in SPEC §5
     item 3). The denominator is formed as ``sum_j w_j sum_{k != j} w_k / sum(w)`` to avoid
     cancellation when one weight dominates; it is 0 for ``N = 1``, where ``tau2 = 0``.
+
+    Args:
+        v: variances ``[B, N]``, finite and > 0. y: values ``[B, N]``, finite.
     """
+    if v.dim() != 2:
+        raise ValueError(f"v must have shape [B, N], got {list(v.shape)}")
+    _check_shape("y", y, tuple(v.shape))
+    _check_finite("v", v)
+    _check_finite("y", y)
+    if not bool((v > 0).all()):
+        raise ValueError("v (variances) must be > 0 everywhere")
+    return _tau2_kernel(v, y)
+
+
+def _tau2_kernel(v: Tensor, y: Tensor) -> Tensor:
+    """:func:`random_effects_tau2` without the input checks."""
     n_agents = y.shape[-1]
     w = 1.0 / v
     s1 = w.sum(-1)
@@ -451,6 +468,6 @@ def _utility_kernel(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) -> Tens
     """:func:`random_effects_utility` without the input checks."""
     v = sigma.square() * (nu / (nu - 2)).unsqueeze(-1)
     y = zeta * mu
-    tau2 = random_effects_tau2(v, y)
+    tau2 = _tau2_kernel(v, y)
     w_star = 1.0 / (v + tau2.unsqueeze(-1))
     return (w_star * y).sum(-1) / w_star.sum(-1)

@@ -36,7 +36,7 @@ from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
 from bumarl.checks import all_finite
-from bumarl.config import param, validate
+from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
 
@@ -63,6 +63,19 @@ class PredictorConfig:
         True, "scale reservoir features by 1/sqrt(n_res) before the readout (see module doc)"
     )
     nu_eps: float = param(1e-3, "nu = 2 + nu_eps + softplus(.)", low=0.0, low_open=True)
+
+    def check_relations(self, prefix: str) -> None:
+        """The initial values must lie inside the links' ranges (SPEC §1 i)."""
+        if not self.nu_init > 2 + self.nu_eps:
+            raise ConfigError(
+                f"{prefix}nu_init={self.nu_init} must be > 2 + {prefix}nu_eps = "
+                f"{2 + self.nu_eps} (nu = 2 + nu_eps + softplus(.))"
+            )
+        if not self.sigma_init > self.sigma_min:
+            raise ConfigError(
+                f"{prefix}sigma_init={self.sigma_init} must be > {prefix}sigma_min="
+                f"{self.sigma_min} (sigma = sigma_min + softplus(.))"
+            )
 
 
 class Prediction(NamedTuple):
@@ -212,11 +225,7 @@ class RewardPredictor:
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        validate(config)
-        if config.nu_init <= 2 + config.nu_eps:
-            raise ValueError(f"nu_init must be > 2 + nu_eps, got {config.nu_init}")
-        if config.sigma_init <= config.sigma_min:
-            raise ValueError(f"sigma_init must be > sigma_min, got {config.sigma_init}")
+        validate(config)  # with the initial values inside the links' ranges
         self.config = config
         self.n_inputs = n_inputs
         self.n_targets, self.n_groups, self.batch_size = n_targets, n_groups, batch_size
@@ -271,6 +280,9 @@ class RewardPredictor:
         self._y: Tensor | None = None
         self._y_prev: Tensor | None = None
         self._last_step: tuple[Tensor, Tensor] | None = None
+        # dL/dy of the latest update that each row took part in: eta_old's step. It differs
+        # from the recorded step's only on rows of trials that were inactive at that update.
+        self._grad_old: Tensor | None = None
         self._pending = False
         self._dot_prev: Tensor | None = None  # phi_t . phi_{t-1}, for the update of step t
 
@@ -367,8 +379,8 @@ class RewardPredictor:
             return self._y, self._y
         # eta_old = eta + lr phi_u dL/dy_u^T, hence
         # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
-        grad_u = self._last_step[1]
-        return self._y, torch.addcmul(self._y, dot_u[:, None], grad_u, value=self.config.lr)
+        assert self._grad_old is not None
+        return self._y, torch.addcmul(self._y, dot_u[:, None], self._grad_old, value=self.config.lr)
 
     # -- learning ------------------------------------------------------------------------------
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
@@ -392,7 +404,13 @@ class RewardPredictor:
         if not all_finite(r_prev):
             raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
 
-    def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
+    def _idle_rows(self, active: Tensor | None) -> Tensor | None:
+        """Rows ``[R]`` of the trials that are not ``active`` ``[B]``; None if every one is."""
+        if active is None or bool(active.all()):
+            return None
+        return (~active).repeat_interleave(self.n_groups)
+
+    def update(self, r_prev: Tensor, mask: Tensor, active: Tensor | None = None) -> Tensor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
 
         Call after :meth:`predict` of step t. At the first step of an episode there is no
@@ -403,6 +421,10 @@ class RewardPredictor:
         Args:
             r_prev: communicated rewards of the previous step ``[B, G, N]``.
             mask: ``[B, G, N]`` True where a reward was received (and the row is active).
+            active: ``[B]`` bool, False for trials whose episode has ended (their ``mask`` rows
+                must be False). Such a trial learns nothing, and its ``eta_old`` stays the
+                parameters before its latest update, as if it had not been called (a trial
+                that ran alone); None: every trial is active.
 
         Returns:
             The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
@@ -419,7 +441,15 @@ class RewardPredictor:
             assert self._y is not None and self._dot_prev is not None
             nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.dtype), mask)
             self._apply_pending()  # an update without a prediction in between
-            self._last_step = (self._phi_prev.squeeze(1), grad_y)
+            phi_u, grad_old = self._phi_prev.squeeze(1), grad_y
+            idle = self._idle_rows(active)
+            if idle is not None and self._last_step is not None:
+                # An idle row's step is zero (nothing observed), so any phi_u applies it; its
+                # previous factors keep eta_old's prediction that of its latest real update.
+                assert self._grad_old is not None
+                phi_u = torch.where(idle[:, None], self._last_step[0], phi_u)
+                grad_old = torch.where(idle[:, None], self._grad_old, grad_y)
+            self._last_step, self._grad_old = (phi_u, grad_y), grad_old
             self._pending = True
             # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
             self._y = torch.addcmul(self._y, self._dot_prev[:, None], grad_y, value=-lr)
@@ -430,7 +460,14 @@ class RewardPredictor:
             phi_prev = self._features(self._x_prev, params)
             nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
             grads = torch.autograd.grad(nll.sum(), params)
-        self.params_old = self._params
+        idle = self._idle_rows(active)
+        if idle is None:
+            self.params_old = self._params
+        else:  # an idle row keeps eta_old: the parameters before its latest real update
+            self.params_old = [
+                torch.where(idle.view(-1, *(1,) * (p.dim() - 1)), old, p)
+                for p, old in zip(self._params, self.params_old, strict=True)
+            ]
         self._params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
         self.hidden = self._params[:-1]
         return nll.detach().reshape(shape[:2])
@@ -443,6 +480,7 @@ class RewardPredictor:
             "params": [p.clone() for p in self._params],
             "params_old": [p.clone() for p in self.params_old],
             "last_step": self._last_step,
+            "grad_old": self._grad_old,
             "pending": self._pending,
             "dot_prev": self._dot_prev,
             "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
@@ -460,6 +498,10 @@ class RewardPredictor:
         self.params_old = [p.clone() for p in state["params_old"]] if self.reservoir is None else []
         self.hidden = self._params[:-1]
         self._last_step = state["last_step"]
+        # Absent from checkpoints of earlier versions, whose eta_old was the recorded step's.
+        self._grad_old = state.get(
+            "grad_old", None if self._last_step is None else self._last_step[1]
+        )
         # Absent from checkpoints of earlier versions, which applied every step at once and
         # computed phi_t . phi_{t-1} in the update.
         self._pending, self._dot_prev = state.get("pending", False), state.get("dot_prev")

@@ -220,7 +220,8 @@ class RewardShaper:
 
         Rows of inactive trials (see :meth:`shape`) are masked out. Returns the NLL ``[B, G]``.
         """
-        return self.predictor.update(r_prev, mask & self._active[:, None, None])
+        active = self._active
+        return self.predictor.update(r_prev, mask & active[:, None, None], active)
 
 
 def shape_tail(
