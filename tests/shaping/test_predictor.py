@@ -470,3 +470,25 @@ def test_identical_reward_streams_give_bit_identical_predictions(compile: bool) 
     assert torch.equal(cur.mu[..., 0], cur.mu[..., 1])
     assert torch.equal(cur.mu[..., 2], -cur.mu[..., 0])
     assert torch.equal(cur.sigma[..., 0], cur.sigma[..., 3])
+
+
+@pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
+def test_an_inactive_trial_learns_nothing_whatever_its_mask(backbone: str) -> None:
+    p = make(backbone)
+    g = torch.Generator().manual_seed(11)
+    active = torch.tensor([True, False, True])
+    idle_rows = (~active).repeat_interleave(G)
+    for _ in range(4):
+        p.predict(torch.randn(B, G, K, generator=g, dtype=F64))
+        before = [t.clone() for t in p.params]
+        p.update(
+            torch.randn(B, G, N, generator=g, dtype=F64),
+            torch.ones(B, G, N, dtype=torch.bool),
+            active,
+        )
+        after = p.params
+    for old, new in zip(before, after, strict=True):
+        assert torch.equal(old[idle_rows], new[idle_rows])
+        assert not torch.equal(old[~idle_rows], new[~idle_rows])
+    with pytest.raises(ValueError, match=r"active must be a bool tensor of shape \[3\]"):
+        p.update(torch.zeros(B, G, N, dtype=F64), torch.ones(B, G, N, dtype=torch.bool), active[:2])

@@ -202,6 +202,15 @@ def readout_nll_grad(
     return g.nll, grad
 
 
+def check_active(active: Tensor, batch_size: int) -> None:
+    """Raise ValueError unless ``active`` is a bool tensor ``[B]``, one flag per trial."""
+    if active.shape != (batch_size,) or active.dtype != torch.bool:
+        raise ValueError(
+            f"active must be a bool tensor of shape [{batch_size}] (one per trial), "
+            f"got {active.dtype} of shape {list(active.shape)}"
+        )
+
+
 def _inverse_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
@@ -421,8 +430,8 @@ class RewardPredictor:
         Args:
             r_prev: communicated rewards of the previous step ``[B, G, N]``.
             mask: ``[B, G, N]`` True where a reward was received (and the row is active).
-            active: ``[B]`` bool, False for trials whose episode has ended (their ``mask`` rows
-                must be False). Such a trial learns nothing, and its ``eta_old`` stays the
+            active: ``[B]`` bool, False for trials whose episode has ended. Such a trial learns
+                nothing (its rows of ``mask`` are ignored), and its ``eta_old`` stays the
                 parameters before its latest update, as if it had not been called (a trial
                 that ran alone); None: every trial is active.
 
@@ -430,6 +439,9 @@ class RewardPredictor:
             The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
         """
         self.check_rewards(r_prev, mask)
+        if active is not None:
+            check_active(active, self.batch_size)
+            mask = mask & active[:, None, None]
         shape = (self.batch_size, self.n_groups, self.n_targets)
         if (self._x_prev if self.reservoir is None else self._phi_prev) is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)

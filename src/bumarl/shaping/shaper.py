@@ -48,6 +48,7 @@ from bumarl.shaping.predictor import (
     Prediction,
     PredictorConfig,
     RewardPredictor,
+    check_active,
     prediction_from_output,
 )
 
@@ -170,11 +171,8 @@ class RewardShaper:
             raise ValueError("mask was given without r_prev: pass the rewards it masks")
         if active is None:
             active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
-        elif active.shape != (self.batch_size,) or active.dtype != torch.bool:
-            raise ValueError(
-                f"active must be a bool tensor of shape [{self.batch_size}] (one per trial), "
-                f"got {active.dtype} of shape {list(active.shape)}"
-            )
+        else:
+            check_active(active, self.batch_size)
         out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
         self._active = active
         est = self.interests
@@ -220,8 +218,7 @@ class RewardShaper:
 
         Rows of inactive trials (see :meth:`shape`) are masked out. Returns the NLL ``[B, G]``.
         """
-        active = self._active
-        return self.predictor.update(r_prev, mask & active[:, None, None], active)
+        return self.predictor.update(r_prev, mask, self._active)
 
 
 def shape_tail(
