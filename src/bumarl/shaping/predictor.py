@@ -458,9 +458,13 @@ class RewardPredictor:
             if idle is not None and self._last_step is not None:
                 # An idle row's step is zero (nothing observed), so any phi_u applies it; its
                 # previous factors keep eta_old's prediction that of its latest real update.
+                # Copied in place, row by row: an idle row's features of x_{t-1} are not read
+                # again (its next episode starts afresh), and a torch.where over the whole
+                # [R, F] would cost about as much as the rest of the update.
                 assert self._grad_old is not None
-                phi_u = torch.where(idle[:, None], self._last_step[0], phi_u)
-                grad_old = torch.where(idle[:, None], self._grad_old, grad_y)
+                rows = idle.nonzero().squeeze(1)
+                phi_u.index_copy_(0, rows, self._last_step[0].index_select(0, rows))
+                grad_old = grad_y.index_copy(0, rows, self._grad_old.index_select(0, rows))
             self._last_step, self._grad_old = (phi_u, grad_y), grad_old
             self._pending = True
             # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
