@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -26,3 +27,25 @@ def all_finite(x: Tensor) -> bool:
     if x.element_size() == 1:
         x = x.float()  # float8 types have neither sum nor isfinite; float32 holds them exactly
     return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())
+
+
+def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = False) -> Tensor:
+    """Validate a per-step input: a tensor of ``shape``, bool if ``boolean``, else finite.
+
+    Raises ``ValueError`` naming the argument, so that a wrong call fails at its source rather
+    than as a broadcasting error (or a silent broadcast) deep inside an update.
+    """
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if boolean:
+        if tuple(x.shape) != tuple(shape) or x.dtype != torch.bool:
+            raise ValueError(
+                f"{name} must be a bool tensor of shape {list(shape)}, got {x.dtype} of shape "
+                f"{list(x.shape)}"
+            )
+        return x
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+    if not all_finite(x):
+        raise ValueError(f"{name} must be finite; got NaN or inf")
+    return x

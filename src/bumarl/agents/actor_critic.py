@@ -71,9 +71,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from bumarl.agents.base import check_input
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_input
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.rng import TrialRNG

@@ -17,13 +17,9 @@ that a batch of ``B`` trials equals ``B`` single runs stacked.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
-import torch
 from torch import Tensor
-
-from bumarl.checks import all_finite
 
 
 @runtime_checkable
@@ -69,21 +65,3 @@ class Learner(Protocol):
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         """Restore a :meth:`state_dict`; the learner then continues exactly as the saved one."""
         ...
-
-
-def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = False) -> Tensor:
-    """Validate a learner input: a tensor of ``shape``, bool if ``boolean``, else finite.
-
-    Raises ``ValueError`` naming the argument, so that a wrong call fails at its source rather
-    than as a broadcasting error (or a silent broadcast) deep inside an update.
-    """
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if tuple(x.shape) != tuple(shape):
-        raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
-    if boolean:
-        if x.dtype != torch.bool:
-            raise ValueError(f"{name} must be a bool tensor, got {x.dtype}")
-    elif not all_finite(x):
-        raise ValueError(f"{name} must be finite; got NaN or inf")
-    return x

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_input
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
@@ -200,15 +200,6 @@ def readout_nll_grad(
         -1,
     )
     return g.nll, grad
-
-
-def check_active(active: Tensor, batch_size: int) -> None:
-    """Raise ValueError unless ``active`` is a bool tensor ``[B]``, one flag per trial."""
-    if active.shape != (batch_size,) or active.dtype != torch.bool:
-        raise ValueError(
-            f"active must be a bool tensor of shape [{batch_size}] (one per trial), "
-            f"got {active.dtype} of shape {list(active.shape)}"
-        )
 
 
 def _inverse_softplus(y: float) -> float:
@@ -405,11 +396,7 @@ class RewardPredictor:
         shape = [self.batch_size, self.n_groups, self.n_targets]
         if list(r_prev.shape) != shape:
             raise ValueError(f"r_prev must have shape {shape}, got {list(r_prev.shape)}")
-        if list(mask.shape) != shape or mask.dtype != torch.bool:
-            raise ValueError(
-                f"mask must be a bool tensor of shape {shape}, got {mask.dtype} of shape "
-                f"{list(mask.shape)}"
-            )
+        check_input("mask", mask, shape, boolean=True)
         if not all_finite(r_prev):
             raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
 
@@ -440,7 +427,7 @@ class RewardPredictor:
         """
         self.check_rewards(r_prev, mask)
         if active is not None:
-            check_active(active, self.batch_size)
+            check_input("active", active, (self.batch_size,), boolean=True)
             mask = mask & active[:, None, None]
         shape = (self.batch_size, self.n_groups, self.n_targets)
         if (self._x_prev if self.reservoir is None else self._phi_prev) is None:

@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_input
 from bumarl.config import param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
@@ -48,7 +48,6 @@ from bumarl.shaping.predictor import (
     Prediction,
     PredictorConfig,
     RewardPredictor,
-    check_active,
     prediction_from_output,
 )
 
@@ -172,7 +171,7 @@ class RewardShaper:
         if active is None:
             active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
         else:
-            check_active(active, self.batch_size)
+            check_input("active", active, (self.batch_size,), boolean=True)
         out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
         self._active = active
         est = self.interests
