@@ -217,8 +217,21 @@ class MetaLongtermConfig(MetaExperimentConfig):
 
 # -- data ----------------------------------------------------------------------------------------
 def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
-    """Each agent's data set of ``cfg.data``, split 70/21/9 by episode (§3.5.1)."""
+    """Each agent's data set of ``cfg.data``, split 70/21/9 by episode (§3.5.1).
+
+    Raises :class:`RunError` when an agent's data hold fewer episodes than the split needs
+    (:data:`~bumarl.dynamics.data.MIN_EPISODES`), and the data module's ``DataFileError`` for a
+    broken cached file.
+    """
     data = dataset(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
+    for agent, part in data.items():
+        episodes = len(np.unique(part.episode))
+        if episodes < MIN_EPISODES:
+            raise RunError(
+                f"n_transitions={len(part)} gives {episodes} {cfg.data} episode(s) for "
+                f"{agent}; the split by episode needs at least {MIN_EPISODES}: raise "
+                "n_transitions"
+            )
     return {name: split_by_episode(t, cfg.data_seed) for name, t in data.items()}
 
 
@@ -492,19 +505,11 @@ class _MetaExperiment(ABC):
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device='cuda' but torch finds no GPU; allowed here: 'cpu'")
         try:
-            data = dataset(cfg.data, seed=cfg.data_seed, n_transitions=cfg.n_transitions)
+            agents = load_agents(cfg)
         except DataFileError as e:
             raise RunError(str(e)) from None
         batch_size = getattr(cfg, cfg.data).batch_size
-        for agent, part in data.items():
-            episodes = len(np.unique(part.episode))
-            if episodes < MIN_EPISODES:
-                raise RunError(
-                    f"n_transitions={len(part)} gives {episodes} {cfg.data} episode(s) for "
-                    f"{agent}; the split by episode needs at least {MIN_EPISODES}: raise "
-                    "n_transitions"
-                )
-            split = split_by_episode(part, cfg.data_seed)
+        for agent, split in agents.items():
             if len(split.train) < batch_size:
                 raise RunError(
                     f"{agent}'s training split holds {len(split.train)} transitions, fewer than "
