@@ -29,7 +29,7 @@ from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_ttest
 from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
 from bumarl.comm.exchange import CommConfig, RewardExchange
-from bumarl.config import ConfigError, param
+from bumarl.config import ConfigError, param, validate
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
@@ -82,15 +82,17 @@ class BallExperimentConfig:
     )
     checkpoint_every: int = param(25, "episodes between checkpoints (and after the last)", low=1)
 
-    def __post_init__(self) -> None:
+    def check_relations(self, prefix: str) -> None:
+        """At least one condition, each once; the interests switch belongs to the condition."""
         if not self.conditions or len(set(self.conditions)) != len(self.conditions):
             raise ConfigError(
-                f"conditions must name each of {CONDITIONS} at most once, got {self.conditions}"
+                f"{prefix}conditions must name each of {CONDITIONS} at most once, got "
+                f"{self.conditions}"
             )
         if not self.shaper.interests.enabled:
             raise ConfigError(
-                "shaper.interests.enabled is set by the condition; choose the conditions instead "
-                "(--set conditions=no-interests)"
+                f"{prefix}shaper.interests.enabled is set by the condition; choose the "
+                "conditions instead (--set conditions=no-interests)"
             )
 
 
@@ -166,6 +168,7 @@ class BallTrials:
         conditions: Sequence[str] = CONDITIONS,
         first_trial: int = 0,
     ) -> None:
+        validate(cfg)  # also a config built directly, as the components do
         bad = [c for c in conditions if c not in CONDITIONS]
         if bad or not conditions:
             raise ValueError(f"conditions must be some of {CONDITIONS}, got {list(conditions)}")

@@ -75,7 +75,7 @@ from tqdm import tqdm
 from bumarl.analysis import figures_meta as figs
 from bumarl.analysis.stats import Claim, spearman, welch_ttest
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
-from bumarl.config import ConfigError, check_unique, param
+from bumarl.config import ConfigError, check_unique, param, validate
 from bumarl.dynamics.data import (
     MIN_EPISODES,
     DataFileError,
@@ -179,14 +179,15 @@ class MetaExperimentConfig:
         "model learning on tag (Table 3.4); loss, alpha and meta_optimize are set per method",
     )
 
-    def __post_init__(self) -> None:
-        # Each method sets these (METHODS); a value given here would be silently ignored.
+    def check_relations(self, prefix: str) -> None:
+        """Each method sets ``loss``, ``alpha`` and ``meta_optimize`` (METHODS): a value given
+        in ``lunar`` or ``tag`` would be silently ignored."""
         default = TrainerConfig()
         for section in ("lunar", "tag"):
             for key in ("loss", "alpha", "meta_optimize"):
                 if getattr(getattr(self, section), key) != getattr(default, key):
                     raise ConfigError(
-                        f"{section}.{key} is set by each method ({', '.join(METHODS)}); "
+                        f"{prefix}{section}.{key} is set by each method ({', '.join(METHODS)}); "
                         f"leave it at {getattr(default, key)!r} and choose with 'methods'"
                     )
 
@@ -201,6 +202,7 @@ class MetaWeightedConfig(MetaExperimentConfig):
     )
 
     def check_relations(self, prefix: str) -> None:
+        super().check_relations(prefix)
         check_unique(self, prefix, "methods", "w_wm")
 
 
@@ -212,6 +214,7 @@ class MetaLongtermConfig(MetaExperimentConfig):
     horizons: tuple[int, ...] = param((1, 10), "horizons H of eq. 3.18", low=1)
 
     def check_relations(self, prefix: str) -> None:
+        super().check_relations(prefix)
         check_unique(self, prefix, "methods", "horizons")
 
 
@@ -304,6 +307,7 @@ def run_method(
     after the epoch and raises :class:`~bumarl.experiments.checkpoint.StopRequested`.
     ``resume``: such a saved state, from which training continues with the next epoch.
     """
+    validate(cfg)  # also a config built directly, as the components do
     device = torch.device(cfg.device)
     loss, meta_optimize = METHODS[method]
     base: TrainerConfig = getattr(cfg, cfg.data)
