@@ -166,13 +166,14 @@ def test_interests_find_the_teams_on_a_reduced_budget(tmp_path):
     assert claims["C2"].holds, claims["C2"].value
 
 
-def _poison(trials: BallTrials, at_step: int, what: str) -> None:
-    """Make the environment return NaN for trial 1, agent 2 at one step."""
+def _poison(trials: BallTrials, at_step: int, what: str, persist: bool = False) -> None:
+    """Make the environment return NaN for trial 1, agent 2 at one step (``persist``: at
+    every step from then on, as a game whose state went NaN and that then stays frozen)."""
     real_step, count = trials.env.step, [0]
 
     def step(actions):
         obs, reward, done = real_step(actions)
-        if count[0] == at_step:
+        if count[0] == at_step or (persist and count[0] > at_step):
             if what == "reward":
                 reward = reward.clone()
                 reward[1, 2] = float("nan")
@@ -193,6 +194,17 @@ def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
         ValueError, match=f"non-finite {what} for trial 1, agent 2 at episode 0, step 4"
     ):
         trials.episode()
+
+
+def test_a_dropped_trial_is_counted_once_while_the_others_play_on():
+    """A game whose state went non-finite stays frozen at it (its output stays NaN); the trial
+    ended at that step is not checked again, so it counts one dropped step, as alone."""
+    trials = BallTrials(_cfg(nonfinite="drop"), ("interests",))
+    _poison(trials, at_step=4, what="observation", persist=True)
+    stats = trials.episode()
+    assert stats["steps"].tolist()[1] == 4 and min(stats["steps"][[0, 2]]) > 5
+    assert stats["dropped_steps"].tolist() == [0, 1, 0]
+    assert all(np.isfinite(v).all() for v in stats.values())
 
 
 def test_non_finite_steps_can_be_dropped_and_counted():

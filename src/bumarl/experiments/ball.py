@@ -97,28 +97,35 @@ class BallExperimentConfig:
 
 
 def check_env_output(
-    obs: Tensor, reward: Tensor, policy: str, where: str
+    obs: Tensor, reward: Tensor, policy: str, where: str, active: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Guard against NaN/inf from an environment: ``(obs, reward, bad [B])``.
 
-    ``policy="stop"`` raises a ValueError naming the trial, agent and ``where`` (episode and
-    step); ``"drop"`` zeroes the non-finite entries and returns the trials whose episode the
-    caller must end at this step (neither that step nor a later one of the episode is learned).
+    Only the ``active [B]`` trials are checked: a trial whose episode has ended (a dropped step
+    among them: its game stays frozen, NaN and all) is not stepped again, as when it runs
+    alone. ``policy="stop"`` raises a ValueError naming the trial, agent and ``where`` (episode
+    and step); ``"drop"`` zeroes the non-finite entries and returns the trials whose episode
+    the caller must end at this step (neither that step nor a later one of the episode is
+    learned).
     """
-    bad_obs = ~torch.isfinite(obs).all(-1)  # [B, G]
-    bad_rew = ~torch.isfinite(reward)  # [B, G]
+    live = active[:, None]
+    finite_obs, finite_rew = torch.isfinite(obs), torch.isfinite(reward)
+    bad_obs = ~finite_obs.all(-1) & live  # [B, G]
+    bad_rew = ~finite_rew & live  # [B, G]
     bad = (bad_obs | bad_rew).any(-1)
-    if not bool(bad.any()):
-        return obs, reward, bad
-    if policy == "stop":
+    if policy == "stop" and bool(bad.any()):
         trial, agent = (bad_obs | bad_rew).nonzero()[0].tolist()
         what = "observation" if bool(bad_obs[trial, agent]) else "reward"
         raise ValueError(
             f"the environment returned a non-finite {what} for trial {trial}, agent {agent} at "
             f"{where} (set nonfinite=drop to skip such steps)"
         )
+    if bool(finite_obs.all()) and bool(finite_rew.all()):
+        return obs, reward, bad
+    # Every row is cleaned, the ended ones too: their frozen output still feeds the batched
+    # features and predictors (masked out of all learning), which must stay finite.
     clean = torch.zeros((), dtype=obs.dtype)
-    return torch.where(torch.isfinite(obs), obs, clean), torch.where(bad_rew, clean, reward), bad
+    return torch.where(finite_obs, obs, clean), torch.where(finite_rew, reward, clean), bad
 
 
 def _episode_block(
@@ -259,7 +266,11 @@ class BallTrials:
             scale = learner.policy_scale()  # the policy that chose this step's actions
             next_obs, reward, _ = env.step(actions)
             next_obs, reward, bad = check_env_output(
-                next_obs, reward, self.cfg.nonfinite, f"episode {self.episodes_done}, step {t}"
+                next_obs,
+                reward,
+                self.cfg.nonfinite,
+                f"episode {self.episodes_done}, step {t}",
+                active,
             )
             dropped += bad
             if bool(bad.any()):
