@@ -186,3 +186,28 @@ def test_bad_shapes_are_rejected() -> None:
         ex.publish(torch.zeros(N))
     with pytest.raises(ValueError, match="rng must hold 3 generators"):
         RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 2, STREAM))
+
+
+def test_an_unsent_reward_reaches_every_receiver_masked():
+    """``publish(rewards, sent)``: an agent that left the episode sends nothing; its entry is
+    masked for every receiver (its own included) and its value, even NaN, is ignored."""
+    ex = make(batch_size=2, noise=0.3)
+    ex.reset()
+    sent = torch.ones(2, N, dtype=torch.bool)
+    sent[1, 3] = False
+    rewards = torch.arange(2.0 * N).view(2, N)
+    rewards[1, 3] = float("nan")
+    ex.publish(rewards, sent)
+    r, mask = ex.receive()
+    assert bool(mask[0].all()) and bool(mask[1, :, :3].all())
+    assert not bool(mask[1, :, 3].any())
+    assert bool(torch.isfinite(r).all())
+    # Sent rewards arrive as before: the own one exactly.
+    assert r[1, 1, 0].item() == rewards[1, 0].item()  # receiver 1's own index is 0
+
+
+def test_sent_must_be_a_bool_tensor_of_the_rewards_shape():
+    ex = make(batch_size=2)
+    ex.reset()
+    with pytest.raises(ValueError, match=r"sent must be a bool tensor of shape \[2, 4\]"):
+        ex.publish(torch.zeros(2, N), torch.ones(2, N))

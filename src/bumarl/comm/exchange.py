@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_input
 from bumarl.config import param, validate
 from bumarl.rng import TrialRNG
 
@@ -61,13 +61,14 @@ class RewardExchange:
         own[torch.arange(len(self_index)), torch.as_tensor(self_index)] = True
         self._own = own
         self._last: Tensor | None = None
+        self._sent: Tensor | None = None
         self._t = 0
         self._noise = torch.zeros(0)
         self._drop = torch.zeros(0, dtype=torch.bool)
 
     def reset(self) -> None:
         """Episode start: forget the last rewards and draw this episode's noise and drops."""
-        self._last, self._t = None, 0
+        self._last, self._sent, self._t = None, None, 0
         _, g, n = self.shape
         steps = (self.max_steps, g, n)
         # [B, T, G, N] per trial; drawn even when unused so that the streams do not depend on
@@ -77,11 +78,19 @@ class RewardExchange:
         self._noise = torch.where(self._own, 0.0, self._noise)
         self._drop = self._drop & ~self._own
 
-    def publish(self, rewards: Tensor) -> None:
-        """Rewards of step t ``[B, N]``, as every agent publishes its own (Alg. 1 line 8)."""
+    def publish(self, rewards: Tensor, sent: Tensor | None = None) -> None:
+        """Rewards of step t ``[B, N]``, as every agent publishes its own (Alg. 1 line 8).
+
+        ``sent [B, N]`` (bool; None: all) marks the rewards that were published: an agent that
+        has left the episode sends nothing, and its entry reaches every receiver masked. The
+        rewards of unsent entries are ignored (pass any finite value).
+        """
         b, _, n = self.shape
         if tuple(rewards.shape) != (b, n):
             raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
+        if sent is not None:
+            check_input("sent", sent, (b, n), boolean=True)
+            rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
         if not all_finite(rewards):
             bad = (~torch.isfinite(rewards)).nonzero()[0].tolist()
             raise ValueError(
@@ -91,6 +100,7 @@ class RewardExchange:
         if self._t >= self.max_steps:
             raise ValueError(f"publish called more than max_steps={self.max_steps} times")
         self._last = rewards.clone()
+        self._sent = None if sent is None else sent.clone()
         self._t += 1
 
     def receive(self) -> tuple[Tensor, Tensor]:
@@ -100,4 +110,7 @@ class RewardExchange:
             return zeros, torch.zeros(self.shape, dtype=torch.bool)
         k = self._t - 1
         r = self._last.unsqueeze(1) + self._noise[:, k].to(self._last.dtype)
-        return r, ~self._drop[:, k]
+        received = ~self._drop[:, k]
+        if self._sent is not None:
+            received = received & self._sent.unsqueeze(1)
+        return r, received
