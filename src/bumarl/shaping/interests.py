@@ -5,6 +5,13 @@ predicted reward vector ``mu(x_t)`` over the states it visits; its interest in a
 the Pearson correlation of ``mu_i`` and ``mu_j``: about +1 for an ally, 0 for an irrelevant
 agent, -1 for an opponent. The window count ``t`` runs over the agent's lifetime (it is not
 reset per episode). ``enabled=False`` is the "no interests" ablation: ``zeta = 1`` for all j.
+
+State-dependent interests (eq. 2.7, SPEC §1 iii; ``state_dependent=True``): the reward
+predictor gets N more outputs ``zeta(x) = tanh(g_eta(x))``, trained by a squared error towards
+the teacher ``zeta_bar_t = c_zeta zeta_bar_{t-1} + (1 - c_zeta) zeta_t``, where ``zeta_t`` is
+the static estimate above run with the window ``t_max`` (short, e.g. 3, so that it follows the
+current state); the utility then uses ``zeta(x_t)``. The teacher starts at no interest in the
+others (``zeta_bar = 0``, 1 for the agent itself) and, like the window, lives across episodes.
 """
 
 from __future__ import annotations
@@ -24,6 +31,15 @@ class InterestConfig:
 
     enabled: bool = param(True, "classify interests (False: the no-interests ablation, zeta = 1)")
     t_max: int = param(100, "window t_max of the online correlation (Table 2.2)", low=1)
+    state_dependent: bool = param(
+        False, "learn zeta(x) = tanh(g(x)) towards the EMA of the windowed estimate (eq. 2.7)"
+    )
+    c_zeta: float = param(
+        0.99,
+        "EMA weight c_zeta of the state-dependent interests' teacher (eq. 2.7)",
+        low=0.0,
+        high=1.0,
+    )
 
 
 class InterestEstimator:
@@ -63,16 +79,26 @@ class InterestEstimator:
         self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)
         self.cov = torch.zeros(batch_size, g, n_targets, n_targets, **tensor_kw)
         self.t = torch.zeros(batch_size, g, dtype=torch.long)
+        # eq. 2.7's teacher zeta_bar [B, G, N] (state-dependent interests only; kept in step).
+        self.teacher = torch.zeros(batch_size, g, n_targets, **tensor_kw)
+        self.teacher[:, torch.arange(g), self.self_index] = 1.0
 
     def matrix(self) -> Tensor:
         """Each observer's full correlation matrix ``[B, G, N, N]``."""
         return correlation_matrices(self.cov)
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {"mean": self.mean.clone(), "cov": self.cov.clone(), "t": self.t.clone()}
+        return {
+            "mean": self.mean.clone(),
+            "cov": self.cov.clone(),
+            "t": self.t.clone(),
+            "teacher": self.teacher.clone(),
+        }
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.mean, self.cov, self.t = (state[k].clone() for k in ("mean", "cov", "t"))
+        if "teacher" in state:  # absent from checkpoints of earlier versions (static only)
+            self.teacher = state["teacher"].clone()
 
 
 def correlation_matrices(cov: Tensor) -> Tensor:
@@ -114,3 +140,19 @@ def interest_step(
     mean = torch.where(keep, m.reshape(b, g, n), mean)
     cov = torch.where(keep[..., None], c.reshape(b, g, n, n), cov)
     return own_interests(cov, self_index, enabled), mean, cov, t_new
+
+
+def teacher_step(teacher: Tensor, zeta: Tensor, active: Tensor, c_zeta: float) -> Tensor:
+    """Eq. 2.7's teacher ``c_zeta zeta_bar + (1 - c_zeta) zeta`` ``[B, G, N]``, advanced where
+    ``active [B]``."""
+    new = c_zeta * teacher + (1 - c_zeta) * zeta
+    return torch.where(active[:, None, None], new, teacher)
+
+
+def state_dependent_interests(zeta_x: Tensor, self_index: Tensor, enabled: Tensor) -> Tensor:
+    """The interests the utility uses in state-dependent mode: the predictor's ``zeta(x_t)``
+    ``[B, G, N]`` with 1 for the agent itself, and 1 everywhere where not ``enabled [B]``."""
+    _, g, n = zeta_x.shape
+    own = torch.arange(n, device=zeta_x.device) == self_index.to(zeta_x.device).view(1, g, 1)
+    zeta = torch.where(own, torch.ones_like(zeta_x), zeta_x)
+    return torch.where(enabled[:, None, None], zeta, torch.ones_like(zeta))

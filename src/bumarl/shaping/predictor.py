@@ -160,20 +160,24 @@ def readout_and_dots(
 
 
 def prediction_from_output(
-    out: Tensor, batch_size: int, sigma_min: float, nu_eps: float
+    out: Tensor, batch_size: int, sigma_min: float, nu_eps: float, n_targets: int | None = None
 ) -> Prediction:
-    """Readout outputs ``[R, 2N + 1]`` (rows ``R = B * G``) to ``(mu, sigma, nu)`` ``[B, G, .]``.
+    """Readout outputs ``[R, 2N + 1 (+ N)]`` (rows ``R = B * G``) to ``(mu, sigma, nu)``
+    ``[B, G, .]``; ``n_targets`` (N) is needed when the interest outputs follow.
 
     ``sigma = softplus(.) + sigma_min``, ``nu = 2 + nu_eps + softplus(.)`` (SPEC §1 i).
     """
-    mu, sigma, nu = _links(out, sigma_min, nu_eps)
+    mu, sigma, nu = _links(out, sigma_min, nu_eps, n_targets)
     shape = (batch_size, out.shape[0] // batch_size)
     return Prediction(mu.reshape(*shape, -1), sigma.reshape(*shape, -1), nu.reshape(shape))
 
 
-def _links(out: Tensor, sigma_min: float, nu_eps: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Rows ``[R, 2N + 1]`` to ``mu [R, N]``, ``sigma [R, N]`` and ``nu [R]`` (SPEC §1 i)."""
-    n = (out.shape[-1] - 1) // 2
+def _links(
+    out: Tensor, sigma_min: float, nu_eps: float, n_targets: int | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Rows ``[R, 2N + 1 (+ N)]`` to ``mu [R, N]``, ``sigma [R, N]`` and ``nu [R]`` (SPEC §1 i).
+    ``n_targets`` None: the rows hold the Student-t head alone."""
+    n = (out.shape[-1] - 1) // 2 if n_targets is None else n_targets
     sigma = F.softplus(out[:, n : 2 * n]) + sigma_min
     return out[:, :n], sigma, 2 + nu_eps + F.softplus(out[:, 2 * n])
 
@@ -187,9 +191,9 @@ def readout_nll_grad(
     (:func:`~bumarl.shaping.functional.student_t_nll_grad`) through the softplus links of
     :func:`prediction_from_output`, whose derivative is the logistic function.
     """
-    n = (out.shape[-1] - 1) // 2
+    n = r.shape[-1]
     pre_sigma, pre_nu = out[:, n : 2 * n], out[:, 2 * n]
-    mu, sigma, nu = _links(out, sigma_min, nu_eps)
+    mu, sigma, nu = _links(out, sigma_min, nu_eps, n)
     g = _nll_grad_kernel(r.reshape(-1, n), mu, sigma, nu, mask.reshape(-1, n))
     grad = torch.cat(
         [
@@ -200,6 +204,20 @@ def readout_nll_grad(
         -1,
     )
     return g.nll, grad
+
+
+def interest_outputs(out: Tensor, n_targets: int) -> Tensor:
+    """The state-dependent interests ``zeta(x) = tanh(g_eta(x))`` ``[R, N]`` (eq. 2.7, SPEC §1
+    iii): the N readout outputs after the Student-t head."""
+    return torch.tanh(out[:, 2 * n_targets + 1 :])
+
+
+def interest_grad(out: Tensor, target: Tensor, rows: Tensor, n_targets: int) -> Tensor:
+    """Gradient in the interest outputs ``g`` ``[R, N]`` of the squared error
+    ``1/2 sum_j (tanh(g_j) - zeta_bar_j)^2`` towards the teacher ``target [R, N]`` (eq. 2.7),
+    on the ``rows [R]`` (bool) that learn; zero on the others."""
+    zeta = interest_outputs(out, n_targets)
+    return (zeta - target) * (1 - zeta.square()) * rows[:, None]
 
 
 def _inverse_softplus(y: float) -> float:
@@ -224,6 +242,7 @@ class RewardPredictor:
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        interests: bool = False,
     ) -> None:
         validate(config)  # with the initial values inside the links' ranges
         self.config = config
@@ -249,11 +268,15 @@ class RewardPredictor:
         # Readout [R, 2N + 1, features + bias] (outputs mu, pre-sigma, pre-nu): features last so
         # that the rank-1 update runs along contiguous memory. Starting from zeros with biases at
         # the initial scale and nu makes every agent start from the same prediction.
-        head = torch.zeros(rows, 2 * n_targets + 1, n_feat + 1, dtype=dtype, device=device)
+        # With ``interests``, N more outputs g_eta(x) of the state-dependent interests (eq. 2.7),
+        # starting at 0: no interest in anybody until the teacher says otherwise.
+        self.interests = interests
+        n_out = 2 * n_targets + 1 + (n_targets if interests else 0)
+        head = torch.zeros(rows, n_out, n_feat + 1, dtype=dtype, device=device)
         head[:, n_targets : 2 * n_targets, -1] = _inverse_softplus(
             config.sigma_init - config.sigma_min
         )
-        head[:, -1, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
+        head[:, 2 * n_targets, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
         self._feature_scale = 1 / math.sqrt(n_feat) if config.normalize_features else 1.0
         self._params: list[Tensor] = [*self.hidden, head]
         self._nll_grad = fused(
@@ -323,9 +346,10 @@ class RewardPredictor:
         return self._params[-1].dtype
 
     def _distribution(self, out: Tensor) -> Prediction:
-        """Readout output ``[R, 2N + 1]`` to ``(mu, sigma, nu)`` with the ``[B, G]`` prefix."""
+        """Readout output ``[R, 2N + 1 (+ N)]`` to ``(mu, sigma, nu)`` with the ``[B, G]``
+        prefix."""
         return prediction_from_output(
-            out, self.batch_size, self.config.sigma_min, self.config.nu_eps
+            out, self.batch_size, self.config.sigma_min, self.config.nu_eps, self.n_targets
         )
 
     def predict(self, x: Tensor) -> tuple[Prediction, Prediction]:
@@ -386,7 +410,7 @@ class RewardPredictor:
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
         """Per-row NLL (eq. 2.2) of readout outputs ``[R, 2N + 1]``."""
         n = self.n_targets
-        mu, sigma, nu = _links(out, self.config.sigma_min, self.config.nu_eps)
+        mu, sigma, nu = _links(out, self.config.sigma_min, self.config.nu_eps, n)
         r = r_prev.reshape(-1, n).to(out.dtype)
         return _nll_kernel(r, mu, sigma, nu, mask.reshape(-1, n))
 
@@ -400,13 +424,32 @@ class RewardPredictor:
         if not all_finite(r_prev):
             raise ValueError("r_prev (communicated rewards) must be finite; got NaN or inf")
 
+    def _learning_rows(self, active: Tensor | None) -> Tensor:
+        """``[R]`` bool: the rows of the ``active [B]`` trials (all rows for None)."""
+        if active is None:
+            return torch.ones(self.batch_size * self.n_groups, dtype=torch.bool)
+        return active.repeat_interleave(self.n_groups)
+
+    def _interest_grad(self, out: Tensor, target: Tensor, active: Tensor | None) -> Tensor:
+        """:func:`interest_grad` at readout outputs ``out [R, .]`` towards ``target [B, G, N]``."""
+        n = self.n_targets
+        rows = self._learning_rows(active).to(out.device)
+        return interest_grad(out, target.reshape(-1, n).to(out.dtype), rows, n)
+
     def _idle_rows(self, active: Tensor | None) -> Tensor | None:
         """Rows ``[R]`` of the trials that are not ``active`` ``[B]``; None if every one is."""
         if active is None or bool(active.all()):
             return None
         return (~active).repeat_interleave(self.n_groups)
 
-    def update(self, r_prev: Tensor, mask: Tensor, active: Tensor | None = None) -> Tensor:
+    def update(
+        self,
+        r_prev: Tensor,
+        mask: Tensor,
+        active: Tensor | None = None,
+        interest_target: Tensor | None = None,
+        interest_mask: Tensor | None = None,
+    ) -> Tensor:
         """One SGD step on the NLL of ``r~_{t-1}`` at ``x_{t-1}`` (eq. 2.2, Alg. 1 line 19).
 
         Call after :meth:`predict` of step t. At the first step of an episode there is no
@@ -421,6 +464,12 @@ class RewardPredictor:
                 nothing (its rows of ``mask`` are ignored), and its ``eta_old`` stays the
                 parameters before its latest update, as if it had not been called (a trial
                 that ran alone); None: every trial is active.
+            interest_target: with ``interests``, the teacher ``zeta_bar_{t-1}`` ``[B, G, N]``
+                of eq. 2.7, towards which the interest outputs at ``x_{t-1}`` learn by a
+                squared error in the same SGD step (active trials only).
+            interest_mask: ``[B]`` bool, the trials whose interest outputs learn (None: all;
+                the shaper passes its no-interests switch, so that the ablation's predictor
+                learns the rewards alone).
 
         Returns:
             The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
@@ -429,6 +478,21 @@ class RewardPredictor:
         if active is not None:
             check_input("active", active, (self.batch_size,), boolean=True)
             mask = mask & active[:, None, None]
+        if self.interests:
+            target = check_input(
+                "interest_target",
+                interest_target,
+                (self.batch_size, self.n_groups, self.n_targets),
+            )
+            learns = active
+            if interest_mask is not None:
+                check_input("interest_mask", interest_mask, (self.batch_size,), boolean=True)
+                learns = interest_mask if active is None else active & interest_mask
+        elif interest_target is not None or interest_mask is not None:
+            raise ValueError(
+                "interest_target / interest_mask were given to a predictor without interest "
+                "outputs (interests=False)"
+            )
         shape = (self.batch_size, self.n_groups, self.n_targets)
         if (self._x_prev if self.reservoir is None else self._phi_prev) is None:
             return torch.zeros(shape[:2], dtype=r_prev.dtype, device=r_prev.device)
@@ -439,6 +503,8 @@ class RewardPredictor:
             assert self._y_prev is not None and self._phi_prev is not None
             assert self._y is not None and self._dot_prev is not None
             nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.dtype), mask)
+            if self.interests:
+                grad_y = torch.cat([grad_y, self._interest_grad(self._y_prev, target, learns)], -1)
             self._apply_pending()  # an update without a prediction in between
             phi_u, grad_old = self._phi_prev.squeeze(1), grad_y
             idle = self._idle_rows(active)
@@ -461,8 +527,15 @@ class RewardPredictor:
         with torch.enable_grad():
             params = [p.detach().requires_grad_(True) for p in self._params]
             phi_prev = self._features(self._x_prev, params)
-            nll = self._nll(_readout(phi_prev, params[-1])[:, 0], r_prev, mask)
-            grads = torch.autograd.grad(nll.sum(), params)
+            out = _readout(phi_prev, params[-1])[:, 0]
+            nll = self._nll(out, r_prev, mask)
+            loss = nll.sum()
+            if self.interests:
+                # The squared error of eq. 2.7 through autograd: its gradient is interest_grad.
+                rows = self._learning_rows(learns)
+                err = interest_outputs(out, self.n_targets) - target.reshape(-1, self.n_targets)
+                loss = loss + 0.5 * (err.square() * rows[:, None]).sum()
+            grads = torch.autograd.grad(loss, params)
         idle = self._idle_rows(active)
         if idle is None:
             self.params_old = self._params

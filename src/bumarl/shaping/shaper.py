@@ -43,11 +43,18 @@ from bumarl.config import param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
 from bumarl.shaping.functional import _utility_kernel, kl_quadrature
-from bumarl.shaping.interests import InterestConfig, InterestEstimator, interest_step
+from bumarl.shaping.interests import (
+    InterestConfig,
+    InterestEstimator,
+    interest_step,
+    state_dependent_interests,
+    teacher_step,
+)
 from bumarl.shaping.predictor import (
     Prediction,
     PredictorConfig,
     RewardPredictor,
+    interest_outputs,
     prediction_from_output,
 )
 
@@ -125,12 +132,16 @@ class RewardShaper:
             dtype,
             device,
             compile=compile,
+            interests=config.interests.state_dependent,
         )
         self.bonus = ExplorationBonus(batch_size, self.n_groups, config.bonus, **kw)
         self.interests = InterestEstimator(
             batch_size, self_index, n_targets, config.interests, interests_enabled, **kw
         )
         self._active = torch.ones(batch_size, dtype=torch.bool, device=device)
+        # State-dependent interests: the teacher before the latest step, zeta_bar_{t-1}, the
+        # target of the next update at x_{t-1} (eq. 2.7).
+        self._teacher_prev: Tensor | None = None
         self._quadrature = kl_quadrature(config.bonus.kl_nodes, dtype, device)
         self._tail = fused(
             functools.partial(shape_tail, batch_size=batch_size, config=config), compile
@@ -175,13 +186,25 @@ class RewardShaper:
         out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
         self._active = active
         est = self.interests
-        utility, bonus, zeta, current, self.bonus.beta, est.mean, est.cov, est.t = self._tail(
+        self._teacher_prev = est.teacher
+        (
+            utility,
+            bonus,
+            zeta,
+            current,
+            self.bonus.beta,
+            est.mean,
+            est.cov,
+            est.t,
+            est.teacher,
+        ) = self._tail(
             out,
             out_old,
             self.bonus.beta,
             est.mean,
             est.cov,
             est.t,
+            est.teacher,
             self._active,
             est.enabled,
             est.self_index,
@@ -216,8 +239,16 @@ class RewardShaper:
         """Alg. 1 line 19: learn from ``r~_{t-1} [B, G, N]`` (observed where ``mask``).
 
         Rows of inactive trials (see :meth:`shape`) are masked out. Returns the NLL ``[B, G]``.
+        With state-dependent interests, the interest outputs at ``x_{t-1}`` learn towards the
+        teacher of step t-1 in the same step (eq. 2.7).
         """
-        return self.predictor.update(r_prev, mask, self._active)
+        if not self.config.interests.state_dependent:
+            return self.predictor.update(r_prev, mask, self._active)
+        if self._teacher_prev is None:
+            raise RuntimeError("call shape() before update()")
+        return self.predictor.update(
+            r_prev, mask, self._active, self._teacher_prev, self.interests.enabled
+        )
 
 
 def shape_tail(
@@ -227,6 +258,7 @@ def shape_tail(
     mean: Tensor,
     cov: Tensor,
     t: Tensor,
+    teacher: Tensor,
     active: Tensor,
     enabled: Tensor,
     self_index: Tensor,
@@ -234,25 +266,29 @@ def shape_tail(
     *,
     batch_size: int,
     config: ShaperConfig,
-) -> tuple[Tensor, Tensor, Tensor, Prediction, Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Prediction, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Alg. 1 lines 15-17 after the readout, as one pure function (what ``compile`` fuses).
 
-    From the readout outputs under ``eta`` and ``eta_old`` (``[R, 2N + 1]``) and the state of
-    the bonus (``beta``) and interests (``mean``, ``cov``, ``t``): the utility, bonus, interests
-    and prediction, and the state after the step.
+    From the readout outputs under ``eta`` and ``eta_old`` (``[R, 2N + 1]``, with the N
+    interest outputs after them in state-dependent mode) and the state of the bonus (``beta``)
+    and interests (``mean``, ``cov``, ``t``, ``teacher``): the utility, bonus, interests and
+    prediction, and the state after the step.
     """
-    pcfg = config.predictor
-    current = prediction_from_output(out, batch_size, pcfg.sigma_min, pcfg.nu_eps)
-    old = prediction_from_output(out_old, batch_size, pcfg.sigma_min, pcfg.nu_eps)
+    pcfg, n = config.predictor, teacher.shape[-1]
+    current = prediction_from_output(out, batch_size, pcfg.sigma_min, pcfg.nu_eps, n)
+    old = prediction_from_output(out_old, batch_size, pcfg.sigma_min, pcfg.nu_eps, n)
     bonus, beta = bonus_step(current, old, beta, active, config.bonus, quadrature)
     zeta, mean, cov, t = interest_step(
         mean, cov, t, current.mu, active, enabled, self_index, config.interests
     )
-    n = current.mu.shape[-1]
+    if config.interests.state_dependent:  # eq. 2.7: the windowed estimate teaches zeta(x)
+        teacher = teacher_step(teacher, zeta, active, config.interests.c_zeta)
+        zeta_x = interest_outputs(out, n).reshape(current.mu.shape)
+        zeta = state_dependent_interests(zeta_x, self_index, enabled)
     pooled = _utility_kernel(
         current.mu.reshape(-1, n),
         current.sigma.reshape(-1, n),
         current.nu.reshape(-1),
         zeta.reshape(-1, n),
     ).reshape(beta.shape)
-    return pooled + bonus, bonus, zeta, current, beta, mean, cov, t
+    return pooled + bonus, bonus, zeta, current, beta, mean, cov, t, teacher
