@@ -136,6 +136,30 @@ def test_non_empty_out_is_refused_without_force(tmp_path, capsys):
     assert main(["run", "ball", *TINY, "--out", str(out), "--force"]) == 2
     assert "does not hold a bumarl run" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+    # A config.yaml that is not a bumarl run's: --force refuses as well and keeps every file.
+    (out / "config.yaml").write_text("model: resnet\n")
+    (out / "report.md").write_text("notes")
+    assert main(["run", "ball", *TINY, "--out", str(out), "--force"]) == 2
+    assert "does not hold a bumarl run" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "keep.txt", "report.md"]
+
+
+def test_an_out_that_cannot_be_created_exits_2(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    assert main(["run", "ball", *TINY, "--out", str(tmp_path / "afile" / "sub")]) == 2
+    assert "cannot be created" in capsys.readouterr().err
+    assert main(["data", "lunar", "--n", "2", "--cache", str(tmp_path / "afile")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+
+
+def test_a_run_of_one_condition_still_states_every_claim(tmp_path, contract_problems):
+    out = tmp_path / "run"
+    argv = ["run", "ball", *TINY, "--set", "conditions=no-interests", "--out", str(out)]
+    assert main(argv) == 0
+    assert contract_problems(out) == []
+    claims = json.loads((out / "summary.json").read_text())["claims"]
+    assert [c["id"] for c in claims] == ["C1", "C2", "C3", "C4"]
+    assert not any(c["holds"] for c in claims)
 
 
 def test_console_script_entry_point():
@@ -212,7 +236,7 @@ def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys
     assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0
     (out / "interests.csv").unlink()
     assert main(["report", str(out)]) == 2
-    assert "cannot rebuild the report from its CSVs" in capsys.readouterr().err
+    assert "interests.csv is missing" in capsys.readouterr().err
     (out / "config.yaml").write_text("experiment: ball\n  bad: [indent")
     assert main(["report", str(out)]) == 2
     assert "config.yaml is not valid YAML" in capsys.readouterr().err

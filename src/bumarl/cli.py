@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run an experiment and write the results contract")
     r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
-    r.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
+    r.add_argument("--preset", help="preset: quick or paper (default quick)")
     r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
     r.add_argument("--episodes", type=int, help="episodes per trial (overrides the preset)")
     r.add_argument("--seed", type=int, help="seed (overrides the preset)")
@@ -118,7 +118,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
     if args.resume is not None:
         given = [
             a
-            for a in ("trials", "episodes", "seed", "out", "epochs", "data", "device")
+            for a in ("preset", "trials", "episodes", "seed", "out", "epochs", "data", "device")
             if getattr(args, a) is not None
         ]
         if args.overrides or given or args.force:
@@ -131,6 +131,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
     if args.experiment is None:
         raise RunError("name an experiment (see `bumarl list`) or pass --resume DIR")
     exp = base.get_experiment(args.experiment)
+    args.preset = args.preset or "quick"
     cfg = base.resolve_config(
         exp,
         args.preset,
@@ -161,6 +162,8 @@ def _cmd_data(args: argparse.Namespace) -> None:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
     if args.n is not None and args.n < 2:
         raise RunError(f"--n must be >= 2, got {args.n}")
+    if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
+        raise RunError(f"--cache {args.cache} exists and is not a folder")
     start = time.perf_counter()
     try:
         data = dataset(
@@ -219,6 +222,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StopRequested as e:
         where = args.resume or args.out
         print(f"bumarl: {e}; checkpoint saved. Continue with: bumarl run --resume {where}")
+        return 130
+    except KeyboardInterrupt:
+        # A second Ctrl-C (or SIGTERM) stops at once, between checkpoints.
+        print(f"bumarl: interrupted{_checkpoint_hint(args)}", file=sys.stderr)
         return 130
     except OSError as e:
         # A write error (disk full, permissions): the last complete checkpoint is intact.

@@ -135,8 +135,16 @@ def test_claims_with_one_condition_only():
     episodes, interests = _fake_tables(left_wins=True)
     keep = episodes["condition"] == "interests"
     episodes = {k: v[keep] for k, v in episodes.items()}
-    ids = [c.id for c in ball_claims(_cfg(), episodes, interests)]
-    assert ids == ["C1", "C2"]
+    claims = ball_claims(_cfg(), episodes, interests)
+    assert [c.id for c in claims] == ["C1", "C2", "C3", "C4"]
+    # C3 and C4 compare the two conditions: listed as not evaluated, never as holding.
+    for c in claims[2:]:
+        assert c.value is None and not c.holds and "not evaluated" in c.statement
+    full = _fake_tables(left_wins=True)[0]
+    ablation = {k: v[full["condition"] == "no-interests"] for k, v in full.items()}
+    ablation_claims = ball_claims(_cfg(), ablation, interests)
+    assert [c.id for c in ablation_claims] == ["C1", "C2", "C3", "C4"]
+    assert not any(c.holds for c in ablation_claims)
 
 
 def test_presets_resolve():

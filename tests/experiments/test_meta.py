@@ -350,6 +350,30 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert alpha.value == pytest.approx(0.8) and alpha.holds
 
 
+def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Path) -> None:
+    """Every run states its claims: one without the methods a claim compares lists it with no
+    value and ``holds`` False (the results contract needs at least one claim)."""
+    rows_e = [[m, "H=10", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
+    rows_s = [[m, "H=10", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in ("Mean", "Worst")]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
+    cfg = MetaLongtermConfig(trials=1, epochs=2, horizons=(10,), methods=("Mean", "Worst"))
+    claims = longterm_claims(cfg, epochs, scores)
+    assert [c.id for c in claims] == [
+        "H10_spmo_below_idmo",
+        "H10_spmo_below_mean",
+        "H10_alpha_above_half",
+    ]
+    assert all(c.value is None and not c.holds for c in claims)
+    assert all("not evaluated: the run has no SPMO+MO" in c.statement for c in claims)
+    weighted = MetaWeightedConfig(trials=1, epochs=2, w_wm=(0.0,), methods=("Mean", "Worst"))
+    rows_w = [[m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
+    epochs_w = _write(tmp_path / "epochs_w.csv", EPOCH_COLUMNS, rows_w)
+    claims = weighted_claims(weighted, epochs_w, scores)
+    assert len(claims) == 6 and not any(c.holds for c in claims)
+    assert {c.id.split("[")[1] for c in claims} == {"IDMO+MO]", "SPMO+MO]"}
+
+
 def test_same_seed_same_bytes_different_seed_different(tmp_path: Path) -> None:
     exp = get_experiment("meta-longterm")
     overrides = ["epochs=2", "n_transitions=1500", "horizons=1", "methods=SPMO+MO,Mean"]

@@ -101,6 +101,8 @@ def test_resume_errors(reference, tmp_path, capsys):
     assert "holds no config.yaml" in capsys.readouterr().err
     assert main(["run", "--resume", str(reference), "--trials", "3"]) == 2
     assert "drop the other options" in capsys.readouterr().err
+    assert main(["run", "--resume", str(reference), "--preset", "paper"]) == 2
+    assert "drop the other options" in capsys.readouterr().err
 
 
 def test_a_stopped_run_can_be_reported_and_still_resumed(reference, tmp_path, capsys):
@@ -144,3 +146,93 @@ def test_a_write_error_says_so_and_keeps_the_last_checkpoint(
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
     for name in CSVS:
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+def _copy_run(reference: Path, out: Path, rows: int | None = None) -> None:
+    """``reference``'s config and the first ``rows`` lines of each CSV (all: None) in ``out``."""
+    out.mkdir()
+    (out / "config.yaml").write_bytes((reference / "config.yaml").read_bytes())
+    for name in CSVS:
+        lines = (reference / name).read_bytes().splitlines(keepends=True)
+        (out / name).write_bytes(b"".join(lines if rows is None else lines[:rows]))
+
+
+def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(reference, tmp_path):
+    """What SIGKILL leaves before the first checkpoint: the marker, some rows, no checkpoint."""
+    out = tmp_path / "run"
+    _copy_run(reference, out, rows=5)
+    (out / ".incomplete").touch()
+    assert main(["report", str(out)]) == 0
+    assert "(partial)" in (out / "report.md").read_text()
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    for name in CSVS:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert not (out / ".incomplete").exists()
+    assert "(partial)" not in (out / "report.md").read_text()
+
+
+def _stopped_run(out: Path, monkeypatch) -> None:
+    """A run stopped (as by Ctrl-C) at its first checkpoint."""
+    from contextlib import contextmanager
+
+    from bumarl.experiments import checkpoint
+
+    @contextmanager
+    def stop_at_once():
+        yield [True]
+
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "stop_on_interrupt", stop_at_once)
+        assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
+    assert (out / "checkpoint.pt").is_file()
+
+
+def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    (out / "interests.csv").write_bytes((out / "interests.csv").read_bytes()[:100])
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "the CSVs do not belong to this checkpoint" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
+def test_wall_time_counts_every_session_up_to_its_last_checkpoint(tmp_path, monkeypatch):
+    """The checkpoint records the run's time so far, so a session killed after it counts."""
+    import json
+
+    from bumarl.experiments import checkpoint
+
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    first = float((out / ".elapsed_s").read_text())
+    assert first > 0
+    (out / ".elapsed_s").write_text("1000.0")  # as if the first session had taken that long
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    assert json.loads((out / "summary.json").read_text())["wall_s"] > 1000.0
+    checkpoint.start_clock(5.0)
+    checkpoint.save(tmp_path, {}, [])
+    assert float((tmp_path / ".elapsed_s").read_text()) >= 5.0
+
+
+def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeypatch):
+    from bumarl.experiments.ball import BallExperiment
+
+    out = tmp_path / "run"
+    _copy_run(reference, out)
+    assert main(["report", str(out)]) == 0
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    def broken(self, cfg, out):
+        (out / "figures").mkdir(exist_ok=True)
+        (out / "figures" / "half.png").write_bytes(b"half")
+        raise ValueError("a figure could not be drawn")
+
+    monkeypatch.setattr(BallExperiment, "figures", broken)
+    assert main(["report", str(out)]) == 2
+    assert "a figure could not be drawn" in capsys.readouterr().err
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # A CSV without rows: said so, before anything is written.
+    (out / "interests.csv").write_bytes((reference / "interests.csv").read_bytes().split(b"\n")[0])
+    assert main(["report", str(out)]) == 2
+    assert "interests.csv holds no rows yet" in capsys.readouterr().err

@@ -145,3 +145,11 @@ class Claim:
             "threshold": clean(self.threshold),
             "holds": self.holds,
         }
+
+    @classmethod
+    def not_evaluated(cls, id: str, statement: str, reason: str, threshold: float) -> Claim:
+        """A claim the run cannot evaluate (it lacks a condition or method the claim compares):
+        listed, so that every run states all its claims, with no value and ``holds`` False."""
+        return cls(
+            id, f"{statement} (not evaluated: {reason})", "not evaluated", None, threshold, False
+        )

@@ -405,7 +405,27 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
                 frac >= 0.9,
             )
         )
-    if {"interests", "no-interests"} <= conds:
+    else:
+        reason = "the run has no 'interests' condition"
+        claims += [
+            Claim.not_evaluated(
+                "C1", "with interests, the left team beats the right", reason, 0.05
+            ),
+            Claim.not_evaluated(
+                "C2", "with interests, zeta classifies teammates and opponents", reason, 0.9
+            ),
+        ]
+    if not {"interests", "no-interests"} <= conds:
+        reason = "C3 and C4 compare the 'interests' and 'no-interests' conditions"
+        claims += [
+            Claim.not_evaluated(
+                "C3", "the left team's final policy scale is lower with interests", reason, 0.05
+            ),
+            Claim.not_evaluated(
+                "C4", "the left team's advantage is larger with interests", reason, 0.05
+            ),
+        ]
+    else:
         s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final)
         s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final)
         # Paired: trial k of both conditions shares its seeds (ball starts, noise, reservoirs).

@@ -18,9 +18,11 @@ anything is written.
 from __future__ import annotations
 
 import json
+import os
 import shutil
-import time
-from collections.abc import Mapping, Sequence
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -29,6 +31,13 @@ from bumarl.analysis.stats import Claim
 from bumarl.analysis.tables import atomic_open
 from bumarl.config import ConfigError, dump_yaml, from_dict, load_yaml, merge, parse_overrides
 from bumarl.experiments import checkpoint
+
+INCOMPLETE = ".incomplete"
+"""Marker file of a run folder whose run has not finished (removed once its report is
+written): a run killed at any moment, even before its first checkpoint, stays resumable, and
+``bumarl report`` on it says "(partial)"."""
+REPORT_FILES = ("summary.json", "report.md", "figures")
+"""What :func:`finish` writes; ``bumarl report`` replaces them all or none."""
 
 CONTRACT_FILES = (
     "config.yaml",
@@ -137,15 +146,38 @@ def _check_out(out: Path, force: bool) -> None:
             raise RunError(
                 f"--out {out} is not empty; choose another folder or pass --force to overwrite"
             )
-        if not (out / "config.yaml").is_file():
-            raise RunError(f"--force refuses to clear {out}: it does not hold a bumarl run")
+        if not _holds_a_run(out):
+            raise RunError(
+                f"--force refuses to clear {out}: it does not hold a bumarl run (no config.yaml "
+                "naming a bumarl experiment)"
+            )
+    # The nearest folder that exists must let us create (or write into) ``out``.
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RunError(f"--out {out} cannot be created: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunError(f"--out {out} cannot be written: {parent} is not writable")
+
+
+def _holds_a_run(out: Path) -> bool:
+    """Whether ``out/config.yaml`` reads as a bumarl run's (it names a known experiment)."""
+    path = out / "config.yaml"
+    if not path.is_file():
+        return False
+    try:
+        data = load_yaml(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(data, dict) and data.get("experiment") in registry()
 
 
 def _prepare_out(out: Path, force: bool) -> None:
     """An empty ``out`` for the run, after :func:`_check_out` (``force``: the old run's files
     are removed)."""
     if out.is_dir() and any(out.iterdir()):
-        for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, ".elapsed_s"):
+        for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "figures", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,20 +217,31 @@ def run(
     _check_out(out, force)
     _check_machine(exp, cfg)
     _prepare_out(out, force)
+    (out / INCOMPLETE).touch()
     write_config(out, exp, preset, cfg)
     return _execute(exp, preset, cfg, out, progress, resume=False)
 
 
+def _is_incomplete(out: Path) -> bool:
+    """Whether the run in ``out`` has not finished (its marker or a checkpoint is there; runs of
+    earlier versions have only the checkpoint)."""
+    return (out / INCOMPLETE).is_file() or (out / checkpoint.CHECKPOINT).is_file()
+
+
 def resume(out: Path, *, progress: bool = True) -> Path:
-    """Continue the run in ``out`` from its last checkpoint (its own ``config.yaml``)."""
+    """Continue the run in ``out`` from its last checkpoint (its own ``config.yaml``).
+
+    A refused resume (a finished run, CSVs that do not match the checkpoint) changes nothing.
+    """
     exp, preset, cfg = read_config(out)
-    if (out / "summary.json").is_file() and not (out / checkpoint.CHECKPOINT).is_file():
+    if not _is_incomplete(out) and (out / "summary.json").is_file():
         raise RunError(f"{out} holds a finished run (summary.json exists); nothing to resume")
     _check_machine(exp, cfg)
     try:
-        return _execute(exp, preset, cfg, out, progress, resume=True)
+        checkpoint.verify(out)
     except checkpoint.CheckpointError as e:
         raise RunError(str(e)) from None
+    return _execute(exp, preset, cfg, out, progress, resume=True)
 
 
 def _check_machine(exp: Experiment, cfg: Any) -> None:
@@ -213,29 +256,32 @@ def _check_machine(exp: Experiment, cfg: Any) -> None:
 def _execute(
     exp: Experiment, preset: str, cfg: Any, out: Path, progress: bool, resume: bool
 ) -> Path:
-    elapsed_file = out / ".elapsed_s"
+    elapsed_file = out / checkpoint.ELAPSED
     before = float(elapsed_file.read_text()) if resume and elapsed_file.is_file() else 0.0
-    start = time.perf_counter()
+    # Wall time accumulates over interrupted and resumed sessions: every checkpoint records it
+    # (a session killed by SIGKILL counts up to its last checkpoint), and so does every stop.
+    checkpoint.start_clock(before)
     try:
         exp.run(cfg, out, progress, resume)
     finally:
-        # Wall time accumulates over interrupted and resumed sessions.
-        wall_s = before + time.perf_counter() - start
-        elapsed_file.write_text(repr(wall_s))
+        wall_s = checkpoint.elapsed()
+        checkpoint.write_elapsed(out, wall_s)
     report_path = finish(out, exp, preset, cfg, wall_s)
     elapsed_file.unlink()
     (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
+    (out / INCOMPLETE).unlink(missing_ok=True)
     return report_path
 
 
 def report(out: Path) -> Path:
     """Rebuild summary, figures and report of a run folder from its CSVs alone.
 
-    A run that stopped before its end (a checkpoint is present) is reported as it stands, as
-    preset ``"<preset> (partial)"``; it can still be resumed.
+    A run that has not finished (killed, stopped, or still running) is reported as it stands,
+    as preset ``"<preset> (partial)"``; it can still be resumed. Summary, figures and report
+    are replaced all together or, if they cannot be rebuilt, not at all.
     """
     exp, preset, cfg = read_config(out)
-    if (out / checkpoint.CHECKPOINT).is_file():
+    if _is_incomplete(out):
         preset = f"{preset} (partial)"
     wall_s = float("nan")
     if (out / "summary.json").is_file():
@@ -243,10 +289,50 @@ def report(out: Path) -> Path:
             wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
         except (ValueError, TypeError):
             pass
+    elif (out / checkpoint.ELAPSED).is_file():
+        wall_s = float((out / checkpoint.ELAPSED).read_text())
+    for name in ("episodes.csv", "interests.csv", "epochs.csv", "scores.csv"):
+        path = out / name
+        if path.is_file() and _data_rows(path) == 0:
+            raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
     try:
-        return finish(out, exp, preset, cfg, wall_s)
-    except (FileNotFoundError, KeyError, ValueError) as e:
+        with _all_or_nothing(out, REPORT_FILES):
+            return finish(out, exp, preset, cfg, wall_s)
+    except FileNotFoundError as e:
+        raise RunError(f"{out}: cannot rebuild the report: {e.filename} is missing") from None
+    except (KeyError, ValueError) as e:
         raise RunError(f"{out}: cannot rebuild the report from its CSVs: {e!r}") from None
+
+
+def _data_rows(path: Path) -> int:
+    """Lines after the header of a CSV."""
+    with open(path, "rb") as f:
+        return max(0, sum(1 for line in f if line.strip()) - 1)
+
+
+@contextmanager
+def _all_or_nothing(out: Path, names: Sequence[str]) -> Iterator[None]:
+    """Move ``names`` (files or folders in ``out``) aside while the block writes them anew;
+    if it fails, remove what it wrote and put the old ones back."""
+    backup = Path(tempfile.mkdtemp(prefix=".report-", dir=out))
+    try:
+        for name in names:
+            if (out / name).exists():
+                os.replace(out / name, backup / name)
+        try:
+            yield
+        except BaseException:
+            for name in names:
+                target = out / name
+                if target.is_dir():
+                    shutil.rmtree(target)
+                else:
+                    target.unlink(missing_ok=True)
+                if (backup / name).exists():
+                    os.replace(backup / name, target)
+            raise
+    finally:
+        shutil.rmtree(backup, ignore_errors=True)
 
 
 __all__ = [

@@ -11,8 +11,10 @@ checkpoint, so there is always one complete checkpoint on disk.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -23,6 +25,27 @@ import torch
 from bumarl.analysis.tables import atomic_open
 
 CHECKPOINT = "checkpoint.pt"
+ELAPSED = ".elapsed_s"
+"""The run's wall time so far (seconds), beside the checkpoint: written with every checkpoint
+and when a session ends, read when the run resumes."""
+
+_clock: list[float] = []  # [seconds of earlier sessions, perf_counter() at this one's start]
+
+
+def start_clock(before: float) -> None:
+    """Start timing a session of a run that has taken ``before`` seconds already."""
+    _clock[:] = [before, time.perf_counter()]
+
+
+def elapsed() -> float:
+    """The run's wall time so far (NaN when no session is being timed)."""
+    return _clock[0] + time.perf_counter() - _clock[1] if _clock else math.nan
+
+
+def write_elapsed(out: Path, seconds: float) -> None:
+    """Record the run's wall time so far (atomically)."""
+    with atomic_open(out / ELAPSED) as f:
+        f.write(repr(seconds))
 
 
 class CheckpointError(ValueError):
@@ -52,7 +75,28 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
     target = out / CHECKPOINT
     with atomic_open(target, "wb") as f:
         torch.save({"state": state, "csv_sizes": sizes}, f)
+    if _clock:
+        write_elapsed(out, elapsed())
     return target
+
+
+def _check_sizes(out: Path, sizes: dict[str, int]) -> None:
+    for name, size in sizes.items():
+        csv_path = out / name
+        have = csv_path.stat().st_size if csv_path.exists() else 0
+        if have < size:
+            raise CheckpointError(
+                f"{csv_path} holds {have} bytes but the checkpoint recorded {size}: the CSVs "
+                "do not belong to this checkpoint; the run cannot be resumed"
+            )
+
+
+def verify(out: Path) -> None:
+    """Raise CheckpointError unless every CSV holds at least what the checkpoint in ``out``
+    recorded (changes nothing; no checkpoint passes)."""
+    path = out / CHECKPOINT
+    if path.is_file():
+        _check_sizes(out, torch.load(path, weights_only=False)["csv_sizes"])
 
 
 def load(out: Path) -> dict[str, Any] | None:
@@ -64,16 +108,11 @@ def load(out: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     saved = torch.load(path, weights_only=False)
+    _check_sizes(out, saved["csv_sizes"])  # every one before any is cut
     for name, size in saved["csv_sizes"].items():
-        csv_path = out / name
-        have = csv_path.stat().st_size if csv_path.exists() else 0
-        if have < size:
-            raise CheckpointError(
-                f"{csv_path} holds {have} bytes but the checkpoint recorded {size}: the CSVs "
-                "do not belong to this checkpoint; the run cannot be resumed"
-            )
-        with open(csv_path, "rb+") as f:
-            f.truncate(size)
+        if (out / name).exists():
+            with open(out / name, "rb+") as f:
+                f.truncate(size)
     state: dict[str, Any] = saved["state"]
     return state
 

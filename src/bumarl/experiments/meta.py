@@ -390,9 +390,33 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
     final = figs.final_rows(epochs, n_final)
     claims = []
+    present = figs.methods(epochs)
     for agent, settings in figs.settings_by_agent(epochs).items():
         at = f", agent {agent}" if agent else ""
-        for method in [m for m in figs.methods(epochs) if m in MO_METHODS]:
+        for method in [m for m in MO_METHODS if m not in present]:
+            key = f"[{method}{', ' + agent if agent else ''}]"
+            reason = f"the run has no {method}"
+            claims += [
+                Claim.not_evaluated(
+                    f"alpha_rises_with_w_wm{key}",
+                    f"{method}{at}: E[alpha] rises with w_wm",
+                    reason,
+                    0.8,
+                ),
+                Claim.not_evaluated(
+                    f"mean_loss_rises_with_w_wm{key}",
+                    f"{method}{at}: the mean loss rises with w_wm",
+                    reason,
+                    0.0,
+                ),
+                Claim.not_evaluated(
+                    f"worst_loss_falls_with_w_wm{key}",
+                    f"{method}{at}: the worst loss falls with w_wm",
+                    reason,
+                    0.0,
+                ),
+            ]
+        for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
             rho, p = spearman(w, alpha)
@@ -436,16 +460,42 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
     final = figs.final_rows(epochs, n_final)
     present = figs.methods(scores)
     claims: list[Claim] = []
-    if "SPMO+MO" not in present:
-        return claims
     for agent, settings in figs.settings_by_agent(scores).items():
         horizon = max(int(figs.parse_setting(s)["H"]) for s in settings)
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
+        if "SPMO+MO" not in present:
+            reason = "the run has no SPMO+MO"
+            claims += [
+                Claim.not_evaluated(
+                    f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
+                    f"H = {horizon}{at}: SPMO+MO's test meta-objective is below {other}'s",
+                    reason,
+                    0.05,
+                )
+                for other in ("IDMO+MO", "Mean")
+            ]
+            claims.append(
+                Claim.not_evaluated(
+                    f"H{horizon}_alpha_above_half{suffix}",
+                    f"H = {horizon}{at}: SPMO+MO's final E[alpha] exceeds 0.5",
+                    reason,
+                    0.5,
+                )
+            )
+            continue
         spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
         for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
             if other not in present:
+                claims.append(
+                    Claim.not_evaluated(
+                        f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
+                        f"H = {horizon}{at}: SPMO+MO's test meta-objective is below {other}'s",
+                        f"the run has no {other}",
+                        0.05,
+                    )
+                )
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
             _, p = welch_ttest(spmo, rival, alternative="less")
