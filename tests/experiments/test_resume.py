@@ -197,6 +197,17 @@ def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
+def test_a_resume_under_an_edited_config_is_refused(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    config = (out / "config.yaml").read_text()
+    (out / "config.yaml").write_text(config.replace("trials: 2", "trials: 3"))
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "differs from the config this checkpoint was written under" in capsys.readouterr().err
+    (out / "config.yaml").write_text(config)
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+
+
 def test_wall_time_counts_every_session_up_to_its_last_checkpoint(tmp_path, monkeypatch):
     """The checkpoint records the run's time so far, so a session killed after it counts."""
     import json

@@ -73,15 +73,29 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
             finally:
                 os.close(fd)
     target = out / CHECKPOINT
+    # The run's config as it was, so that a resume under an edited config.yaml is refused.
+    config = out / "config.yaml"
+    record = {
+        "state": state,
+        "csv_sizes": sizes,
+        "config_yaml": config.read_bytes() if config.is_file() else None,
+    }
     with atomic_open(target, "wb") as f:
-        torch.save({"state": state, "csv_sizes": sizes}, f)
+        torch.save(record, f)
     if _clock:
         write_elapsed(out, elapsed())
     return target
 
 
-def _check_sizes(out: Path, sizes: dict[str, int]) -> None:
-    for name, size in sizes.items():
+def _check_matches(out: Path, saved: dict[str, Any]) -> None:
+    """Raise CheckpointError unless the folder's config and CSVs are those of ``saved``."""
+    config = saved.get("config_yaml")  # absent from checkpoints of earlier versions
+    if config is not None and (out / "config.yaml").read_bytes() != config:
+        raise CheckpointError(
+            f"{out / 'config.yaml'} differs from the config this checkpoint was written under "
+            "(was it edited?); restore it to resume the run"
+        )
+    for name, size in saved["csv_sizes"].items():
         csv_path = out / name
         have = csv_path.stat().st_size if csv_path.exists() else 0
         if have < size:
@@ -92,11 +106,12 @@ def _check_sizes(out: Path, sizes: dict[str, int]) -> None:
 
 
 def verify(out: Path) -> None:
-    """Raise CheckpointError unless every CSV holds at least what the checkpoint in ``out``
-    recorded (changes nothing; no checkpoint passes)."""
+    """Raise CheckpointError unless ``config.yaml`` is the one the checkpoint in ``out`` was
+    written under and every CSV holds at least what it recorded (changes nothing; no checkpoint
+    passes)."""
     path = out / CHECKPOINT
     if path.is_file():
-        _check_sizes(out, torch.load(path, weights_only=False)["csv_sizes"])
+        _check_matches(out, torch.load(path, weights_only=False))
 
 
 def load(out: Path) -> dict[str, Any] | None:
@@ -108,7 +123,7 @@ def load(out: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     saved = torch.load(path, weights_only=False)
-    _check_sizes(out, saved["csv_sizes"])  # every one before any is cut
+    _check_matches(out, saved)  # every CSV before any is cut
     for name, size in saved["csv_sizes"].items():
         if (out / name).exists():
             with open(out / name, "rb+") as f:
