@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from scipy import stats as st
 
-from bumarl.analysis.stats import Claim, mean_ci, spearman, student_ttest, welch_ttest
+from bumarl.analysis.stats import (
+    Claim,
+    mean_ci,
+    paired_ttest,
+    spearman,
+    student_ttest,
+    welch_ttest,
+)
 
 
 def test_mean_ci_matches_a_hand_computation() -> None:
@@ -100,3 +107,13 @@ def test_claim_normalises_types_for_json() -> None:
     assert undefined["value"] is None and undefined["threshold"] is None
     assert undefined["holds"] is False
     json.dumps([d, undefined], allow_nan=False)
+
+
+def test_t_tests_of_fewer_than_two_samples_give_nan_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for test in (welch_ttest, student_ttest):
+            assert all(np.isnan(test([1.0], [2.0, 3.0])))
+        assert all(np.isnan(paired_ttest([1.0, np.nan], [2.0, 3.0])))

@@ -214,3 +214,17 @@ def test_an_episode_longer_than_max_steps_is_refused_before_the_env_steps():
     with pytest.raises(ValueError, match="longer than max_steps=2"):
         env.step({"a": 0})
     assert env.unwrapped.t == t
+
+
+def test_actions_of_agents_that_left_and_non_integer_discrete_actions_are_refused():
+    env = RewardShapingWrapper(TwoAgents(), CFG)
+    env.reset()
+    env.step({"a": 0, "b": 0}), env.step({"a": 0, "b": 0})  # b terminates at its second step
+    t, steps = env.unwrapped.t, env.shapers["b"].interests.t.clone()
+    with pytest.raises(ValueError, match=r"actions for agents \['b'\] that are not in the episode"):
+        env.step({"a": 0, "b": 1})
+    assert env.unwrapped.t == t and torch.equal(env.shapers["b"].interests.t, steps)
+    for bad in (1.7, np.float32(2.0), True):
+        with pytest.raises(ValueError, match="must be an integer of the Discrete space"):
+            env.step({"a": bad})
+    env.step({"a": np.int64(2)})

@@ -96,7 +96,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_finishes(reference, tmp_path):
 
 def test_resume_errors(reference, tmp_path, capsys):
     assert main(["run", "--resume", str(reference)]) == 2
-    assert "finished run" in capsys.readouterr().err
+    assert "holds no unfinished run" in capsys.readouterr().err
     assert main(["run", "--resume", str(tmp_path)]) == 2
     assert "holds no config.yaml" in capsys.readouterr().err
     assert main(["run", "--resume", str(reference), "--trials", "3"]) == 2
@@ -223,6 +223,7 @@ def test_wall_time_counts_every_session_up_to_its_last_checkpoint(tmp_path, monk
     assert json.loads((out / "summary.json").read_text())["wall_s"] > 1000.0
     checkpoint.start_clock(5.0)
     checkpoint.save(tmp_path, {}, [])
+    checkpoint.stop_clock()
     assert float((tmp_path / ".elapsed_s").read_text()) >= 5.0
 
 
@@ -247,3 +248,78 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     (out / "interests.csv").write_bytes((reference / "interests.csv").read_bytes().split(b"\n")[0])
     assert main(["report", str(out)]) == 2
     assert "interests.csv holds no rows yet" in capsys.readouterr().err
+
+
+def test_a_finished_run_is_never_rerun_by_resume(reference, tmp_path, capsys):
+    out = tmp_path / "run"
+    _copy_run(reference, out)  # a finished run (no marker, no checkpoint) without its summary
+    before = {name: (out / name).read_bytes() for name in CSVS}
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "holds no unfinished run" in capsys.readouterr().err
+    assert {name: (out / name).read_bytes() for name in CSVS} == before
+
+
+def test_a_report_killed_mid_way_is_put_right_by_the_next(reference, tmp_path):
+    """What a killed ``report`` leaves: the old files moved aside, new ones half-written."""
+    out = tmp_path / "run"
+    _copy_run(reference, out)
+    assert main(["report", str(out)]) == 0
+    summary = (out / "summary.json").read_bytes()
+    backup = out / ".report-killed"
+    backup.mkdir()
+    os.replace(out / "summary.json", backup / "summary.json")
+    os.replace(out / "figures", backup / "figures")
+    (out / "figures").mkdir()
+    (out / "figures" / "half.png").write_bytes(b"half")
+    assert main(["report", str(out)]) == 0
+    assert not list(out.glob(".report-*"))
+    assert (out / "summary.json").read_bytes() == summary
+    assert not (out / "figures" / "half.png").exists()
+
+
+def test_the_report_of_an_unfinished_run_gives_its_time_so_far(reference, tmp_path):
+    import json
+
+    out = tmp_path / "run"
+    _copy_run(reference, out, rows=5)
+    (out / ".incomplete").touch()
+    (out / ".elapsed_s").write_text("12.5")
+    assert main(["report", str(out)]) == 0
+    (out / ".elapsed_s").write_text("99.0")  # the run went on, then stopped again
+    assert main(["report", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["wall_s"] == 99.0
+
+
+def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
+    from bumarl.experiments import checkpoint
+
+    (tmp_path / "config.yaml").write_text("seed: 0\n")
+    checkpoint.start_clock(0.0, b"seed: 0\n")
+    (tmp_path / "config.yaml").write_text("seed: 5\n")  # edited while the run goes on
+    checkpoint.save(tmp_path, {}, [])
+    checkpoint.stop_clock()
+    assert checkpoint.recorded_config(tmp_path) == b"seed: 0\n"
+    with pytest.raises(checkpoint.CheckpointError, match="differs from the config"):
+        checkpoint.verify(tmp_path)
+
+
+def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, capsys):
+    from bumarl.experiments import checkpoint
+
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    (out / ".lock").write_text(str(os.getpid()))  # a live process holds it
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "in use by another bumarl process" in capsys.readouterr().err
+    assert main(["run", "ball", *TINY, "--out", str(out), "--force"]) == 2
+    assert (out / "checkpoint.pt").is_file()  # --force removed nothing
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    (out / ".lock").write_text(dead.stdout.strip())  # its process is gone: a stale lock
+    with checkpoint.exclusive(out):
+        assert (out / ".lock").read_text() == str(os.getpid())
+    assert not (out / ".lock").exists()

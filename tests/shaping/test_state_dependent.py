@@ -243,3 +243,19 @@ def test_the_initial_prediction_is_the_static_modes_and_zeta_of_x_starts_at_0():
         torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=0, atol=0)
     own = torch.eye(N, dtype=F64)[SELF].expand(2, -1, -1)
     torch.testing.assert_close(b.zeta, own, rtol=0, atol=0)
+
+
+def test_a_state_taken_between_shape_and_update_resumes_the_same():
+    """The two-call form: the target of the pending update travels with the state."""
+    a, b = make(2), make(2)
+    a.reset(), b.reset()
+    steps = list(stream(2, 6))
+    for x, r, mask in steps[:4]:
+        a.shape(x, r, mask)
+    x, r, mask = steps[4]
+    a.shape(x)
+    b.load_state_dict(a.state_dict())
+    for s in (a, b):
+        s.update(r, mask)
+    x, r, mask = steps[5]
+    torch.testing.assert_close(b.shape(x).utility, a.shape(x).utility, rtol=0, atol=0)

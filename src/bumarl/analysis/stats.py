@@ -56,9 +56,13 @@ def welch_ttest(
     """Welch's unequal-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
     ``t = (mean_a - mean_b) / sqrt(s_a^2/n_a + s_b^2/n_b)`` with Welch–Satterthwaite degrees of
-    freedom; NaN entries are dropped. Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
+    freedom; NaN entries are dropped, and a side with fewer than 2 samples gives ``(nan, nan)``.
+    Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
     """
-    res = stats.ttest_ind(_finite(a), _finite(b), equal_var=False, alternative=alternative)
+    x, y = _finite(a), _finite(b)
+    if min(x.size, y.size) < 2:  # no variance to test against (e.g. a partial run's report)
+        return math.nan, math.nan
+    res = stats.ttest_ind(x, y, equal_var=False, alternative=alternative)
     return float(res.statistic), float(res.pvalue)
 
 
@@ -70,7 +74,10 @@ def student_ttest(
     The dissertation's "t-test" of §2.5.1; NaN entries are dropped. Wraps
     ``scipy.stats.ttest_ind(equal_var=True)``.
     """
-    res = stats.ttest_ind(_finite(a), _finite(b), equal_var=True, alternative=alternative)
+    x, y = _finite(a), _finite(b)
+    if min(x.size, y.size) < 2:
+        return math.nan, math.nan
+    res = stats.ttest_ind(x, y, equal_var=True, alternative=alternative)
     return float(res.statistic), float(res.pvalue)
 
 
@@ -79,12 +86,15 @@ def paired_ttest(
 ) -> tuple[float, float]:
     """Paired t-test of ``mean(a - b)`` for matched samples (same trial, two conditions).
 
-    Pairs with a NaN on either side are dropped. Wraps ``scipy.stats.ttest_rel``.
+    Pairs with a NaN on either side are dropped; fewer than 2 pairs give ``(nan, nan)``.
+    Wraps ``scipy.stats.ttest_rel``.
     """
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
         raise ValueError(f"paired samples must have equal shapes, got {x.shape} and {y.shape}")
     keep = np.isfinite(x) & np.isfinite(y)
+    if int(keep.sum()) < 2:
+        return math.nan, math.nan
     res = stats.ttest_rel(x[keep], y[keep], alternative=alternative)
     return float(res.statistic), float(res.pvalue)
 

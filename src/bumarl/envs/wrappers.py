@@ -97,6 +97,12 @@ class _Encoder:
         parts = [s.reshape(-1)]
         if self.use_action:
             if self.n_actions is not None:
+                a = np.asarray(action)
+                if a.shape != () or a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.integer):
+                    raise ValueError(
+                        f"actions[{self.agent!r}] must be an integer of the Discrete space, "
+                        f"got {action!r}"
+                    )
                 k = int(action) - self.act_start
                 if not 0 <= k < self.n_actions:
                     raise ValueError(
@@ -237,11 +243,11 @@ class RewardShapingWrapper(BaseParallelWrapper):
                 f"the episode is longer than max_steps={self.max_steps}, for which the reward "
                 "exchange drew its noise; pass a larger max_steps"
             )
-        unknown = set(actions) - set(self._names)
+        unknown = set(actions) - set(self.env.agents)
         if unknown:
             raise ValueError(
-                f"actions for agents {sorted(map(str, unknown))} that are not among "
-                f"possible_agents {self._names}"
+                f"actions for agents {sorted(map(str, unknown))} that are not in the episode; "
+                f"the live agents are {list(self.env.agents)}"
             )
         rows = {agent: self._row(agent, self._obs[agent], a) for agent, a in actions.items()}
         r_prev, mask = self.exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)

@@ -179,7 +179,8 @@ def _prepare_out(out: Path, force: bool) -> None:
     if out.is_dir() and any(out.iterdir()):
         for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
             (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / "figures", ignore_errors=True)
+        for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
+            shutil.rmtree(folder, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -216,10 +217,24 @@ def run(
     """Run ``exp`` with ``cfg`` into ``out`` and write the whole results contract."""
     _check_out(out, force)
     _check_machine(exp, cfg)
-    _prepare_out(out, force)
-    (out / INCOMPLETE).touch()
-    write_config(out, exp, preset, cfg)
-    return _execute(exp, preset, cfg, out, progress, resume=False)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # what _check_out cannot see (e.g. /proc, /sys)
+        raise RunError(f"--out {out} cannot be created: {e.strerror or e}") from None
+    with _locked(out):  # before anything of an old run is removed
+        _prepare_out(out, force)
+        (out / INCOMPLETE).touch()
+        write_config(out, exp, preset, cfg)
+        return _execute(exp, preset, cfg, out, progress, resume=False)
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    try:
+        with checkpoint.exclusive(out):
+            yield
+    except checkpoint.LockedError as e:
+        raise RunError(str(e)) from None
 
 
 def _is_incomplete(out: Path) -> bool:
@@ -234,14 +249,19 @@ def resume(out: Path, *, progress: bool = True) -> Path:
     A refused resume (a finished run, CSVs that do not match the checkpoint) changes nothing.
     """
     exp, preset, cfg = read_config(out)
-    if not _is_incomplete(out) and (out / "summary.json").is_file():
-        raise RunError(f"{out} holds a finished run (summary.json exists); nothing to resume")
+    if not _is_incomplete(out):
+        raise RunError(
+            f"{out} holds no unfinished run (neither a checkpoint nor the {INCOMPLETE} marker "
+            "of a run that has not ended); nothing to resume"
+        )
     _check_machine(exp, cfg)
-    try:
-        checkpoint.verify(out)
-    except checkpoint.CheckpointError as e:
-        raise RunError(str(e)) from None
-    return _execute(exp, preset, cfg, out, progress, resume=True)
+    with _locked(out):
+        _restore_interrupted_report(out)
+        try:
+            checkpoint.verify(out)
+        except checkpoint.CheckpointError as e:
+            raise RunError(str(e)) from None
+        return _execute(exp, preset, cfg, out, progress, resume=True)
 
 
 def _check_machine(exp: Experiment, cfg: Any) -> None:
@@ -260,11 +280,13 @@ def _execute(
     before = float(elapsed_file.read_text()) if resume and elapsed_file.is_file() else 0.0
     # Wall time accumulates over interrupted and resumed sessions: every checkpoint records it
     # (a session killed by SIGKILL counts up to its last checkpoint), and so does every stop.
-    checkpoint.start_clock(before)
+    config = checkpoint.recorded_config(out) if resume else None
+    checkpoint.start_clock(before, config or (out / "config.yaml").read_bytes())
     try:
         exp.run(cfg, out, progress, resume)
     finally:
         wall_s = checkpoint.elapsed()
+        checkpoint.stop_clock()
         checkpoint.write_elapsed(out, wall_s)
     report_path = finish(out, exp, preset, cfg, wall_s)
     elapsed_file.unlink()
@@ -281,16 +303,17 @@ def report(out: Path) -> Path:
     are replaced all together or, if they cannot be rebuilt, not at all.
     """
     exp, preset, cfg = read_config(out)
+    _restore_interrupted_report(out)
+    wall_s = float("nan")
     if _is_incomplete(out):
         preset = f"{preset} (partial)"
-    wall_s = float("nan")
-    if (out / "summary.json").is_file():
+        if (out / checkpoint.ELAPSED).is_file():  # the run's time so far
+            wall_s = float((out / checkpoint.ELAPSED).read_text())
+    elif (out / "summary.json").is_file():
         try:
             wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
         except (ValueError, TypeError):
             pass
-    elif (out / checkpoint.ELAPSED).is_file():
-        wall_s = float((out / checkpoint.ELAPSED).read_text())
     for name in ("episodes.csv", "interests.csv", "epochs.csv", "scores.csv"):
         path = out / name
         if path.is_file() and _data_rows(path) == 0:
@@ -310,11 +333,31 @@ def _data_rows(path: Path) -> int:
         return max(0, sum(1 for line in f if line.strip()) - 1)
 
 
+_BACKUP_PREFIX = ".report-"
+
+
+def _restore_interrupted_report(out: Path) -> None:
+    """Put back the report files that a ``bumarl report`` killed mid-way had moved aside (the
+    last complete set), removing what it had half-written."""
+    for backup in sorted(out.glob(_BACKUP_PREFIX + "*")):
+        if backup.is_dir():
+            for name in REPORT_FILES:
+                if (backup / name).exists():
+                    target = out / name
+                    if target.is_dir():
+                        shutil.rmtree(target)
+                    else:
+                        target.unlink(missing_ok=True)
+                    os.replace(backup / name, target)
+            shutil.rmtree(backup, ignore_errors=True)
+
+
 @contextmanager
 def _all_or_nothing(out: Path, names: Sequence[str]) -> Iterator[None]:
     """Move ``names`` (files or folders in ``out``) aside while the block writes them anew;
-    if it fails, remove what it wrote and put the old ones back."""
-    backup = Path(tempfile.mkdtemp(prefix=".report-", dir=out))
+    if it fails, remove what it wrote and put the old ones back (if the process is killed
+    meanwhile, the next report puts them back: :func:`_restore_interrupted_report`)."""
+    backup = Path(tempfile.mkdtemp(prefix=_BACKUP_PREFIX, dir=out))
     try:
         for name in names:
             if (out / name).exists():

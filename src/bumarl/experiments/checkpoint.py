@@ -30,11 +30,22 @@ ELAPSED = ".elapsed_s"
 and when a session ends, read when the run resumes."""
 
 _clock: list[float] = []  # [seconds of earlier sessions, perf_counter() at this one's start]
+_config: list[bytes] = []  # the run's config.yaml as it started
 
 
-def start_clock(before: float) -> None:
-    """Start timing a session of a run that has taken ``before`` seconds already."""
+def start_clock(before: float, config: bytes | None = None) -> None:
+    """Start timing a session of a run that has taken ``before`` seconds already; ``config``
+    is the run's ``config.yaml`` as it started, which every checkpoint of the session records
+    (not the file as it may be edited meanwhile)."""
     _clock[:] = [before, time.perf_counter()]
+    _config[:] = [] if config is None else [config]
+
+
+def stop_clock() -> None:
+    """End the session's timing (checkpoints saved outside a timed session record neither
+    time nor config)."""
+    _clock.clear()
+    _config.clear()
 
 
 def elapsed() -> float:
@@ -73,13 +84,8 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
             finally:
                 os.close(fd)
     target = out / CHECKPOINT
-    # The run's config as it was, so that a resume under an edited config.yaml is refused.
-    config = out / "config.yaml"
-    record = {
-        "state": state,
-        "csv_sizes": sizes,
-        "config_yaml": config.read_bytes() if config.is_file() else None,
-    }
+    # The run's config as it started, so that a resume under an edited config.yaml is refused.
+    record = {"state": state, "csv_sizes": sizes, "config_yaml": _config[0] if _config else None}
     with atomic_open(target, "wb") as f:
         torch.save(record, f)
     if _clock:
@@ -165,3 +171,63 @@ def stop_on_interrupt() -> Iterator[list[bool]]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def recorded_config(out: Path) -> bytes | None:
+    """The ``config.yaml`` the checkpoint in ``out`` was written under (None: no checkpoint, or
+    one of an earlier version)."""
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return None
+    config: bytes | None = torch.load(path, weights_only=False).get("config_yaml")
+    return config
+
+
+LOCK = ".lock"
+
+
+@contextmanager
+def exclusive(out: Path) -> Iterator[None]:
+    """Hold ``out/.lock`` (with this process's id) for the block: a second run or resume of the
+    same folder is refused while the first is alive. A lock whose process has died (a run
+    killed by SIGKILL) is taken over."""
+    path = out / LOCK
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and _alive(pid):
+                raise LockedError(
+                    f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
+                ) from None
+            path.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        break
+    else:
+        raise LockedError(f"could not take {path}")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
+class LockedError(ValueError):
+    """Another process runs in the folder."""
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -228,12 +228,17 @@ class RewardShaper:
             "predictor": self.predictor.state_dict(),
             "beta": self.bonus.beta.clone(),
             "interests": self.interests.state_dict(),
+            # The target of the next update (state-dependent interests), should the state be
+            # taken between shape() and update().
+            "teacher_prev": None if self._teacher_prev is None else self._teacher_prev.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.predictor.load_state_dict(state["predictor"])
         self.bonus.beta = state["beta"].clone()
         self.interests.load_state_dict(state["interests"])
+        prev = state.get("teacher_prev")  # absent from checkpoints of earlier versions
+        self._teacher_prev = None if prev is None else prev.clone()
 
     def update(self, r_prev: Tensor, mask: Tensor) -> Tensor:
         """Alg. 1 line 19: learn from ``r~_{t-1} [B, G, N]`` (observed where ``mask``).
