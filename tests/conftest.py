@@ -14,6 +14,17 @@ torch.set_num_threads(1)
 CHECKER = Path(__file__).resolve().parents[2] / "shared" / "check_results.py"
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One intra-op thread for a module of tiny-tensor tests, whatever an earlier test (a run
+    of an experiment sets its own thread count) left: a second thread only adds overhead (10x
+    on a busy 2-core machine). Used as ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def contract_problems() -> Callable[[Path], list[str]]:
     """``../shared/check_results.py``'s ``check(out)``: the problems of a run folder."""

@@ -23,13 +23,7 @@ B, G, N, K = 3, 2, 3, 2  # trials, observers, predicted rewards, input size
 BACKBONES = ["reservoir", "mlp"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: intra-op threads only add overhead (10x on a busy 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make(

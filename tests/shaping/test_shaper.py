@@ -29,13 +29,7 @@ N, K = 3, 2  # agents (rewards), input size
 SELF = [0, 1, 2]  # one shaper serves every agent
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: intra-op threads only add overhead (10x on a busy 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def config(interests: bool = True, backbone: str = "reservoir", lr: float = 2e-2) -> ShaperConfig:

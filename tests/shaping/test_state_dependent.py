@@ -29,12 +29,7 @@ N, K = 3, 2
 SELF = [0, 1, 2]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def config(backbone: str = "reservoir", t_max: int = 3, c_zeta: float = 0.8) -> ShaperConfig:

@@ -167,6 +167,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
         self.max_steps = max_steps
         self._names = list(env.possible_agents)
+        self._index = {agent: i for i, agent in enumerate(self._names)}  # its reward's entry
         n = len(self._names)
         scales = dict(input_scale or {})
         unknown = set(scales) - set(self._names)
@@ -252,17 +253,16 @@ class RewardShapingWrapper(BaseParallelWrapper):
         rows = {agent: self._row(agent, self._obs[agent], a) for agent, a in actions.items()}
         r_prev, mask = self.exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
-        index = {agent: i for i, agent in enumerate(self._names)}
         sent = torch.zeros(1, len(self._names), dtype=torch.bool)
         reward_row = torch.zeros(1, len(self._names), dtype=torch.float64)
         for agent, r in rewards.items():
-            sent[0, index[agent]] = agent in actions
-            reward_row[0, index[agent]] = float(r)
+            sent[0, self._index[agent]] = agent in actions
+            reward_row[0, self._index[agent]] = float(r)
         self.exchange.publish(reward_row, sent)  # r_t (line 8)
         utilities: dict[AgentID, float] = {}
         infos = {agent: dict(info) for agent, info in infos.items()}
         for agent, x in rows.items():
-            i = index[agent]
+            i = self._index[agent]
             out: ShapingOutput = self.shapers[agent].shape(
                 x, r_prev[:, i : i + 1].to(self._dtype), mask[:, i : i + 1]
             )  # lines 14-17 and 19

@@ -359,6 +359,19 @@ def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: 
     return per_trial_mean(table, col, sel)
 
 
+_CLAIMS = {
+    "C1": ("with interests, the left team beats the right", 0.05),
+    "C2": ("with interests, zeta classifies teammates and opponents", 0.9),
+    "C3": ("the left team's final policy scale is lower with interests", 0.05),
+    "C4": ("the left team's advantage is larger with interests", 0.05),
+}
+"""Each claim's statement in brief and its threshold, for a run that cannot evaluate it."""
+
+
+def _not_evaluated(reason: str, *ids: str) -> list[Claim]:
+    return [Claim.not_evaluated(i, _CLAIMS[i][0], reason, _CLAIMS[i][1]) for i in ids]
+
+
 def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
     """Claims C1-C4 of the ball issue, from the CSVs alone."""
     n_ep = int(np.nanmax(episodes["episode"])) + 1
@@ -406,25 +419,10 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
             )
         )
     else:
-        reason = "the run has no 'interests' condition"
-        claims += [
-            Claim.not_evaluated(
-                "C1", "with interests, the left team beats the right", reason, 0.05
-            ),
-            Claim.not_evaluated(
-                "C2", "with interests, zeta classifies teammates and opponents", reason, 0.9
-            ),
-        ]
+        claims += _not_evaluated("the run has no 'interests' condition", "C1", "C2")
     if not {"interests", "no-interests"} <= conds:
         reason = "C3 and C4 compare the 'interests' and 'no-interests' conditions"
-        claims += [
-            Claim.not_evaluated(
-                "C3", "the left team's final policy scale is lower with interests", reason, 0.05
-            ),
-            Claim.not_evaluated(
-                "C4", "the left team's advantage is larger with interests", reason, 0.05
-            ),
-        ]
+        claims += _not_evaluated(reason, "C3", "C4")
     else:
         s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final)
         s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final)

@@ -280,8 +280,8 @@ def _execute(
     before = float(elapsed_file.read_text()) if resume and elapsed_file.is_file() else 0.0
     # Wall time accumulates over interrupted and resumed sessions: every checkpoint records it
     # (a session killed by SIGKILL counts up to its last checkpoint), and so does every stop.
-    config = checkpoint.recorded_config(out) if resume else None
-    checkpoint.start_clock(before, config or (out / "config.yaml").read_bytes())
+    # A resume has verified that config.yaml is the one its checkpoint recorded.
+    checkpoint.start_clock(before, (out / "config.yaml").read_bytes())
     try:
         exp.run(cfg, out, progress, resume)
     finally:
@@ -314,7 +314,7 @@ def report(out: Path) -> Path:
             wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
         except (ValueError, TypeError):
             pass
-    for name in ("episodes.csv", "interests.csv", "epochs.csv", "scores.csv"):
+    for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):
         path = out / name
         if path.is_file() and _data_rows(path) == 0:
             raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
@@ -341,15 +341,21 @@ def _restore_interrupted_report(out: Path) -> None:
     last complete set), removing what it had half-written."""
     for backup in sorted(out.glob(_BACKUP_PREFIX + "*")):
         if backup.is_dir():
-            for name in REPORT_FILES:
-                if (backup / name).exists():
-                    target = out / name
-                    if target.is_dir():
-                        shutil.rmtree(target)
-                    else:
-                        target.unlink(missing_ok=True)
-                    os.replace(backup / name, target)
+            _put_back(backup, out, [n for n in REPORT_FILES if (backup / n).exists()])
             shutil.rmtree(backup, ignore_errors=True)
+
+
+def _put_back(backup: Path, out: Path, names: Sequence[str]) -> None:
+    """Replace ``names`` in ``out`` (files or folders, removed if there) by those in
+    ``backup``, where it holds them."""
+    for name in names:
+        target = out / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        else:
+            target.unlink(missing_ok=True)
+        if (backup / name).exists():
+            os.replace(backup / name, target)
 
 
 @contextmanager
@@ -365,14 +371,7 @@ def _all_or_nothing(out: Path, names: Sequence[str]) -> Iterator[None]:
         try:
             yield
         except BaseException:
-            for name in names:
-                target = out / name
-                if target.is_dir():
-                    shutil.rmtree(target)
-                else:
-                    target.unlink(missing_ok=True)
-                if (backup / name).exists():
-                    os.replace(backup / name, target)
+            _put_back(backup, out, names)  # what the block wrote goes, the old ones return
             raise
     finally:
         shutil.rmtree(backup, ignore_errors=True)

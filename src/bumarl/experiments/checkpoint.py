@@ -17,6 +17,7 @@ import signal
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,28 +30,39 @@ ELAPSED = ".elapsed_s"
 """The run's wall time so far (seconds), beside the checkpoint: written with every checkpoint
 and when a session ends, read when the run resumes."""
 
-_clock: list[float] = []  # [seconds of earlier sessions, perf_counter() at this one's start]
-_config: list[bytes] = []  # the run's config.yaml as it started
+
+@dataclass(frozen=True)
+class _Session:
+    """The session of a run that the runner is timing."""
+
+    before: float  # seconds of the run's earlier sessions
+    start: float  # perf_counter() at this session's start
+    config: bytes | None  # the run's config.yaml as it started
+
+
+_session: _Session | None = None
 
 
 def start_clock(before: float, config: bytes | None = None) -> None:
     """Start timing a session of a run that has taken ``before`` seconds already; ``config``
     is the run's ``config.yaml`` as it started, which every checkpoint of the session records
     (not the file as it may be edited meanwhile)."""
-    _clock[:] = [before, time.perf_counter()]
-    _config[:] = [] if config is None else [config]
+    global _session
+    _session = _Session(before, time.perf_counter(), config)
 
 
 def stop_clock() -> None:
     """End the session's timing (checkpoints saved outside a timed session record neither
     time nor config)."""
-    _clock.clear()
-    _config.clear()
+    global _session
+    _session = None
 
 
 def elapsed() -> float:
     """The run's wall time so far (NaN when no session is being timed)."""
-    return _clock[0] + time.perf_counter() - _clock[1] if _clock else math.nan
+    if _session is None:
+        return math.nan
+    return _session.before + time.perf_counter() - _session.start
 
 
 def write_elapsed(out: Path, seconds: float) -> None:
@@ -85,10 +97,10 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
                 os.close(fd)
     target = out / CHECKPOINT
     # The run's config as it started, so that a resume under an edited config.yaml is refused.
-    record = {"state": state, "csv_sizes": sizes, "config_yaml": _config[0] if _config else None}
+    config = None if _session is None else _session.config
     with atomic_open(target, "wb") as f:
-        torch.save(record, f)
-    if _clock:
+        torch.save({"state": state, "csv_sizes": sizes, "config_yaml": config}, f)
+    if _session is not None:
         write_elapsed(out, elapsed())
     return target
 
@@ -192,29 +204,39 @@ def exclusive(out: Path) -> Iterator[None]:
     same folder is refused while the first is alive. A lock whose process has died (a run
     killed by SIGKILL) is taken over."""
     path = out / LOCK
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text() or "0")
-            except (OSError, ValueError):
-                pid = 0
-            if pid > 0 and _alive(pid):
-                raise LockedError(
-                    f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
-                ) from None
-            path.unlink(missing_ok=True)  # stale: its process is gone
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        break
-    else:
-        raise LockedError(f"could not take {path}")
+    if not _take(path):
+        pid = _holder(path)
+        if pid is not None and _alive(pid):
+            raise LockedError(
+                f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
+            )
+        path.unlink(missing_ok=True)  # stale: its process is gone
+        if not _take(path):
+            raise LockedError(f"could not take {path}: another process took it meanwhile")
     try:
         yield
     finally:
         path.unlink(missing_ok=True)
+
+
+def _take(path: Path) -> bool:
+    """Create the lock file with this process's id; False if it exists."""
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    return True
+
+
+def _holder(path: Path) -> int | None:
+    """The process id in a lock file (None: unreadable)."""
+    try:
+        pid = int(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return pid if pid > 0 else None
 
 
 class LockedError(ValueError):
@@ -222,8 +244,6 @@ class LockedError(ValueError):
 
 
 def _alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

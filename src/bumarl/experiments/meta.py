@@ -395,26 +395,15 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
         at = f", agent {agent}" if agent else ""
         for method in [m for m in MO_METHODS if m not in present]:
             key = f"[{method}{', ' + agent if agent else ''}]"
-            reason = f"the run has no {method}"
             claims += [
                 Claim.not_evaluated(
-                    f"alpha_rises_with_w_wm{key}",
-                    f"{method}{at}: E[alpha] rises with w_wm",
-                    reason,
-                    0.8,
-                ),
-                Claim.not_evaluated(
-                    f"mean_loss_rises_with_w_wm{key}",
-                    f"{method}{at}: the mean loss rises with w_wm",
-                    reason,
-                    0.0,
-                ),
-                Claim.not_evaluated(
-                    f"worst_loss_falls_with_w_wm{key}",
-                    f"{method}{at}: the worst loss falls with w_wm",
-                    reason,
-                    0.0,
-                ),
+                    f"{name}{key}", f"{method}{at}: {what}", f"the run has no {method}", threshold
+                )
+                for name, what, threshold in (
+                    ("alpha_rises_with_w_wm", "E[alpha] rises with w_wm", 0.8),
+                    ("mean_loss_rises_with_w_wm", "the mean loss rises with w_wm", 0.0),
+                    ("worst_loss_falls_with_w_wm", "the worst loss falls with w_wm", 0.0),
+                )
             ]
         for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
@@ -454,6 +443,17 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     return claims
 
 
+def _below_not_evaluated(horizon: int, agent: str, other: str, reason: str) -> Claim:
+    """The claim "SPMO+MO's test meta-objective is below ``other``'s", not evaluated."""
+    return Claim.not_evaluated(
+        f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{f'[{agent}]' if agent else ''}",
+        f"H = {horizon}{f', agent {agent}' if agent else ''}: SPMO+MO's test meta-objective is "
+        f"below {other}'s",
+        reason,
+        0.05,
+    )
+
+
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
     n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
@@ -465,16 +465,11 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
+
         if "SPMO+MO" not in present:
             reason = "the run has no SPMO+MO"
             claims += [
-                Claim.not_evaluated(
-                    f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
-                    f"H = {horizon}{at}: SPMO+MO's test meta-objective is below {other}'s",
-                    reason,
-                    0.05,
-                )
-                for other in ("IDMO+MO", "Mean")
+                _below_not_evaluated(horizon, agent, other, reason) for other in ("IDMO+MO", "Mean")
             ]
             claims.append(
                 Claim.not_evaluated(
@@ -489,12 +484,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
             if other not in present:
                 claims.append(
-                    Claim.not_evaluated(
-                        f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
-                        f"H = {horizon}{at}: SPMO+MO's test meta-objective is below {other}'s",
-                        f"the run has no {other}",
-                        0.05,
-                    )
+                    _below_not_evaluated(horizon, agent, other, f"the run has no {other}")
                 )
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)

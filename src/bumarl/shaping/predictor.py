@@ -440,7 +440,7 @@ class RewardPredictor:
         """Rows ``[R]`` of the trials that are not ``active`` ``[B]``; None if every one is."""
         if active is None or bool(active.all()):
             return None
-        return (~active).repeat_interleave(self.n_groups)
+        return ~self._learning_rows(active)
 
     def update(
         self,
