@@ -168,3 +168,15 @@ def test_state_dict_round_trip() -> None:
     esn.reset()
     esn.load_state_dict(saved)
     torch.testing.assert_close(esn.step(u), expected, rtol=0, atol=0)
+
+
+def test_a_returned_state_holds_until_the_step_after_next() -> None:
+    """The reservoir alternates between two buffers: the state a step returns is not changed
+    by the next step (the readouts read the previous step's features then)."""
+    esn = EchoStateNetwork(3, 2, 4, ReservoirConfig(n_res=30), seed=0)
+    u = torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(0))
+    first = esn.step(u)
+    kept = first.clone()
+    second = esn.step(-u)
+    assert torch.equal(first, kept)
+    assert not torch.equal(second, kept)

@@ -457,6 +457,26 @@ def test_kl_against_scipy_quad(kl_grid: dict[str, np.ndarray], row: int) -> None
     assert (kl >= 0).all()
 
 
+@pytest.mark.parametrize("nodes", [2, 3, 7, 96])
+def test_kl_folded_nodes_equal_the_full_rule(nodes: int) -> None:
+    """The kernel sums each node pair +-z as one logarithm; the same Gauss-Legendre rule
+    written out here over every angle, with scipy's logpdf, gives the same KL (odd counts
+    have a centre node of their own)."""
+    theta, w = np.polynomial.legendre.leggauss(nodes)
+    theta, w = theta * math.pi / 2, w * math.pi / 2
+    cases = [(0.0, 1.0, 3.0, 0.4, 1.7, 9.0), (-2.0, 0.3, 2.2, 1.0, 0.03, 2.5)]
+    for mp, sp, nup, mq, sq, nuq in cases:
+        x = mp + sp * np.tan(theta)
+        lp = stats.t.logpdf(x, nup, mp, sp)
+        full = float(
+            np.sum(w * sp / np.cos(theta) ** 2 * np.exp(lp) * (lp - stats.t.logpdf(x, nuq, mq, sq)))
+        )
+        kl = student_t_kl(
+            t64([[mp]]), t64([[sp]]), t64([nup]), t64([[mq]]), t64([[sq]]), t64([nuq]), nodes=nodes
+        )
+        assert kl.item() == pytest.approx(max(full, 0.0), rel=1e-10, abs=1e-14)
+
+
 @pytest.mark.parametrize("nu", [2.1, 2.5, 3.0, 7.0, 100.0, 1e4, 1e6])
 def test_kl_of_identical_distributions_is_zero(nu: float) -> None:
     mu = t64([[-1e3, -1.0, 0.0, 0.5, 1e3]])

@@ -486,3 +486,32 @@ def test_an_inactive_trial_learns_nothing_whatever_its_mask(backbone: str) -> No
         assert not torch.equal(old[~idle_rows], new[~idle_rows])
     with pytest.raises(ValueError, match=r"active must be a bool tensor of shape \[3\]"):
         p.update(torch.zeros(B, G, N, dtype=F64), torch.ones(B, G, N, dtype=torch.bool), active[:2])
+
+
+def test_reused_feature_row_buffers_change_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The feature rows are written into reused buffers. A run with every case that keeps
+    older rows alive (a prediction without an update before an episode start, so that the
+    latest update's rows outlive the episode; idle trials; two updates at one input) gives
+    bit for bit what fresh rows at every step give."""
+
+    def run(p: RewardPredictor) -> list[torch.Tensor]:
+        seen: list[torch.Tensor] = []
+        active = torch.tensor([True, False, True])[:B]
+        for t, (x, r, mask) in enumerate(stream(9, 16)):
+            if t in (6, 11):
+                p.reset()
+            seen += [v for prediction in p.predict(x) for v in prediction]
+            if t in (5, 10):  # an episode's last step: no update follows
+                continue
+            seen.append(p.update(r, mask, active if t % 3 == 0 else None))
+            if t == 3:
+                seen.append(p.update(r * 0.5, mask))
+        return [*seen, p.head.clone()]
+
+    reused = run(make())
+    monkeypatch.setattr(
+        RewardPredictor, "_free_row_buffer", lambda self: torch.empty_like(self._row_buffers[0])
+    )
+    fresh = run(make())
+    for k, (u, v) in enumerate(zip(reused, fresh, strict=True)):
+        assert torch.equal(u, v), f"output {k}"

@@ -184,12 +184,20 @@ def _angle_quadrature(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 @cache
 def _quadrature_tensors(n: int, dtype: torch.dtype, device: str) -> tuple[Tensor, Tensor]:
-    """Nodes ``z_k = tan(theta_k)`` and weights ``w_k (1 + z_k^2)`` as tensors (cached)."""
+    """The quadrature folded onto ``z >= 0`` (cached): nodes ``z_j = |tan(theta_j)|`` of the
+    ``ceil(n / 2)`` non-negative angles and weights ``w_j (1 + z_j^2)``, the centre node's (odd
+    ``n``) halved, so that each ``j`` stands for the node pair ``+-z_j`` (see _kl_kernel)."""
     theta, w = _angle_quadrature(n)
     z = np.tan(theta)
+    cw = w * (1 + z * z)
+    # Gauss-Legendre nodes come in pairs +-theta of equal weight; keep the upper half.
+    upper = np.arange(n // 2, n)
+    z, cw = np.abs(z[upper]), cw[upper]
+    if n % 2:
+        cw[0] /= 2  # theta = 0 is its own pair
     return (
         torch.as_tensor(z, dtype=dtype, device=device),
-        torch.as_tensor(w * (1 + z * z), dtype=dtype, device=device),
+        torch.as_tensor(cw, dtype=dtype, device=device),
     )
 
 
@@ -212,8 +220,11 @@ def student_t_kl(
     the shaper's bonus, lose relative accuracy only where KL < ~1e-6) and the result is clamped
     at 0 (KL >= 0). Only ``log q`` depends on the output index, so the sum is arranged as
     ``KL = sum_k c_k log p_k - (log Z_q + log(sigma_p / sigma_q)) sum_k c_k
-    + (nu_q + 1) / 2 sum_k c_k log1p(zq_k^2 / nu_q)``, ``c_k = w_k (1 + z_k^2) p(z_k)``: four
-    elementwise passes and one sum over the ``[B, N, K]`` nodes.
+    + (nu_q + 1) / 2 sum_k c_k log1p(zq_k^2 / nu_q)``, ``c_k = w_k (1 + z_k^2) p(z_k)``. The
+    nodes come in pairs ``+-z`` of equal ``c`` (p is symmetric about ``mu_p``), so each pair's
+    two logarithms of q are one: ``log1p(a) + log1p(b) = log1p(a + b + a b)``. That halves the
+    logarithms over the ``[B, N, K]`` nodes, the kernel's main cost (170 against 121 us per
+    call for B = 400, N = 4, 96 nodes, compiled, 2 threads).
 
     Accuracy against ``scipy.integrate.quad`` (tests/shaping/test_functional.py), with 96
     nodes, measured over 15 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
@@ -242,7 +253,8 @@ def student_t_kl(
 def kl_quadrature(
     nodes: int, dtype: torch.dtype, device: str | torch.device = "cpu"
 ) -> tuple[Tensor, Tensor]:
-    """The nodes ``z_k`` and weights ``w_k (1 + z_k^2)`` of :func:`student_t_kl` (cached)."""
+    """The nodes ``z_j >= 0`` and weights ``w_j (1 + z_j^2)`` of :func:`student_t_kl` (cached),
+    folded: ``ceil(nodes / 2)`` of them, each standing for the pair ``+-z_j``."""
     return _quadrature_tensors(nodes, dtype, str(torch.device(device)))
 
 
@@ -257,23 +269,26 @@ def _kl_kernel(
 ) -> Tensor:
     """:func:`student_t_kl` without the input checks, on :func:`kl_quadrature`'s nodes (whose
     dtype is the one the integrand is evaluated in)."""
-    z, cw = quadrature
+    z, cw = quadrature  # the non-negative half: each node stands for the pair +-z
     dt = z.dtype
     nup = nu_p.to(dt)[:, None]  # [B, 1]
     nuq = nu_q.to(dt)[:, None, None]  # [B, 1, 1]
-    log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)  # [B, K]
-    c = torch.exp(log_pz) * cw  # [B, K]; sums to ~1 (the density of p integrates to 1)
+    log_pz = _t_log_normaliser(nup) - 0.5 * (nup + 1) * torch.log1p(z.square() / nup)  # [B, K/2]
+    c = torch.exp(log_pz) * cw  # [B, K/2]; twice its sum is ~1 (p's density integrates to 1)
     ratio = (sigma_p / sigma_q).to(dt)
     shift = ((mu_p - mu_q) / sigma_q).to(dt)
-    # q at x = mu_p + sigma_p z, standardised under q: log1p(zq^2 / nu_q) over [B, N, K].
-    t = torch.addcmul(shift.unsqueeze(-1), ratio.unsqueeze(-1), z)
-    t.square_().div_(nuq).log1p_()
+    # q at x = mu_p +- sigma_p z, standardised under q: zq = shift +- ratio z, and the pair's
+    # log1p(zq+^2 / nu_q) + log1p(zq-^2 / nu_q) as one log1p, over [B, N, K/2].
+    rz = ratio.unsqueeze(-1) * z
+    a = (shift.unsqueeze(-1) + rz).square_().div_(nuq)
+    b = (shift.unsqueeze(-1) - rz).square_().div_(nuq)
+    pair = torch.addcmul(a + b, a, b).log1p_()
     # An elementwise product and a row sum (not a batched matrix product, whose rounding may
     # depend on the batch size): a row's KL must not depend on the other rows.
-    tail = t.mul_(c.unsqueeze(1)).sum(-1)  # [B, N]
-    c_sum = c.sum(-1, keepdim=True)
+    tail = pair.mul_(c.unsqueeze(1)).sum(-1)  # [B, N]
+    c_sum = 2 * c.sum(-1, keepdim=True)
     kl = (
-        (c * log_pz).sum(-1, keepdim=True)
+        2 * (c * log_pz).sum(-1, keepdim=True)
         - (_t_log_normaliser(nuq.squeeze(-1)) + torch.log(ratio)) * c_sum
         + 0.5 * (nuq.squeeze(-1) + 1) * tail
     )

@@ -220,6 +220,10 @@ def interest_grad(out: Tensor, target: Tensor, rows: Tensor, n_targets: int) -> 
     return (zeta - target) * (1 - zeta.square()) * rows[:, None]
 
 
+def _clone_all(tensors: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+    return tuple(t.clone() for t in tensors)
+
+
 def _inverse_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
@@ -278,6 +282,13 @@ class RewardPredictor:
         )
         head[:, 2 * n_targets, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
         self._feature_scale = 1 / math.sqrt(n_feat) if config.normalize_features else 1.0
+        # Reservoir only: buffers of the feature rows, reused, so that they stay in cache. At
+        # most three are read at a time (those of x_t, x_{t-1} and the latest update's).
+        self._row_buffers = (
+            [torch.empty(rows, n_feat + 1, dtype=dtype, device=device) for _ in range(4)]
+            if self.reservoir is not None
+            else []
+        )
         self._params: list[Tensor] = [*self.hidden, head]
         self._nll_grad = fused(
             functools.partial(readout_nll_grad, sigma_min=config.sigma_min, nu_eps=config.nu_eps),
@@ -380,7 +391,7 @@ class RewardPredictor:
         # Feature rows [R, 1, F + 1]; eager even when compiling: traced into readout_step's
         # loop, the bias column costs inductor a masked load per vector, and the fused step ran
         # slower than the two apart (measured at Table 2.2's sizes).
-        phi = feature_rows(h, self._feature_scale).unsqueeze(1)
+        phi = feature_rows(h, self._feature_scale, self._free_row_buffer()).unsqueeze(1)
         phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
         self._y_prev = self._y
@@ -405,6 +416,12 @@ class RewardPredictor:
         # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
         assert self._grad_old is not None
         return self._y, torch.addcmul(self._y, dot_u[:, None], self._grad_old, value=self.config.lr)
+
+    def _free_row_buffer(self) -> Tensor:
+        """A feature-row buffer that none of the rows still read lies in."""
+        kept = (self._phi, self._phi_prev, None if self._last_step is None else self._last_step[0])
+        busy = {t.data_ptr() for t in kept if t is not None}
+        return next(b for b in self._row_buffers if b.data_ptr() not in busy)
 
     # -- learning ------------------------------------------------------------------------------
     def _nll(self, out: Tensor, r_prev: Tensor, mask: Tensor) -> Tensor:
@@ -555,15 +572,16 @@ class RewardPredictor:
             # round it differently from the fused readout that applies it otherwise).
             "params": [p.clone() for p in self._params],
             "params_old": [p.clone() for p in self.params_old],
-            "last_step": self._last_step,
+            # Copies: the feature rows live in buffers that later steps overwrite.
+            "last_step": None if self._last_step is None else _clone_all(self._last_step),
             "grad_old": self._grad_old,
             "pending": self._pending,
             "dot_prev": self._dot_prev,
             "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
             "x": self._x,
             "x_prev": self._x_prev,
-            "phi": self._phi,
-            "phi_prev": self._phi_prev,
+            "phi": None if self._phi is None else self._phi.clone(),
+            "phi_prev": None if self._phi_prev is None else self._phi_prev.clone(),
             "y": self._y,
             "y_prev": self._y_prev,
         }
