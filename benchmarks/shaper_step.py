@@ -1,20 +1,23 @@
 """Benchmark: one RewardShaper step plus one ball-game step, B trials x 4 agents.
 
-Reports milliseconds per batched step and the fraction of the matmul bound it reaches: the
+The shaper step is Alg. 1 lines 14-19 in one call (``shape(x, r_prev, mask)``; compiled, one
+fused pass from an episode's third step on), as the ball experiment runs it. Reports
+milliseconds per batched step and the fraction of the matmul bound it reaches: the
 reservoir's multiply-adds per step divided by this machine's torch matmul rate, both measured in
 this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_res]`` per agent).
 A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
 modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``), in ``--repeats``
 alternating rounds of which the fastest counts; compilation happens in the warm-up steps and is
 not timed. The matmul rate is the best of as many measurements. Each mode also reports its
-milliseconds per part of the step (``shape``, ``update``, ``env``), and the predictor's
-reservoir is timed alone (``reservoir_alone_ms``, its share of ``shape``).
+milliseconds per part of the step (``shape``, ``env``), and the predictor's reservoir is
+timed alone (``reservoir_alone_ms``, its share of ``shape``).
 
 ``--in-place`` adds one more compiled run in which the step's functions are timed where they
-run, inside the loop, with whatever the rest of the step left in the caches (``in_place_ms``:
-the reservoir, the readout with the deferred SGD step and the feature dot products, the fused
-tail and the NLL gradient, per step). The wrappers add a little time of their own; this run is
-not part of the fraction.
+run, inside the loop, with whatever the rest of the step left in the caches (``in_place_ms``,
+per step: the reservoir; its feature rows; the rest of ``shape``, that is the readout with
+the deferred SGD step, the tail and the NLL gradient, one compiled pass from an episode's
+third step on, with the checks and bookkeeping around it). The wrappers add a little time of
+their own; this run is not part of the fraction.
 
     python benchmarks/shaper_step.py [--trials 100] [--n-res 700] [--steps 200] [--threads 2]
                                      [--modes eager compiled] [--repeats 3] [--in-place]
@@ -44,8 +47,8 @@ from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
-PARTS = ("shape", "update", "env")
-IN_PLACE_PARTS = ("reservoir", "readout_step", "tail", "nll_grad")
+PARTS = ("shape", "env")
+IN_PLACE_PARTS = ("reservoir", "feature_rows", "rest_of_shape")
 WARMUP_STEPS = 10
 """Steps of each warm-up episode (compilation happens in them)."""
 
@@ -59,9 +62,9 @@ def time_steps(
     on_step: Callable[[bool], None] | None = None,
 ) -> tuple[float, int, dict[str, float]]:
     """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
-    seconds per step of each part: ``shape`` (reservoir, readout and the shaper's tail),
-    ``update`` (NLL gradient; it records the SGD step, which the next readout applies) and
-    ``env`` (the ball game).
+    seconds per step of each part: ``shape`` (Alg. 1 lines 14-19: reservoir, readout, the
+    shaper's tail and the update, which records the SGD step that the next readout applies)
+    and ``env`` (the ball game).
 
     ``instrument`` is called with the shaper once it is built; ``on_step`` before every step,
     with whether the step is timed (past the warm-up)."""
@@ -95,16 +98,14 @@ def time_steps(
         a = actions[k % steps]
         t0 = time.perf_counter()
         x = torch.cat([obs * 0.5, a / 5], -1)
-        shaper.shape(x, active=~env.done)
+        shaper.shape(x, r_prev, mask, active=~env.done)
         t1 = time.perf_counter()
-        shaper.update(r_prev, mask)
-        t2 = time.perf_counter()
         obs, reward, done = env.step(a)
         r_prev = reward[:, None, :].expand(b, n, n)
         mask = torch.ones(b, n, n, dtype=torch.bool)
-        t3 = time.perf_counter()
+        t2 = time.perf_counter()
         if is_timed:
-            for part, seconds in zip(PARTS, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+            for part, seconds in zip(PARTS, (t1 - t0, t2 - t1), strict=True):
                 parts[part] += seconds / steps
         if bool(done.all()):
             obs, r_prev, mask = episode_start()
@@ -126,8 +127,9 @@ def time_reservoir(b: int, n_res: int, steps: int) -> float:
 
 
 def time_in_place(b: int, n_res: int, steps: int) -> dict[str, float]:
-    """Seconds per step of each of the step's main functions, timed inside a compiled run."""
-    totals: dict[str, float] = dict.fromkeys(IN_PLACE_PARTS, 0.0)
+    """Seconds per step of each of the step's parts (IN_PLACE_PARTS), timed inside a compiled
+    run; each wrapper's time less that of the wrapped parts inside it."""
+    totals: dict[str, float] = dict.fromkeys(("reservoir", "features", "shape"), 0.0)
     timing = [False]  # only the timed steps count, not the warm-up
 
     def timed(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -145,15 +147,17 @@ def time_in_place(b: int, n_res: int, steps: int) -> dict[str, float]:
         assert predictor.reservoir is not None
         reservoir = predictor.reservoir
         reservoir.step = timed("reservoir", reservoir.step)
-        predictor._readout_step = timed("readout_step", predictor._readout_step)
-        shaper._tail = timed("tail", shaper._tail)
-        predictor._nll_grad = timed("nll_grad", predictor._nll_grad)
+        predictor._next_features = timed("features", predictor._next_features)
+        shaper.shape = timed("shape", shaper.shape)  # type: ignore[method-assign]
 
     def on_step(is_timed: bool) -> None:
         timing[0] = is_timed
 
     time_steps(b, n_res, steps, True, instrument, on_step)
-    return {name: total / steps for name, total in totals.items()}
+    reservoir, features, shape = (totals[k] / steps for k in totals)
+    return dict(
+        zip(IN_PLACE_PARTS, (reservoir, features - reservoir, shape - features), strict=True)
+    )
 
 
 def main() -> None:

@@ -377,3 +377,49 @@ def test_an_inactive_trial_is_as_if_it_had_not_been_called(backbone: str) -> Non
                     a[i : i + 1], ref, rtol=1e-12, atol=1e-12, msg=f"{name}, trial {i}, step {t}"
                 )
     assert float(out.bonus[1].abs().min()) > 0  # the comparison is not of zeros
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a fallback to eager would test nothing
+def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
+    """Compiled, ``shape(x, r_prev, mask)`` runs the readout, the tail and the update as one
+    compiled call (RewardPredictor.learn_step) from an episode's third step on. It computes
+    what predict, the tail and update compute apart (to float64 rounding), with inactive
+    trials and episode starts; a bad argument leaves it as it was; and a shaper resumed from
+    its state mid-episode continues exactly as it does."""
+    one = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
+    two = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
+    resumed = None
+    fused_steps = 0
+    learn_step = one.predictor.learn_step
+
+    def counting(*args: object) -> object:
+        nonlocal fused_steps
+        out = learn_step(*args)  # type: ignore[arg-type]
+        fused_steps += out is not None
+        return out
+
+    one.predictor.learn_step = counting  # type: ignore[method-assign]
+    for t, (x, r, mask, active) in enumerate(stream(3, 26, seed=11, dtype=F64)):
+        if t % 13 == 0:
+            for shaper in (one, two, resumed):
+                if shaper is not None:
+                    shaper.reset()
+        if t == 9:
+            before = copy.deepcopy(one.state_dict())
+            with pytest.raises(ValueError, match=r"r_prev \(communicated rewards\) must be finite"):
+                one.shape(x, r * float("nan"), mask, active=active)
+            torch.testing.assert_close(one.state_dict(), before, rtol=0, atol=0)
+            resumed = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
+            resumed.load_state_dict(before)
+        got = one.shape(x, r, mask, active=active)
+        want = two.shape(x, active=active)
+        two.update(r, mask)
+        for name, a, b in zip(ShapingOutput._fields, got, want, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, msg=f"{name}, step {t}")
+        if resumed is not None:
+            again = resumed.shape(x, r, mask, active=active)
+            for name, a, b in zip(ShapingOutput._fields, got, again, strict=True):
+                assert torch.equal(a, b), f"resumed: {name}, step {t}"
+    torch.testing.assert_close(one.predictor.head, two.predictor.head, rtol=1e-12, atol=1e-12)
+    assert fused_steps == 2 * (13 - 2)  # every step but each episode's first two
+    assert float(got.bonus.abs().max()) > 0  # it learned: the comparison is not of constants

@@ -282,9 +282,10 @@ class BallTrials:
             scale_sum += scale * active[:, None]
             r_prev, mask = exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
             exchange.publish(reward)  # r_t (line 8)
-            out = shaper.shape(x, active=active)  # lines 14-17
+            # Lines 14-17 and 19 in one call (compiled: one fused pass); the learner's update
+            # (line 18) reads only the utility, so it may come after the shaper's.
+            out = shaper.shape(x, r_prev, mask, active=active)
             learner.update(out.utility, next_obs, env.terminated, active)  # line 18
-            shaper.update(r_prev, mask)  # line 19
             ret += reward * active[:, None]
             u_ret += out.utility * active[:, None]
             steps += active

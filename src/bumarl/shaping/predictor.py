@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -157,6 +158,42 @@ def readout_and_dots(
         return None if other is None else torch.linalg.vecdot(rows, other)
 
     return out, dot(phi_u), dot(phi_prev)
+
+
+def readout_learn_step(
+    phi: Tensor,
+    head: Tensor,
+    phi_u: Tensor,
+    grad_u: Tensor,
+    phi_prev: Tensor,
+    grad_old: Tensor,
+    y_prev: Tensor,
+    r: Tensor,
+    mask: Tensor,
+    *then_args: Any,
+    lr: float,
+    sigma_min: float,
+    nu_eps: float,
+    then: Callable[..., Any],
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Any]:
+    """One time step of the reservoir predictor as one pure function, for ``compile`` to fuse
+    into one call: :meth:`RewardPredictor.predict_outputs` at feature rows ``phi`` (x_t), then
+    ``then(out, out_old, *then_args)`` (the shaper's Alg. 1 lines 15-17), then
+    :meth:`RewardPredictor.update` from rewards ``r [B, G, N]`` (``mask`` already restricted to
+    the active trials) at ``y_prev``, the output at x_{t-1} (eq. 2.2, line 19).
+
+    Returns ``out``, ``out_old`` (``[R, O]`` under eta and eta_old at x_t), the NLL ``[R]`` and
+    its gradient ``[R, O]`` at x_{t-1}, the output at x_t under the stepped eta (what the next
+    update starts from), ``phi . phi_prev`` ``[R]`` and ``then``'s result.
+    """
+    out, dot_u, dot_prev = readout_step(phi, head, phi_u, grad_u, phi_prev, lr=lr)
+    assert dot_prev is not None
+    # eta_old = eta + lr phi_u dL/dy_u^T (as in predict_outputs)
+    out_old = torch.addcmul(out, dot_u[:, None], grad_old, value=lr)
+    result = then(out, out_old, *then_args)
+    nll, grad = readout_nll_grad(y_prev, r, mask, sigma_min=sigma_min, nu_eps=nu_eps)
+    y_next = torch.addcmul(out, dot_prev[:, None], grad, value=-lr)
+    return out, out_old, nll, grad, y_next, dot_prev, result
 
 
 def prediction_from_output(
@@ -297,6 +334,8 @@ class RewardPredictor:
         self._readout_step = fused(
             functools.partial(readout_step, lr=config.lr), compile, READOUT_STEP_OPTIONS
         )
+        self._compile = compile
+        self._learn_steps: dict[int, tuple[Callable[..., Any], Callable[..., Any]]] = {}
         # mlp only: the parameters before the latest update, eta_old (the reservoir backbone
         # derives eta_old's prediction from the rank-1 factors below instead).
         self.params_old: list[Tensor] = list(self._params) if self.reservoir is None else []
@@ -374,24 +413,14 @@ class RewardPredictor:
     def predict_outputs(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`predict` before the links: the readout outputs ``[R, 2N + 1]`` under ``eta``
         and ``eta_old`` (:func:`prediction_from_output` turns them into predictions)."""
-        expected = (self.batch_size, self.n_groups, self.n_inputs)
-        if tuple(x.shape) != expected:
-            raise ValueError(
-                f"x must have shape [B, G, n_inputs] = {list(expected)}, got {list(x.shape)}"
-            )
-        if not all_finite(x):
-            raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
+        self._check_input(x)
         if self.reservoir is None:
             x_rows = x.reshape(-1, 1, x.shape[-1]).to(self.dtype)
             self._x_prev, self._x = self._x, x_rows
             out = _readout(self._features(x_rows, self._params), self._params[-1])[:, 0]
             out_old = _readout(self._features(x_rows, self.params_old), self.params_old[-1])
             return out, out_old[:, 0]
-        h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
-        # Feature rows [R, 1, F + 1]; eager even when compiling: traced into readout_step's
-        # loop, the bias column costs inductor a masked load per vector, and the fused step ran
-        # slower than the two apart (measured at Table 2.2's sizes).
-        phi = feature_rows(h, self._feature_scale, self._free_row_buffer()).unsqueeze(1)
+        phi = self._next_features(x)
         phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
         self._y_prev = self._y
@@ -416,6 +445,24 @@ class RewardPredictor:
         # phi_t eta_old = phi_t eta + lr (phi_t . phi_u) dL/dy_u.
         assert self._grad_old is not None
         return self._y, torch.addcmul(self._y, dot_u[:, None], self._grad_old, value=self.config.lr)
+
+    def _check_input(self, x: Tensor) -> None:
+        expected = (self.batch_size, self.n_groups, self.n_inputs)
+        if tuple(x.shape) != expected:
+            raise ValueError(
+                f"x must have shape [B, G, n_inputs] = {list(expected)}, got {list(x.shape)}"
+            )
+        if not all_finite(x):
+            raise ValueError("x (the predictor's input) must be finite; got NaN or inf")
+
+    def _next_features(self, x: Tensor) -> Tensor:
+        """Advance the reservoir at ``x`` and return its feature rows ``[R, 1, F + 1]``."""
+        assert self.reservoir is not None
+        h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
+        # Eager even when compiling: traced into readout_step's loop, the bias column costs
+        # inductor a masked load per vector, and the fused step ran slower than the two apart
+        # (measured at Table 2.2's sizes).
+        return feature_rows(h, self._feature_scale, self._free_row_buffer()).unsqueeze(1)
 
     def _free_row_buffer(self) -> Tensor:
         """A feature-row buffer that none of the rows still read lies in."""
@@ -523,20 +570,7 @@ class RewardPredictor:
             if self.interests:
                 grad_y = torch.cat([grad_y, self._interest_grad(self._y_prev, target, learns)], -1)
             self._apply_pending()  # an update without a prediction in between
-            phi_u, grad_old = self._phi_prev.squeeze(1), grad_y
-            idle = self._idle_rows(active)
-            if idle is not None and self._last_step is not None:
-                # An idle row's step is zero (nothing observed), so any phi_u applies it; its
-                # previous factors keep eta_old's prediction that of its latest real update.
-                # Copied in place, row by row: an idle row's features of x_{t-1} are not read
-                # again (its next episode starts afresh), and a torch.where over the whole
-                # [R, F] would cost about as much as the rest of the update.
-                assert self._grad_old is not None
-                rows = idle.nonzero().squeeze(1)
-                phi_u.index_copy_(0, rows, self._last_step[0].index_select(0, rows))
-                grad_old = grad_y.index_copy(0, rows, self._grad_old.index_select(0, rows))
-            self._last_step, self._grad_old = (phi_u, grad_y), grad_old
-            self._pending = True
+            self._record_step(grad_y, active)
             # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
             self._y = torch.addcmul(self._y, self._dot_prev[:, None], grad_y, value=-lr)
             return nll.reshape(shape[:2])
@@ -564,6 +598,94 @@ class RewardPredictor:
         self._params = [p.detach() - lr * g for p, g in zip(params, grads, strict=True)]
         self.hidden = self._params[:-1]
         return nll.detach().reshape(shape[:2])
+
+    def _record_step(self, grad_y: Tensor, active: Tensor | None) -> None:
+        """Record the step ``dL/dy = grad_y`` at the features of x_{t-1} for the next readout
+        to apply (reservoir backbone)."""
+        assert self._phi_prev is not None
+        # grad_old is a tensor of its own even where it equals grad_y: a compiled step that
+        # reads both would otherwise be compiled twice, once for each aliasing.
+        phi_u, grad_old = self._phi_prev.squeeze(1), grad_y.clone()
+        idle = self._idle_rows(active)
+        if idle is not None and self._last_step is not None:
+            # An idle row's step is zero (nothing observed), so any phi_u applies it; its
+            # previous factors keep eta_old's prediction that of its latest real update.
+            # Copied in place, row by row: an idle row's features of x_{t-1} are not read
+            # again (its next episode starts afresh), and a torch.where over the whole
+            # [R, F] would cost about as much as the rest of the update.
+            assert self._grad_old is not None
+            rows = idle.nonzero().squeeze(1)
+            phi_u.index_copy_(0, rows, self._last_step[0].index_select(0, rows))
+            grad_old.index_copy_(0, rows, self._grad_old.index_select(0, rows))
+        self._last_step, self._grad_old = (phi_u, grad_y), grad_old
+        self._pending = True
+
+    def learn_step(
+        self,
+        x: Tensor,
+        r_prev: Tensor,
+        mask: Tensor,
+        active: Tensor | None,
+        then: Callable[..., Any],
+        then_args: tuple[Any, ...],
+    ) -> tuple[Tensor, Tensor, Tensor, Any] | None:
+        """:meth:`predict_outputs` at ``x``, ``then(out, out_old, *then_args)`` and
+        :meth:`update` from ``r_prev`` and ``mask`` (with ``active``) as one compiled call
+        (:func:`readout_learn_step`); ``then`` must be a pure tensor function, as
+        :func:`~bumarl.fusion.fused` requires. Returns ``(out, out_old, nll [B, G], then's
+        result)``, or None, with nothing advanced, where the step cannot be fused: not
+        compiling, the mlp backbone, interest outputs, or a step without a recorded update
+        before it (the first two steps of an episode); the caller then makes the three calls.
+        The results equal the three calls' up to rounding.
+        """
+        if not (
+            self._compile
+            and self.reservoir is not None
+            and not self.interests
+            and self._pending
+            and self._phi is not None
+            and self._y is not None
+        ):
+            return None
+        self._check_input(x)  # every argument before anything advances
+        self.check_rewards(r_prev, mask)
+        if active is not None:
+            check_input("active", active, (self.batch_size,), boolean=True)
+            mask = mask & active[:, None, None]
+        key = id(then)
+        if key not in self._learn_steps:  # keeps then alive, so its id stays its own
+            cfg = self.config
+            step = functools.partial(
+                readout_learn_step,
+                lr=cfg.lr,
+                sigma_min=cfg.sigma_min,
+                nu_eps=cfg.nu_eps,
+                then=then,
+            )
+            self._learn_steps[key] = (then, fused(step, True, READOUT_STEP_OPTIONS))
+        assert self._last_step is not None and self._grad_old is not None
+        phi = self._next_features(x)
+        phi_u, grad_u = self._last_step
+        out, out_old, nll, grad, y_next, dot_prev, result = self._learn_steps[key][1](
+            phi,
+            self._params[-1],
+            phi_u,
+            grad_u,
+            self._phi[:, 0],
+            self._grad_old,
+            self._y,
+            r_prev.to(self.dtype),
+            mask,
+            *then_args,
+        )
+        # The state predict_outputs and update leave.
+        self._pending = False
+        self._y_prev = self._y
+        self._phi_prev, self._phi = self._phi, phi
+        self._dot_prev = dot_prev
+        self._record_step(grad, active)
+        self._y = y_next
+        return out, out_old, nll.reshape(self.batch_size, self.n_groups), result
 
     def state_dict(self) -> dict[str, object]:
         """Learned parameters and streaming state, for checkpoints."""

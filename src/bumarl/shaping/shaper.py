@@ -143,9 +143,10 @@ class RewardShaper:
         # target of the next update at x_{t-1} (eq. 2.7).
         self._teacher_prev: Tensor | None = None
         self._quadrature = kl_quadrature(config.bonus.kl_nodes, dtype, device)
-        self._tail = fused(
-            functools.partial(shape_tail, batch_size=batch_size, config=config), compile
-        )
+        # The tail alone (compiled), and as the pure function that the predictor compiles
+        # together with its readout and update when both happen in one call (learn_step).
+        self._shape_tail = functools.partial(shape_tail, batch_size=batch_size, config=config)
+        self._tail = fused(self._shape_tail, compile)
 
     def reset(self) -> None:
         """Episode start (Alg. 1 line 3). Interests and ``beta`` persist across episodes."""
@@ -183,9 +184,32 @@ class RewardShaper:
             active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
         else:
             check_input("active", active, (self.batch_size,), boolean=True)
-        out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
-        self._active = active
         est = self.interests
+        tail_args = (
+            self.bonus.beta,
+            est.mean,
+            est.cov,
+            est.t,
+            est.teacher,
+            active,
+            est.enabled,
+            est.self_index,
+            self._quadrature,
+        )
+        # Lines 14-19 in one compiled call where the predictor's state allows it (checks x
+        # before it advances); else predict, the tail, and the update below.
+        stepped = None
+        if r_prev is not None:
+            assert mask is not None
+            stepped = self.predictor.learn_step(
+                x, r_prev, mask, active, self._shape_tail, tail_args
+            )
+        if stepped is None:
+            out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
+            results = self._tail(out, out_old, *tail_args)
+        else:
+            results = stepped[3]
+        self._active = active
         self._teacher_prev = est.teacher
         (
             utility,
@@ -197,19 +221,7 @@ class RewardShaper:
             est.cov,
             est.t,
             est.teacher,
-        ) = self._tail(
-            out,
-            out_old,
-            self.bonus.beta,
-            est.mean,
-            est.cov,
-            est.t,
-            est.teacher,
-            self._active,
-            est.enabled,
-            est.self_index,
-            self._quadrature,
-        )
+        ) = results
         # The components run unchecked kernels (their inputs are valid by construction); one
         # check here catches a predictor that has diverged, whatever it broke downstream.
         if not all_finite(utility):
@@ -217,7 +229,7 @@ class RewardShaper:
                 "the utility is not finite: the reward predictor has diverged (its prediction "
                 "overflowed); lower shaper.predictor.lr"
             )
-        if r_prev is not None:
+        if r_prev is not None and stepped is None:
             assert mask is not None
             self.update(r_prev, mask)
         return ShapingOutput(utility, bonus, zeta, *current)
