@@ -477,6 +477,26 @@ def test_kl_folded_nodes_equal_the_full_rule(nodes: int) -> None:
         assert kl.item() == pytest.approx(max(full, 0.0), rel=1e-10, abs=1e-14)
 
 
+@pytest.mark.parametrize(
+    "case",
+    [
+        (0.0, 1.0, 3.0, 0.0, 1e-7, 3.0),  # q 1e7 times sharper
+        (0.0, 1.0, 1e6, 0.0, 1e-7, 3.0),
+        (0.0, 1.0, 3.0, 1e10, 1.0, 3.0),  # a shift of 1e10 scales
+        (0.0, 0.1, 2.5, 1e9, 0.1, 2.5),
+    ],
+)
+def test_kl_float32_far_apart_equals_float64(case: tuple[float, ...]) -> None:
+    """Distributions so far apart that the folded node pairs overflow float32 (the product of
+    the pair's two terms): the float32 result is still the float64 one."""
+    mp, sp, nup, mq, sq, nuq = case
+    args = ([[mp]], [[sp]], [nup], [[mq]], [[sq]], [nuq])
+    kl32 = student_t_kl(*(torch.tensor(a, dtype=torch.float32) for a in args))
+    kl64 = student_t_kl(*(t64(a) for a in args))
+    assert kl32.dtype == torch.float32
+    assert kl32.item() == pytest.approx(kl64.item(), rel=1e-5)
+
+
 @pytest.mark.parametrize("nu", [2.1, 2.5, 3.0, 7.0, 100.0, 1e4, 1e6])
 def test_kl_of_identical_distributions_is_zero(nu: float) -> None:
     mu = t64([[-1e3, -1.0, 0.0, 0.5, 1e3]])

@@ -423,3 +423,25 @@ def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
     torch.testing.assert_close(one.predictor.head, two.predictor.head, rtol=1e-12, atol=1e-12)
     assert fused_steps == 2 * (13 - 2)  # every step but each episode's first two
     assert float(got.bonus.abs().max()) > 0  # it learned: the comparison is not of constants
+
+
+def test_a_state_taken_between_shape_and_update_resumes_the_update_exactly() -> None:
+    """Two-call form: the state after ``shape(x, active=...)`` holds which trials were active,
+    so the resumed ``update`` leaves an idle trial's readout alone, as the running one does."""
+    run = make(3, dtype=F64)
+    run.reset()
+    data = list(stream(3, 6, seed=12, dtype=F64))
+    for x, r, mask, _ in data[:4]:
+        run.shape(x, r, mask)
+    x, r, mask, _ = data[4]
+    run.shape(x, active=torch.tensor([True, False, True]))
+    resumed = make(3, dtype=F64)
+    resumed.load_state_dict(copy.deepcopy(run.state_dict()))
+    run.update(r, mask)
+    resumed.update(r, mask)
+    assert torch.equal(resumed.predictor.head, run.predictor.head)
+    x, r, mask, _ = data[5]
+    for name, a, b in zip(
+        ShapingOutput._fields, run.shape(x, r, mask), resumed.shape(x, r, mask), strict=True
+    ):
+        assert torch.equal(a, b), name

@@ -217,14 +217,19 @@ def student_t_kl(
     substitution maps the heavy tails of ``p`` onto a finite interval on which the integrand
     ``(1 + z^2) p(z) (log p - log q)`` vanishes at both ends for every ``nu > 2``. The integrand
     is evaluated in the inputs' precision (float64 for the accuracy below; float32 inputs, as in
-    the shaper's bonus, lose relative accuracy only where KL < ~1e-6) and the result is clamped
+    the shaper's bonus, have an absolute error of up to ~7e-6, measured over near-identical
+    pairs, from the rounding of terms that cancel: a KL below ~1e-4 then has few correct
+    digits, and one below ~1e-6 is rounding) and the result is clamped
     at 0 (KL >= 0). Only ``log q`` depends on the output index, so the sum is arranged as
     ``KL = sum_k c_k log p_k - (log Z_q + log(sigma_p / sigma_q)) sum_k c_k
     + (nu_q + 1) / 2 sum_k c_k log1p(zq_k^2 / nu_q)``, ``c_k = w_k (1 + z_k^2) p(z_k)``. The
     nodes come in pairs ``+-z`` of equal ``c`` (p is symmetric about ``mu_p``), so each pair's
     two logarithms of q are one: ``log1p(a) + log1p(b) = log1p(a + b + a b)``. That halves the
     logarithms over the ``[B, N, K]`` nodes, the kernel's main cost (170 against 121 us per
-    call for B = 400, N = 4, 96 nodes, compiled, 2 threads).
+    call for B = 400, N = 4, 96 nodes, compiled, 2 threads). The product ``a b`` overflows
+    float32 where ``|zq| > ~1e9 sqrt(nu_q)`` (a shift of 1e9 scales, or a scale ratio of 1e6);
+    this function then evaluates the pairs in float64 (the shaper's kernel does not: there such
+    a KL means a predictor that diverged, and the shaper says so).
 
     Accuracy against ``scipy.integrate.quad`` (tests/shaping/test_functional.py), with 96
     nodes, measured over 15 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
@@ -247,7 +252,18 @@ def student_t_kl(
         raise ValueError(f"nodes must be an integer >= 2, got {nodes!r}")
     dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
     quadrature = kl_quadrature(nodes, dt, mu_p.device)
-    return _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
+    kl = _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
+    if dt == torch.float32 and not all_finite(kl):  # the folded pairs overflowed float32
+        kl = _kl_kernel(
+            mu_p.double(),
+            sigma_p.double(),
+            nu_p.double(),
+            mu_q.double(),
+            sigma_q.double(),
+            nu_q.double(),
+            kl_quadrature(nodes, torch.float64, mu_p.device),
+        ).to(kl.dtype)
+    return kl
 
 
 def kl_quadrature(

@@ -257,8 +257,8 @@ def interest_grad(out: Tensor, target: Tensor, rows: Tensor, n_targets: int) -> 
     return (zeta - target) * (1 - zeta.square()) * rows[:, None]
 
 
-def _clone_all(tensors: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
-    return tuple(t.clone() for t in tensors)
+def _clone_pair(pair: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    return pair[0].clone(), pair[1].clone()
 
 
 def _inverse_softplus(y: float) -> float:
@@ -695,7 +695,7 @@ class RewardPredictor:
             "params": [p.clone() for p in self._params],
             "params_old": [p.clone() for p in self.params_old],
             # Copies: the feature rows live in buffers that later steps overwrite.
-            "last_step": None if self._last_step is None else _clone_all(self._last_step),
+            "last_step": None if self._last_step is None else _clone_pair(self._last_step),
             "grad_old": self._grad_old,
             "pending": self._pending,
             "dot_prev": self._dot_prev,
@@ -713,7 +713,8 @@ class RewardPredictor:
         # Checkpoints of earlier versions held a copy of the readout for the reservoir backbone.
         self.params_old = [p.clone() for p in state["params_old"]] if self.reservoir is None else []
         self.hidden = self._params[:-1]
-        self._last_step = state["last_step"]
+        last = state["last_step"]
+        self._last_step = None if last is None else _clone_pair(last)
         # Absent from checkpoints of earlier versions, whose eta_old was the recorded step's.
         self._grad_old = state.get(
             "grad_old", None if self._last_step is None else self._last_step[1]
@@ -724,7 +725,10 @@ class RewardPredictor:
         if self.reservoir is not None:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
-        self._phi, self._phi_prev = state["phi"], state["phi_prev"]
+        # Copies, as state_dict's: the update writes into the rows of idle trials.
+        self._phi, self._phi_prev = (
+            None if t is None else t.clone() for t in (state["phi"], state["phi_prev"])
+        )
         # "y" is absent from checkpoints of earlier versions, all taken at episode boundaries,
         # where the next reset() clears it anyway.
         self._y, self._y_prev = state.get("y"), state["y_prev"]

@@ -223,7 +223,8 @@ class RewardShaper:
             est.teacher,
         ) = results
         # The components run unchecked kernels (their inputs are valid by construction); one
-        # check here catches a predictor that has diverged, whatever it broke downstream.
+        # check here catches a predictor that has diverged, whatever it broke downstream (in
+        # the fused one-call step its update has run by then; a diverged shaper is not resumed).
         if not all_finite(utility):
             raise ValueError(
                 "the utility is not finite: the reward predictor has diverged (its prediction "
@@ -239,6 +240,9 @@ class RewardShaper:
         return {
             "predictor": self.predictor.state_dict(),
             "beta": self.bonus.beta.clone(),
+            # The trials active at the latest shape(), which the next update() masks by, should
+            # the state be taken between the two.
+            "active": self._active.clone(),
             "interests": self.interests.state_dict(),
             # The target of the next update (state-dependent interests), should the state be
             # taken between shape() and update().
@@ -248,6 +252,10 @@ class RewardShaper:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.predictor.load_state_dict(state["predictor"])
         self.bonus.beta = state["beta"].clone()
+        active = state.get("active")  # absent from checkpoints of earlier versions
+        self._active = (
+            torch.ones_like(self._active) if active is None else active.clone().to(self._active)
+        )
         self.interests.load_state_dict(state["interests"])
         prev = state.get("teacher_prev")  # absent from checkpoints of earlier versions
         self._teacher_prev = None if prev is None else prev.clone()
