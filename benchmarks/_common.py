@@ -39,15 +39,51 @@ def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: 
     return best
 
 
+class MatmulRate:
+    """Samples of :func:`matmul_rate` taken through a run: before it, after it and (passed to
+    :func:`fastest_of_rounds` as ``between``) after every round. The rate is the highest sample:
+    a slowed moment during one would understate the rate and flatter every fraction of it. The
+    spread ``max / min - 1`` says whether the machine changed speed during the run: above
+    ``SPREAD_LIMIT`` the fractions are suspect in either direction (``interference_suspected``)."""
+
+    SPREAD_LIMIT = 0.25
+
+    def __init__(self, batch: int, n_res: int, groups: int, repeats: int = 30) -> None:
+        self.shape, self.repeats = (batch, n_res, groups), repeats
+        self.samples: list[float] = []
+
+    def sample(self) -> None:
+        self.samples.append(matmul_rate(*self.shape, repeats=self.repeats))
+
+    @property
+    def rate(self) -> float:
+        return max(self.samples)
+
+    def report(self) -> dict[str, object]:
+        """The JSON's fields: the rate, the samples' spread and whether it is suspect."""
+        spread = max(self.samples) / min(self.samples) - 1
+        return {
+            "matmul_gmacs_per_s": round(self.rate / 1e9, 1),
+            "matmul_rate_samples": len(self.samples),
+            "matmul_rate_spread": round(spread, 3),
+            "interference_suspected": spread > self.SPREAD_LIMIT,
+        }
+
+
 def with_matmul_rate(
-    work: Callable[[], R], batch: int, n_res: int, groups: int, repeats: int = 30, rounds: int = 1
-) -> tuple[R, float]:
-    """``work()`` and the :func:`matmul_rate` measured before and after it, the higher of the
-    two: a slowed moment during one measurement would understate the rate and flatter every
-    fraction of it."""
-    before = matmul_rate(batch, n_res, groups, repeats, rounds)
-    out = work()
-    return out, max(before, matmul_rate(batch, n_res, groups, repeats, rounds))
+    work: Callable[[Callable[[], None]], R],
+    batch: int,
+    n_res: int,
+    groups: int,
+    repeats: int = 30,
+) -> tuple[R, MatmulRate]:
+    """``work(sample)`` with the matmul rate sampled before and after it and wherever ``work``
+    calls ``sample`` (after each of its rounds)."""
+    rate = MatmulRate(batch, n_res, groups, repeats)
+    rate.sample()
+    out = work(rate.sample)
+    rate.sample()
+    return out, rate
 
 
 def add_allocator_option(p: argparse.ArgumentParser) -> None:
@@ -81,17 +117,23 @@ def add_run_options(p: argparse.ArgumentParser, name: str) -> None:
 
 
 def fastest_of_rounds(
-    runs: Mapping[K, Callable[[], R]], repeats: int, cost: Callable[[R], float]
+    runs: Mapping[K, Callable[[], R]],
+    repeats: int,
+    cost: Callable[[R], float],
+    between: Callable[[], None] | None = None,
 ) -> dict[K, R]:
     """Call every run ``repeats`` times, alternating between them, and keep for each the
     result of least ``cost``: on a shared machine interference only ever adds time, and
-    alternating keeps it from falling on one side of a comparison alone."""
+    alternating keeps it from falling on one side of a comparison alone. ``between`` is called
+    after every round (a :class:`MatmulRate` sample)."""
     best: dict[K, R] = {}
     for _ in range(repeats):
         for key, run in runs.items():
             result = run()
             if key not in best or cost(result) < cost(best[key]):
                 best[key] = result
+        if between is not None:
+            between()
     return best
 
 

@@ -8,7 +8,8 @@ the shaper's and the learner's), both measured in this run. ``--modes eager comp
 default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
 happens in the warm-up episodes and is not timed. ``--repeats`` rounds alternate the batch sizes
 and the fastest round of each batch size counts (interference on a shared machine only adds
-time); the matmul rate is the best of as many measurements.
+time); the matmul rate is the highest of its samples before, between the rounds and after
+(``matmul_rate_spread`` above 0.25 sets ``interference_suspected``).
 
     python benchmarks/ball_throughput.py [--batches 1 100] [--episodes 3] [--n-res 700]
                                          [--modes eager compiled] [--repeats 3] [--save [PATH]]
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import functools
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -76,7 +78,7 @@ def main() -> None:
     retained = apply_allocator(args)
     lo, hi = min(args.batches), max(args.batches)
 
-    def measure_modes() -> dict[str, dict[int, dict[str, float]]]:
+    def measure_modes(sample_rate: Callable[[], None]) -> dict[str, dict[int, dict[str, float]]]:
         measured = {}
         for mode in args.modes:
             built = {b: build(b, args.n_res, mode == "compiled") for b in args.batches}
@@ -84,16 +86,17 @@ def main() -> None:
                 b: functools.partial(measure, trials, args.episodes) for b, trials in built.items()
             }
             measured[mode] = fastest_of_rounds(
-                runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"]
+                runs, args.repeats, cost=lambda r: -r["agent_steps_per_s"], between=sample_rate
             )
         return measured
 
-    measured, rate = with_matmul_rate(measure_modes, hi, args.n_res, 4, rounds=args.repeats)
+    measured, matmul = with_matmul_rate(measure_modes, hi, args.n_res, 4)
+    rate = matmul.rate
     out: dict[str, object] = {
         "n_res": args.n_res,
         "threads": args.threads,
         "retain_freed_memory": retained,
-        "matmul_gmacs_per_s": round(rate / 1e9, 1),
+        **matmul.report(),
     }
     for mode, results in measured.items():
         out[mode] = {

@@ -8,9 +8,11 @@ this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_
 A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
 modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``), in ``--repeats``
 alternating rounds of which the fastest counts; compilation happens in the warm-up steps and is
-not timed. The matmul rate is the best of as many measurements. Each mode also reports its
-milliseconds per part of the step (``shape``, ``env``), and the predictor's reservoir is
-timed alone (``reservoir_alone_ms``, its share of ``shape``).
+not timed. The matmul rate is the highest of its samples before, between the rounds and after;
+``matmul_rate_spread`` (their max / min - 1) above 0.25 sets ``interference_suspected``: the
+machine changed speed during the run, and the fraction may be off either way. Each mode also
+reports its milliseconds per part of the step (``shape``, ``env``), and the predictor's
+reservoir is timed alone (``reservoir_alone_ms``, its share of ``shape``).
 
 ``--in-place`` adds one more compiled run in which the step's functions are timed where they
 run, inside the loop, with whatever the rest of the step left in the caches (``in_place_ms``,
@@ -184,20 +186,22 @@ def main() -> None:
         for m in args.modes
     }
 
-    def measure() -> tuple[dict[str, tuple[float, int, dict[str, float]]], float]:
-        timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0])
+    def measure(
+        sample_rate: Callable[[], None],
+    ) -> tuple[dict[str, tuple[float, int, dict[str, float]]], float]:
+        timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0], between=sample_rate)
         reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
         return timings, reservoir_s
 
-    (timings, reservoir_s), rate = with_matmul_rate(
-        measure, b, args.n_res, BallGame.n_agents, repeats=50, rounds=args.repeats
+    (timings, reservoir_s), matmul = with_matmul_rate(
+        measure, b, args.n_res, BallGame.n_agents, repeats=50
     )
     macs = next(iter(timings.values()))[1]
-    bound_s = macs / rate
+    bound_s = macs / matmul.rate
     result.update(
         {
             "reservoir_mmacs_per_step": round(macs / 1e6, 1),
-            "matmul_gmacs_per_s": round(rate / 1e9, 1),
+            **matmul.report(),
             "matmul_bound_ms": round(bound_s * 1e3, 3),
             "reservoir_alone_ms": round(reservoir_s * 1e3, 3),
         }
