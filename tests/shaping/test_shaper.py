@@ -384,10 +384,16 @@ def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
     """Compiled, ``shape(x, r_prev, mask)`` runs the readout, the tail and the update as one
     compiled call (RewardPredictor.learn_step) from an episode's third step on. It computes
     what predict, the tail and update compute apart (to float64 rounding), with inactive
-    trials and episode starts; a bad argument leaves it as it was; and a shaper resumed from
-    its state mid-episode continues exactly as it does."""
-    one = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
-    two = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
+    trials, episode starts and an ablation trial; a bad argument leaves it as it was; and a
+    shaper resumed from its state mid-episode continues exactly as it does."""
+    ablation = torch.tensor([True, False, True])  # trial 1 is the no-interests ablation
+
+    def compiled() -> RewardShaper:
+        return RewardShaper(
+            K, SELF, N, 3, config(), seed=0, dtype=F64, interests_enabled=ablation, compile=True
+        )
+
+    one, two = compiled(), compiled()
     resumed = None
     fused_steps = 0
     learn_step = one.predictor.learn_step
@@ -409,7 +415,7 @@ def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
             with pytest.raises(ValueError, match=r"r_prev \(communicated rewards\) must be finite"):
                 one.shape(x, r * float("nan"), mask, active=active)
             torch.testing.assert_close(one.state_dict(), before, rtol=0, atol=0)
-            resumed = RewardShaper(K, SELF, N, 3, config(), seed=0, dtype=F64, compile=True)
+            resumed = compiled()
             resumed.load_state_dict(before)
         got = one.shape(x, r, mask, active=active)
         want = two.shape(x, active=active)
@@ -423,6 +429,7 @@ def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
     torch.testing.assert_close(one.predictor.head, two.predictor.head, rtol=1e-12, atol=1e-12)
     assert fused_steps == 2 * (13 - 2)  # every step but each episode's first two
     assert float(got.bonus.abs().max()) > 0  # it learned: the comparison is not of constants
+    assert bool((got.zeta[1] == 1).all()) and not bool((got.zeta[0] == 1).all())
 
 
 def test_a_state_taken_between_shape_and_update_resumes_the_update_exactly() -> None:
