@@ -24,19 +24,16 @@ WARMUP_EPISODES = 2
 a variant of its own (the readout has a step to apply but no previous features)."""
 
 
-def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30, rounds: int = 1) -> float:
-    """Multiply-adds per second of a reservoir-shaped batched GEMM ``[G, B, n] x [G, n, n]``:
-    the best of ``rounds`` measurements of ``repeats`` products each."""
+def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
+    """Multiply-adds per second of a reservoir-shaped batched GEMM ``[G, B, n] x [G, n, n]``,
+    over ``repeats`` products."""
     h, w = torch.randn(groups, batch, n_res), torch.randn(groups, n_res, n_res)
     for _ in range(3):
         torch.bmm(h, w)
-    best = 0.0
-    for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(repeats):
-            torch.bmm(h, w)
-        best = max(best, groups * batch * n_res * n_res * repeats / (time.perf_counter() - start))
-    return best
+    start = time.perf_counter()
+    for _ in range(repeats):
+        torch.bmm(h, w)
+    return groups * batch * n_res * n_res * repeats / (time.perf_counter() - start)
 
 
 class MatmulRate:

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from bumarl.cli import main
 
@@ -298,7 +299,8 @@ def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
     (tmp_path / "config.yaml").write_text("seed: 5\n")  # edited while the run goes on
     checkpoint.save(tmp_path, {}, [])
     checkpoint.stop_clock()
-    assert checkpoint.recorded_config(tmp_path) == b"seed: 0\n"
+    saved = torch.load(tmp_path / checkpoint.CHECKPOINT, weights_only=False)
+    assert saved["config_yaml"] == b"seed: 0\n"
     with pytest.raises(checkpoint.CheckpointError, match="differs from the config"):
         checkpoint.verify(tmp_path)
 

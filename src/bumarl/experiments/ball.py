@@ -366,7 +366,7 @@ _CLAIMS = {
     "C3": ("the left team's final policy scale is lower with interests", 0.05),
     "C4": ("the left team's advantage is larger with interests", 0.05),
 }
-"""Each claim's statement in brief and its threshold, for a run that cannot evaluate it."""
+"""Each claim's statement in brief (for a run that cannot evaluate it) and its threshold."""
 
 
 def _not_evaluated(reason: str, *ids: str) -> list[Claim]:
@@ -397,8 +397,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
                 f"episodes ({left.mean():+.3f}) exceeds the right team's ({right.mean():+.3f})",
                 "one-sided paired t-test p over trials",
                 p,
-                0.05,
-                p < 0.05,
+                _CLAIMS["C1"][1],
+                p < _CLAIMS["C1"][1],
             )
         )
         sel = (interests["condition"] == "interests") & (interests["episode"] == n_ep - 1)
@@ -415,8 +415,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
                 "an opponent in at least 90 % of (trial, observer, target) pairs",
                 "fraction of pairs classified correctly",
                 frac,
-                0.9,
-                frac >= 0.9,
+                _CLAIMS["C2"][1],
+                frac >= _CLAIMS["C2"][1],
             )
         )
     else:
@@ -436,8 +436,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
                 f" than without ({s_no.mean():.3f})",
                 "one-sided paired t-test p over trials",
                 p3,
-                0.05,
-                p3 < 0.05,
+                _CLAIMS["C3"][1],
+                p3 < _CLAIMS["C3"][1],
             )
         )
         adv = {
@@ -454,8 +454,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
                 f"({adv['no-interests'].mean():+.3f})",
                 "one-sided paired t-test p over trials",
                 p4,
-                0.05,
-                p4 < 0.05,
+                _CLAIMS["C4"][1],
+                p4 < _CLAIMS["C4"][1],
             )
         )
     return claims

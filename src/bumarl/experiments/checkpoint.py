@@ -185,16 +185,6 @@ def stop_on_interrupt() -> Iterator[list[bool]]:
             signal.signal(s, h)
 
 
-def recorded_config(out: Path) -> bytes | None:
-    """The ``config.yaml`` the checkpoint in ``out`` was written under (None: no checkpoint, or
-    one of an earlier version)."""
-    path = out / CHECKPOINT
-    if not path.is_file():
-        return None
-    config: bytes | None = torch.load(path, weights_only=False).get("config_yaml")
-    return config
-
-
 LOCK = ".lock"
 
 

@@ -257,8 +257,11 @@ def interest_grad(out: Tensor, target: Tensor, rows: Tensor, n_targets: int) -> 
     return (zeta - target) * (1 - zeta.square()) * rows[:, None]
 
 
-def _clone_pair(pair: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
-    return pair[0].clone(), pair[1].clone()
+def _copy(x: Any) -> Any:
+    """A copy of a tensor, a tuple of tensors or None (the streaming state's optional parts)."""
+    if x is None:
+        return None
+    return tuple(t.clone() for t in x) if isinstance(x, tuple) else x.clone()
 
 
 def _inverse_softplus(y: float) -> float:
@@ -335,7 +338,8 @@ class RewardPredictor:
             functools.partial(readout_step, lr=config.lr), compile, READOUT_STEP_OPTIONS
         )
         self._compile = compile
-        self._learn_steps: dict[int, tuple[Callable[..., Any], Callable[..., Any]]] = {}
+        # learn_step's compiled calls, one per ``then`` (the shaper hands over one).
+        self._learn_steps: dict[Callable[..., Any], Callable[..., Any]] = {}
         # mlp only: the parameters before the latest update, eta_old (the reservoir backbone
         # derives eta_old's prediction from the rank-1 factors below instead).
         self.params_old: list[Tensor] = list(self._params) if self.reservoir is None else []
@@ -491,14 +495,24 @@ class RewardPredictor:
     def _learning_rows(self, active: Tensor | None) -> Tensor:
         """``[R]`` bool: the rows of the ``active [B]`` trials (all rows for None)."""
         if active is None:
-            return torch.ones(self.batch_size * self.n_groups, dtype=torch.bool)
+            rows = self.batch_size * self.n_groups
+            return torch.ones(rows, dtype=torch.bool, device=self._params[-1].device)
         return active.repeat_interleave(self.n_groups)
 
     def _interest_grad(self, out: Tensor, target: Tensor, active: Tensor | None) -> Tensor:
         """:func:`interest_grad` at readout outputs ``out [R, .]`` towards ``target [B, G, N]``."""
         n = self.n_targets
-        rows = self._learning_rows(active).to(out.device)
+        rows = self._learning_rows(active)
         return interest_grad(out, target.reshape(-1, n).to(out.dtype), rows, n)
+
+    def _observed(self, r_prev: Tensor, mask: Tensor, active: Tensor | None) -> Tensor:
+        """Check the rewards and ``active``; the mask of what is learned (``mask`` on the
+        ``active`` trials)."""
+        self.check_rewards(r_prev, mask)
+        if active is None:
+            return mask
+        check_input("active", active, (self.batch_size,), boolean=True)
+        return mask & active[:, None, None]
 
     def _idle_rows(self, active: Tensor | None) -> Tensor | None:
         """Rows ``[R]`` of the trials that are not ``active`` ``[B]``; None if every one is."""
@@ -538,10 +552,7 @@ class RewardPredictor:
         Returns:
             The per-row NLL before the step ``[B, G]`` (0 where nothing was observed).
         """
-        self.check_rewards(r_prev, mask)
-        if active is not None:
-            check_input("active", active, (self.batch_size,), boolean=True)
-            mask = mask & active[:, None, None]
+        mask = self._observed(r_prev, mask, active)
         if self.interests:
             target = check_input(
                 "interest_target",
@@ -648,12 +659,8 @@ class RewardPredictor:
         ):
             return None
         self._check_input(x)  # every argument before anything advances
-        self.check_rewards(r_prev, mask)
-        if active is not None:
-            check_input("active", active, (self.batch_size,), boolean=True)
-            mask = mask & active[:, None, None]
-        key = id(then)
-        if key not in self._learn_steps:  # keeps then alive, so its id stays its own
+        mask = self._observed(r_prev, mask, active)
+        if then not in self._learn_steps:
             cfg = self.config
             step = functools.partial(
                 readout_learn_step,
@@ -662,11 +669,11 @@ class RewardPredictor:
                 nu_eps=cfg.nu_eps,
                 then=then,
             )
-            self._learn_steps[key] = (then, fused(step, True, READOUT_STEP_OPTIONS))
+            self._learn_steps[then] = fused(step, True, READOUT_STEP_OPTIONS)
         assert self._last_step is not None and self._grad_old is not None
         phi = self._next_features(x)
         phi_u, grad_u = self._last_step
-        out, out_old, nll, grad, y_next, dot_prev, result = self._learn_steps[key][1](
+        out, out_old, nll, grad, y_next, dot_prev, result = self._learn_steps[then](
             phi,
             self._params[-1],
             phi_u,
@@ -695,15 +702,15 @@ class RewardPredictor:
             "params": [p.clone() for p in self._params],
             "params_old": [p.clone() for p in self.params_old],
             # Copies: the feature rows live in buffers that later steps overwrite.
-            "last_step": None if self._last_step is None else _clone_pair(self._last_step),
+            "last_step": _copy(self._last_step),
             "grad_old": self._grad_old,
             "pending": self._pending,
             "dot_prev": self._dot_prev,
             "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
             "x": self._x,
             "x_prev": self._x_prev,
-            "phi": None if self._phi is None else self._phi.clone(),
-            "phi_prev": None if self._phi_prev is None else self._phi_prev.clone(),
+            "phi": _copy(self._phi),
+            "phi_prev": _copy(self._phi_prev),
             "y": self._y,
             "y_prev": self._y_prev,
         }
@@ -713,8 +720,7 @@ class RewardPredictor:
         # Checkpoints of earlier versions held a copy of the readout for the reservoir backbone.
         self.params_old = [p.clone() for p in state["params_old"]] if self.reservoir is None else []
         self.hidden = self._params[:-1]
-        last = state["last_step"]
-        self._last_step = None if last is None else _clone_pair(last)
+        self._last_step = _copy(state["last_step"])
         # Absent from checkpoints of earlier versions, whose eta_old was the recorded step's.
         self._grad_old = state.get(
             "grad_old", None if self._last_step is None else self._last_step[1]
@@ -726,9 +732,7 @@ class RewardPredictor:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
         # Copies, as state_dict's: the update writes into the rows of idle trials.
-        self._phi, self._phi_prev = (
-            None if t is None else t.clone() for t in (state["phi"], state["phi_prev"])
-        )
+        self._phi, self._phi_prev = _copy(state["phi"]), _copy(state["phi_prev"])
         # "y" is absent from checkpoints of earlier versions, all taken at episode boundaries,
         # where the next reset() clears it anyway.
         self._y, self._y_prev = state.get("y"), state["y_prev"]

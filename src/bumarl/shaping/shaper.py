@@ -177,7 +177,6 @@ class RewardShaper:
         if r_prev is not None:
             if mask is None:
                 mask = torch.ones(r_prev.shape, dtype=torch.bool, device=r_prev.device)
-            self.predictor.check_rewards(r_prev, mask)
         elif mask is not None:
             raise ValueError("mask was given without r_prev: pass the rewards it masks")
         if active is None:
@@ -196,14 +195,16 @@ class RewardShaper:
             est.self_index,
             self._quadrature,
         )
-        # Lines 14-19 in one compiled call where the predictor's state allows it (checks x
-        # before it advances); else predict, the tail, and the update below.
+        # Lines 14-19 in one compiled call where the predictor's state allows it (it checks
+        # every argument before it advances); else predict, the tail, and the update below.
         stepped = None
         if r_prev is not None:
             assert mask is not None
             stepped = self.predictor.learn_step(
                 x, r_prev, mask, active, self._shape_tail, tail_args
             )
+            if stepped is None:  # the update comes after the prediction: check its rewards now
+                self.predictor.check_rewards(r_prev, mask)
         if stepped is None:
             out, out_old = self.predictor.predict_outputs(x)  # checks x before it advances
             results = self._tail(out, out_old, *tail_args)
