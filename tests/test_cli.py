@@ -63,6 +63,27 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
         (["run", "ball", "--set", "trials=many"], "trials: expected an integer"),
         (["run", "ball", "--set", "trials=0"], "trials=0 is out of range; allowed: >= 1"),
         (["run", "ball", "--set", "conditions=both"], "conditions=('both',) is not allowed"),
+        (
+            ["run", "ball", "--set", "comm.noise=1e300"],
+            "comm.noise=1e+300 is out of range; allowed: >= 0.0 and <= 1000000.0",
+        ),
+        (
+            ["run", "ball", "--set", "shaper.predictor.lr=1e300"],
+            "shaper.predictor.lr=1e+300 is beyond float32",
+        ),
+        (
+            ["run", "ball", "--set", "learner.max_scale=1e38", "--set", "learner.init_scale=1"],
+            "learner.min_scale and max_scale times env.max_speed=",
+        ),
+        # A draw whose connections form no cycle (spectral radius 0) is no reservoir.
+        (
+            ["run", "ball", "--set", "shaper.predictor.reservoir.n_res=5"],
+            "shaper.predictor.reservoir: the sparse recurrent draw has spectral radius 0",
+        ),
+        (
+            ["run", "meta-longterm", "--set", "lunar.min_log_var=-1000"],
+            "lunar.min_log_var=-1000.0 is out of range; allowed: >= -87.0 and <= 88.0",
+        ),
         (["report", "/nonexistent/run"], "holds no config.yaml"),
         (["run", "ball", "--set", "conditions=interests,interests"], "at most once"),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),

@@ -1,5 +1,6 @@
 """The config system: defaults, coercion from strings, ranges, unknown keys, YAML round trip."""
 
+import re
 from dataclasses import dataclass
 
 import pytest
@@ -207,3 +208,16 @@ def test_component_configs_check_their_relations_given_directly():
         with pytest.raises(ConfigError, match=message):
             validate(cfg)
     validate(TrainerConfig(k_dof=float("inf")))  # t-Adam's inf is Adam
+
+
+@pytest.mark.parametrize("value", ["1e300", "-1e39", "1e-300", "-1e-40"])
+def test_reals_beyond_float32_are_refused(value):
+    """The runs compute in float32: a real that overflows there or rounds to 0 is refused."""
+    with pytest.raises(ConfigError, match=rf"^x={re.escape(repr(float(value)))} is beyond float32"):
+        from_dict(Unbounded, {"x": value})
+
+
+def test_reals_within_float32_and_zero_pass():
+    for value in (0.0, 3.4e38, -1.2e-38, 1e-30, 12.5):
+        assert from_dict(Unbounded, {"x": value}).x == value
+    assert from_dict(Outer, {"sizes": [10**30]}).sizes == (10**30,)  # integers are not reals

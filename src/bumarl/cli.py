@@ -231,6 +231,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         # A write error (disk full, permissions): the last complete checkpoint is intact.
         print(f"bumarl: error writing results: {e}{_checkpoint_hint(args)}", file=sys.stderr)
         return 1
+    except (MemoryError, RuntimeError) as e:
+        # torch's CPU allocator raises a RuntimeError, CUDA's torch.OutOfMemoryError (one too).
+        if not isinstance(e, MemoryError) and not _is_out_of_memory(e):
+            raise
+        print(
+            f"bumarl: out of memory: {str(e).splitlines()[0] if str(e) else 'MemoryError'}; "
+            f"the config needs more memory than this machine has (fewer trials, smaller "
+            f"networks){_checkpoint_hint(args)}",
+            file=sys.stderr,
+        )
+        return 1
     except ValueError as e:
         if args.command != "run":
             raise
@@ -238,6 +249,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bumarl: run failed: {e}{_checkpoint_hint(args)}", file=sys.stderr)
         return 1
     return 0
+
+
+def _is_out_of_memory(e: RuntimeError) -> bool:
+    """Whether ``e`` is torch's report of a failed allocation (CPU or GPU)."""
+    text = str(e)
+    return "can't allocate memory" in text or type(e).__name__ == "OutOfMemoryError"
 
 
 def _checkpoint_hint(args: argparse.Namespace) -> str:

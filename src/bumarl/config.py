@@ -37,6 +37,13 @@ class ConfigError(ValueError):
     """A config value or key is not allowed; the message names the key and what is allowed."""
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+FLOAT32_TINY = 1.1754943508222875e-38
+"""The runs compute in float32: a non-zero real field must lie in [FLOAT32_TINY, FLOAT32_MAX] in
+magnitude (float32's largest and smallest normal numbers), or it overflows to inf or rounds to
+0 (or loses its precision) once it meets a tensor."""
+
+
 def param(
     default: Any,
     help: str,
@@ -180,6 +187,13 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
         if bad_low or bad_high:
             raise ConfigError(f"{key}={value!r} is out of range; allowed: {_allowed(meta)}")
+        if isinstance(v, float) and math.isfinite(v) and v != 0.0:
+            if not FLOAT32_TINY <= abs(v) <= FLOAT32_MAX:
+                raise ConfigError(
+                    f"{key}={value!r} is beyond float32, in which the runs compute: its "
+                    f"magnitude must lie in [{FLOAT32_TINY:.4g}, {FLOAT32_MAX:.4g}] (or the value "
+                    f"be 0 where allowed); allowed: {_allowed(meta, unbounded='any number')}"
+                )
 
 
 def validate(cfg: Any, prefix: str = "") -> None:

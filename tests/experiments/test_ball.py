@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from bumarl.agents.reservoir import draw_weights
 from bumarl.analysis.tables import read_csv
 from bumarl.config import from_dict
 from bumarl.experiments.ball import (
@@ -228,3 +229,16 @@ def test_non_finite_steps_can_be_dropped_and_counted():
     # hardly moves within an episode (summed over 5 steps and divided by 4 it read 25 % high).
     assert stats["steps"][1] == 4
     np.testing.assert_allclose(stats["policy_scale"][1], clean["policy_scale"][1], rtol=0.02)
+
+
+@pytest.mark.parametrize("use_action", [True, False])
+def test_the_check_draws_the_reservoirs_that_the_run_builds(use_action):
+    """BallExperiment.check draws each reservoir before anything is written (a draw of spectral
+    radius 0 is refused there); the run then builds exactly those draws, from the cache."""
+    cfg = _cfg(seed=7, shaper={**TINY["shaper"], "use_action": use_action})
+    draw_weights.cache_clear()
+    BallExperiment().check(cfg)
+    assert draw_weights.cache_info().currsize == 2  # the shapers' and the learners'
+    BallTrials(cfg, ("interests",))
+    info = draw_weights.cache_info()
+    assert (info.currsize, info.hits) == (2, 2)

@@ -244,3 +244,20 @@ def test_fused_step_reads_nothing_back_from_the_gpu() -> None:
     finally:
         torch.cuda.set_sync_debug_mode("default")
     assert all(opt.state[p]["step"].device.type == "cuda" for p in params)
+
+
+def test_dof_beyond_the_dtype_range_is_adam() -> None:
+    """nu = k_dof * d beyond float64's largest number would make w = inf / inf; the step is
+    then Adam's, as the limit says (w = 1 to the dtype's precision)."""
+    ours, ref = _params(0), _params(0)
+    opt = TAdam(ours, lr=0.01, betas=(0.8, 0.99), k_dof=1e307)  # nu > 1.8e308 for d >= 20
+    adam = torch.optim.Adam(ref, lr=0.01, betas=(0.8, 0.99))
+    for step in range(5):
+        for p, q, grad in zip(ours, ref, _grads(step), strict=True):
+            p.grad, q.grad = grad.clone(), grad.clone()
+        opt.step()
+        adam.step()
+    for p, q, shape in zip(ours, ref, SHAPES, strict=True):
+        assert bool(torch.isfinite(p).all())
+        if math.prod(shape) >= 20:
+            torch.testing.assert_close(p, q, rtol=0.0, atol=1e-15)

@@ -43,13 +43,16 @@ class ReservoirConfig:
 
 
 @functools.lru_cache(maxsize=16)
-def _draw_weights(
+def draw_weights(
     n_inputs: int, n_groups: int, config: ReservoirConfig, seed: int
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The fixed random weights ``(W^T, W_in, b)`` of ``G`` reservoirs, float64.
 
     Cached: the eigen-decomposition that scales the spectral radius costs about a second for
     four 700-neuron reservoirs, and every condition of an experiment reuses the same draw.
+    Raises ValueError for a draw of spectral radius 0 (its connections form no cycle, which
+    small or very sparse reservoirs can draw), which cannot be scaled; an experiment draws its
+    reservoirs before it writes anything (``BallExperiment.check``).
     """
     g = torch.Generator().manual_seed(seed)
     n = config.n_res
@@ -99,7 +102,7 @@ class EchoStateNetwork:
             )
         self.config = config
         self.n_inputs, self.n_groups, self.batch_size = n_inputs, n_groups, batch_size
-        w_rec, w_in, bias = _draw_weights(n_inputs, n_groups, config, seed)
+        w_rec, w_in, bias = draw_weights(n_inputs, n_groups, config, seed)
         # Copies, so that no reservoir can alter the cached draw that others share.
         self.w_rec = w_rec.to(dtype=dtype, device=device, copy=True)
         self.w_in = w_in.to(dtype=dtype, device=device, copy=True)

@@ -27,7 +27,12 @@ from bumarl.rng import TrialRNG
 class CommConfig:
     """Communication channel between the agents (dissertation §2.4.2)."""
 
-    noise: float = param(0.0, "standard deviation of the communication noise eps", low=0.0)
+    # The upper bound keeps the float32 messages finite with room to spare: at 1e19 the noisy
+    # rewards' squares overflow inside the predictor's NLL and the run fails midway; a noise a
+    # million times the rewards' scale (the ball game's are in [-1, 1]) already carries none.
+    noise: float = param(
+        0.0, "standard deviation of the communication noise eps", low=0.0, high=1e6
+    )
     drop_prob: float = param(
         0.0, "probability that one message (one reward to one agent) is lost", low=0.0, high=1.0
     )

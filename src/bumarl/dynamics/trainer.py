@@ -74,8 +74,13 @@ class TrainerConfig:
         allow_inf=True,
     )
     hidden: tuple[int, ...] = param((100, 100, 100), "hidden widths of the model (§3.5.1)", low=1)
-    min_log_var: float = param(-10.0, "initial soft lower bound of the normalised log-variance")
-    max_log_var: float = param(0.5, "initial soft upper bound of the normalised log-variance")
+    # exp of either bound must be a normal float32 number, or the variance is 0 or inf.
+    min_log_var: float = param(
+        -10.0, "initial soft lower bound of the normalised log-variance", low=-87.0, high=88.0
+    )
+    max_log_var: float = param(
+        0.5, "initial soft upper bound of the normalised log-variance", low=-87.0, high=88.0
+    )
     meta: MetaConfig = param(MetaConfig(), "meta-policy and twin meta-optimiser")
 
     def check_relations(self, prefix: str) -> None:
@@ -256,7 +261,8 @@ class ModelTrainer:
         if not all_finite(stats):
             raise ValueError(
                 "the training loss is not finite: a dynamics model has diverged (its NLL "
-                "overflowed or became NaN); lower the learning rate (lr)"
+                "overflowed or became NaN); lower the learning rate (lr), or make extreme "
+                "settings (SPMO's beta, k_dof, the log-variance bounds) moderate"
             )
         return stats / n_batches
 

@@ -25,11 +25,13 @@ from torch import Tensor
 from tqdm import tqdm
 
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
+from bumarl.agents.reservoir import draw_weights
 from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_ttest
 from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
+from bumarl.checks import all_finite
 from bumarl.comm.exchange import CommConfig, RewardExchange
-from bumarl.config import ConfigError, param, validate
+from bumarl.config import FLOAT32_MAX, FLOAT32_TINY, ConfigError, param, validate
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
@@ -94,6 +96,46 @@ class BallExperimentConfig:
                 f"{prefix}shaper.interests.enabled is set by the condition; choose the "
                 "conditions instead (--set conditions=no-interests)"
             )
+        # The policy's scales are fractions of the env's speed limit, in float32.
+        speed = self.env.max_speed
+        lo, hi = self.learner.min_scale * speed, self.learner.max_scale * speed
+        if not FLOAT32_TINY <= lo <= hi <= FLOAT32_MAX:
+            raise ConfigError(
+                f"{prefix}learner.min_scale and max_scale times {prefix}env.max_speed={speed} "
+                f"give policy scales [{lo:.4g}, {hi:.4g}], beyond float32 (magnitudes "
+                f"{FLOAT32_TINY:.4g} to {FLOAT32_MAX:.4g})"
+            )
+
+
+SHAPER_SEED_STREAM, LEARNER_SEED_STREAM = 1, 2
+"""``derive_seed(cfg.seed, stream)`` seeds the shapers' and the learners' weights."""
+
+
+def shaper_inputs(cfg: BallExperimentConfig) -> int:
+    """The width of each shaper's input: the agent's observation, and its action if used."""
+    return BallGame.obs_dim + (BallGame.act_dim if cfg.shaper.use_action else 0)
+
+
+def check_reservoir_draws(cfg: BallExperimentConfig) -> None:
+    """Draw the run's reservoirs as :class:`BallTrials` will (cached, so the run reuses the
+    draws) and raise ConfigError, naming the config, for a draw that is no reservoir."""
+    draws = [
+        (
+            "shaper.predictor.reservoir",
+            cfg.shaper.predictor.backbone == "reservoir",
+            shaper_inputs(cfg),
+            cfg.shaper.predictor.reservoir,
+            SHAPER_SEED_STREAM,
+        ),
+        ("learner.reservoir", True, BallGame.obs_dim, cfg.learner.reservoir, LEARNER_SEED_STREAM),
+    ]
+    for key, used, n_inputs, reservoir, stream in draws:
+        if not used:
+            continue
+        try:
+            draw_weights(n_inputs, BallGame.n_agents, reservoir, derive_seed(cfg.seed, stream))
+        except ValueError as e:
+            raise ConfigError(f"{key}: {e}") from None
 
 
 def check_env_output(
@@ -196,14 +238,13 @@ class BallTrials:
         self.obs_scale = torch.tensor(OBS_SCALE)
         obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
         self.use_action = cfg.shaper.use_action
-        n_inputs = obs_dim + (act_dim if self.use_action else 0)
         self.shaper = RewardShaper(
-            n_inputs,
+            shaper_inputs(cfg),
             agents,
             n,
             b,
             cfg.shaper,
-            derive_seed(cfg.seed, 1),
+            derive_seed(cfg.seed, SHAPER_SEED_STREAM),
             interests_enabled=enabled,
             compile=cfg.compile,
         )
@@ -213,7 +254,7 @@ class BallTrials:
             n,
             b,
             cfg.learner,
-            derive_seed(cfg.seed, 2),
+            derive_seed(cfg.seed, LEARNER_SEED_STREAM),
             rng=streams(11),
             obs_scale=self.obs_scale,
             action_scale=cfg.env.max_speed,
@@ -260,6 +301,11 @@ class BallTrials:
             if not bool(active.any()):
                 break
             actions = learner.act()
+            if not all_finite(actions):
+                raise ValueError(
+                    "the actor-critic has diverged (its actions are not finite); lower "
+                    "learner.lr_critic or learner.lr_actor"
+                )
             x = obs * self.obs_scale
             if self.use_action:
                 x = torch.cat([x, actions / act_scale], -1)
@@ -486,6 +532,11 @@ class BallExperiment:
             },
         },
     }
+
+    def check(self, cfg: BallExperimentConfig) -> None:
+        """What the config's ranges cannot tell, before anything is written: each reservoir's
+        random draw (:func:`check_reservoir_draws`)."""
+        check_reservoir_draws(cfg)
 
     def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:
         """All conditions as one batch; checkpoints in ``out``; ``resume`` continues from one."""

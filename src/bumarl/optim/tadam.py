@@ -22,7 +22,9 @@ steady noisy gradients and the defaults: the step is ~1e-8 of Adam's at t = 1, ~
 ~0.94 at t = 40 and equal from t ~ 60 on.
 
 ``k_dof = inf`` is exactly Adam: ``w_t -> 1``, ``1 / (W_0 + 1) = 1 - beta1`` and ``W_0`` is the
-fixed point of the ``W`` recursion at ``w = 1``, so the ``W`` state never changes. That branch
+fixed point of the ``W`` recursion at ``w = 1``, so the ``W`` state never changes. So is a
+finite ``k_dof`` whose ``nu = k_dof * d`` exceeds the parameter dtype's largest number (``w`` is
+then 1 to its precision, and computed it would be inf / inf). That branch
 runs Adam's own operations (``lerp`` with ``1 - beta1``) so it matches ``torch.optim.Adam``
 step for step. ``weight_decay`` is Adam's coupled L2 term (added to the gradient before the
 moments), the reference code's choice.
@@ -89,6 +91,13 @@ def _validate(hp: dict[str, Any]) -> None:
         raise ValueError(f"n_batch_dims must be an int >= 0, got {n_batch_dims!r}")
 
 
+def _is_adam(k_dof: float, d: int, dtype: torch.dtype) -> bool:
+    """Whether the step is Adam's: ``k_dof = inf``, or ``nu = k_dof * d`` beyond the largest
+    number of ``dtype``. Then ``w = (d + nu) / (nu + dist)`` is 1 to that precision for any
+    finite distance (as computed it would be inf / inf), and ``W`` stays at its fixed point."""
+    return math.isinf(k_dof) or k_dof * d > torch.finfo(dtype).max
+
+
 def _student_t_weight(mahalanobis: Tensor, d: int, nu: float, n_batch_dims: int) -> Tensor:
     """``w_t = (d + nu) / (nu + sum_j (g - m)_j^2 / (v + eps)_j)`` per model slice, from the
     per-element terms ``mahalanobis`` (shaped like the parameter)."""
@@ -134,10 +143,10 @@ def fused_step(
             p, g, m, v, big_w = (x.view(1) for x in (p, g, m, v, big_w))
         if weight_decay != 0.0:
             g = g + weight_decay * p
-        if math.isinf(k_dof):
+        d = math.prod(p.shape[n_batch_dims:])
+        if _is_adam(k_dof, d, p.dtype):
             m.lerp_(g, 1.0 - beta1)
         else:
-            d = math.prod(p.shape[n_batch_dims:])
             w = _student_t_weight((g - m).square() / (v + eps), d, k_dof * d, n_batch_dims)
             m.lerp_(g, w / (big_w + w))
             big_w.mul_(2.0 - 1.0 / beta1).add_(w)
@@ -242,13 +251,13 @@ class TAdam(Optimizer):
         state["step"] += 1
         grad = p.grad if weight_decay == 0 else p.grad.add(p, alpha=weight_decay)
         exp_avg, exp_avg_sq = state["exp_avg"], state["exp_avg_sq"]
-        if math.isinf(k_dof):
+        d = math.prod(p.shape[n_batch_dims:])
+        if _is_adam(k_dof, d, p.dtype):
             (denom,) = self._scratch_for(p, 1)[:1]
             exp_avg.lerp_(grad, 1.0 - beta1)
         else:
             denom, scratch = self._scratch_for(p, 2)[:2]
             weight_sum = state["weight_sum"]
-            d = math.prod(p.shape[n_batch_dims:])
             # Uses the previous m and v: see the module docstring.
             mahalanobis = torch.sub(grad, exp_avg, out=scratch).square_()
             mahalanobis.div_(torch.add(exp_avg_sq, eps, out=denom))

@@ -63,7 +63,9 @@ class PredictorConfig:
     normalize_features: bool = param(
         True, "scale reservoir features by 1/sqrt(n_res) before the readout (see module doc)"
     )
-    nu_eps: float = param(1e-3, "nu = 2 + nu_eps + softplus(.)", low=0.0, low_open=True)
+    # 2 + nu_eps must exceed 2 in float32, whose numbers near 2 are 2.4e-7 apart: nu = 2 is a
+    # Student-t of infinite variance.
+    nu_eps: float = param(1e-3, "nu = 2 + nu_eps + softplus(.)", low=2.4e-7)
 
     def check_relations(self, prefix: str) -> None:
         """The initial values must lie inside the links' ranges (SPEC §1 i)."""

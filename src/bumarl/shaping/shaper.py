@@ -229,7 +229,8 @@ class RewardShaper:
         if not all_finite(utility):
             raise ValueError(
                 "the utility is not finite: the reward predictor has diverged (its prediction "
-                "overflowed); lower shaper.predictor.lr"
+                "overflowed); lower shaper.predictor.lr, or make extreme scales moderate (the "
+                "predictor's sigma_init, its reservoir's input_scale, the bonus's alpha1)"
             )
         if r_prev is not None and stepped is None:
             assert mask is not None
