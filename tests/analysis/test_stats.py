@@ -96,6 +96,12 @@ def test_spearman_drops_nan_pairs() -> None:
         spearman([1.0, 2.0], [1.0])
 
 
+@pytest.mark.filterwarnings("error")
+def test_spearman_of_a_constant_side_is_nan_without_a_warning() -> None:
+    rho, p = spearman([0.0, 0.5, 1.0], [0.3, 0.3, 0.3])
+    assert math.isnan(rho) and math.isnan(p)
+
+
 def test_claim_normalises_types_for_json() -> None:
     p = np.float64(3e-25)
     claim = Claim("scales", "scales fall with interests", "welch p", p, 0.05, p < 0.05)

@@ -111,7 +111,11 @@ def spearman(
     if xa.shape != ya.shape:
         raise ValueError(f"x and y must pair up, got {xa.shape} and {ya.shape}")
     keep = ~(np.isnan(xa) | np.isnan(ya))
-    res = stats.spearmanr(xa[keep], ya[keep], alternative=alternative)
+    with warnings.catch_warnings():
+        # A constant side has no ranks to correlate: rho and p are NaN, which the claims
+        # report as not holding; scipy's warning would only repeat that.
+        warnings.simplefilter("ignore", stats.ConstantInputWarning)
+        res = stats.spearmanr(xa[keep], ya[keep], alternative=alternative)
     return float(res.statistic), float(res.pvalue)
 
 

@@ -379,9 +379,11 @@ def run_method(
 def _trend(
     table: Table, column: str, method: str, settings: Sequence[str], mask: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per setting, the trial mean of the per-trial mean of ``column``; and the w_wm values."""
+    """Per setting, the trial mean of the per-trial mean of ``column``; and the w_wm values.
+    A setting without rows yet (a partial run's report) gets NaN, which the claims skip."""
     w = np.array([float(figs.parse_setting(s)["w_wm"]) for s in settings])
-    means = np.array([figs.per_trial(table, column, method, s, mask).mean() for s in settings])
+    per_setting = [figs.per_trial(table, column, method, s, mask) for s in settings]
+    means = np.array([x.mean() if x.size else np.nan for x in per_setting])
     return w, means
 
 
