@@ -261,3 +261,58 @@ def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys
     (out / "config.yaml").write_text("experiment: ball\n  bad: [indent")
     assert main(["report", str(out)]) == 2
     assert "config.yaml is not valid YAML" in capsys.readouterr().err
+
+
+def test_a_run_folder_whose_config_an_earlier_version_allowed_is_reported(tmp_path, capsys):
+    """Ranges tightened since a run started do not lock its folder: report reads it as it is,
+    with a one-line warning naming the value."""
+    out = tmp_path / "run"
+    assert main(["run", "ball", "--preset", "quick", *TINY, "--out", str(out)]) == 0
+    config = out / "config.yaml"
+    text = config.read_text()
+    assert text.count("nu_eps: 0.001") == 1
+    config.write_text(text.replace("nu_eps: 0.001", "nu_eps: 1.0e-08"))
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith("bumarl: warning: ") and "nu_eps=1e-08 is out of range" in err
+    # Its components would refuse the value: resume says so and changes nothing.
+    before = {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()}
+    assert main(["run", "--resume", str(out)]) == 2
+    assert "nu_eps=1e-08 is out of range" in capsys.readouterr().err
+    assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        MemoryError(),
+        RuntimeError("[enforce fail] DefaultCPUAllocator: can't allocate memory: 8 TB"),
+        RuntimeError("std::bad_alloc"),
+        RuntimeError("a compiler's wrapper"),  # raised from an allocation failure, below
+    ],
+    ids=["MemoryError", "cpu-allocator", "bad_alloc", "wrapped"],
+)
+def test_out_of_memory_is_one_line_with_exit_1(monkeypatch, capsys, error):
+    import bumarl.cli as cli
+
+    def run(args):
+        if str(error) == "a compiler's wrapper":
+            raise error from RuntimeError("CUDA out of memory. Tried to allocate 2 GiB")
+        raise error
+
+    monkeypatch.setattr(cli, "_cmd_run", run)
+    assert main(["run", "ball"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("bumarl: out of memory: ") and err.count("\n") == 1
+
+
+def test_other_runtime_errors_are_not_taken_for_out_of_memory(monkeypatch):
+    import bumarl.cli as cli
+
+    def run(args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_run", run)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["run", "ball"])

@@ -11,12 +11,13 @@ import argparse
 import os
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 from bumarl import __version__
 from bumarl.config import ConfigError, describe
-from bumarl.experiments.base import RunError
+from bumarl.experiments.base import ConfigWarning, RunError
 from bumarl.experiments.checkpoint import StopRequested
 
 
@@ -199,8 +200,25 @@ def _cmd_record(args: argparse.Namespace) -> None:
     print(f"saved {len(data)} transitions to {args.out}")
 
 
+_format_warning = warnings.formatwarning
+
+
+def _formatwarning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    line: str | None = None,
+) -> str:
+    """The library's own warnings to a user of the command, as one line; others as Python's."""
+    if issubclass(category, ConfigWarning):
+        return f"bumarl: warning: {message}\n"
+    return _format_warning(message, category, filename, lineno, line)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    warnings.formatwarning = _formatwarning
     try:
         if args.command == "list":
             _cmd_list()
@@ -232,13 +250,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"bumarl: error writing results: {e}{_checkpoint_hint(args)}", file=sys.stderr)
         return 1
     except (MemoryError, RuntimeError) as e:
-        # torch's CPU allocator raises a RuntimeError, CUDA's torch.OutOfMemoryError (one too).
-        if not isinstance(e, MemoryError) and not _is_out_of_memory(e):
+        cause = _out_of_memory(e)
+        if cause is None:
             raise
         print(
-            f"bumarl: out of memory: {str(e).splitlines()[0] if str(e) else 'MemoryError'}; "
-            f"the config needs more memory than this machine has (fewer trials, smaller "
-            f"networks){_checkpoint_hint(args)}",
+            f"bumarl: out of memory: {str(cause).splitlines()[0] if str(cause) else 'MemoryError'}"
+            f"; the config needs more memory than this machine can allocate (fewer trials, "
+            f"smaller networks){_checkpoint_hint(args)}",
             file=sys.stderr,
         )
         return 1
@@ -251,10 +269,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def _is_out_of_memory(e: RuntimeError) -> bool:
-    """Whether ``e`` is torch's report of a failed allocation (CPU or GPU)."""
-    text = str(e)
-    return "can't allocate memory" in text or type(e).__name__ == "OutOfMemoryError"
+OUT_OF_MEMORY_TEXTS = ("can't allocate memory", "std::bad_alloc", "out of memory")
+"""How torch words a failed allocation: its CPU allocator, a C++ allocation, CUDA."""
+
+
+def _out_of_memory(e: BaseException) -> BaseException | None:
+    """The failed allocation that ``e`` reports or was raised from (torch.compile wraps errors
+    in its own), or None: Python's MemoryError, torch's OutOfMemoryError, or an error in
+    torch's words for one."""
+    seen: set[int] = set()
+    err: BaseException | None = e
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, MemoryError) or type(err).__name__ == "OutOfMemoryError":
+            return err
+        if isinstance(err, RuntimeError) and any(
+            t in str(err).lower() for t in OUT_OF_MEMORY_TEXTS
+        ):
+            return err
+        err = err.__cause__ or err.__context__
+    return None
 
 
 def _checkpoint_hint(args: argparse.Namespace) -> str:

@@ -224,11 +224,15 @@ def check_unique(cfg: Any, prefix: str, *names: str) -> None:
             raise ConfigError(f"{prefix}{name} repeats {shown}; list each value once")
 
 
-def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+def from_dict(
+    cls: type[T], data: Mapping[str, Any], prefix: str = "", *, check_values: bool = True
+) -> T:
     """Build and validate a config of type ``cls`` from nested plain data.
 
     Missing keys take their defaults. Raises :class:`ConfigError` on an unknown key (with the
-    nearest valid key suggested), a value of the wrong type or a value out of range.
+    nearest valid key suggested), a value of the wrong type or, with ``check_values``, a value
+    out of range or fields that break a relation (:func:`validate`; without it the caller
+    validates, e.g. to accept a run folder whose config an earlier version allowed).
     """
     if not isinstance(data, Mapping):
         raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: expected a mapping")
@@ -245,11 +249,14 @@ def from_dict(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
             )
         tp = hints[k]
         if dataclasses.is_dataclass(tp):
-            kwargs[k] = from_dict(typing.cast(type, tp), v, prefix + k + ".")
+            kwargs[k] = from_dict(
+                typing.cast(type, tp), v, prefix + k + ".", check_values=check_values
+            )
         else:
             kwargs[k] = _coerce(v, tp, prefix + k)
     cfg = cls(**kwargs)
-    validate(cfg, prefix)
+    if check_values:
+        validate(cfg, prefix)
     return cfg
 
 

@@ -205,6 +205,20 @@ def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
         trials.episode()
 
 
+def test_a_diverged_learner_stops_naming_its_learning_rates():
+    trials = BallTrials(_cfg(nonfinite="drop"), ("interests",))
+    act = trials.learner.act
+
+    def diverged():
+        a = act()
+        a[1, 2, 0] = float("nan")
+        return a
+
+    trials.learner.act = diverged
+    with pytest.raises(ValueError, match=r"actor-critic has diverged .* learner\.lr_critic"):
+        trials.episode()
+
+
 def test_a_dropped_trial_is_counted_once_while_the_others_play_on():
     """A game whose state went non-finite stays frozen at it (its output stays NaN); the trial
     ended at that step is not checked again, so it counts one dropped step, as alone."""

@@ -318,6 +318,33 @@ def test_weighted_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert "rho = -1.000" in idmo[1].statement and "rho = +1.000" in idmo[2].statement
 
 
+@pytest.mark.filterwarnings("error")
+def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
+    """A partial run's report: a setting without rows yet is left out of the trends and their
+    counts, and a method without final epochs yet has its alpha claim not evaluated."""
+    cfg = MetaWeightedConfig(trials=1, epochs=3, w_wm=(0.0, 0.5, 1.0), last_epochs=2)
+    epoch_rows, score_rows = [], []
+    for method, settings, epochs in (
+        ("IDMO+MO", (0.0, 0.5), range(3)),  # w_wm = 1 not reached
+        ("SPMO+MO", (0.0, 0.5, 1.0), range(1)),  # stopped after its first epoch
+    ):
+        for w in settings:
+            for epoch in epochs:
+                a = 0.4 + 0.2 * w
+                epoch_rows.append([method, f"w_wm={w:g}", 0, epoch, a, a, 1 + w, 10 - w, 0, 0])
+            if method == "IDMO+MO":
+                score_rows.append([method, f"w_wm={w:g}", 0, a, 2 - w, 20 + w, 0, 0, 0, 0, 0])
+    epochs_table = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
+    claims = {c.id: c for c in weighted_claims(cfg, epochs_table, scores)}
+    alpha = claims["alpha_rises_with_w_wm[IDMO+MO]"]
+    assert "from 0.400 at w_wm=0 to 0.500 at w_wm=0.5" in alpha.statement
+    assert alpha.statistic.endswith("over 2 settings")
+    assert claims["mean_loss_rises_with_w_wm[IDMO+MO]"].statistic.endswith("over 2 settings")
+    spmo = claims["alpha_rises_with_w_wm[SPMO+MO]"]
+    assert spmo.value is None and not spmo.holds and "not evaluated" in spmo.statement
+
+
 def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     cfg = MetaLongtermConfig(trials=4, epochs=2, last_epochs=1)
     agents = ("adversary_0", "agent_0")

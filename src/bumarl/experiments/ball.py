@@ -304,7 +304,7 @@ class BallTrials:
             if not all_finite(actions):
                 raise ValueError(
                     "the actor-critic has diverged (its actions are not finite); lower "
-                    "learner.lr_critic or learner.lr_actor"
+                    "learner.lr_critic or learner.lr_actor (or learner.max_scale)"
                 )
             x = obs * self.obs_scale
             if self.use_action:
@@ -535,7 +535,9 @@ class BallExperiment:
 
     def check(self, cfg: BallExperimentConfig) -> None:
         """What the config's ranges cannot tell, before anything is written: each reservoir's
-        random draw (:func:`check_reservoir_draws`)."""
+        random draw (:func:`check_reservoir_draws`), under the run's thread count (the
+        eigen-decomposition's last bits depend on it)."""
+        torch.set_num_threads(cfg.threads)
         check_reservoir_draws(cfg)
 
     def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:

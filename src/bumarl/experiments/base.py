@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,7 +30,15 @@ from typing import Any, Protocol
 from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
 from bumarl.analysis.tables import atomic_open
-from bumarl.config import ConfigError, dump_yaml, from_dict, load_yaml, merge, parse_overrides
+from bumarl.config import (
+    ConfigError,
+    dump_yaml,
+    from_dict,
+    load_yaml,
+    merge,
+    parse_overrides,
+    validate,
+)
 from bumarl.experiments import checkpoint
 
 INCOMPLETE = ".incomplete"
@@ -191,15 +200,41 @@ def write_config(out: Path, exp: Experiment, preset: str, cfg: Any) -> None:
         f.write(header + f"experiment: {exp.name}\npreset: {preset}\n" + body)
 
 
-def read_config(out: Path) -> tuple[Experiment, str, Any]:
-    """The experiment, preset and config of a finished (or running) run folder."""
+def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any]:
+    """The experiment, preset and config of a finished (or running) run folder.
+
+    Without ``strict``, values that this version refuses for new runs (a range tightened since
+    an earlier version started the run) are read as they are, with a :class:`ConfigWarning`:
+    what ``report`` needs. With it they raise ConfigError: the run's components would refuse
+    them (``resume``).
+    """
     path = out / "config.yaml"
     if not path.is_file():
         raise RunError(f"{out} holds no config.yaml: it is not a bumarl run folder")
     data = load_yaml(path.read_text())
     exp = get_experiment(str(data.pop("experiment", "")))
     preset = str(data.pop("preset", ""))
-    return exp, preset, from_dict(exp.config_class, data)
+    # Keys and types are checked as for a new run in either case.
+    cfg = from_dict(exp.config_class, data, check_values=False)
+    try:
+        validate(cfg)
+    except ConfigError as e:
+        if strict:
+            raise ConfigError(
+                f"{path}: {e}; this version refuses that value, so it cannot resume this run "
+                "(the version that started it can; `bumarl report` reads it)"
+            ) from None
+        warnings.warn(
+            f"{path}: {e}. This version refuses that for new runs; the run in {out} was "
+            "started by one that allowed it and is read as it is",
+            ConfigWarning,
+            stacklevel=2,
+        )
+    return exp, preset, cfg
+
+
+class ConfigWarning(UserWarning):
+    """A run folder's config holds a value that this version refuses for new runs."""
 
 
 def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
@@ -302,7 +337,7 @@ def report(out: Path) -> Path:
     as preset ``"<preset> (partial)"``; it can still be resumed. Summary, figures and report
     are replaced all together or, if they cannot be rebuilt, not at all.
     """
-    exp, preset, cfg = read_config(out)
+    exp, preset, cfg = read_config(out, strict=False)
     _restore_interrupted_report(out)
     wall_s = float("nan")
     if _is_incomplete(out):

@@ -410,25 +410,39 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
         for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
-            rho, p = spearman(w, alpha)
-            claims.append(
-                Claim(
-                    f"alpha_rises_with_w_wm{key}",
-                    f"{method}{at}: the final E[alpha] (mean of the last {n_final} "
-                    f"epochs, trial mean) rises with w_wm (Fig. 3.6/3.8): from "
-                    f"{alpha[np.argmin(w)]:.3f} at w_wm={w.min():g} to {alpha[np.argmax(w)]:.3f} "
-                    f"at w_wm={w.max():g}; Spearman p = {p:.3g}",
-                    f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
-                    rho,
-                    0.8,
-                    rho > 0.8,
+            # A partial run's settings without rows yet are NaN: left out, as by spearman.
+            w, alpha = w[np.isfinite(alpha)], alpha[np.isfinite(alpha)]
+            if len(w) == 0:
+                claims.append(
+                    Claim.not_evaluated(
+                        f"alpha_rises_with_w_wm{key}",
+                        f"{method}{at}: E[alpha] rises with w_wm",
+                        "no setting has reached its final epochs yet",
+                        0.8,
+                    )
                 )
-            )
+            else:
+                rho, p = spearman(w, alpha)
+                lo, hi = np.argmin(w), np.argmax(w)
+                claims.append(
+                    Claim(
+                        f"alpha_rises_with_w_wm{key}",
+                        f"{method}{at}: the final E[alpha] (mean of the last {n_final} "
+                        f"epochs, trial mean) rises with w_wm (Fig. 3.6/3.8): from "
+                        f"{alpha[lo]:.3f} at w_wm={w[lo]:g} to {alpha[hi]:.3f} at "
+                        f"w_wm={w[hi]:g}; Spearman p = {p:.3g}",
+                        f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
+                        rho,
+                        0.8,
+                        rho > 0.8,
+                    )
+                )
             for column, word, sign in (("mean", "rises", 1.0), ("worst", "falls", -1.0)):
                 w, train = _trend(epochs, f"train_{column}", method, settings, final)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
                 rho, _ = spearman(w, train)
                 rho_test, _ = spearman(w, test)
+                n_settings = int(np.isfinite(train).sum())
                 claims.append(
                     Claim(
                         f"{column}_loss_{word}_with_w_wm{key}",
@@ -436,7 +450,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                         f"split (final {n_final} epochs' minibatch L_{column}, Fig. "
                         f"3.7/3.9, SPEC §5 item 5); on the test split (whole-split L_{column}) "
                         f"rho = {rho_test:+.3f}",
-                        f"Spearman rho(w_wm, training L_{column}) over {len(w)} settings",
+                        f"Spearman rho(w_wm, training L_{column}) over {n_settings} settings",
                         rho,
                         0.0,
                         sign * rho > 0.0,
