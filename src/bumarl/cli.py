@@ -14,6 +14,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TextIO
 
 from bumarl import __version__
 from bumarl.config import ConfigError, describe
@@ -200,25 +201,31 @@ def _cmd_record(args: argparse.Namespace) -> None:
     print(f"saved {len(data)} transitions to {args.out}")
 
 
-_format_warning = warnings.formatwarning
-
-
-def _formatwarning(
-    message: Warning | str,
-    category: type[Warning],
-    filename: str,
-    lineno: int,
-    line: str | None = None,
-) -> str:
-    """The library's own warnings to a user of the command, as one line; others as Python's."""
-    if issubclass(category, ConfigWarning):
-        return f"bumarl: warning: {message}\n"
-    return _format_warning(message, category, filename, lineno, line)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    warnings.formatwarning = _formatwarning
+    with warnings.catch_warnings():
+        # The library's own warnings reach a user of the command as one line each; others
+        # go where they went (Python's format, or a test runner's record).
+        shown = warnings.showwarning
+
+        def show(
+            message: Warning | str,
+            category: type[Warning],
+            filename: str,
+            lineno: int,
+            file: TextIO | None = None,
+            line: str | None = None,
+        ) -> None:
+            if issubclass(category, ConfigWarning):
+                print(f"bumarl: warning: {message}", file=sys.stderr)
+            else:
+                shown(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        return _dispatch(args)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         if args.command == "list":
             _cmd_list()
