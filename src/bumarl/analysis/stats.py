@@ -59,11 +59,7 @@ def welch_ttest(
     freedom; NaN entries are dropped, and a side with fewer than 2 samples gives ``(nan, nan)``.
     Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
     """
-    x, y = _finite(a), _finite(b)
-    if min(x.size, y.size) < 2:  # no variance to test against (e.g. a partial run's report)
-        return math.nan, math.nan
-    res = stats.ttest_ind(x, y, equal_var=False, alternative=alternative)
-    return float(res.statistic), float(res.pvalue)
+    return _ttest_ind(a, b, False, alternative)
 
 
 def student_ttest(
@@ -71,13 +67,21 @@ def student_ttest(
 ) -> tuple[float, float]:
     """Student's pooled-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
-    The dissertation's "t-test" of §2.5.1; NaN entries are dropped. Wraps
-    ``scipy.stats.ttest_ind(equal_var=True)``.
+    The dissertation's "t-test" of §2.5.1; NaN entries are dropped, and a side with fewer than
+    2 samples gives ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=True)``.
     """
+    return _ttest_ind(a, b, True, alternative)
+
+
+def _ttest_ind(
+    a: ArrayLike, b: ArrayLike, equal_var: bool, alternative: Alternative
+) -> tuple[float, float]:
+    """``scipy.stats.ttest_ind`` of the finite entries; ``(nan, nan)`` if a side has fewer than
+    2 (no variance to test against, e.g. in a partial run's report)."""
     x, y = _finite(a), _finite(b)
     if min(x.size, y.size) < 2:
         return math.nan, math.nan
-    res = stats.ttest_ind(x, y, equal_var=True, alternative=alternative)
+    res = stats.ttest_ind(x, y, equal_var=equal_var, alternative=alternative)
     return float(res.statistic), float(res.pvalue)
 
 

@@ -119,19 +119,16 @@ def shaper_inputs(cfg: BallExperimentConfig) -> int:
 def check_reservoir_draws(cfg: BallExperimentConfig) -> None:
     """Draw the run's reservoirs as :class:`BallTrials` will (cached, so the run reuses the
     draws) and raise ConfigError, naming the config, for a draw that is no reservoir."""
-    draws = [
-        (
-            "shaper.predictor.reservoir",
-            cfg.shaper.predictor.backbone == "reservoir",
-            shaper_inputs(cfg),
-            cfg.shaper.predictor.reservoir,
-            SHAPER_SEED_STREAM,
-        ),
-        ("learner.reservoir", True, BallGame.obs_dim, cfg.learner.reservoir, LEARNER_SEED_STREAM),
-    ]
-    for key, used, n_inputs, reservoir, stream in draws:
-        if not used:
-            continue
+    draws = []
+    if cfg.shaper.predictor.backbone == "reservoir":
+        predictor = cfg.shaper.predictor.reservoir
+        draws.append(
+            ("shaper.predictor.reservoir", shaper_inputs(cfg), predictor, SHAPER_SEED_STREAM)
+        )
+    draws.append(
+        ("learner.reservoir", BallGame.obs_dim, cfg.learner.reservoir, LEARNER_SEED_STREAM)
+    )
+    for key, n_inputs, reservoir, stream in draws:
         try:
             draw_weights(n_inputs, BallGame.n_agents, reservoir, derive_seed(cfg.seed, stream))
         except ValueError as e:
@@ -301,16 +298,19 @@ class BallTrials:
             if not bool(active.any()):
                 break
             actions = learner.act()
-            if not all_finite(actions):
-                raise ValueError(
-                    "the actor-critic has diverged (its actions are not finite); lower "
-                    "learner.lr_critic or learner.lr_actor (or learner.max_scale)"
-                )
             x = obs * self.obs_scale
             if self.use_action:
                 x = torch.cat([x, actions / act_scale], -1)
             scale = learner.policy_scale()  # the policy that chose this step's actions
-            next_obs, reward, _ = env.step(actions)
+            try:
+                next_obs, reward, _ = env.step(actions)  # checks the actions first
+            except ValueError as e:
+                if all_finite(actions):
+                    raise
+                raise ValueError(
+                    "the actor-critic has diverged (its actions are not finite); lower "
+                    "learner.lr_critic or learner.lr_actor (or learner.max_scale)"
+                ) from e
             next_obs, reward, bad = check_env_output(
                 next_obs,
                 reward,

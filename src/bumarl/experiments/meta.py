@@ -387,6 +387,19 @@ def _trend(
     return w, means
 
 
+_WEIGHTED_CLAIMS = {
+    "alpha_rises_with_w_wm": ("E[alpha] rises with w_wm", 0.8),
+    "mean_loss_rises_with_w_wm": ("the mean loss rises with w_wm", 0.0),
+    "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", 0.0),
+}
+"""Each ``meta-weighted`` claim's statement in brief (where it is not evaluated) and threshold."""
+
+
+def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) -> Claim:
+    what, threshold = _WEIGHTED_CLAIMS[name]
+    return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
+
+
 def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs."""
     n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
@@ -398,14 +411,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
         for method in [m for m in MO_METHODS if m not in present]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             claims += [
-                Claim.not_evaluated(
-                    f"{name}{key}", f"{method}{at}: {what}", f"the run has no {method}", threshold
-                )
-                for name, what, threshold in (
-                    ("alpha_rises_with_w_wm", "E[alpha] rises with w_wm", 0.8),
-                    ("mean_loss_rises_with_w_wm", "the mean loss rises with w_wm", 0.0),
-                    ("worst_loss_falls_with_w_wm", "the worst loss falls with w_wm", 0.0),
-                )
+                _weighted_not_evaluated(name, key, f"{method}{at}", f"the run has no {method}")
+                for name in _WEIGHTED_CLAIMS
             ]
         for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
@@ -414,14 +421,15 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
             w, alpha = w[np.isfinite(alpha)], alpha[np.isfinite(alpha)]
             if len(w) == 0:
                 claims.append(
-                    Claim.not_evaluated(
-                        f"alpha_rises_with_w_wm{key}",
-                        f"{method}{at}: E[alpha] rises with w_wm",
+                    _weighted_not_evaluated(
+                        "alpha_rises_with_w_wm",
+                        key,
+                        f"{method}{at}",
                         "no setting has reached its final epochs yet",
-                        0.8,
                     )
                 )
             else:
+                threshold = _WEIGHTED_CLAIMS["alpha_rises_with_w_wm"][1]
                 rho, p = spearman(w, alpha)
                 lo, hi = np.argmin(w), np.argmax(w)
                 claims.append(
@@ -433,8 +441,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                         f"w_wm={w[hi]:g}; Spearman p = {p:.3g}",
                         f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
                         rho,
-                        0.8,
-                        rho > 0.8,
+                        threshold,
+                        rho > threshold,
                     )
                 )
             for column, word, sign in (("mean", "rises", 1.0), ("worst", "falls", -1.0)):
@@ -443,17 +451,19 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                 rho, _ = spearman(w, train)
                 rho_test, _ = spearman(w, test)
                 n_settings = int(np.isfinite(train).sum())
+                name = f"{column}_loss_{word}_with_w_wm"
+                threshold = _WEIGHTED_CLAIMS[name][1]
                 claims.append(
                     Claim(
-                        f"{column}_loss_{word}_with_w_wm{key}",
+                        f"{name}{key}",
                         f"{method}{at}: the {column} loss {word} with w_wm on the training "
                         f"split (final {n_final} epochs' minibatch L_{column}, Fig. "
                         f"3.7/3.9, SPEC §5 item 5); on the test split (whole-split L_{column}) "
                         f"rho = {rho_test:+.3f}",
                         f"Spearman rho(w_wm, training L_{column}) over {n_settings} settings",
                         rho,
-                        0.0,
-                        sign * rho > 0.0,
+                        threshold,
+                        sign * rho > threshold,
                     )
                 )
     return claims
@@ -481,7 +491,6 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
-
         if "SPMO+MO" not in present:
             reason = "the run has no SPMO+MO"
             claims += [

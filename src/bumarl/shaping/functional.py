@@ -254,15 +254,11 @@ def student_t_kl(
     quadrature = kl_quadrature(nodes, dt, mu_p.device)
     kl = _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
     if dt == torch.float32 and not all_finite(kl):  # the folded pairs overflowed float32
-        kl = _kl_kernel(
-            mu_p.double(),
-            sigma_p.double(),
-            nu_p.double(),
-            mu_q.double(),
-            sigma_q.double(),
-            nu_q.double(),
-            kl_quadrature(nodes, torch.float64, mu_p.device),
-        ).to(kl.dtype)
+        m_p, s_p, n_p, m_q, s_q, n_q = (
+            t.double() for t in (mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q)
+        )
+        wide = kl_quadrature(nodes, torch.float64, mu_p.device)
+        kl = _kl_kernel(m_p, s_p, n_p, m_q, s_q, n_q, wide).to(kl.dtype)
     return kl
 
 
