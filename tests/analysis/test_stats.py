@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -12,6 +13,7 @@ from scipy import stats as st
 from bumarl.analysis.stats import (
     Claim,
     mean_ci,
+    one_sample_ttest,
     paired_ttest,
     spearman,
     student_ttest,
@@ -85,15 +87,73 @@ def test_student_ttest_uses_the_pooled_variance() -> None:
     assert p == pytest.approx(st.t.sf(t_hand, na + nb - 2), rel=1e-10)
 
 
-def test_spearman_drops_nan_pairs() -> None:
-    x = [1.0, 2.0, 3.0, np.nan, 5.0]
-    y = [10.0, 30.0, 20.0, 0.0, 40.0]
+def _enumerated_spearman_p(x: list[float], y: list[float], alternative: str) -> float:
+    """The exact permutation p by brute force: scipy's rho of every pairing of y with x."""
+    rho = st.spearmanr(x, y).statistic
+    null = np.array([st.spearmanr(x, perm).statistic for perm in itertools.permutations(y)])
+    tol = 1e-12
+    if alternative == "greater":
+        return float(np.mean(null >= rho - tol))
+    if alternative == "less":
+        return float(np.mean(null <= rho + tol))
+    return float(np.mean(np.abs(null) >= abs(rho) - tol))
+
+
+def test_spearman_drops_non_finite_pairs() -> None:
+    x = [1.0, 2.0, 3.0, np.nan, 5.0, 6.0]
+    y = [10.0, 30.0, 20.0, 0.0, 40.0, np.inf]
     rho, p = spearman(x, y)
-    ref = st.spearmanr([1.0, 2.0, 3.0, 5.0], [10.0, 30.0, 20.0, 40.0])
-    assert (rho, p) == pytest.approx((ref.statistic, ref.pvalue))
-    assert spearman([1, 2, 3, 4], [1, 2, 3, 4], alternative="greater")[0] == pytest.approx(1.0)
+    assert rho == pytest.approx(st.spearmanr([1, 2, 3, 5], [10, 30, 20, 40]).statistic)
+    assert p == pytest.approx(_enumerated_spearman_p([1, 2, 3, 5], [10, 30, 20, 40], "two-sided"))
     with pytest.raises(ValueError, match="pair up"):
         spearman([1.0, 2.0], [1.0])
+
+
+def test_spearman_p_is_exact_for_few_settings() -> None:
+    # Five monotone points: 1 of the 120 pairings has rho = 1 (scipy's t-approximation: 1e-24).
+    assert spearman(range(5), [1, 2, 3, 4, 5], alternative="greater") == pytest.approx(
+        (1.0, 1 / 120)
+    )
+    assert spearman(range(5), [1, 2, 3, 4, 5])[1] == pytest.approx(2 / 120)
+    # rho = 0.9 (one swapped neighbour pair): 5 pairings reach 0.9 or more (the identity and
+    # the four swaps of neighbours), of 120.
+    assert spearman(range(5), [1, 3, 2, 4, 5], alternative="greater")[1] == pytest.approx(5 / 120)
+    # Two points always rank +-1, and half the pairings do.
+    assert spearman([0.0, 1.0], [3.0, 4.0], alternative="greater") == pytest.approx((1.0, 0.5))
+    # Three: no ordering can reach p < 0.05 (best 1/6).
+    assert spearman([0.0, 0.5, 1.0], [3.0, 2.0, 1.0], alternative="less")[1] == pytest.approx(
+        1 / 6
+    )
+
+
+@pytest.mark.parametrize("alternative", ["greater", "less", "two-sided"])
+def test_spearman_p_matches_brute_force_enumeration_with_ties(alternative: str) -> None:
+    rng = np.random.default_rng(3)
+    for n in (4, 6, 7):
+        x = list(range(n))
+        y = list(rng.integers(0, 4, n).astype(float))  # ties
+        if len(set(y)) < 2:
+            continue
+        _, p = spearman(x, y, alternative=alternative)
+        assert p == pytest.approx(_enumerated_spearman_p(x, y, alternative), abs=1e-12)
+
+
+def test_spearman_p_is_scipys_t_approximation_from_ten_pairs() -> None:
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=12), rng.normal(size=12)
+    ref = st.spearmanr(x, y, alternative="less")
+    assert spearman(x, y, alternative="less") == pytest.approx((ref.statistic, ref.pvalue))
+
+
+def test_one_sample_ttest_matches_a_hand_computation() -> None:
+    # mean 0.53, s = sqrt(((0.01)^2 * 2 + 0.02^2 * 2 + 0) / 4) over [0.51, 0.52, 0.53, 0.54, 0.55]
+    x = [0.51, 0.52, 0.53, 0.54, 0.55, np.nan]
+    s = math.sqrt((0.02**2 + 0.01**2 + 0.0 + 0.01**2 + 0.02**2) / 4)
+    t_hand = (0.53 - 0.5) / (s / math.sqrt(5))
+    t, p = one_sample_ttest(x, 0.5, alternative="greater")
+    assert t == pytest.approx(t_hand, rel=1e-9)
+    assert p == pytest.approx(st.t.sf(t_hand, 4), rel=1e-9)
+    assert all(math.isnan(v) for v in one_sample_ttest([0.6, np.inf], 0.5))
 
 
 @pytest.mark.filterwarnings("error")
@@ -123,3 +183,11 @@ def test_t_tests_of_fewer_than_two_samples_give_nan_without_a_warning():
         for test in (welch_ttest, student_ttest):
             assert all(np.isnan(test([1.0], [2.0, 3.0])))
         assert all(np.isnan(paired_ttest([1.0, np.nan], [2.0, 3.0])))
+
+
+def test_t_tests_drop_infinite_entries_like_nan() -> None:
+    a, b = [1.0, 2.0, 3.0, np.inf], [2.0, 3.5, 4.0, -np.inf]
+    ref = st.ttest_ind([1.0, 2.0, 3.0], [2.0, 3.5, 4.0], equal_var=False)
+    assert welch_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))
+    ref = st.ttest_rel([1.0, 2.0, 3.0], [2.0, 3.5, 4.0])
+    assert paired_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from scipy import stats as st
 
 from bumarl.analysis.tables import read_csv, write_csv
 from bumarl.cli import main
@@ -20,6 +22,7 @@ from bumarl.experiments import checkpoint, meta
 from bumarl.experiments.base import get_experiment, resolve_config
 from bumarl.experiments.meta import (
     EPOCH_COLUMNS,
+    MO_METHODS,
     SCORE_COLUMNS,
     MetaLongtermConfig,
     MetaWeightedConfig,
@@ -275,7 +278,7 @@ def _write(path: Path, columns: list[str], rows: list[list[object]]) -> dict:
 
 
 def test_weighted_claims_from_hand_made_csvs(tmp_path: Path) -> None:
-    cfg = MetaWeightedConfig(trials=2, epochs=3, w_wm=(0.0, 0.5, 1.0), last_epochs=2)
+    cfg = MetaWeightedConfig(trials=2, epochs=3, w_wm=(0.0, 0.25, 0.5, 0.75, 1.0), last_epochs=2)
     epoch_rows, score_rows = [], []
     for method, sign in (("IDMO+MO", 1.0), ("SPMO+MO", -1.0)):
         for w in cfg.w_wm:
@@ -288,8 +291,9 @@ def test_weighted_claims_from_hand_made_csvs(tmp_path: Path) -> None:
                     epoch_rows.append(
                         [method, f"w_wm={w:g}", trial, epoch, a, a, mean, worst, 0.0, 0.0]
                     )
+                # The raw NLL's mean falls on the test split while the shifted L_mean rises.
                 score_rows.append(
-                    [method, f"w_wm={w:g}", trial, alpha, 2 - w, 20 + w, 0, 0, 0, 0, 0]
+                    [method, f"w_wm={w:g}", trial, alpha, 2 - w, 20 + w, 0, 0, 0, 5 + w, 9 - w]
                 )
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
@@ -311,17 +315,52 @@ def test_weighted_claims_from_hand_made_csvs(tmp_path: Path) -> None:
             "worst_loss_falls_with_w_wm",
         )
     ]
-    assert [c.value for c in idmo] == [1.0, 1.0, -1.0] and all(c.holds for c in idmo)
-    assert [c.value for c in spmo] == [-1.0, -1.0, 1.0] and not any(c.holds for c in spmo)
+    # alpha: rho (threshold 0.8); the losses: the one-sided exact p, 1/120 for 5 monotone
+    # settings, and 1 for a trend the wrong way.
+    assert [c.value for c in idmo] == pytest.approx([1.0, 1 / 120, 1 / 120])
+    assert all(c.holds for c in idmo)
+    assert [c.value for c in spmo] == pytest.approx([-1.0, 1.0, 1.0])
+    assert not any(c.holds for c in spmo)
     assert "from 0.355 at w_wm=0 to 0.655 at w_wm=1" in idmo[0].statement
-    # The test split's trends are stated beside the training split's.
-    assert "rho = -1.000" in idmo[1].statement and "rho = +1.000" in idmo[2].statement
+    assert "one-sided Spearman p = 0.00833" in idmo[0].statement
+    assert "its last 2 epochs, 1-2" in idmo[0].statement
+    # The test split's trends are stated beside the training split's: shifted and raw.
+    assert "rho = -1.000 for the shifted L_mean and +1.000 for the raw NLL's mean" in (
+        idmo[1].statement
+    )
+    assert "rho = +1.000 for the shifted L_worst and -1.000 for the raw NLL's max" in (
+        idmo[2].statement
+    )
+
+
+def test_weighted_trends_over_three_settings_cannot_hold(tmp_path: Path) -> None:
+    """A perfect rank order of 3 settings happens by chance in 1 of 6 pairings (p = 1/6), so
+    neither the alpha trend (rho = 1 > 0.8) nor the loss trends hold."""
+    cfg = MetaWeightedConfig(trials=1, epochs=1, w_wm=(0.0, 0.5, 1.0), last_epochs=1)
+    epoch_rows = [
+        [m, f"w_wm={w:g}", 0, 0, 0.4 + 0.2 * w, 0.4, 1 + w, 10 - w, 0, 0]
+        for m in MO_METHODS
+        for w in cfg.w_wm
+    ]
+    score_rows = [
+        [m, f"w_wm={w:g}", 0, 0.4, 2 - w, 20 + w, 0, 0, 0, 0, 0]
+        for m in MO_METHODS
+        for w in cfg.w_wm
+    ]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
+    claims = weighted_claims(cfg, epochs, scores)
+    assert len(claims) == 6 and not any(c.holds for c in claims)
+    alpha = [c for c in claims if c.id.startswith("alpha")]
+    assert all(c.value == pytest.approx(1.0) and "p = 0.167" in c.statement for c in alpha)
+    assert all(c.value == pytest.approx(1 / 6) for c in claims if "loss" in c.id)
 
 
 @pytest.mark.filterwarnings("error")
 def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     """A partial run's report: a setting without rows yet is left out of the trends and their
-    counts, and a method without final epochs yet has its alpha claim not evaluated."""
+    counts, and each method is taken at the last epochs it has reached, which the claims
+    name."""
     cfg = MetaWeightedConfig(trials=1, epochs=3, w_wm=(0.0, 0.5, 1.0), last_epochs=2)
     epoch_rows, score_rows = [], []
     for method, settings, epochs in (
@@ -341,8 +380,10 @@ def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     assert "from 0.400 at w_wm=0 to 0.500 at w_wm=0.5" in alpha.statement
     assert alpha.statistic.endswith("over 2 settings")
     assert claims["mean_loss_rises_with_w_wm[IDMO+MO]"].statistic.endswith("over 2 settings")
+    assert "its last 2 epochs, 1-2" in alpha.statement
     spmo = claims["alpha_rises_with_w_wm[SPMO+MO]"]
-    assert spmo.value is None and not spmo.holds and "not evaluated" in spmo.statement
+    assert spmo.value == pytest.approx(1.0) and "its last 1 epoch, 0-0" in spmo.statement
+    assert spmo.statistic.endswith("over 3 settings")
 
 
 def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
@@ -355,7 +396,11 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
             for h in cfg.horizons:
                 setting = f"H={h} agent={agent}"
                 for trial in range(4):
-                    alpha = 0.8 if method.endswith("+MO") else float("nan")
+                    # adversary_0's final E[alpha] clearly above 0.5, agent_0's barely
+                    above = 0.3 if agent == "adversary_0" else 0.001
+                    alpha = (
+                        0.5 + above + 0.01 * (trial - 1.5) if method.endswith("+MO") else math.nan
+                    )
                     for epoch in range(2):
                         a = 0.5 if epoch == 0 else alpha
                         epoch_rows.append([method, setting, trial, epoch, a, a, 1, 2, 3, 0])
@@ -373,8 +418,14 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert below_idmo.holds and below_idmo.value < 1e-4  # 1.15 vs 2.15, equal spread
     below_mean = claims["H10_spmo_below_mean[agent_0]"]
     assert not below_mean.holds and below_mean.value > 0.05  # 1.15 vs 1.20 over 4 trials
+    # One-sided one-sample t-test against 0.5 over the 4 trials (sd 0.0129): t = 46.5 and
+    # t = 0.155.
+    sd = math.sqrt(sum((0.01 * (k - 1.5)) ** 2 for k in range(4)) / 3)
     alpha = claims["H10_alpha_above_half[adversary_0]"]
-    assert alpha.value == pytest.approx(0.8) and alpha.holds
+    assert alpha.value == pytest.approx(st.t.sf(0.3 / (sd / 2), 3)) and alpha.holds
+    assert "trial mean 0.800" in alpha.statement and "its starting value" in alpha.statement
+    barely = claims["H10_alpha_above_half[agent_0]"]
+    assert barely.value == pytest.approx(st.t.sf(0.001 / (sd / 2), 3)) and not barely.holds
 
 
 def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Path) -> None:

@@ -69,10 +69,23 @@ def per_trial(
     return per_trial_mean(table, column, sel)
 
 
+def final_window(epochs: Table, method: str, last_epochs: int) -> tuple[np.ndarray, int, int]:
+    """Mask of ``method``'s rows in its own last ``last_epochs`` epochs, and the first and last
+    epoch of that window. In a complete run every method's window is the run's last epochs; in
+    a partial run's report each method is taken where it has got to."""
+    own = epochs["method"].astype(str) == method
+    last = int(np.nanmax(epochs["epoch"][own]))
+    first = max(0, last - last_epochs + 1)
+    return own & (epochs["epoch"] >= first), first, last
+
+
 def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:
-    """Mask of the rows of ``epochs`` in the run's last ``last_epochs`` epochs."""
-    n_epochs = int(np.nanmax(epochs["epoch"])) + 1
-    return epochs["epoch"] >= n_epochs - last_epochs
+    """Mask of the rows of ``epochs`` in each method's last ``last_epochs`` epochs
+    (:func:`final_window`)."""
+    mask = np.zeros(len(epochs["epoch"]), dtype=bool)
+    for method in methods(epochs):
+        mask |= final_window(epochs, method, last_epochs)[0]
+    return mask
 
 
 def final_epoch_count(epochs: Table, last_epochs: int) -> int:

@@ -2,8 +2,8 @@
 
 The dissertation reports means with 95 % confidence intervals over trials (Fig. 2.6, 2.7) and
 t-tests between conditions (§2.5.1: the policy scales with and without interests, p ~ 1e-25).
-Every function here ignores NaN, the empty cells of the results contract (SPEC §6), so that a
-quantity not defined in some trials does not poison the others.
+Every function here ignores NaN (and infinities), the empty cells of the results contract
+(SPEC §6), so that a quantity not defined in some trials does not poison the others.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def mean_ci(
 
 def _finite(x: ArrayLike) -> NDArray[np.float64]:
     a = np.asarray(x, dtype=np.float64).ravel()
-    return a[~np.isnan(a)]
+    return a[np.isfinite(a)]
 
 
 def welch_ttest(
@@ -56,8 +56,8 @@ def welch_ttest(
     """Welch's unequal-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
     ``t = (mean_a - mean_b) / sqrt(s_a^2/n_a + s_b^2/n_b)`` with Welch–Satterthwaite degrees of
-    freedom; NaN entries are dropped, and a side with fewer than 2 samples gives ``(nan, nan)``.
-    Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
+    freedom; non-finite entries are dropped, and a side with fewer than 2 samples gives
+    ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
     """
     return _ttest_ind(a, b, False, alternative)
 
@@ -67,8 +67,8 @@ def student_ttest(
 ) -> tuple[float, float]:
     """Student's pooled-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
-    The dissertation's "t-test" of §2.5.1; NaN entries are dropped, and a side with fewer than
-    2 samples gives ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=True)``.
+    The dissertation's "t-test" of §2.5.1; non-finite entries are dropped, and a side with fewer
+    than 2 samples gives ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=True)``.
     """
     return _ttest_ind(a, b, True, alternative)
 
@@ -90,8 +90,8 @@ def paired_ttest(
 ) -> tuple[float, float]:
     """Paired t-test of ``mean(a - b)`` for matched samples (same trial, two conditions).
 
-    Pairs with a NaN on either side are dropped; fewer than 2 pairs give ``(nan, nan)``.
-    Wraps ``scipy.stats.ttest_rel``.
+    Pairs with a non-finite entry on either side are dropped; fewer than 2 pairs give
+    ``(nan, nan)``. Wraps ``scipy.stats.ttest_rel``.
     """
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
@@ -103,23 +103,68 @@ def paired_ttest(
     return float(res.statistic), float(res.pvalue)
 
 
+def one_sample_ttest(
+    x: ArrayLike, popmean: float, alternative: Alternative = "two-sided"
+) -> tuple[float, float]:
+    """One-sample t-test of ``mean(x)`` against ``popmean``; returns ``(t, p)``.
+
+    Non-finite entries are dropped; fewer than 2 give ``(nan, nan)``. Wraps
+    ``scipy.stats.ttest_1samp``.
+    """
+    a = _finite(x)
+    if a.size < 2:
+        return math.nan, math.nan
+    res = stats.ttest_1samp(a, popmean, alternative=alternative)
+    return float(res.statistic), float(res.pvalue)
+
+
+SPEARMAN_EXACT_MAX_N = 9
+"""Up to this many pairs :func:`spearman`'s p is exact (all ``n!`` pairings; 9! = 362,880)."""
+
+
+def _pearson(x: NDArray[np.float64], y: NDArray[np.float64], axis: int = -1) -> Any:
+    """Pearson correlation along ``axis`` (of ranks: Spearman's rho), vectorised over the rest."""
+    xc = x - x.mean(axis=axis, keepdims=True)
+    yc = y - y.mean(axis=axis, keepdims=True)
+    num = (xc * yc).sum(axis=axis)
+    return num / np.sqrt((xc * xc).sum(axis=axis) * (yc * yc).sum(axis=axis))
+
+
 def spearman(
     x: ArrayLike, y: ArrayLike, alternative: Alternative = "two-sided"
 ) -> tuple[float, float]:
     """Spearman rank correlation of paired ``x`` and ``y``; returns ``(rho, p)``.
 
-    Pairs with a NaN on either side are dropped (e.g. a trend of a metric over w_wm, Fig. 3.7).
+    Pairs with a non-finite entry on either side are dropped (e.g. a trend of a metric over
+    w_wm, Fig. 3.7). The p-value is exact for up to :data:`SPEARMAN_EXACT_MAX_N` pairs: the
+    share of all ``n!`` pairings of the ranks (average ranks for ties) whose rho is at least
+    as extreme (``scipy.stats.permutation_test``). scipy's t-approximation, which
+    ``spearmanr`` uses, is far off for so few points (5 monotone points: 1e-24 instead of
+    2/120). From 10 pairs on it is the t-approximation. A constant side gives ``(nan, nan)``.
     """
     xa = np.asarray(x, dtype=np.float64).ravel()
     ya = np.asarray(y, dtype=np.float64).ravel()
     if xa.shape != ya.shape:
         raise ValueError(f"x and y must pair up, got {xa.shape} and {ya.shape}")
-    keep = ~(np.isnan(xa) | np.isnan(ya))
-    with warnings.catch_warnings():
-        # A constant side has no ranks to correlate: rho and p are NaN, which the claims
-        # report as not holding; scipy's warning would only repeat that.
-        warnings.simplefilter("ignore", stats.ConstantInputWarning)
-        res = stats.spearmanr(xa[keep], ya[keep], alternative=alternative)
+    keep = np.isfinite(xa) & np.isfinite(ya)
+    xa, ya = xa[keep], ya[keep]
+    if xa.size < 2 or np.ptp(xa) == 0 or np.ptp(ya) == 0:
+        # No ranks to correlate: rho and p are NaN, which the claims report as not holding.
+        return math.nan, math.nan
+    if xa.size > SPEARMAN_EXACT_MAX_N:
+        res = stats.spearmanr(xa, ya, alternative=alternative)
+        return float(res.statistic), float(res.pvalue)
+    rx, ry = stats.rankdata(xa), stats.rankdata(ya)
+    # One sample (y's ranks) permuted against fixed x ranks: the n! pairings. Passing both
+    # samples would make scipy permute both (n!^2 resamples).
+    res = stats.permutation_test(
+        (ry,),
+        lambda y, axis: _pearson(rx, y, axis),
+        permutation_type="pairings",
+        n_resamples=math.inf,
+        alternative=alternative,
+        vectorized=True,
+    )
     return float(res.statistic), float(res.pvalue)
 
 

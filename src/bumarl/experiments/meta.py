@@ -44,17 +44,23 @@ over the whole test / training split;
 kinds are kept because the utopia point is each model's own best sample, so shifted losses of
 different models are not on one scale.
 
-Claims, from the CSVs alone, per method and agent. "Final" values are means over the last
-``last_epochs`` epochs (§3.5.2.1: "the values obtained in the final five epochs"):
+Claims, from the CSVs alone, per method and agent. "Final" values are means over each
+method's last ``last_epochs`` epochs (§3.5.2.1: "the values obtained in the final five epochs";
+in a partial run's report, the last epochs it has reached, which the statement names). Every
+claim needs a one-sided p < 0.05 besides what the dissertation states, so that a difference or
+trend that chance gives often does not hold:
 
 - meta-weighted: Spearman's rho between ``w_wm`` and the trial-mean final ``alpha`` > 0.8
-  (Fig. 3.6/3.8); the final training ``L_mean`` rises (rho > 0) and ``L_worst`` falls (rho < 0)
-  with ``w_wm`` on the training split, where the dissertation's loss figures are computed
-  (§3.5.3.2); the test split's rho (``scores.csv``) is stated beside them. SPEC §5 item 5:
-  Fig. 3.7's caption has the opposite directions; the text's are checked.
+  (Fig. 3.6/3.8); the final training ``L_mean`` rises and ``L_worst`` falls with ``w_wm`` on
+  the training split, where the dissertation's loss figures are computed (§3.5.3.2). Each
+  trend's p is Spearman's one-sided p over the settings, exact for up to 9 (so no trend over
+  fewer than 4 settings can hold). The test split's rho (``scores.csv``) is stated beside
+  them, of the shifted losses and of the raw NLL's mean and maximum. SPEC §5 item 5: Fig.
+  3.7's caption has the opposite directions; the text's are checked.
 - meta-longterm, at the largest horizon (10 in the paper): SPMO+MO's ``test_meta`` below
-  IDMO+MO's and below Mean's (one-sided Welch over trials, p < 0.05; Fig. 3.11 / 3.13), and
-  SPMO+MO's trial-mean final ``E[alpha]`` > 0.5 (Fig. 3.10).
+  IDMO+MO's and below Mean's (one-sided Welch over trials; Fig. 3.11 / 3.13), and SPMO+MO's
+  final ``E[alpha]`` above 0.5, its starting value (one-sided one-sample t-test over trials;
+  Fig. 3.10).
 """
 
 from __future__ import annotations
@@ -73,7 +79,13 @@ from torch import Tensor
 from tqdm import tqdm
 
 from bumarl.analysis import figures_meta as figs
-from bumarl.analysis.stats import Claim, spearman, welch_ttest
+from bumarl.analysis.stats import (
+    Alternative,
+    Claim,
+    one_sample_ttest,
+    spearman,
+    welch_ttest,
+)
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.config import ConfigError, check_unique, param, validate
 from bumarl.dynamics.data import (
@@ -389,10 +401,13 @@ def _trend(
 
 _WEIGHTED_CLAIMS = {
     "alpha_rises_with_w_wm": ("E[alpha] rises with w_wm", 0.8),
-    "mean_loss_rises_with_w_wm": ("the mean loss rises with w_wm", 0.0),
-    "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", 0.0),
+    "mean_loss_rises_with_w_wm": ("the mean loss rises with w_wm", 0.05),
+    "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", 0.05),
 }
-"""Each ``meta-weighted`` claim's statement in brief (where it is not evaluated) and threshold."""
+"""Each ``meta-weighted`` claim's statement in brief (where it is not evaluated) and threshold:
+rho for the alpha trend (the issue's 0.8), the one-sided p for the loss trends."""
+SIGNIFICANCE = 0.05
+"""Every trend and comparison claim also needs its one-sided p below this."""
 
 
 def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) -> Claim:
@@ -400,10 +415,20 @@ def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) ->
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
 
 
+def _epochs_phrase(first: int, last: int) -> str:
+    """The final epochs a claim averages, as its statement names them."""
+    n = last - first + 1
+    return f"the mean of its last {n} epoch{'s' if n > 1 else ''}, {first}-{last}"
+
+
 def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> list[Claim]:
-    """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs."""
-    n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
-    final = figs.final_rows(epochs, n_final)
+    """Claims of ``meta-weighted`` (module docstring), per method and agent, from the CSVs.
+
+    A trend over the w_wm settings is a Spearman correlation of the settings' trial means with
+    its one-sided p (exact for up to 9 settings, :func:`~bumarl.analysis.stats.spearman`), so
+    that a rank order that chance would give often (few settings, a flat E[alpha]) does not
+    hold: with fewer than 4 settings no trend can reach p < 0.05.
+    """
     claims = []
     present = figs.methods(epochs)
     for agent, settings in figs.settings_by_agent(epochs).items():
@@ -416,6 +441,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
             ]
         for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
+            final, first, last = figs.final_window(epochs, method, cfg.last_epochs)
+            over = _epochs_phrase(first, last)
             w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
             # A partial run's settings without rows yet are NaN: left out, as by spearman.
             w, alpha = w[np.isfinite(alpha)], alpha[np.isfinite(alpha)]
@@ -430,40 +457,45 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                 )
             else:
                 threshold = _WEIGHTED_CLAIMS["alpha_rises_with_w_wm"][1]
-                rho, p = spearman(w, alpha)
+                rho, p = spearman(w, alpha, alternative="greater")
                 lo, hi = np.argmin(w), np.argmax(w)
                 claims.append(
                     Claim(
                         f"alpha_rises_with_w_wm{key}",
-                        f"{method}{at}: the final E[alpha] (mean of the last {n_final} "
-                        f"epochs, trial mean) rises with w_wm (Fig. 3.6/3.8): from "
-                        f"{alpha[lo]:.3f} at w_wm={w[lo]:g} to {alpha[hi]:.3f} at "
-                        f"w_wm={w[hi]:g}; Spearman p = {p:.3g}",
+                        f"{method}{at}: the final E[alpha] ({over}, trial mean) rises with "
+                        f"w_wm (Fig. 3.6/3.8): from {alpha[lo]:.3f} at w_wm={w[lo]:g} to "
+                        f"{alpha[hi]:.3f} at w_wm={w[hi]:g}; one-sided Spearman p = {p:.3g}, "
+                        f"which must also be < {SIGNIFICANCE:g}",
                         f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
                         rho,
                         threshold,
-                        rho > threshold,
+                        rho > threshold and p < SIGNIFICANCE,
                     )
                 )
-            for column, word, sign in (("mean", "rises", 1.0), ("worst", "falls", -1.0)):
+            trends: tuple[tuple[str, str, str, Alternative], ...] = (
+                ("mean", "mean", "rises", "greater"),
+                ("worst", "max", "falls", "less"),
+            )
+            for column, raw, word, side in trends:
                 w, train = _trend(epochs, f"train_{column}", method, settings, final)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
-                rho, _ = spearman(w, train)
-                rho_test, _ = spearman(w, test)
+                _, test_raw = _trend(scores, f"test_nll_{raw}", method, settings, None)
+                rho, p = spearman(w, train, alternative=side)
                 n_settings = int(np.isfinite(train).sum())
                 name = f"{column}_loss_{word}_with_w_wm"
-                threshold = _WEIGHTED_CLAIMS[name][1]
                 claims.append(
                     Claim(
                         f"{name}{key}",
                         f"{method}{at}: the {column} loss {word} with w_wm on the training "
-                        f"split (final {n_final} epochs' minibatch L_{column}, Fig. "
-                        f"3.7/3.9, SPEC §5 item 5); on the test split (whole-split L_{column}) "
-                        f"rho = {rho_test:+.3f}",
-                        f"Spearman rho(w_wm, training L_{column}) over {n_settings} settings",
-                        rho,
-                        threshold,
-                        sign * rho > threshold,
+                        f"split ({over}: minibatch L_{column}, Fig. 3.7/3.9, SPEC §5 item 5): "
+                        f"rho = {rho:+.3f}; on the test split (whole split, final models) "
+                        f"rho = {spearman(w, test)[0]:+.3f} for the shifted L_{column} and "
+                        f"{spearman(w, test_raw)[0]:+.3f} for the raw NLL's {raw}",
+                        f"one-sided Spearman p of rho(w_wm, training L_{column}) over "
+                        f"{n_settings} settings",
+                        p,
+                        SIGNIFICANCE,
+                        p < SIGNIFICANCE,
                     )
                 )
     return claims
@@ -482,8 +514,6 @@ def _below_not_evaluated(horizon: int, agent: str, other: str, reason: str) -> C
 
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
-    n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
-    final = figs.final_rows(epochs, n_final)
     present = figs.methods(scores)
     claims: list[Claim] = []
     for agent, settings in figs.settings_by_agent(scores).items():
@@ -521,20 +551,24 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}) (Fig. {fig})",
                     "one-sided Welch t-test p over trials",
                     p,
-                    0.05,
-                    p < 0.05,
+                    SIGNIFICANCE,
+                    p < SIGNIFICANCE,
                 )
             )
+        final, first, last = figs.final_window(epochs, "SPMO+MO", cfg.last_epochs)
         alpha = figs.per_trial(epochs, "alpha_mean", "SPMO+MO", setting, final)
+        _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
         claims.append(
             Claim(
                 f"H{horizon}_alpha_above_half{suffix}",
-                f"H = {horizon}{at}: SPMO+MO's final E[alpha] (mean of the last "
-                f"{n_final} epochs) exceeds 0.5 (Fig. 3.10/3.18)",
-                f"mean over {alpha.size} trials of the final E[alpha]",
-                float(alpha.mean()),
-                0.5,
-                float(alpha.mean()) > 0.5,
+                f"H = {horizon}{at}: SPMO+MO's final E[alpha] ({_epochs_phrase(first, last)}; "
+                f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value "
+                f"(Fig. 3.10/3.18)",
+                f"one-sided one-sample t-test p over {alpha.size} trials of the final E[alpha] "
+                "against 0.5",
+                p,
+                SIGNIFICANCE,
+                p < SIGNIFICANCE,
             )
         )
     return claims
