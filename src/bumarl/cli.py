@@ -1,4 +1,4 @@
-"""Command line: ``bumarl list | version | config | run | report``.
+"""Command line: ``bumarl list | version | config | run | report | data | record``.
 
 Every error in what the user asked for (an unknown experiment, preset or ``--set`` key, a value
 of the wrong type or range, a non-empty output folder) exits with code 2 and one line naming
@@ -32,10 +32,16 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("version", help="print the version")
 
     c = sub.add_parser("config", help="print an experiment's resolved config with help texts")
-    c.add_argument("experiment")
-    c.add_argument("--preset", default="quick")
+    c.add_argument("experiment", help="experiment name (see `bumarl list`)")
+    c.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
     c.add_argument(
-        "--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE"
+        "--set",
+        dest="overrides",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override config fields, as for `bumarl run`",
     )
 
     r = sub.add_parser("run", help="run an experiment and write the results contract")
@@ -64,11 +70,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="rebuild summary, figures and report from a run's CSVs")
-    rep.add_argument("dir", type=Path)
+    rep.add_argument("dir", type=Path, help="the run's folder (its --out)")
 
     d = sub.add_parser("data", help="generate (or load) a chapter-3 data set into the cache")
     d.add_argument("name", help="lunar or tag")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=0, help="seed of the data set (a run's data_seed)")
     d.add_argument("--n", type=int, help="number of transitions (default: the dissertation's)")
     d.add_argument(
         "--cache", type=Path, help="cache folder (default $BUMARL_CACHE or ~/.cache/bumarl)"
@@ -78,8 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     rec = sub.add_parser("record", help="fly the lunar lander with the keyboard and save the data")
     rec.add_argument("name", choices=["lunar"])
     rec.add_argument("--out", type=Path, required=True, help="output .npz file")
-    rec.add_argument("--episodes", type=int, default=5)
-    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--episodes", type=int, default=5, help="episodes to fly (default 5)")
+    rec.add_argument("--seed", type=int, default=0, help="seed of the first episode's start")
     return p
 
 

@@ -121,9 +121,7 @@ def test_spearman_p_is_exact_for_few_settings() -> None:
     # Two points always rank +-1, and half the pairings do.
     assert spearman([0.0, 1.0], [3.0, 4.0], alternative="greater") == pytest.approx((1.0, 0.5))
     # Three: no ordering can reach p < 0.05 (best 1/6).
-    assert spearman([0.0, 0.5, 1.0], [3.0, 2.0, 1.0], alternative="less")[1] == pytest.approx(
-        1 / 6
-    )
+    assert spearman([0.0, 0.5, 1.0], [3.0, 2.0, 1.0], alternative="less")[1] == pytest.approx(1 / 6)
 
 
 @pytest.mark.parametrize("alternative", ["greater", "less", "two-sided"])

@@ -120,6 +120,8 @@ def test_bad_inputs_name_the_argument() -> None:
             fn(nan_l)
     with pytest.raises(ValueError, match="l contains NaN"):
         idmo_loss(nan_l, 0.5)
+    with pytest.raises(ValueError, match="contains NaN or inf"):
+        utopia_shift(torch.tensor([[1.0, -math.inf]]))
     with pytest.raises(ValueError, match="beta"):
         spmo_loss(L, 0.5, -1.0)
     with pytest.raises(ValueError, match="beta"):

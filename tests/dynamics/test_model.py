@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -173,6 +175,19 @@ def test_bad_inputs() -> None:
         model.set_normalizer(torch.zeros(5, OBS), torch.zeros(4, ACT), torch.zeros(5, OBS))
     with pytest.raises(ValueError, match="at least one"):
         model.set_normalizer(torch.zeros(0, OBS), torch.zeros(0, ACT), torch.zeros(0, OBS))
+    with pytest.raises(ValueError, match="next_states contains NaN or inf"):
+        model.set_normalizer(
+            torch.zeros(5, OBS), torch.zeros(5, ACT), torch.full((5, OBS), math.inf)
+        )
+    # Bad values are named where they enter, not as the prediction they would spoil.
+    with pytest.raises(ValueError, match="obs contains NaN or inf"):
+        model.nll(torch.full_like(obs, math.nan), act, obs)
+    with pytest.raises(ValueError, match="next_obs contains NaN or inf"):
+        model.nll(obs, act, torch.full_like(obs, math.inf))
+    with pytest.raises(ValueError, match=r"act must have the model's dtype torch\.float64"):
+        model(obs, act.float())
+    with pytest.raises(ValueError, match="activation must be a factory"):
+        GaussianDynamicsModel(OBS, ACT, 2, hidden=(8,), activation=torch.nn.Tanh())  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="hidden width"):
         GaussianDynamicsModel(OBS, ACT, hidden=(100, 0))
     with pytest.raises(ValueError, match="n_models"):

@@ -232,3 +232,24 @@ def test_a_diverged_model_stops_the_epoch_with_a_clear_error() -> None:
         trainer.train_epoch(torch.full((2,), 1.5))
     with pytest.raises(ValueError, match=r"alpha_rows must have shape \[2\]"):
         trainer.train_epoch(torch.zeros(3))
+
+
+def test_a_float64_trainer_starts_from_the_float32_trainers_weights() -> None:
+    """Initial draws are float32 whatever the dtype, so a float64 run is a rounding reference
+    for the float32 run of the same seed (models and meta-policies)."""
+    train, val = _linear_gaussian(100), _linear_gaussian(40, seed=1)
+    config = TrainerConfig(loss="spmo", meta_optimize=True, **TINY)
+
+    def build(dtype: torch.dtype) -> ModelTrainer:
+        data = [t.to(dtype) for t in train]
+        objective = weighted_objective([t.to(dtype) for t in val], 0.5)
+        return ModelTrainer(data, objective, config, 2, seed=4, dtype=dtype)
+
+    single, double = build(torch.float32), build(torch.float64)
+    pairs = [
+        *zip(single.model.parameters(), double.model.parameters(), strict=True),
+        *zip(single.meta.policy.parameters(), double.meta.policy.parameters(), strict=True),
+    ]
+    for p32, p64 in pairs:
+        assert p64.dtype == torch.float64
+        assert torch.equal(p32.double(), p64)

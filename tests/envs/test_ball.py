@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
@@ -270,3 +271,16 @@ def test_pettingzoo_parallel_seed_without_warnings() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         parallel_seed_test(parallel_env)
+
+
+def test_max_cycles_is_the_episode_length_and_sets_it() -> None:
+    env = ball_v0(max_steps=3)
+    assert env.max_cycles == 3
+    env.max_cycles = 2
+    env.reset(seed=0)
+    actions = dict.fromkeys(env.agents, np.zeros(2, np.float32))
+    env.step(actions)
+    _, _, terminations, truncations, _ = env.step(actions)
+    assert all(truncations.values()) and not any(terminations.values())
+    with pytest.raises(ValueError, match="max_steps"):
+        env.max_cycles = 0

@@ -173,9 +173,50 @@ def test_unsupported_spaces_are_refused(obs_space, act_space, match):
         RewardShapingWrapper(TwoAgents(obs_space, act_space), CFG)
 
 
+class Endless(TwoAgents):
+    """TwoAgents without ``max_cycles``; its rewards are NaN from the second step on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        del self.max_cycles
+
+    def step(self, actions: dict[str, Any]) -> Any:
+        obs, rewards, term, trunc, infos = super().step(actions)
+        if self.t >= 2:
+            rewards["b"] = float("nan")
+        return obs, rewards, term, trunc, infos
+
+
+def test_max_steps_defaults_to_the_envs_max_cycles():
+    assert RewardShapingWrapper(ball_v0(max_steps=7), CFG).max_steps == 7
+    assert RewardShapingWrapper(TwoAgents(), CFG).max_steps == 6
+
+
+def test_a_step_after_the_episode_ended_asks_for_reset():
+    env = RewardShapingWrapper(TwoAgents(), CFG)
+    env.reset()
+    for _ in range(6):
+        env.step(dict.fromkeys(env.agents, 0))
+    assert not env.agents
+    with pytest.raises(RuntimeError, match=r"the episode has ended .*call reset\(\)"):
+        env.step({})
+
+
+def test_a_non_finite_env_reward_names_the_agent_and_needs_a_reset():
+    env = RewardShapingWrapper(Endless(), CFG, max_steps=6)
+    env.reset()
+    env.step({"a": 0, "b": 0})
+    with pytest.raises(ValueError, match=r"non-finite rewards \{'b': nan\} at step 1"):
+        env.step({"a": 0, "b": 0})
+    with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+        env.step({"a": 0})
+    env.reset()
+    env.step({"a": 0, "b": 0})  # a new episode runs
+
+
 def test_bad_arguments_and_actions_are_refused():
     with pytest.raises(ValueError, match="max_steps is needed"):
-        RewardShapingWrapper(ball_v0(), CFG)
+        RewardShapingWrapper(Endless(), CFG)
     with pytest.raises(ValueError, match="max_steps must be an int >= 1"):
         RewardShapingWrapper(ball_v0(), CFG, max_steps=0)
     with pytest.raises(ValueError, match=r"input_scale names agents \['c'\]"):

@@ -114,7 +114,7 @@ def test_interrupted_run_resumes_to_the_same_csvs(
         return original(*args[:-1], [len(calls) == 2], **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(meta, "run_method", ctrl_c_in_second_method)
-    with pytest.raises(checkpoint.StopRequested, match="resume"):
+    with pytest.raises(checkpoint.StopRequested, match=r"stopped in SPMO\+MO after epoch 1 of 2$"):
         exp.run(cfg, part, False, False)
     assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
     monkeypatch.setattr(meta, "run_method", original)
@@ -181,7 +181,7 @@ def test_run_stopped_in_the_middle_of_a_method_resumes_to_the_same_csvs(
 
 def test_cli_errors_name_the_field(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert main(["run", "meta-weighted", "--episodes", "3", "--out", str(tmp_path / "a")]) == 2
-    assert "unknown key 'episodes'" in capsys.readouterr().err
+    assert "--episodes does not apply to meta-weighted" in capsys.readouterr().err
     assert main(["run", "meta-longterm", "--set", "data=moon"]) == 2
     assert "data='moon' is not allowed" in capsys.readouterr().err
     assert main(["run", "meta-longterm", "--set", "tag.loss=worst"]) == 2
@@ -232,7 +232,9 @@ def test_cli_shortcuts_data_epochs_device_reach_the_config(capsys) -> None:
     assert main(["run", "meta-longterm", "--epochs", "0"]) == 2
     assert "epochs=0 is out of range" in capsys.readouterr().err
     assert main(["run", "ball", "--data", "tag"]) == 2  # ball has no data set
-    assert "data" in capsys.readouterr().err
+    assert "--data does not apply to ball, whose config has no 'data' field" in (
+        capsys.readouterr().err
+    )
 
 
 def _model(n_rows: int) -> GaussianDynamicsModel:

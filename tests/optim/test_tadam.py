@@ -158,6 +158,54 @@ def test_bad_group_override_is_rejected() -> None:
 
 
 @pytest.mark.parametrize(
+    ("group", "match"),
+    [
+        ({"lr": -1.0}, "lr must be >= 0"),
+        ({"n_batch_dims": 2}, "n_batch_dims=2 exceeds"),
+        ({"params_dtype": torch.complex64}, "complex parameters"),
+    ],
+)
+def test_a_rejected_group_is_not_added(group: dict[str, object], match: str) -> None:
+    opt = TAdam([torch.nn.Parameter(torch.zeros(3))])
+    dtype = group.pop("params_dtype", torch.float32)
+    q = torch.nn.Parameter(torch.ones(3, dtype=dtype))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=match):
+        opt.add_param_group({"params": [q], **group})
+    assert len(opt.param_groups) == 1
+    q.grad = torch.ones_like(q)
+    opt.step()
+    torch.testing.assert_close(q.detach(), torch.ones(3, dtype=dtype))  # not stepped
+
+
+def test_fused_step_takes_a_new_learning_rate_without_recompiling() -> None:
+    """A scheduler's new lr is data for the compiled step: no recompilation (which torch is
+    told to refuse here; a refusal would surface as the fallback warning), the same steps as
+    the eager optimiser's."""
+    g = torch.Generator().manual_seed(2)
+    start = torch.randn(4, 3, generator=g, dtype=torch.float64)
+    eager, fused = torch.nn.Parameter(start.clone()), torch.nn.Parameter(start.clone())
+    opt_e, opt_f = TAdam([eager], lr=0.1), TAdam([fused], lr=0.1, fused=True)
+    sched_e = torch.optim.lr_scheduler.ExponentialLR(opt_e, 0.5)
+    sched_f = torch.optim.lr_scheduler.ExponentialLR(opt_f, 0.5)
+    for step in range(6):
+        grad = torch.randn(4, 3, generator=g, dtype=torch.float64)
+        eager.grad, fused.grad = grad, grad.clone()
+        opt_e.step()
+        if step == 0:
+            opt_f.step()  # compiles
+        else:
+            with (
+                torch._dynamo.config.patch(error_on_recompile=True),
+                warnings.catch_warnings(),
+            ):
+                warnings.simplefilter("error", RuntimeWarning)
+                opt_f.step()
+        sched_e.step()
+        sched_f.step()
+    torch.testing.assert_close(fused, eager, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize(
     ("k_dof", "weight_decay", "n_batch_dims"),
     [(1.0, 0.0, 0), (math.inf, 0.1, 0), (0.5, 0.0, 1)],
 )

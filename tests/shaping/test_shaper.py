@@ -48,6 +48,13 @@ def make(
     return RewardShaper(K, SELF, N, batch_size, config(**cfg), seed=seed, dtype=dtype)
 
 
+def learned(shaper: RewardShaper) -> dict:
+    """The shaper's state without the record of its build (which assert_close cannot compare)."""
+    state = copy.deepcopy(shaper.state_dict())
+    del state["built_with"]
+    return state
+
+
 def stream(batch_size: int, steps: int, seed: int = 0, dtype: torch.dtype = torch.float32):
     """Random ``x [B, G, K]``, rewards ``r [B, G, N]``, masks and trial activity per step."""
     g = torch.Generator().manual_seed(seed)
@@ -333,7 +340,7 @@ def test_one_call_bad_rewards_leave_the_shaper_as_it_was() -> None:
     shaper.reset()
     x, r, mask, _ = next(stream(2, 1, seed=9))
     shaper.shape(x, r, mask)
-    before = copy.deepcopy(shaper.state_dict())
+    before = learned(shaper)
     nan_r = r.clone()
     nan_r[1, 0, 2] = float("nan")
     cases = [
@@ -346,8 +353,7 @@ def test_one_call_bad_rewards_leave_the_shaper_as_it_was() -> None:
     for args, message in cases:
         with pytest.raises(ValueError, match=message):
             shaper.shape(*args)
-        after = shaper.state_dict()
-        torch.testing.assert_close(after, before, rtol=0, atol=0, msg=message)
+        torch.testing.assert_close(learned(shaper), before, rtol=0, atol=0, msg=message)
 
 
 @pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
@@ -412,9 +418,10 @@ def test_compiled_one_call_is_one_fused_step_equal_to_the_three_calls() -> None:
                     shaper.reset()
         if t == 9:
             before = copy.deepcopy(one.state_dict())
+            learned_before = learned(one)
             with pytest.raises(ValueError, match=r"r_prev \(communicated rewards\) must be finite"):
                 one.shape(x, r * float("nan"), mask, active=active)
-            torch.testing.assert_close(one.state_dict(), before, rtol=0, atol=0)
+            torch.testing.assert_close(learned(one), learned_before, rtol=0, atol=0)
             resumed = compiled()
             resumed.load_state_dict(before)
         got = one.shape(x, r, mask, active=active)
@@ -452,3 +459,49 @@ def test_a_state_taken_between_shape_and_update_resumes_the_update_exactly() -> 
         ShapingOutput._fields, run.shape(x, r, mask), resumed.shape(x, r, mask), strict=True
     ):
         assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize(
+    ("other", "match"),
+    [
+        (dict(seed=1), "seed was 0, here 1"),
+        (dict(batch_size=4), "batch_size was 3, here 4"),
+        (dict(backbone="mlp"), "config.predictor.backbone was 'reservoir', here 'mlp'"),
+    ],
+)
+def test_a_state_of_a_shaper_built_differently_is_refused(other: dict, match: str) -> None:
+    """Another reservoir draw (seed) or other shapes: refused on loading, naming the
+    difference, and the shaper is left as it was."""
+    run = make(3)
+    run.reset()
+    for x, r, mask, _ in stream(3, 3):
+        run.shape(x, r, mask)
+    kw = {"batch_size": 3, "seed": 0, **other}
+    target = make(kw.pop("batch_size"), seed=kw.pop("seed"), **kw)
+    before = copy.deepcopy(target.state_dict())
+    with pytest.raises(ValueError, match=match):
+        target.load_state_dict(run.state_dict())
+    after = target.state_dict()
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(before["predictor"]["params"], after["predictor"]["params"], strict=True)
+    )
+
+
+def test_a_state_without_its_build_is_checked_by_its_shapes() -> None:
+    """States of earlier versions carry no record of their build: their readout's shape is
+    compared."""
+    state = make(3).state_dict()
+    del state["built_with"]
+    with pytest.raises(ValueError, match="predictor parameters have shapes"):
+        make(4).load_state_dict(state)
+    make(3).load_state_dict(state)
+
+
+def test_non_tensor_inputs_and_non_bool_switches_are_refused() -> None:
+    shaper = make(2)
+    shaper.reset()
+    with pytest.raises(ValueError, match=r"x must be a torch.Tensor .* got ndarray"):
+        shaper.shape(torch.zeros(2, len(SELF), K).numpy())  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"interests_enabled must be a bool tensor of shape \[2\]"):
+        RewardShaper(K, SELF, N, 2, config(), seed=0, interests_enabled=torch.tensor([1.0, 0.5]))

@@ -15,9 +15,10 @@ leading shape, so that each model of a sweep has its own trade-off.
   :func:`longterm_meta_objective` (eq. 3.18, the average NLL over validation windows, unshifted;
   the windows' NLLs come from :meth:`bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`).
 
-``alpha`` is restricted to [0, 1] as in §3.4.3 (at ``alpha >= 1`` SPMO degenerates to IDMO).
-NaN inputs raise ``ValueError`` naming the argument, so a diverged model fails loudly instead
-of silently training on NaN.
+``alpha`` is restricted to [0, 1] as in §3.4.3 (from ``alpha = 1`` on, ``alpha * L_worst >=
+L_mean`` always, so SPMO's max is always its worst-loss side). NaN or infinite inputs raise
+``ValueError`` naming the argument, so a diverged model fails loudly instead of silently
+training on NaN.
 """
 
 from __future__ import annotations
@@ -30,11 +31,11 @@ from torch import Tensor
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def _reject_nan(**tensors: Tensor) -> None:
-    """Raise ValueError naming the first argument that contains a NaN."""
+def reject_non_finite(**tensors: Tensor) -> None:
+    """Raise ValueError naming the first argument that contains a NaN or an infinity."""
     for name, t in tensors.items():
-        if bool(torch.isnan(t).any()):
-            raise ValueError(f"{name} contains NaN")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} contains NaN or inf")
 
 
 def _check_losses(l: Tensor) -> None:  # noqa: E741 (l: the dissertation's symbol)
@@ -42,7 +43,7 @@ def _check_losses(l: Tensor) -> None:  # noqa: E741 (l: the dissertation's symbo
         raise ValueError(
             f"l must have a non-empty last (sample) dimension, got shape {tuple(l.shape)}"
         )
-    _reject_nan(l=l)
+    reject_non_finite(l=l)
 
 
 def _check_alpha(alpha: float | Tensor, lead: torch.Size, name: str = "alpha") -> None:
@@ -78,7 +79,7 @@ def gaussian_nll(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
             "mean, log_var and target must have the same shape, got "
             f"{tuple(mean.shape)}, {tuple(log_var.shape)}, {tuple(target.shape)}"
         )
-    _reject_nan(mean=mean, log_var=log_var, target=target)
+    reject_non_finite(mean=mean, log_var=log_var, target=target)
     return gaussian_nll_unchecked(mean, log_var, target)
 
 
@@ -195,7 +196,7 @@ def weighted_meta_objective(
         raise ValueError(f"w_wm must lie in [0, 1], got {w_wm}")
     for name, value in (("l_mean", l_mean), ("l_worst", l_worst)):
         if isinstance(value, Tensor):
-            _reject_nan(**{name: value})
+            reject_non_finite(**{name: value})
         elif math.isnan(value):
             raise ValueError(f"{name} is NaN")
     return (1.0 - w_wm) * l_mean + w_wm * l_worst
@@ -219,5 +220,5 @@ def longterm_meta_objective(window_nll: Tensor) -> Tensor:
             "window_nll must have a non-empty last (window) dimension, got shape "
             f"{tuple(window_nll.shape)}"
         )
-    _reject_nan(window_nll=window_nll)
+    reject_non_finite(window_nll=window_nll)
     return window_nll.mean(dim=-1)

@@ -114,7 +114,9 @@ def uniform_per_trial_(param_: Tensor, bound: float, generators: Sequence[torch.
 
     Each trial's draw is copied to its ``S`` slots (rows ``s * E + e``), so twins start identical
     and a trial's initialisation does not depend on how many trials share the batch. Runs once
-    at construction, so the loop over trials is not in a hot path.
+    at construction, so the loop over trials is not in a hot path. The draws are float32
+    whatever ``param_``'s dtype, so that a float64 run starts from the float32 run's weights
+    (a rounding reference for it).
     """
     n_trials = len(generators)
     if param_.dim() < 1 or param_.shape[0] % n_trials:
@@ -125,12 +127,12 @@ def uniform_per_trial_(param_: Tensor, bound: float, generators: Sequence[torch.
     shape = param_.shape[1:]
     draws = torch.stack(
         [
-            torch.empty(shape, dtype=param_.dtype).uniform_(-bound, bound, generator=g)
+            torch.empty(shape, dtype=torch.float32).uniform_(-bound, bound, generator=g)
             for g in generators
         ]
     )
     view = param_.view(-1, n_trials, *shape)
-    view.copy_(draws.to(param_.device).expand_as(view))
+    view.copy_(draws.to(param_.device, param_.dtype).expand_as(view))
 
 
 class BetaMetaPolicy(nn.Module):

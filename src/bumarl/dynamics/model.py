@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
+from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked, reject_non_finite
 
 # Standard deviations below this are treated as constant features and left unscaled (the
 # PETS / mbrl-lib normaliser rule): dividing by ~0 would blow up any value unseen in the fit.
@@ -115,6 +115,12 @@ class GaussianDynamicsModel(nn.Module):
             BatchedLinear(n_models, a, b) for a, b in itertools.pairwise(widths)
         )
         self.output_layer = BatchedLinear(n_models, widths[-1], 2 * obs_dim)
+        if isinstance(activation, nn.Module):
+            # A module instance is callable too, and would fail only in the forward pass.
+            raise ValueError(
+                f"activation must be a factory of the module (e.g. nn.Tanh), not an instance "
+                f"({activation!r})"
+            )
         self.activation = activation()
         self.max_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(max_log_var)))
         self.min_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(min_log_var)))
@@ -146,6 +152,7 @@ class GaussianDynamicsModel(nn.Module):
         _check_shape("next_states", next_states, tuple(states.shape))
         if states.shape[-2] == 0:
             raise ValueError("set_normalizer needs at least one transition")
+        reject_non_finite(states=states, actions=actions, next_states=next_states)
         inputs = torch.cat([states, actions], dim=-1)
         deltas = next_states - states
         for mean_buf, std_buf, data in (
@@ -165,6 +172,11 @@ class GaussianDynamicsModel(nn.Module):
                 f"got {tuple(obs.shape)}"
             )
         _check_shape("act", act, (*obs.shape[:-1], self.act_dim))
+        dtype = self.input_mean.dtype
+        for name, t in (("obs", obs), ("act", act)):
+            if t.dtype != dtype:
+                raise ValueError(f"{name} must have the model's dtype {dtype}, got {t.dtype}")
+        reject_non_finite(obs=obs, act=act)
 
     def _predict_delta(self, obs: Tensor, act: Tensor, check: bool = True) -> tuple[Tensor, Tensor]:
         """Mean and log-variance of ``s' - s`` in original units, both ``[E, n, obs_dim]``."""
@@ -196,8 +208,9 @@ class GaussianDynamicsModel(nn.Module):
         Scored on the delta ``s' - s`` (the same density, since ``s`` is given), which avoids
         cancellation when ``|s|`` is large compared with the predicted change.
         """
-        delta_mean, log_var = self._predict_delta(obs, act)
         _check_shape("next_obs", next_obs, tuple(obs.shape))
+        reject_non_finite(next_obs=next_obs)
+        delta_mean, log_var = self._predict_delta(obs, act)
         return gaussian_nll(delta_mean, log_var, next_obs - obs)
 
     def nll_unchecked(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:

@@ -401,6 +401,18 @@ class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):
             for name in self.possible_agents
         }
 
+    @property
+    def max_cycles(self) -> int:
+        """The episode length ``config.max_steps``, under PettingZoo's name for it (MPE's),
+        which :class:`~bumarl.envs.wrappers.RewardShapingWrapper` reads."""
+        return self.config.max_steps
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        # PettingZoo's parallel_api_test sets it; validated like any config value.
+        self.config = from_dict(BallConfig, {**to_dict(self.config), "max_steps": value})
+        self.game.config = self.config
+
     def observation_space(self, agent: str) -> Box:
         """The (cached) observation space of ``agent``."""
         return self.observation_spaces[agent]

@@ -7,7 +7,7 @@ with its own observation and action), the environment's rewards are shared as sc
 ``step`` returns each agent's utility ``u_t`` (eq. 2.8) in place of its reward. Any
 single-agent learner per agent then trains on the returned rewards::
 
-    env = RewardShapingWrapper(ball_v0(), ShaperConfig(), seed=0)
+    env = RewardShapingWrapper(ball_v0(), ShaperConfig(), seed=0)  # max_steps: its max_cycles
     obs, infos = env.reset(seed=0)
     obs, utilities, terminations, truncations, infos = env.step(actions)
     infos[agent]["env_reward"]   # the environment's own reward (communicated, not learned)
@@ -30,6 +30,7 @@ is a Python loop over the agents: it serves one environment; the batched experim
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -131,7 +132,8 @@ class RewardShapingWrapper(BaseParallelWrapper):
         comm: noise and drops of the reward exchange.
         seed: seeds each agent's reservoir (or mlp) draw, ``derive_seed(seed, i)`` for the
             i-th of ``possible_agents``, and the exchange's noise.
-        max_steps: the longest episode; None reads the environment's ``max_cycles``.
+        max_steps: the longest episode; None reads the environment's ``max_cycles`` (MPE's
+            and ``ball_v0``'s).
         input_scale: per agent, a factor (scalar or one per input entry) that replaces the
             scale derived from the spaces.
         dtype: the shapers' floating-point type.
@@ -239,6 +241,8 @@ class RewardShapingWrapper(BaseParallelWrapper):
         environment and the shapers as they were."""
         if self._t < 0:
             raise RuntimeError("call reset() before step()")
+        if not self.env.agents:
+            raise RuntimeError("the episode has ended (no agent is left); call reset()")
         if self._t >= self.max_steps:
             raise ValueError(
                 f"the episode is longer than max_steps={self.max_steps}, for which the reward "
@@ -253,6 +257,14 @@ class RewardShapingWrapper(BaseParallelWrapper):
         rows = {agent: self._row(agent, self._obs[agent], a) for agent, a in actions.items()}
         r_prev, mask = self.exchange.receive()  # r~_{t-1} (Alg. 1 lines 9-13)
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
+        bad = {agent: r for agent, r in rewards.items() if not math.isfinite(float(r))}
+        if bad:
+            # The environment has stepped and the shapers have not: the episode cannot go on.
+            step, self._t = self._t, -1
+            raise ValueError(
+                f"the environment returned non-finite rewards {bad} at step {step}; "
+                "shaping needs finite rewards; call reset() to start a new episode"
+            )
         sent = torch.zeros(1, len(self._names), dtype=torch.bool)
         reward_row = torch.zeros(1, len(self._names), dtype=torch.float64)
         for agent, r in rewards.items():

@@ -17,6 +17,7 @@ anything is written.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -136,6 +137,13 @@ def resolve_config(
             f"unknown preset {preset!r} for {exp.name}; allowed: {', '.join(exp.presets)}"
         )
     shortcuts = {"trials": trials, "episodes": episodes, "seed": seed, **(more or {})}
+    fields = {f.name for f in dataclasses.fields(exp.config_class)}
+    for key, value in shortcuts.items():
+        if value is not None and key not in fields:
+            raise RunError(
+                f"--{key} does not apply to {exp.name}, whose config has no {key!r} field "
+                f"(see `bumarl config {exp.name}`)"
+            )
     user = merge({k: v for k, v in shortcuts.items() if v is not None}, parse_overrides(overrides))
     data: dict[str, Any] = dict(exp.presets[preset])
     # A preset may differ by data set (``data_presets[preset][data]``, e.g. a smaller quick

@@ -353,13 +353,10 @@ def run_method(
         if save is not None and (due or stop[0]):
             save({"epoch": done, "trainer": trainer.state_dict()})
         if stop[0]:
-            how = (
-                "a checkpoint is saved; resume with --resume to continue from the next epoch"
-                if save is not None
-                else "no checkpoint was saved"
-            )
+            # The command adds where the checkpoint is and how to continue.
+            how = "" if save is not None else ": no checkpoint was saved"
             raise checkpoint.StopRequested(
-                f"stopped in {method} after epoch {done} of {cfg.epochs}: {how}"
+                f"stopped in {method} after epoch {done} of {cfg.epochs}{how}"
             )
     if trainer.meta is not None:
         with torch.no_grad():

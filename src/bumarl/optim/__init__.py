@@ -1,1 +1,7 @@
 """Optimisers (t-Adam)."""
+
+from bumarl.optim.tadam import TAdam
+
+__all__ = [
+    "TAdam",
+]

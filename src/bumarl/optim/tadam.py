@@ -49,14 +49,17 @@ long with them, for bit-identical results. Small parameters cost the same either
 ``fused=True`` runs each group's whole step as one ``torch.compile``-d function
 (:func:`fused_step` through :func:`bumarl.fusion.fused`, the analogue of
 ``torch.optim.Adam(fused=True)``): the twelve elementwise passes per parameter become about two
-loops. Its step counts live on the parameters' device, as in ``torch.optim.Adam(fused=True)``,
-so that the bias corrections are computed there and nothing is read back to the host. The
-results equal the eager step's to rounding; if compiling fails, a warning says so and the same
-function runs eagerly.
+loops. The learning rate enters it as a tensor, so that a scheduler's new values do not
+compile it anew, and each optimiser compiles its own (one compilation per parameter shape,
+within its own budget of recompilations). Its step counts live on the parameters' device, as
+in ``torch.optim.Adam(fused=True)``, so that the bias corrections are computed there and
+nothing is read back to the host. The results equal the eager step's to rounding; if
+compiling fails, a warning says so and the same function runs eagerly.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -120,7 +123,7 @@ def fused_step(
     weight_sums: list[Tensor],
     steps: list[Tensor],
     *,
-    lr: float,
+    lr: float | Tensor,
     beta1: float,
     beta2: float,
     eps: float,
@@ -198,7 +201,12 @@ class TAdam(Optimizer):
         # Per-parameter scratch of the step's temporaries (see the module docstring); derived
         # storage, so it is neither saved nor restored with the state.
         self._scratch: dict[Tensor, tuple[Tensor, ...]] = {}
-        self._fused_step = _fused(fused_step, True) if fused else None
+        # A partial per optimiser: compiled through a frame of its own (bumarl.fusion), so
+        # that each optimiser has its own budget of recompilations (one per parameter shape).
+        self._fused_step = _fused(functools.partial(fused_step), True) if fused else None
+        # Per group, its learning rate as a 0-dim tensor for the fused step: a scheduler's new
+        # value is new data for the compiled step, not a constant to compile it anew for.
+        self._lr_tensors: dict[int, Tensor] = {}
 
     def _scratch_for(self, p: Tensor, n: int) -> tuple[Tensor, ...]:
         """``n`` scratch tensors like ``p``, kept across steps (made anew if ``p`` changed)."""
@@ -231,16 +239,36 @@ class TAdam(Optimizer):
         return state
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
-        """Add a group; its hyperparameters (defaults or overrides) are validated."""
+        """Add a group; its hyperparameters (defaults or overrides) and parameters are
+        validated, and a group that fails is not added."""
         super().add_param_group(param_group)
         group = self.param_groups[-1]
-        _validate(group)
-        for p in group["params"]:
-            if p.dim() < group["n_batch_dims"]:
-                raise ValueError(
-                    f"n_batch_dims={group['n_batch_dims']} exceeds the dimensions of a "
-                    f"parameter of shape {tuple(p.shape)}"
-                )
+        try:
+            _validate(group)
+            for p in group["params"]:
+                if p.is_complex():
+                    # Adam steps a complex parameter as its real view (|g|^2, not g^2).
+                    raise ValueError(
+                        f"TAdam does not support complex parameters (got {p.dtype}); "
+                        "optimise torch.view_as_real(p) instead"
+                    )
+                if p.dim() < group["n_batch_dims"]:
+                    raise ValueError(
+                        f"n_batch_dims={group['n_batch_dims']} exceeds the dimensions of a "
+                        f"parameter of shape {tuple(p.shape)}"
+                    )
+        except ValueError:
+            self.param_groups.pop()
+            raise
+
+    def _lr_tensor(self, index: int, group: dict[str, Any], like: Tensor) -> Tensor:
+        """Group ``index``'s current learning rate as a 0-dim float64 tensor on ``like``'s
+        device (kept, refilled every step)."""
+        lr = self._lr_tensors.get(index)
+        if lr is None or lr.device != like.device:
+            lr = torch.zeros((), dtype=torch.float64, device=like.device)
+            self._lr_tensors[index] = lr
+        return lr.fill_(group["lr"])
 
     def _eager_step(self, p: Tensor, state: dict[str, Any], group: dict[str, Any]) -> None:
         """One t-Adam step of ``p`` in place (module docstring), temporaries in scratch."""
@@ -280,8 +308,10 @@ class TAdam(Optimizer):
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        for group in self.param_groups:
+        for index, group in enumerate(self.param_groups):
             stepped = [p for p in group["params"] if p.grad is not None]
+            if not stepped:
+                continue
             if any(p.grad.is_sparse for p in stepped):
                 raise RuntimeError("TAdam does not support sparse gradients")
             states = [self._state_for(p, group) for p in stepped]
@@ -297,7 +327,7 @@ class TAdam(Optimizer):
                 [st["exp_avg_sq"] for st in states],
                 [st["weight_sum"] for st in states],
                 [st["step"] for st in states],
-                lr=group["lr"],
+                lr=self._lr_tensor(index, group, stepped[0]),
                 beta1=beta1,
                 beta2=beta2,
                 eps=group["eps"],

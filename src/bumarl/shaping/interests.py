@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from bumarl.checks import check_input
 from bumarl.config import param, validate
 from bumarl.shaping.functional import _correlation_kernel, _correlation_update_kernel
 
@@ -65,15 +66,11 @@ class InterestEstimator:
             raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
         self.config = config
         # Per-trial switch [B] (overrides config.enabled) so both conditions can share a batch.
-        self.enabled = (
-            torch.full((batch_size,), config.enabled, dtype=torch.bool)
-            if enabled is None
-            else enabled.to(torch.bool)
-        )
-        if tuple(self.enabled.shape) != (batch_size,):
-            raise ValueError(
-                f"enabled must have shape [{batch_size}], got {list(self.enabled.shape)}"
-            )
+        if enabled is None:
+            self.enabled = torch.full((batch_size,), config.enabled, dtype=torch.bool)
+        else:
+            # A float switch (0.5, say) would be cast to True silently.
+            self.enabled = check_input("interests_enabled", enabled, (batch_size,), boolean=True)
         g = len(self_index)
         self.self_index = torch.as_tensor(self_index)
         self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)

@@ -454,6 +454,11 @@ class RewardPredictor:
 
     def _check_input(self, x: Tensor) -> None:
         expected = (self.batch_size, self.n_groups, self.n_inputs)
+        if not isinstance(x, Tensor):
+            raise ValueError(
+                f"x must be a torch.Tensor [B, G, n_inputs] = {list(expected)}, got "
+                f"{type(x).__name__} (torch.as_tensor converts an array)"
+            )
         if tuple(x.shape) != expected:
             raise ValueError(
                 f"x must have shape [B, G, n_inputs] = {list(expected)}, got {list(x.shape)}"

@@ -39,7 +39,7 @@ from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.checks import all_finite, check_input
-from bumarl.config import param, validate
+from bumarl.config import param, to_dict, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
 from bumarl.shaping.functional import _utility_kernel, kl_quadrature
@@ -139,6 +139,16 @@ class RewardShaper:
             batch_size, self_index, n_targets, config.interests, interests_enabled, **kw
         )
         self._active = torch.ones(batch_size, dtype=torch.bool, device=device)
+        # What decides the shapes of the state and the fixed reservoir (or mlp) draw that the
+        # learned readout belongs to: a state saved by another build is refused on loading.
+        self._built_with: dict[str, Any] = {
+            "n_inputs": n_inputs,
+            "self_index": list(self_index),
+            "n_targets": n_targets,
+            "batch_size": batch_size,
+            "seed": seed,
+            "config": to_dict(config),
+        }
         # State-dependent interests: the teacher before the latest step, zeta_bar_{t-1}, the
         # target of the next update at x_{t-1} (eq. 2.7).
         self._teacher_prev: Tensor | None = None
@@ -180,7 +190,7 @@ class RewardShaper:
         elif mask is not None:
             raise ValueError("mask was given without r_prev: pass the rewards it masks")
         if active is None:
-            active = torch.ones(self.batch_size, dtype=torch.bool, device=x.device)
+            active = torch.ones_like(self._active)
         else:
             check_input("active", active, (self.batch_size,), boolean=True)
         est = self.interests
@@ -240,6 +250,7 @@ class RewardShaper:
     def state_dict(self) -> dict[str, Any]:
         """Everything the shaper has learned or accumulated, for checkpoints."""
         return {
+            "built_with": dict(self._built_with),
             "predictor": self.predictor.state_dict(),
             "beta": self.bonus.beta.clone(),
             # The trials active at the latest shape(), which the next update() masks by, should
@@ -252,6 +263,24 @@ class RewardShaper:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s state. A state saved by a shaper built differently
+        (inputs, agents, batch size, seed or config: another reservoir draw, other shapes) is
+        refused with a ``ValueError`` naming the difference, before anything changes."""
+        built = state.get("built_with")  # absent from checkpoints of earlier versions
+        if built is not None:
+            diff = _differences(built, self._built_with)
+            if diff:
+                raise ValueError(
+                    "this state was saved by a shaper built differently: "
+                    + "; ".join(f"{k} was {a!r}, here {b!r}" for k, a, b in diff)
+                )
+        theirs = [tuple(p.shape) for p in state["predictor"]["params"]]
+        ours = [tuple(p.shape) for p in self.predictor._params]
+        if theirs != ours:
+            raise ValueError(
+                f"this state's predictor parameters have shapes {theirs}, this shaper's {ours}: "
+                "it was saved by a shaper of other inputs, agents, batch size or backbone"
+            )
         self.predictor.load_state_dict(state["predictor"])
         self.bonus.beta = state["beta"].clone()
         active = state.get("active")  # absent from checkpoints of earlier versions
@@ -319,3 +348,15 @@ def shape_tail(
         zeta.reshape(-1, n),
     ).reshape(beta.shape)
     return pooled + bonus, bonus, zeta, current, beta, mean, cov, t, teacher
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    """The leaves where two nested dicts (of :func:`~bumarl.config.to_dict` form) differ, as
+    ``(dotted path, a's value, b's value)``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [
+            d
+            for k in sorted(set(a) | set(b), key=str)
+            for d in _differences(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))
+        ]
+    return [] if a == b else [(path, a, b)]
