@@ -120,6 +120,13 @@ def test_spearman_p_is_exact_for_few_settings() -> None:
     assert spearman(range(5), [1, 3, 2, 4, 5], alternative="greater")[1] == pytest.approx(5 / 120)
     # Two points always rank +-1, and half the pairings do.
     assert spearman([0.0, 1.0], [3.0, 4.0], alternative="greater") == pytest.approx((1.0, 0.5))
+    # rho is exactly 0.8 for these orders (sum d^2 = 4), which scipy computes as
+    # 0.7999999999999999: the rounded rho is the threshold itself, not either side of it.
+    for order in ([0, 2, 1, 4, 3], [1, 0, 2, 4, 3], [1, 0, 3, 2, 4]):
+        assert spearman(range(5), order)[0] == 0.8
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=12), rng.normal(size=12)
+    assert spearman(x, y)[0] == round(st.spearmanr(x, y).statistic, 12)
     # Three: no ordering can reach p < 0.05 (best 1/6).
     assert spearman([0.0, 0.5, 1.0], [3.0, 2.0, 1.0], alternative="less")[1] == pytest.approx(1 / 6)
 

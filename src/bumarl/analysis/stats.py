@@ -141,6 +141,8 @@ def spearman(
     as extreme (``scipy.stats.permutation_test``). scipy's t-approximation, which
     ``spearmanr`` uses, is far off for so few points (5 monotone points: 1e-24 instead of
     2/120). From 10 pairs on it is the t-approximation. A constant side gives ``(nan, nan)``.
+    rho is rounded to 12 decimals: over few points it takes exact values such as 0.8, which
+    floating-point rounding would otherwise put on either side of a threshold of 0.8.
     """
     xa = np.asarray(x, dtype=np.float64).ravel()
     ya = np.asarray(y, dtype=np.float64).ravel()
@@ -153,7 +155,7 @@ def spearman(
         return math.nan, math.nan
     if xa.size > SPEARMAN_EXACT_MAX_N:
         res = stats.spearmanr(xa, ya, alternative=alternative)
-        return float(res.statistic), float(res.pvalue)
+        return round(float(res.statistic), 12), float(res.pvalue)
     rx, ry = stats.rankdata(xa), stats.rankdata(ya)
     # One sample (y's ranks) permuted against fixed x ranks: the n! pairings. Passing both
     # samples would make scipy permute both (n!^2 resamples).
@@ -165,7 +167,7 @@ def spearman(
         alternative=alternative,
         vectorized=True,
     )
-    return float(res.statistic), float(res.pvalue)
+    return round(float(res.statistic), 12), float(res.pvalue)
 
 
 def _as_float(x: float | None) -> float | None:
