@@ -22,6 +22,19 @@ from bumarl.experiments.base import ConfigWarning, RunError
 from bumarl.experiments.checkpoint import StopRequested
 
 
+def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE ...``, collected into ``overrides`` (``run`` and ``config``)."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help=help,
+    )
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bumarl",
@@ -34,15 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("config", help="print an experiment's resolved config with help texts")
     c.add_argument("experiment", help="experiment name (see `bumarl list`)")
     c.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
-    c.add_argument(
-        "--set",
-        dest="overrides",
-        action="extend",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override config fields, as for `bumarl run`",
-    )
+    _add_set_option(c, "override config fields, as for `bumarl run`")
 
     r = sub.add_parser("run", help="run an experiment and write the results contract")
     r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
@@ -54,14 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--data", help="chapter 3: data set, lunar or tag (default lunar)")
     r.add_argument("--device", help="chapter 3: torch device, cpu or cuda (default cpu)")
     r.add_argument("--out", type=Path, help="output folder (default runs/EXPERIMENT-PRESET-TIME)")
-    r.add_argument(
-        "--set",
-        dest="overrides",
-        action="extend",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override config fields, e.g. --set shaper.interests.t_max=50 trials=4 (repeatable)",
+    _add_set_option(
+        r, "override config fields, e.g. --set shaper.interests.t_max=50 trials=4 (repeatable)"
     )
     r.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     r.add_argument(
