@@ -196,3 +196,12 @@ def test_t_tests_drop_infinite_entries_like_nan() -> None:
     assert welch_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))
     ref = st.ttest_rel([1.0, 2.0, 3.0], [2.0, 3.5, 4.0])
     assert paired_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))
+
+
+@pytest.mark.filterwarnings("error")
+def test_t_tests_of_samples_identical_to_rounding_are_nan_without_a_warning() -> None:
+    """A spread that is rounding error makes t noise over noise: no claim may hold on it."""
+    alpha = np.float32(0.49999997) * np.ones(5, dtype=np.float64)
+    assert all(math.isnan(v) for v in one_sample_ttest(alpha, 0.5, alternative="greater"))
+    assert all(math.isnan(v) for v in paired_ttest([2.0, 2.0, 2.0], [1.0, 1.0, 1.0]))
+    assert all(math.isnan(v) for v in welch_ttest([1.0, 1.0, 1.0], [1.0 + 1e-15, 1.0, 1.0]))

@@ -50,6 +50,18 @@ def _finite(x: ArrayLike) -> NDArray[np.float64]:
     return a[np.isfinite(a)]
 
 
+def _t_test(test: Any, *args: Any, **kwargs: Any) -> tuple[float, float]:
+    """``(t, p)`` of a scipy t-test; ``(nan, nan)`` where scipy finds the samples nearly
+    identical (its precision-loss warning: their spread is rounding error, so t would be
+    noise divided by noise, and a claim must not hold on it)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        res = test(*args, **kwargs)
+    if any("Precision loss" in str(w.message) for w in caught):
+        return math.nan, math.nan
+    return float(res.statistic), float(res.pvalue)
+
+
 def welch_ttest(
     a: ArrayLike, b: ArrayLike, alternative: Alternative = "two-sided"
 ) -> tuple[float, float]:
@@ -57,7 +69,8 @@ def welch_ttest(
 
     ``t = (mean_a - mean_b) / sqrt(s_a^2/n_a + s_b^2/n_b)`` with Welch–Satterthwaite degrees of
     freedom; non-finite entries are dropped, and a side with fewer than 2 samples gives
-    ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=False)``.
+    ``(nan, nan)``, as do nearly identical samples (:func:`_t_test`). Wraps
+    ``scipy.stats.ttest_ind(equal_var=False)``.
     """
     return _ttest_ind(a, b, False, alternative)
 
@@ -81,8 +94,7 @@ def _ttest_ind(
     x, y = _finite(a), _finite(b)
     if min(x.size, y.size) < 2:
         return math.nan, math.nan
-    res = stats.ttest_ind(x, y, equal_var=equal_var, alternative=alternative)
-    return float(res.statistic), float(res.pvalue)
+    return _t_test(stats.ttest_ind, x, y, equal_var=equal_var, alternative=alternative)
 
 
 def paired_ttest(
@@ -99,8 +111,7 @@ def paired_ttest(
     keep = np.isfinite(x) & np.isfinite(y)
     if int(keep.sum()) < 2:
         return math.nan, math.nan
-    res = stats.ttest_rel(x[keep], y[keep], alternative=alternative)
-    return float(res.statistic), float(res.pvalue)
+    return _t_test(stats.ttest_rel, x[keep], y[keep], alternative=alternative)
 
 
 def one_sample_ttest(
@@ -114,8 +125,7 @@ def one_sample_ttest(
     a = _finite(x)
     if a.size < 2:
         return math.nan, math.nan
-    res = stats.ttest_1samp(a, popmean, alternative=alternative)
-    return float(res.statistic), float(res.pvalue)
+    return _t_test(stats.ttest_1samp, a, popmean, alternative=alternative)
 
 
 SPEARMAN_EXACT_MAX_N = 9
