@@ -11,11 +11,13 @@ import pytest
 from scipy import stats as st
 
 from bumarl.analysis.stats import (
+    SPEARMAN_RESAMPLES,
     Claim,
     mean_ci,
     one_sample_ttest,
     paired_ttest,
     spearman,
+    spearman_rho,
     student_ttest,
     welch_ttest,
 )
@@ -99,12 +101,13 @@ def _enumerated_spearman_p(x: list[float], y: list[float], alternative: str) -> 
     return float(np.mean(np.abs(null) >= abs(rho) - tol))
 
 
-def test_spearman_drops_non_finite_pairs() -> None:
+def test_spearman_drops_nan_pairs_and_ranks_infinities() -> None:
     x = [1.0, 2.0, 3.0, np.nan, 5.0, 6.0]
     y = [10.0, 30.0, 20.0, 0.0, 40.0, np.inf]
     rho, p = spearman(x, y)
-    assert rho == pytest.approx(st.spearmanr([1, 2, 3, 5], [10, 30, 20, 40]).statistic)
-    assert p == pytest.approx(_enumerated_spearman_p([1, 2, 3, 5], [10, 30, 20, 40], "two-sided"))
+    ref = [1, 2, 3, 5, 6], [10, 30, 20, 40, 1e300]  # inf ranks as the largest value
+    assert rho == pytest.approx(st.spearmanr(*ref).statistic)
+    assert p == pytest.approx(_enumerated_spearman_p(*ref, "two-sided"))
     with pytest.raises(ValueError, match="pair up"):
         spearman([1.0, 2.0], [1.0])
 
@@ -126,7 +129,7 @@ def test_spearman_p_is_exact_for_few_settings() -> None:
         assert spearman(range(5), order)[0] == 0.8
     rng = np.random.default_rng(1)
     x, y = rng.normal(size=12), rng.normal(size=12)
-    assert spearman(x, y)[0] == round(st.spearmanr(x, y).statistic, 12)
+    assert spearman(x, y)[0] == spearman_rho(x, y) == round(st.spearmanr(x, y).statistic, 12)
     # Three: no ordering can reach p < 0.05 (best 1/6).
     assert spearman([0.0, 0.5, 1.0], [3.0, 2.0, 1.0], alternative="less")[1] == pytest.approx(1 / 6)
 
@@ -143,11 +146,19 @@ def test_spearman_p_matches_brute_force_enumeration_with_ties(alternative: str) 
         assert p == pytest.approx(_enumerated_spearman_p(x, y, alternative), abs=1e-12)
 
 
-def test_spearman_p_is_scipys_t_approximation_from_ten_pairs() -> None:
+def test_spearman_p_from_ten_pairs_is_a_seeded_monte_carlo_estimate() -> None:
     rng = np.random.default_rng(0)
-    x, y = rng.normal(size=12), rng.normal(size=12)
-    ref = st.spearmanr(x, y, alternative="less")
-    assert spearman(x, y, alternative="less") == pytest.approx((ref.statistic, ref.pvalue))
+    x = rng.normal(size=12)
+    y = x + rng.normal(size=12) * 1.5
+    rho, p = spearman(x, y, alternative="greater")
+    assert rho == round(st.spearmanr(x, y).statistic, 12)
+    # The same p on every call (a fixed seed), near the t-approximation's at n = 12.
+    assert spearman(x, y, alternative="greater")[1] == p
+    assert p == pytest.approx(st.spearmanr(x, y, alternative="greater").pvalue, abs=0.01)
+    # A perfect order: p is the Monte Carlo floor 1 / (resamples + 1), not 0.
+    assert spearman(range(12), range(12), alternative="greater")[1] == pytest.approx(
+        1 / (SPEARMAN_RESAMPLES + 1)
+    )
 
 
 def test_one_sample_ttest_matches_a_hand_computation() -> None:
@@ -190,12 +201,16 @@ def test_t_tests_of_fewer_than_two_samples_give_nan_without_a_warning():
         assert all(np.isnan(paired_ttest([1.0, np.nan], [2.0, 3.0])))
 
 
-def test_t_tests_drop_infinite_entries_like_nan() -> None:
-    a, b = [1.0, 2.0, 3.0, np.inf], [2.0, 3.5, 4.0, -np.inf]
+def test_an_infinite_entry_makes_a_t_test_undefined() -> None:
+    """A diverged trial's inf is a value: dropping it would favour its side."""
+    assert all(math.isnan(v) for v in welch_ttest([1.0, 2.0, np.inf], [3.0, 4.0, 5.0], "less"))
+    assert all(math.isnan(v) for v in paired_ttest([1.0, 2.0, 3.0], [2.0, 3.5, -np.inf]))
+    assert all(math.isnan(v) for v in one_sample_ttest([0.6, 0.7, np.inf], 0.5))
+    # NaN entries are dropped, as ever.
     ref = st.ttest_ind([1.0, 2.0, 3.0], [2.0, 3.5, 4.0], equal_var=False)
-    assert welch_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))
-    ref = st.ttest_rel([1.0, 2.0, 3.0], [2.0, 3.5, 4.0])
-    assert paired_ttest(a, b) == pytest.approx((ref.statistic, ref.pvalue))
+    assert welch_ttest([1.0, 2.0, 3.0, np.nan], [2.0, 3.5, 4.0]) == pytest.approx(
+        (ref.statistic, ref.pvalue)
+    )
 
 
 @pytest.mark.filterwarnings("error")

@@ -120,8 +120,13 @@ def test_bad_inputs_name_the_argument() -> None:
             fn(nan_l)
     with pytest.raises(ValueError, match="l contains NaN"):
         idmo_loss(nan_l, 0.5)
-    with pytest.raises(ValueError, match="contains NaN or inf"):
+    with pytest.raises(ValueError, match="contains NaN or -inf"):
         utopia_shift(torch.tensor([[1.0, -math.inf]]))
+    # +inf is an NLL that overflowed: the worst score, which passes (the trainer reports it).
+    assert utopia_shift(torch.tensor([[1.0, math.inf]]))[0, 1] == math.inf
+    assert longterm_meta_objective(torch.tensor([[1.0, math.inf]]))[0] == math.inf
+    with pytest.raises(ValueError, match="l_mean is NaN or -inf"):
+        weighted_meta_objective(-math.inf, 1.0, 0.5)
     with pytest.raises(ValueError, match="beta"):
         spmo_loss(L, 0.5, -1.0)
     with pytest.raises(ValueError, match="beta"):

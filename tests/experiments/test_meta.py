@@ -388,6 +388,32 @@ def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     assert spmo.statistic.endswith("over 3 settings")
 
 
+def test_a_partial_tag_run_takes_each_agent_at_its_own_epochs(tmp_path: Path) -> None:
+    """The units run agent by agent: in a partial report agent a1 may lag a0 (and lack a
+    method); each is taken at the last epochs it has reached."""
+    cfg = MetaWeightedConfig(trials=1, epochs=5, w_wm=(0.0, 0.25, 0.5, 0.75, 1.0), last_epochs=2)
+    epoch_rows = []
+    for agent, method, epochs in (
+        ("a0", "IDMO+MO", range(5)),
+        ("a0", "SPMO+MO", range(5)),
+        ("a1", "IDMO+MO", range(3)),  # stopped after its third epoch; no SPMO+MO yet
+    ):
+        for w in cfg.w_wm:
+            for epoch in epochs:
+                a = 0.4 + 0.2 * w
+                row = [method, f"w_wm={w:g} agent={agent}", 0, epoch, a, a, 1 + w, 10 - w, 0, 0]
+                epoch_rows.append(row)
+    epochs_table = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, [])
+    claims = {c.id: c for c in weighted_claims(cfg, epochs_table, scores)}
+    assert "its last 2 epochs, 3-4" in claims["alpha_rises_with_w_wm[IDMO+MO, a0]"].statement
+    lagging = claims["alpha_rises_with_w_wm[IDMO+MO, a1]"]
+    assert "its last 2 epochs, 1-2" in lagging.statement and lagging.holds
+    assert claims["mean_loss_rises_with_w_wm[IDMO+MO, a1]"].holds  # p = 1/120
+    missing = claims["alpha_rises_with_w_wm[SPMO+MO, a1]"]
+    assert "not evaluated: the run has no SPMO+MO for agent a1" in missing.statement
+
+
 def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     cfg = MetaLongtermConfig(trials=4, epochs=2, last_epochs=1)
     agents = ("adversary_0", "agent_0")

@@ -9,6 +9,7 @@ core claim of chapter 2 (interests recover the team structure of a 2 v 2 game) a
 from __future__ import annotations
 
 import copy
+import io
 
 import pytest
 import torch
@@ -466,7 +467,7 @@ def test_a_state_taken_between_shape_and_update_resumes_the_update_exactly() -> 
     [
         (dict(seed=1), "seed was 0, here 1"),
         (dict(batch_size=4), "batch_size was 3, here 4"),
-        (dict(backbone="mlp"), "config.predictor.backbone was 'reservoir', here 'mlp'"),
+        (dict(backbone="mlp"), "backbone was 'reservoir', here 'mlp'"),
     ],
 )
 def test_a_state_of_a_shaper_built_differently_is_refused(other: dict, match: str) -> None:
@@ -505,3 +506,19 @@ def test_non_tensor_inputs_and_non_bool_switches_are_refused() -> None:
         shaper.shape(torch.zeros(2, len(SELF), K).numpy())  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"interests_enabled must be a bool tensor of shape \[2\]"):
         RewardShaper(K, SELF, N, 2, config(), seed=0, interests_enabled=torch.tensor([1.0, 0.5]))
+
+
+def test_a_state_loads_across_settings_that_shape_nothing_it_holds() -> None:
+    """A learning rate is not part of the state's build; a record entry that this version
+    does not know (a later version's) is not compared; the record survives torch.load's
+    weights_only mode."""
+    run = make(3)
+    state = run.state_dict()
+    state["built_with"]["a_later_field"] = 1
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    loaded = torch.load(buf)  # weights_only=True, torch's default
+    make(3, lr=5e-3).load_state_dict(loaded)
+    state["built_with"]["seed"] = 7  # a copy: the shaper's own record is unchanged
+    make(3).load_state_dict(run.state_dict())

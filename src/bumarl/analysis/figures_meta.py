@@ -43,9 +43,13 @@ def parse_setting(label: str) -> dict[str, str]:
     return dict(token.split("=", 1) for token in label.split())
 
 
-def methods(table: Table) -> list[str]:
-    """The methods of a table in the order they were run."""
-    return ordered_values(table["method"])
+def methods(table: Table, settings: list[str] | None = None) -> list[str]:
+    """The methods of a table in the order they were run; with ``settings``, those with rows
+    of these settings (in a partial run, an agent may not have reached every method)."""
+    if settings is None:
+        return ordered_values(table["method"])
+    rows = np.isin(table["setting"].astype(str), settings)
+    return ordered_values(table["method"][rows])
 
 
 def settings_by_agent(table: Table) -> dict[str, list[str]]:
@@ -69,22 +73,28 @@ def per_trial(
     return per_trial_mean(table, column, sel)
 
 
-def final_window(epochs: Table, method: str, last_epochs: int) -> tuple[np.ndarray, int, int]:
-    """Mask of ``method``'s rows in its own last ``last_epochs`` epochs, and the first and last
-    epoch of that window. In a complete run every method's window is the run's last epochs; in
-    a partial run's report each method is taken where it has got to."""
+def final_window(
+    epochs: Table, method: str, last_epochs: int, settings: list[str] | None = None
+) -> tuple[np.ndarray, int, int]:
+    """Mask of the rows of ``method`` (and ``settings``, e.g. one agent's; None: all) in their
+    own last ``last_epochs`` epochs, and the first and last epoch of that window. In a complete
+    run every window is the run's last epochs; in a partial run's report each method and agent
+    is taken where it has got to (the units run one after another)."""
     own = epochs["method"].astype(str) == method
+    if settings is not None:
+        own &= np.isin(epochs["setting"].astype(str), settings)
     last = int(np.nanmax(epochs["epoch"][own]))
     first = max(0, last - last_epochs + 1)
     return own & (epochs["epoch"] >= first), first, last
 
 
 def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:
-    """Mask of the rows of ``epochs`` in each method's last ``last_epochs`` epochs
+    """Mask of the rows of ``epochs`` in each method's and agent's last ``last_epochs`` epochs
     (:func:`final_window`)."""
     mask = np.zeros(len(epochs["epoch"]), dtype=bool)
-    for method in methods(epochs):
-        mask |= final_window(epochs, method, last_epochs)[0]
+    for settings in settings_by_agent(epochs).values():
+        for method in methods(epochs, settings):
+            mask |= final_window(epochs, method, last_epochs, settings)[0]
     return mask
 
 

@@ -2,8 +2,10 @@
 
 The dissertation reports means with 95 % confidence intervals over trials (Fig. 2.6, 2.7) and
 t-tests between conditions (§2.5.1: the policy scales with and without interests, p ~ 1e-25).
-Every function here ignores NaN (and infinities), the empty cells of the results contract
-(SPEC §6), so that a quantity not defined in some trials does not poison the others.
+Every function here ignores NaN, the empty cells of the results contract (SPEC §6), so that a
+quantity not defined in some trials does not poison the others. An infinity is a value (a
+diverged trial's score, say): dropping it would favour its side, so it makes a t-test
+undefined (``(nan, nan)``), and it ranks as the extreme it is in a rank correlation.
 """
 
 from __future__ import annotations
@@ -45,15 +47,19 @@ def mean_ci(
     return np.asarray(mean), np.asarray(mean - half), np.asarray(mean + half)
 
 
-def _finite(x: ArrayLike) -> NDArray[np.float64]:
+def _present(x: ArrayLike) -> NDArray[np.float64]:
+    """The entries of ``x`` that are not NaN, flattened."""
     a = np.asarray(x, dtype=np.float64).ravel()
-    return a[np.isfinite(a)]
+    return a[~np.isnan(a)]
 
 
 def _t_test(test: Any, *args: Any, **kwargs: Any) -> tuple[float, float]:
-    """``(t, p)`` of a scipy t-test; ``(nan, nan)`` where scipy finds the samples nearly
-    identical (its precision-loss warning: their spread is rounding error, so t would be
-    noise divided by noise, and a claim must not hold on it)."""
+    """``(t, p)`` of a scipy t-test of samples without NaN; ``(nan, nan)`` where a sample holds
+    an infinity (module docstring) or scipy finds the samples nearly identical (its
+    precision-loss warning: their spread is rounding error, so t would be noise divided by
+    noise, and a claim must not hold on it)."""
+    if any(isinstance(v, np.ndarray) and np.isinf(v).any() for v in args):
+        return math.nan, math.nan
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         res = test(*args, **kwargs)
@@ -68,8 +74,8 @@ def welch_ttest(
     """Welch's unequal-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
     ``t = (mean_a - mean_b) / sqrt(s_a^2/n_a + s_b^2/n_b)`` with Welch–Satterthwaite degrees of
-    freedom; non-finite entries are dropped, and a side with fewer than 2 samples gives
-    ``(nan, nan)``, as do nearly identical samples (:func:`_t_test`). Wraps
+    freedom; NaN entries are dropped, and a side with fewer than 2 samples gives
+    ``(nan, nan)``, as do an infinite entry and nearly identical samples (:func:`_t_test`). Wraps
     ``scipy.stats.ttest_ind(equal_var=False)``.
     """
     return _ttest_ind(a, b, False, alternative)
@@ -80,8 +86,9 @@ def student_ttest(
 ) -> tuple[float, float]:
     """Student's pooled-variance t-test of the means of ``a`` and ``b``; returns ``(t, p)``.
 
-    The dissertation's "t-test" of §2.5.1; non-finite entries are dropped, and a side with fewer
-    than 2 samples gives ``(nan, nan)``. Wraps ``scipy.stats.ttest_ind(equal_var=True)``.
+    The dissertation's "t-test" of §2.5.1; NaN entries are dropped, and a side with fewer than
+    2 samples gives ``(nan, nan)`` (as in :func:`welch_ttest`). Wraps
+    ``scipy.stats.ttest_ind(equal_var=True)``.
     """
     return _ttest_ind(a, b, True, alternative)
 
@@ -89,9 +96,9 @@ def student_ttest(
 def _ttest_ind(
     a: ArrayLike, b: ArrayLike, equal_var: bool, alternative: Alternative
 ) -> tuple[float, float]:
-    """``scipy.stats.ttest_ind`` of the finite entries; ``(nan, nan)`` if a side has fewer than
-    2 (no variance to test against, e.g. in a partial run's report)."""
-    x, y = _finite(a), _finite(b)
+    """``scipy.stats.ttest_ind`` of the entries that are not NaN; ``(nan, nan)`` if a side has
+    fewer than 2 (no variance to test against, e.g. in a partial run's report)."""
+    x, y = _present(a), _present(b)
     if min(x.size, y.size) < 2:
         return math.nan, math.nan
     return _t_test(stats.ttest_ind, x, y, equal_var=equal_var, alternative=alternative)
@@ -102,13 +109,14 @@ def paired_ttest(
 ) -> tuple[float, float]:
     """Paired t-test of ``mean(a - b)`` for matched samples (same trial, two conditions).
 
-    Pairs with a non-finite entry on either side are dropped; fewer than 2 pairs give
-    ``(nan, nan)``. Wraps ``scipy.stats.ttest_rel``.
+    Pairs with a NaN on either side are dropped; fewer than 2 pairs give ``(nan, nan)``, as do
+    an infinite entry and nearly identical samples (:func:`_t_test`). Wraps
+    ``scipy.stats.ttest_rel``.
     """
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
         raise ValueError(f"paired samples must have equal shapes, got {x.shape} and {y.shape}")
-    keep = np.isfinite(x) & np.isfinite(y)
+    keep = ~(np.isnan(x) | np.isnan(y))
     if int(keep.sum()) < 2:
         return math.nan, math.nan
     return _t_test(stats.ttest_rel, x[keep], y[keep], alternative=alternative)
@@ -119,10 +127,10 @@ def one_sample_ttest(
 ) -> tuple[float, float]:
     """One-sample t-test of ``mean(x)`` against ``popmean``; returns ``(t, p)``.
 
-    Non-finite entries are dropped; fewer than 2 give ``(nan, nan)``. Wraps
-    ``scipy.stats.ttest_1samp``.
+    NaN entries are dropped; fewer than 2 give ``(nan, nan)``, as do an infinite entry and
+    nearly identical samples (:func:`_t_test`). Wraps ``scipy.stats.ttest_1samp``.
     """
-    a = _finite(x)
+    a = _present(x)
     if a.size < 2:
         return math.nan, math.nan
     return _t_test(stats.ttest_1samp, a, popmean, alternative=alternative)
@@ -130,6 +138,8 @@ def one_sample_ttest(
 
 SPEARMAN_EXACT_MAX_N = 9
 """Up to this many pairs :func:`spearman`'s p is exact (all ``n!`` pairings; 9! = 362,880)."""
+SPEARMAN_RESAMPLES = 99_999
+"""Random pairings of :func:`spearman`'s p beyond :data:`SPEARMAN_EXACT_MAX_N` pairs."""
 
 
 def _pearson(x: NDArray[np.float64], y: NDArray[np.float64], axis: int = -1) -> Any:
@@ -140,44 +150,63 @@ def _pearson(x: NDArray[np.float64], y: NDArray[np.float64], axis: int = -1) -> 
     return num / np.sqrt((xc * xc).sum(axis=axis) * (yc * yc).sum(axis=axis))
 
 
+def _ranks(x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Ranks (average ranks for ties) of the pairs without a NaN; None if fewer than 2 remain
+    or a side is constant (no ranks to correlate). An infinity ranks as the largest or
+    smallest value it is."""
+    xa = np.asarray(x, dtype=np.float64).ravel()
+    ya = np.asarray(y, dtype=np.float64).ravel()
+    if xa.shape != ya.shape:
+        raise ValueError(f"x and y must pair up, got {xa.shape} and {ya.shape}")
+    keep = ~(np.isnan(xa) | np.isnan(ya))
+    rx, ry = stats.rankdata(xa[keep]), stats.rankdata(ya[keep])
+    if rx.size < 2 or np.ptp(rx) == 0 or np.ptp(ry) == 0:
+        return None
+    return rx, ry
+
+
+def spearman_rho(x: ArrayLike, y: ArrayLike) -> float:
+    """Spearman's rho of :func:`spearman` alone (no p to compute), NaN where it is undefined."""
+    ranks = _ranks(x, y)
+    # Rounded: over few points rho takes exact values such as 0.8, which floating-point
+    # rounding would otherwise put on either side of a threshold of 0.8.
+    return math.nan if ranks is None else round(float(_pearson(*ranks)), 12)
+
+
 def spearman(
     x: ArrayLike, y: ArrayLike, alternative: Alternative = "two-sided"
 ) -> tuple[float, float]:
     """Spearman rank correlation of paired ``x`` and ``y``; returns ``(rho, p)``.
 
-    Pairs with a non-finite entry on either side are dropped (e.g. a trend of a metric over
-    w_wm, Fig. 3.7). The p-value is exact for up to :data:`SPEARMAN_EXACT_MAX_N` pairs: the
-    share of all ``n!`` pairings of the ranks (average ranks for ties) whose rho is at least
-    as extreme (``scipy.stats.permutation_test``). scipy's t-approximation, which
-    ``spearmanr`` uses, is far off for so few points (5 monotone points: 1e-24 instead of
-    2/120). From 10 pairs on it is the t-approximation. A constant side gives ``(nan, nan)``.
-    rho is rounded to 12 decimals: over few points it takes exact values such as 0.8, which
-    floating-point rounding would otherwise put on either side of a threshold of 0.8.
+    Pairs with a NaN on either side are dropped (e.g. a trend of a metric over w_wm, Fig.
+    3.7); fewer than 2 pairs or a constant side give ``(nan, nan)``. The p-value is a
+    permutation test's: the share of pairings of the ranks (average ranks for ties) whose rho
+    is at least as extreme (``scipy.stats.permutation_test``). Up to
+    :data:`SPEARMAN_EXACT_MAX_N` pairs it enumerates all ``n!`` pairings and is exact; scipy's
+    t-approximation, which ``spearmanr`` uses, is far off for so few points (5 monotone points:
+    1e-24 instead of 2/120) and slightly anti-conservative still at 10 (0.049 against an exact
+    0.052). Beyond, :data:`SPEARMAN_RESAMPLES` random pairings from a fixed seed (the same p on
+    every report of the same CSVs; its Monte Carlo error is about 0.0007 at p = 0.05). rho is
+    rounded to 12 decimals (:func:`spearman_rho`).
     """
-    xa = np.asarray(x, dtype=np.float64).ravel()
-    ya = np.asarray(y, dtype=np.float64).ravel()
-    if xa.shape != ya.shape:
-        raise ValueError(f"x and y must pair up, got {xa.shape} and {ya.shape}")
-    keep = np.isfinite(xa) & np.isfinite(ya)
-    xa, ya = xa[keep], ya[keep]
-    if xa.size < 2 or np.ptp(xa) == 0 or np.ptp(ya) == 0:
-        # No ranks to correlate: rho and p are NaN, which the claims report as not holding.
+    ranks = _ranks(x, y)
+    if ranks is None:
         return math.nan, math.nan
-    if xa.size > SPEARMAN_EXACT_MAX_N:
-        res = stats.spearmanr(xa, ya, alternative=alternative)
-        return round(float(res.statistic), 12), float(res.pvalue)
-    rx, ry = stats.rankdata(xa), stats.rankdata(ya)
+    rx, ry = ranks
+    exact = rx.size <= SPEARMAN_EXACT_MAX_N
     # One sample (y's ranks) permuted against fixed x ranks: the n! pairings. Passing both
     # samples would make scipy permute both (n!^2 resamples).
     res = stats.permutation_test(
         (ry,),
         lambda y, axis: _pearson(rx, y, axis),
         permutation_type="pairings",
-        n_resamples=math.inf,
+        n_resamples=math.inf if exact else SPEARMAN_RESAMPLES,
+        batch=10_000,
         alternative=alternative,
         vectorized=True,
+        rng=np.random.default_rng(0),
     )
-    return round(float(res.statistic), 12), float(res.pvalue)
+    return spearman_rho(rx, ry), float(res.pvalue)
 
 
 def _as_float(x: float | None) -> float | None:

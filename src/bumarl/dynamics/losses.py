@@ -16,9 +16,12 @@ leading shape, so that each model of a sweep has its own trade-off.
   the windows' NLLs come from :meth:`bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`).
 
 ``alpha`` is restricted to [0, 1] as in §3.4.3 (from ``alpha = 1`` on, ``alpha * L_worst >=
-L_mean`` always, so SPMO's max is always its worst-loss side). NaN or infinite inputs raise
-``ValueError`` naming the argument, so a diverged model fails loudly instead of silently
-training on NaN.
+L_mean`` always, so SPMO's max is always its worst-loss side). Bad inputs raise ``ValueError``
+naming the argument, so that a diverged model fails loudly instead of silently training on
+NaN: NaN anywhere; an infinity in the NLL's inputs (states, means, log-variances); and ``-inf``
+in a loss or meta-objective, which no NLL can be. A loss of ``+inf`` passes: it is an NLL that
+overflowed, the worst score a model can have, which the trainer's own checks report with the
+settings to change.
 """
 
 from __future__ import annotations
@@ -38,12 +41,19 @@ def reject_non_finite(**tensors: Tensor) -> None:
             raise ValueError(f"{name} contains NaN or inf")
 
 
+def _reject_nan_or_minus_inf(**tensors: Tensor) -> None:
+    """Raise ValueError naming the first argument with a NaN or a ``-inf`` (module docstring)."""
+    for name, t in tensors.items():
+        if bool((torch.isnan(t) | (t == -math.inf)).any()):
+            raise ValueError(f"{name} contains NaN or -inf")
+
+
 def _check_losses(l: Tensor) -> None:  # noqa: E741 (l: the dissertation's symbol)
     if l.dim() < 1 or l.shape[-1] == 0:
         raise ValueError(
             f"l must have a non-empty last (sample) dimension, got shape {tuple(l.shape)}"
         )
-    reject_non_finite(l=l)
+    _reject_nan_or_minus_inf(l=l)
 
 
 def _check_alpha(alpha: float | Tensor, lead: torch.Size, name: str = "alpha") -> None:
@@ -196,9 +206,9 @@ def weighted_meta_objective(
         raise ValueError(f"w_wm must lie in [0, 1], got {w_wm}")
     for name, value in (("l_mean", l_mean), ("l_worst", l_worst)):
         if isinstance(value, Tensor):
-            reject_non_finite(**{name: value})
-        elif math.isnan(value):
-            raise ValueError(f"{name} is NaN")
+            _reject_nan_or_minus_inf(**{name: value})
+        elif math.isnan(value) or value == -math.inf:
+            raise ValueError(f"{name} is NaN or -inf")
     return (1.0 - w_wm) * l_mean + w_wm * l_worst
 
 
@@ -220,5 +230,5 @@ def longterm_meta_objective(window_nll: Tensor) -> Tensor:
             "window_nll must have a non-empty last (window) dimension, got shape "
             f"{tuple(window_nll.shape)}"
         )
-    reject_non_finite(window_nll=window_nll)
+    _reject_nan_or_minus_inf(window_nll=window_nll)
     return window_nll.mean(dim=-1)

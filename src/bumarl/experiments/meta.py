@@ -53,8 +53,9 @@ trend that chance gives often does not hold:
 - meta-weighted: Spearman's rho between ``w_wm`` and the trial-mean final ``alpha`` > 0.8
   (Fig. 3.6/3.8); the final training ``L_mean`` rises and ``L_worst`` falls with ``w_wm`` on
   the training split, where the dissertation's loss figures are computed (§3.5.3.2). Each
-  trend's p is Spearman's one-sided p over the settings, exact for up to 9 (so no trend over
-  fewer than 4 settings can hold). The test split's rho (``scores.csv``) is stated beside
+  trend's p is Spearman's one-sided permutation p over the settings, exact for up to 9 (so no
+  trend over fewer than 4 settings can hold) and a seeded Monte Carlo estimate beyond (the
+  paper's 21). The test split's rho (``scores.csv``) is stated beside
   them, of the shifted losses and of the raw NLL's mean and maximum. SPEC §5 item 5: Fig.
   3.7's caption has the opposite directions; the text's are checked.
 - meta-longterm, at the largest horizon (10 in the paper): SPMO+MO's ``test_meta`` below
@@ -84,6 +85,7 @@ from bumarl.analysis.stats import (
     Claim,
     one_sample_ttest,
     spearman,
+    spearman_rho,
     welch_ttest,
 )
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
@@ -427,18 +429,19 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     hold: with fewer than 4 settings no trend can reach p < 0.05.
     """
     claims = []
-    present = figs.methods(epochs)
     for agent, settings in figs.settings_by_agent(epochs).items():
+        present = figs.methods(epochs, settings)
         at = f", agent {agent}" if agent else ""
+        of = f" for agent {agent}" if agent else ""
         for method in [m for m in MO_METHODS if m not in present]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             claims += [
-                _weighted_not_evaluated(name, key, f"{method}{at}", f"the run has no {method}")
+                _weighted_not_evaluated(name, key, f"{method}{at}", f"the run has no {method}{of}")
                 for name in _WEIGHTED_CLAIMS
             ]
         for method in [m for m in present if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
-            final, first, last = figs.final_window(epochs, method, cfg.last_epochs)
+            final, first, last = figs.final_window(epochs, method, cfg.last_epochs, settings)
             over = _epochs_phrase(first, last)
             w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
             # A partial run's settings without rows yet are NaN: left out, as by spearman.
@@ -486,8 +489,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                         f"{method}{at}: the {column} loss {word} with w_wm on the training "
                         f"split ({over}: minibatch L_{column}, Fig. 3.7/3.9, SPEC §5 item 5): "
                         f"rho = {rho:+.3f}; on the test split (whole split, final models) "
-                        f"rho = {spearman(w, test)[0]:+.3f} for the shifted L_{column} and "
-                        f"{spearman(w, test_raw)[0]:+.3f} for the raw NLL's {raw}",
+                        f"rho = {spearman_rho(w, test):+.3f} for the shifted L_{column} and "
+                        f"{spearman_rho(w, test_raw):+.3f} for the raw NLL's {raw}",
                         f"one-sided Spearman p of rho(w_wm, training L_{column}) over "
                         f"{n_settings} settings",
                         p,
@@ -505,21 +508,22 @@ def _below_not_evaluated(horizon: int, agent: str, other: str, reason: str) -> C
         f"H = {horizon}{f', agent {agent}' if agent else ''}: SPMO+MO's test meta-objective is "
         f"below {other}'s",
         reason,
-        0.05,
+        SIGNIFICANCE,
     )
 
 
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
-    present = figs.methods(scores)
     claims: list[Claim] = []
     for agent, settings in figs.settings_by_agent(scores).items():
+        present = figs.methods(scores, settings)
+        of = f" for agent {agent}" if agent else ""
         horizon = max(int(figs.parse_setting(s)["H"]) for s in settings)
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
         if "SPMO+MO" not in present:
-            reason = "the run has no SPMO+MO"
+            reason = f"the run has no SPMO+MO{of}"
             claims += [
                 _below_not_evaluated(horizon, agent, other, reason) for other in ("IDMO+MO", "Mean")
             ]
@@ -528,7 +532,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     f"H{horizon}_alpha_above_half{suffix}",
                     f"H = {horizon}{at}: SPMO+MO's final E[alpha] exceeds 0.5",
                     reason,
-                    0.5,
+                    SIGNIFICANCE,
                 )
             )
             continue
@@ -536,7 +540,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
             if other not in present:
                 claims.append(
-                    _below_not_evaluated(horizon, agent, other, f"the run has no {other}")
+                    _below_not_evaluated(horizon, agent, other, f"the run has no {other}{of}")
                 )
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
@@ -552,7 +556,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     p < SIGNIFICANCE,
                 )
             )
-        final, first, last = figs.final_window(epochs, "SPMO+MO", cfg.last_epochs)
+        final, first, last = figs.final_window(epochs, "SPMO+MO", cfg.last_epochs, settings)
         alpha = figs.per_trial(epochs, "alpha_mean", "SPMO+MO", setting, final)
         _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
         claims.append(

@@ -206,7 +206,7 @@ class TAdam(Optimizer):
         self._fused_step = _fused(functools.partial(fused_step), True) if fused else None
         # Per group, its learning rate as a 0-dim tensor for the fused step: a scheduler's new
         # value is new data for the compiled step, not a constant to compile it anew for.
-        self._lr_tensors: dict[int, Tensor] = {}
+        self._lr_tensors: dict[int, tuple[Tensor, float]] = {}
 
     def _scratch_for(self, p: Tensor, n: int) -> tuple[Tensor, ...]:
         """``n`` scratch tensors like ``p``, kept across steps (made anew if ``p`` changed)."""
@@ -263,12 +263,15 @@ class TAdam(Optimizer):
 
     def _lr_tensor(self, index: int, group: dict[str, Any], like: Tensor) -> Tensor:
         """Group ``index``'s current learning rate as a 0-dim float64 tensor on ``like``'s
-        device (kept, refilled every step)."""
-        lr = self._lr_tensors.get(index)
+        device (kept, and refilled when the group's lr has changed)."""
+        lr, value = self._lr_tensors.get(index, (None, math.nan))
         if lr is None or lr.device != like.device:
             lr = torch.zeros((), dtype=torch.float64, device=like.device)
-            self._lr_tensors[index] = lr
-        return lr.fill_(group["lr"])
+            value = math.nan
+        if value != group["lr"]:
+            lr.fill_(group["lr"])
+            self._lr_tensors[index] = (lr, float(group["lr"]))
+        return lr
 
     def _eager_step(self, p: Tensor, state: dict[str, Any], group: dict[str, Any]) -> None:
         """One t-Adam step of ``p`` in place (module docstring), temporaries in scratch."""

@@ -30,6 +30,7 @@ torch.Size([4, 2])
 
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -141,13 +142,21 @@ class RewardShaper:
         self._active = torch.ones(batch_size, dtype=torch.bool, device=device)
         # What decides the shapes of the state and the fixed reservoir (or mlp) draw that the
         # learned readout belongs to: a state saved by another build is refused on loading.
+        # Plain ints and strings, so that torch.load(weights_only=True) reads them.
+        pred = config.predictor
         self._built_with: dict[str, Any] = {
-            "n_inputs": n_inputs,
-            "self_index": list(self_index),
-            "n_targets": n_targets,
-            "batch_size": batch_size,
-            "seed": seed,
-            "config": to_dict(config),
+            "n_inputs": int(n_inputs),
+            "self_index": [int(i) for i in self_index],
+            "n_targets": int(n_targets),
+            "batch_size": int(batch_size),
+            "seed": int(seed),
+            "dtype": str(dtype),
+            "backbone": pred.backbone,
+            "reservoir": to_dict(pred.reservoir) if pred.backbone == "reservoir" else None,
+            "mlp_hidden": [int(h) for h in pred.mlp_hidden] if pred.backbone == "mlp" else None,
+            # The scale of the features that the readout was learned on.
+            "normalize_features": pred.normalize_features,
+            "state_dependent_interests": config.interests.state_dependent,
         }
         # State-dependent interests: the teacher before the latest step, zeta_bar_{t-1}, the
         # target of the next update at x_{t-1} (eq. 2.7).
@@ -250,7 +259,7 @@ class RewardShaper:
     def state_dict(self) -> dict[str, Any]:
         """Everything the shaper has learned or accumulated, for checkpoints."""
         return {
-            "built_with": dict(self._built_with),
+            "built_with": copy.deepcopy(self._built_with),
             "predictor": self.predictor.state_dict(),
             "beta": self.bonus.beta.clone(),
             # The trials active at the latest shape(), which the next update() masks by, should
@@ -264,8 +273,10 @@ class RewardShaper:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`'s state. A state saved by a shaper built differently
-        (inputs, agents, batch size, seed or config: another reservoir draw, other shapes) is
-        refused with a ``ValueError`` naming the difference, before anything changes."""
+        (inputs, agents, batch size, seed, dtype, backbone or its sizes: another reservoir draw,
+        other shapes) is refused with a ``ValueError`` naming the difference, before anything
+        changes. Settings that shape nothing the state holds (learning rates, say) may differ,
+        and an entry the saved record lacks (a later version's) is not compared."""
         built = state.get("built_with")  # absent from checkpoints of earlier versions
         if built is not None:
             diff = _differences(built, self._built_with)
@@ -352,11 +363,11 @@ def shape_tail(
 
 def _differences(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
     """The leaves where two nested dicts (of :func:`~bumarl.config.to_dict` form) differ, as
-    ``(dotted path, a's value, b's value)``."""
+    ``(dotted path, a's value, b's value)``; keys that only one of them has are skipped."""
     if isinstance(a, dict) and isinstance(b, dict):
         return [
             d
-            for k in sorted(set(a) | set(b), key=str)
-            for d in _differences(a.get(k), b.get(k), f"{path}.{k}" if path else str(k))
+            for k in sorted(set(a) & set(b), key=str)
+            for d in _differences(a[k], b[k], f"{path}.{k}" if path else str(k))
         ]
     return [] if a == b else [(path, a, b)]
