@@ -55,9 +55,9 @@ trend that chance gives often does not hold:
   the training split, where the dissertation's loss figures are computed (§3.5.3.2). Each
   trend's p is Spearman's one-sided permutation p over the settings, exact for up to 9 (so no
   trend over fewer than 4 settings can hold) and a seeded Monte Carlo estimate beyond (the
-  paper's 21). The test split's rho (``scores.csv``) is stated beside
-  them, of the shifted losses and of the raw NLL's mean and maximum. SPEC §5 item 5: Fig.
-  3.7's caption has the opposite directions; the text's are checked.
+  paper's 21). The test split's rho (``scores.csv``) is stated beside them, of the shifted
+  losses and of the raw NLL's mean and maximum. SPEC §5 item 5: Fig. 3.7's caption has the
+  opposite directions; the text's are checked.
 - meta-longterm, at the largest horizon (10 in the paper): SPMO+MO's ``test_meta`` below
   IDMO+MO's and below Mean's (one-sided Welch over trials; Fig. 3.11 / 3.13), and SPMO+MO's
   final ``E[alpha]`` above 0.5, its starting value (one-sided one-sample t-test over trials;
