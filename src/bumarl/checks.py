@@ -49,3 +49,11 @@ def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = F
     if not all_finite(x):
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return x
+
+
+def check_finite(**tensors: Tensor) -> None:
+    """Raise ValueError naming the first argument that contains a NaN or an infinity
+    (:func:`all_finite` each: one reduction unless something is wrong)."""
+    for name, t in tensors.items():
+        if not all_finite(t):
+            raise ValueError(f"{name} contains NaN or inf")

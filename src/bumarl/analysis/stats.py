@@ -165,12 +165,16 @@ def _ranks(x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.
     return rx, ry
 
 
+def _rounded(rho: Any) -> float:
+    """rho to 12 decimals: over few points it takes exact values such as 0.8, which
+    floating-point rounding would otherwise put on either side of a threshold of 0.8."""
+    return round(float(rho), 12)
+
+
 def spearman_rho(x: ArrayLike, y: ArrayLike) -> float:
     """Spearman's rho of :func:`spearman` alone (no p to compute), NaN where it is undefined."""
     ranks = _ranks(x, y)
-    # Rounded: over few points rho takes exact values such as 0.8, which floating-point
-    # rounding would otherwise put on either side of a threshold of 0.8.
-    return math.nan if ranks is None else round(float(_pearson(*ranks)), 12)
+    return math.nan if ranks is None else _rounded(_pearson(*ranks))
 
 
 def spearman(
@@ -206,7 +210,7 @@ def spearman(
         vectorized=True,
         rng=np.random.default_rng(0),
     )
-    return spearman_rho(rx, ry), float(res.pvalue)
+    return _rounded(res.statistic), float(res.pvalue)
 
 
 def _as_float(x: float | None) -> float | None:

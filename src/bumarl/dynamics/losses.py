@@ -31,14 +31,9 @@ import math
 import torch
 from torch import Tensor
 
+from bumarl.checks import check_finite
+
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-
-
-def reject_non_finite(**tensors: Tensor) -> None:
-    """Raise ValueError naming the first argument that contains a NaN or an infinity."""
-    for name, t in tensors.items():
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} contains NaN or inf")
 
 
 def _reject_nan_or_minus_inf(**tensors: Tensor) -> None:
@@ -89,7 +84,7 @@ def gaussian_nll(mean: Tensor, log_var: Tensor, target: Tensor) -> Tensor:
             "mean, log_var and target must have the same shape, got "
             f"{tuple(mean.shape)}, {tuple(log_var.shape)}, {tuple(target.shape)}"
         )
-    reject_non_finite(mean=mean, log_var=log_var, target=target)
+    check_finite(mean=mean, log_var=log_var, target=target)
     return gaussian_nll_unchecked(mean, log_var, target)
 
 

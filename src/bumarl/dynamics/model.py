@@ -34,7 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked, reject_non_finite
+from bumarl.checks import check_finite
+from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
 
 # Standard deviations below this are treated as constant features and left unscaled (the
 # PETS / mbrl-lib normaliser rule): dividing by ~0 would blow up any value unseen in the fit.
@@ -152,7 +153,7 @@ class GaussianDynamicsModel(nn.Module):
         _check_shape("next_states", next_states, tuple(states.shape))
         if states.shape[-2] == 0:
             raise ValueError("set_normalizer needs at least one transition")
-        reject_non_finite(states=states, actions=actions, next_states=next_states)
+        check_finite(states=states, actions=actions, next_states=next_states)
         inputs = torch.cat([states, actions], dim=-1)
         deltas = next_states - states
         for mean_buf, std_buf, data in (
@@ -176,7 +177,7 @@ class GaussianDynamicsModel(nn.Module):
         for name, t in (("obs", obs), ("act", act)):
             if t.dtype != dtype:
                 raise ValueError(f"{name} must have the model's dtype {dtype}, got {t.dtype}")
-        reject_non_finite(obs=obs, act=act)
+        check_finite(obs=obs, act=act)
 
     def _predict_delta(self, obs: Tensor, act: Tensor, check: bool = True) -> tuple[Tensor, Tensor]:
         """Mean and log-variance of ``s' - s`` in original units, both ``[E, n, obs_dim]``."""
@@ -209,7 +210,7 @@ class GaussianDynamicsModel(nn.Module):
         cancellation when ``|s|`` is large compared with the predicted change.
         """
         _check_shape("next_obs", next_obs, tuple(obs.shape))
-        reject_non_finite(next_obs=next_obs)
+        check_finite(next_obs=next_obs)
         delta_mean, log_var = self._predict_delta(obs, act)
         return gaussian_nll(delta_mean, log_var, next_obs - obs)
 

@@ -263,14 +263,11 @@ class TAdam(Optimizer):
 
     def _lr_tensor(self, index: int, group: dict[str, Any], like: Tensor) -> Tensor:
         """Group ``index``'s current learning rate as a 0-dim float64 tensor on ``like``'s
-        device (kept, and refilled when the group's lr has changed)."""
-        lr, value = self._lr_tensors.get(index, (None, math.nan))
-        if lr is None or lr.device != like.device:
-            lr = torch.zeros((), dtype=torch.float64, device=like.device)
-            value = math.nan
-        if value != group["lr"]:
-            lr.fill_(group["lr"])
-            self._lr_tensors[index] = (lr, float(group["lr"]))
+        device (kept, and made anew when the group's lr has changed)."""
+        lr, value = self._lr_tensors.get(index, (None, None))
+        if lr is None or lr.device != like.device or value != group["lr"]:
+            lr = torch.tensor(float(group["lr"]), dtype=torch.float64, device=like.device)
+            self._lr_tensors[index] = (lr, group["lr"])
         return lr
 
     def _eager_step(self, p: Tensor, state: dict[str, Any], group: dict[str, Any]) -> None:

@@ -723,6 +723,16 @@ class RewardPredictor:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s state; one whose parameters have other shapes (saved by
+        a predictor of other inputs, agents, batch size or backbone) is refused with a
+        ``ValueError`` before anything changes."""
+        theirs = [tuple(p.shape) for p in state["params"]]
+        ours = [tuple(p.shape) for p in self._params]
+        if theirs != ours:
+            raise ValueError(
+                f"this state's predictor parameters have shapes {theirs}, this shaper's {ours}: "
+                "it was saved by a shaper of other inputs, agents, batch size or backbone"
+            )
         self._params = [p.clone() for p in state["params"]]
         # Checkpoints of earlier versions held a copy of the readout for the reservoir backbone.
         self.params_old = [p.clone() for p in state["params_old"]] if self.reservoir is None else []

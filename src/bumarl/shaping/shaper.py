@@ -285,14 +285,7 @@ class RewardShaper:
                     "this state was saved by a shaper built differently: "
                     + "; ".join(f"{k} was {a!r}, here {b!r}" for k, a, b in diff)
                 )
-        theirs = [tuple(p.shape) for p in state["predictor"]["params"]]
-        ours = [tuple(p.shape) for p in self.predictor._params]
-        if theirs != ours:
-            raise ValueError(
-                f"this state's predictor parameters have shapes {theirs}, this shaper's {ours}: "
-                "it was saved by a shaper of other inputs, agents, batch size or backbone"
-            )
-        self.predictor.load_state_dict(state["predictor"])
+        self.predictor.load_state_dict(state["predictor"])  # first: it checks its shapes
         self.bonus.beta = state["beta"].clone()
         active = state.get("active")  # absent from checkpoints of earlier versions
         self._active = (
