@@ -76,10 +76,41 @@ def test_log_variance_stays_within_soft_bounds() -> None:
     assert model.log_var_bound_penalty().tolist() == [pytest.approx(OBS * 10.5)]
 
 
-def test_batched_sweep_equals_separate_models() -> None:
+def test_log_variance_bounds_are_fixed_unless_learnt() -> None:
+    """mbrl-lib's default: the bounds are buffers (saved, never stepped); with
+    ``learn_log_var_bounds`` they are parameters (PETS) that the penalty pulls together."""
+    fixed, learnt = _model(2, hidden=(8,)), _model(2, hidden=(8,), learn_log_var_bounds=True)
+    names = {n for n, _ in fixed.named_parameters()}
+    assert not names & {"max_log_var", "min_log_var"}
+    assert {"max_log_var", "min_log_var"} <= set(fixed.state_dict())
+    assert {"max_log_var", "min_log_var"} <= {n for n, _ in learnt.named_parameters()}
+    obs, act, nxt = _data(32)
+    for model in (fixed, learnt):
+        # Adam (k_dof = inf): t-Adam damps its first steps (see bumarl.optim.tadam).
+        opt = TAdam(model.parameters(), lr=1e-2, k_dof=math.inf, n_batch_dims=1)
+        batch = [t.expand(2, *t.shape) for t in (obs, act, nxt)]
+        for _ in range(3):
+            opt.zero_grad()
+            (model.nll(*batch).mean(-1) + 0.01 * model.log_var_bound_penalty()).sum().backward()
+            opt.step()
+    assert torch.equal(fixed.min_log_var, torch.full((2, 1, OBS), -10.0, dtype=torch.float64))
+    assert torch.equal(fixed.max_log_var, torch.full((2, 1, OBS), 0.5, dtype=torch.float64))
+    # Learnt, both move: the ceiling with the NLL, the floor (far below every prediction, so
+    # the NLL hardly reaches it) up with the penalty's gradient of -1.
+    assert not torch.equal(learnt.max_log_var, torch.full_like(learnt.max_log_var, 0.5))
+    assert bool((learnt.min_log_var > -10.0).all())
+    with pytest.raises(ValueError, match="learn_log_var_bounds must be a bool"):
+        GaussianDynamicsModel(OBS, ACT, learn_log_var_bounds=1)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("learn_bounds", [False, True], ids=["fixed-bounds", "learnt-bounds"])
+def test_batched_sweep_equals_separate_models(learn_bounds: bool) -> None:
     n_models, alphas = 3, torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
-    sweep = _model(n_models, hidden=(32, 32))
-    singles = [_model(1, seed=10 + i, hidden=(32, 32)) for i in range(n_models)]
+    sweep = _model(n_models, hidden=(32, 32), learn_log_var_bounds=learn_bounds)
+    singles = [
+        _model(1, seed=10 + i, hidden=(32, 32), learn_log_var_bounds=learn_bounds)
+        for i in range(n_models)
+    ]
     initial = {k: v.clone() for k, v in sweep.state_dict().items()}
     for i, single in enumerate(singles):
         single.load_state_dict({k: v[i : i + 1].clone() for k, v in initial.items()})

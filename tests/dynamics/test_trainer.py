@@ -191,6 +191,20 @@ def test_state_dict_round_trip_continues_the_same_run(config: TrainerConfig) -> 
         ModelTrainer(train, objective, other, 2, seed=3, dtype=torch.float64).load_state_dict(
             whole.state_dict()
         )
+    # A state of an earlier version (trained log-variance bounds) is refused, not continued.
+    earlier = whole.state_dict()
+    del earlier["log_var_bounds"]
+    with pytest.raises(ValueError, match="earlier version, which trained the log-variance"):
+        build().load_state_dict(earlier)
+
+
+def test_the_log_variance_bounds_stay_where_the_config_puts_them() -> None:
+    train, val = _linear_gaussian(200), _linear_gaussian(60, seed=1)
+    config = TrainerConfig(loss="worst", min_log_var=-6.0, max_log_var=0.25, **TINY)
+    trainer = ModelTrainer(train, weighted_objective(val, 0.5), config, 2, seed=0)
+    trainer.train(2)
+    assert torch.equal(trainer.model.min_log_var, torch.full_like(trainer.model.min_log_var, -6.0))
+    assert torch.equal(trainer.model.max_log_var, torch.full_like(trainer.model.max_log_var, 0.25))
 
 
 def test_compiled_tadam_trains_the_same_models_to_rounding() -> None:

@@ -179,6 +179,31 @@ def test_run_stopped_in_the_middle_of_a_method_resumes_to_the_same_csvs(
         assert (part / name).read_bytes() == (whole / name).read_bytes(), name
 
 
+def test_a_checkpoint_of_an_earlier_version_is_refused_and_nothing_changes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Its models trained their log-variance bounds; continued, the run would mix dynamics."""
+    out = tmp_path / "run"
+
+    @contextmanager
+    def stop_at_once() -> Iterator[list[bool]]:
+        yield [True]
+
+    args = ["--set", "n_transitions=1500", "--set", "w_wm=0,1", "--trials", "1"]
+    with monkeypatch.context() as m:
+        m.setattr(checkpoint, "stop_on_interrupt", stop_at_once)
+        assert main(["run", "meta-weighted", *args, "--no-progress", "--out", str(out)]) == 130
+    path = out / checkpoint.CHECKPOINT
+    saved = torch.load(path, weights_only=False)
+    assert saved["state"]["log_var_bounds"] == "fixed"
+    del saved["state"]["log_var_bounds"]
+    torch.save(saved, path)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "written by an earlier version of bumarl" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
 def test_cli_errors_name_the_field(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert main(["run", "meta-weighted", "--episodes", "3", "--out", str(tmp_path / "a")]) == 2
     assert "--episodes does not apply to meta-weighted" in capsys.readouterr().err

@@ -9,14 +9,20 @@ independent, since each parameter slice only receives its own model's gradient (
 ``TAdam(..., n_batch_dims=1)`` so that t-Adam's weights are per model too).
 
 Log-variance soft bounds follow PETS (Chua et al. 2018) and mbrl-lib's ``GaussianMLP``: the raw
-output is squashed between learnable per-dimension bounds,
+output is squashed between per-dimension bounds,
 ``lv = max_lv - softplus(max_lv - raw)``, then ``lv = min_lv + softplus(lv - min_lv)``,
 with defaults ``max_lv = 0.5`` and ``min_lv = -10`` (PETS' initial values, also mbrl-lib's),
 both in the normalised delta space. The bounds are soft: the result may pass ``max_lv`` by
-``softplus(min_lv - max_lv)`` (~3e-5 at the defaults).
-:meth:`GaussianDynamicsModel.log_var_bound_penalty` is PETS' term that keeps the learnable
-bounds tight (PETS weights it by 0.01); the caller decides whether to add it, since the
-dissertation's losses (eq. 3.5-3.8) do not contain it.
+``softplus(min_lv - max_lv)`` (~3e-5 at the defaults). They are fixed by default, as in
+mbrl-lib (``learn_logvar_bounds=False``). Learnt without a penalty they drift wherever the
+prediction sits near them, about linearly in the steps: measured on lunar (3,000 transitions,
+t-Adam at lr 1e-4, one model), after 10,200 steps the floor of a binary leg-contact dimension
+(whose confidence decides the worst loss) had sunk from -10 to -10.89 under the Mean loss and
+the ceiling risen from 0.5 to 1.15 under the Worst loss; a paper run takes ~150,000 steps.
+``learn_log_var_bounds=True`` makes them parameters, as in PETS, which then adds
+:meth:`GaussianDynamicsModel.log_var_bound_penalty` to its loss (weighted by 0.01) to keep them
+tight; the caller decides whether to, since the dissertation's losses (eq. 3.5-3.8) do not
+contain it.
 
 :meth:`GaussianDynamicsModel.rollout_nll` is the inner part of eq. 3.18. Index reading (SPEC
 §2): a window holds ``s_0..s_H`` and ``a_0..a_{H-1}``; the mean prediction is rolled ``H - 1``
@@ -85,8 +91,11 @@ class GaussianDynamicsModel(nn.Module):
         activation: factory of the hidden activation module (default ``nn.ReLU`` in place:
             it overwrites the fresh output of its ``baddbmm``, which no gradient needs, and so
             saves one ``[E, n, width]`` buffer per layer and step).
-        min_log_var, max_log_var: initial soft bounds of the log-variance in normalised delta
-            units (PETS / mbrl-lib defaults -10 and 0.5); learnable, one per model and dimension.
+        min_log_var, max_log_var: soft bounds of the log-variance in normalised delta units
+            (PETS / mbrl-lib defaults -10 and 0.5), one per model and dimension.
+        learn_log_var_bounds: train the bounds as parameters (PETS; add
+            :meth:`log_var_bound_penalty` to the loss) instead of keeping them fixed (default,
+            mbrl-lib's; see the module docstring).
     """
 
     def __init__(
@@ -98,6 +107,7 @@ class GaussianDynamicsModel(nn.Module):
         activation: Callable[[], nn.Module] = _relu_in_place,
         min_log_var: float = -10.0,
         max_log_var: float = 0.5,
+        learn_log_var_bounds: bool = False,
     ) -> None:
         super().__init__()
         _positive_int("obs_dim", obs_dim)
@@ -123,8 +133,18 @@ class GaussianDynamicsModel(nn.Module):
                 f"({activation!r})"
             )
         self.activation = activation()
-        self.max_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(max_log_var)))
-        self.min_log_var = nn.Parameter(torch.full((n_models, 1, obs_dim), float(min_log_var)))
+        if not isinstance(learn_log_var_bounds, bool):
+            raise ValueError(f"learn_log_var_bounds must be a bool, got {learn_log_var_bounds!r}")
+        self.learn_log_var_bounds = learn_log_var_bounds
+        self.max_log_var: Tensor
+        self.min_log_var: Tensor
+        for name, value in (("max_log_var", max_log_var), ("min_log_var", min_log_var)):
+            bound = torch.full((n_models, 1, obs_dim), float(value))
+            if learn_log_var_bounds:
+                self.register_parameter(name, nn.Parameter(bound))
+            else:
+                # A buffer: saved and moved with the model, never stepped by an optimiser.
+                self.register_buffer(name, bound)
         # Identity normalisation until set_normalizer is called.
         self.input_mean: Tensor
         self.input_std: Tensor
@@ -250,5 +270,6 @@ class GaussianDynamicsModel(nn.Module):
         return self.nll(state, act_window[:, :, horizon - 1], obs_window[:, :, horizon])
 
     def log_var_bound_penalty(self) -> Tensor:
-        """PETS' ``sum(max_log_var) - sum(min_log_var)`` per model, ``[E]`` (module docstring)."""
+        """PETS' ``sum(max_log_var) - sum(min_log_var)`` per model, ``[E]``: the term that keeps
+        learnt bounds (``learn_log_var_bounds=True``) tight (module docstring)."""
         return (self.max_log_var - self.min_log_var).sum(dim=(-2, -1))

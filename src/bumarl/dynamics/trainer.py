@@ -76,10 +76,10 @@ class TrainerConfig:
     hidden: tuple[int, ...] = param((100, 100, 100), "hidden widths of the model (§3.5.1)", low=1)
     # exp of either bound must be a normal float32 number, or the variance is 0 or inf.
     min_log_var: float = param(
-        -10.0, "initial soft lower bound of the normalised log-variance", low=-87.0, high=88.0
+        -10.0, "soft lower bound of the normalised log-variance (fixed)", low=-87.0, high=88.0
     )
     max_log_var: float = param(
-        0.5, "initial soft upper bound of the normalised log-variance", low=-87.0, high=88.0
+        0.5, "soft upper bound of the normalised log-variance (fixed)", low=-87.0, high=88.0
     )
     meta: MetaConfig = param(MetaConfig(), "meta-policy and twin meta-optimiser")
 
@@ -310,6 +310,8 @@ class ModelTrainer:
         """
         return {
             "epochs_done": self.epochs_done,
+            # Earlier versions trained the log-variance bounds (their states lack this entry).
+            "log_var_bounds": "fixed",
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "order_rng": self._order_rng.get_state(),
@@ -320,6 +322,13 @@ class ModelTrainer:
         """Restore :meth:`state_dict` into a trainer built with the same arguments."""
         if (state["meta"] is None) != (self.meta is None):
             raise ValueError("the state was saved with a different meta_optimize setting")
+        if state.get("log_var_bounds") != "fixed":
+            # Its model and optimiser would load, and the run would go on under other dynamics.
+            raise ValueError(
+                "the state was saved by an earlier version, which trained the log-variance "
+                "bounds; this version keeps them fixed, so it cannot continue that training "
+                "(the version that started it can)"
+            )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self._order_rng.set_state(state["order_rng"])

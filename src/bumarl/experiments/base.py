@@ -301,7 +301,7 @@ def resume(out: Path, *, progress: bool = True) -> Path:
     with _locked(out):
         _restore_interrupted_report(out)
         try:
-            checkpoint.verify(out)
+            checkpoint.verify(out, getattr(exp, "check_resume", None))
         except checkpoint.CheckpointError as e:
             raise RunError(str(e)) from None
         return _execute(exp, preset, cfg, out, progress, resume=True)

@@ -15,7 +15,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,13 +123,17 @@ def _check_matches(out: Path, saved: dict[str, Any]) -> None:
             )
 
 
-def verify(out: Path) -> None:
+def verify(out: Path, check_state: Callable[[dict[str, Any]], None] | None = None) -> None:
     """Raise CheckpointError unless ``config.yaml`` is the one the checkpoint in ``out`` was
     written under and every CSV holds at least what it recorded (changes nothing; no checkpoint
-    passes)."""
+    passes). ``check_state``, given the saved state, raises CheckpointError for a state that
+    the experiment cannot continue (one written by an earlier version of it)."""
     path = out / CHECKPOINT
     if path.is_file():
-        _check_matches(out, torch.load(path, weights_only=False))
+        saved = torch.load(path, weights_only=False)
+        _check_matches(out, saved)
+        if check_state is not None:
+            check_state(saved["state"])
 
 
 def load(out: Path) -> dict[str, Any] | None:

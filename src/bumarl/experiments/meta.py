@@ -119,6 +119,9 @@ METHODS: dict[str, tuple[str, bool]] = {
 }
 """Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
 MO_METHODS = ("IDMO+MO", "SPMO+MO")
+STATE_FORMAT = {"log_var_bounds": "fixed"}
+"""Written into every checkpoint: what the training of this version is, so that a resume refuses
+a checkpoint of another (``check_resume``)."""
 EPOCH_COLUMNS = [
     "method",
     "setting",
@@ -628,6 +631,16 @@ class _MetaExperiment(ABC):
                         f"{agent}'s {name} split ({len(piece)} transitions): {e}"
                     ) from None
 
+    def check_resume(self, state: dict[str, Any]) -> None:
+        """Refuse (CheckpointError) a checkpoint of an earlier version, whose models trained
+        their log-variance bounds: continued here, the run's units would follow two dynamics."""
+        if any(state.get(key) != value for key, value in STATE_FORMAT.items()):
+            raise checkpoint.CheckpointError(
+                "the checkpoint was written by an earlier version of bumarl, whose models "
+                "trained their log-variance bounds; this version keeps them fixed and cannot "
+                "continue the run (the version that started it can; `bumarl report` reads it)"
+            )
+
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
         """Every (agent, method) in turn; ``resume`` continues from the last checkpoint.
 
@@ -668,7 +681,7 @@ class _MetaExperiment(ABC):
                 seed = derive_seed(cfg.seed, k)
 
                 def save_unit(state: dict[str, Any], units: int = i) -> None:
-                    checkpoint.save(out, {"units": units, "partial": state}, csvs)
+                    checkpoint.save(out, {**STATE_FORMAT, "units": units, "partial": state}, csvs)
 
                 rows = run_method(
                     cfg,
@@ -684,7 +697,7 @@ class _MetaExperiment(ABC):
                     resume=partial_unit if i == done else None,
                 )
                 score_csv.extend(rows)
-                checkpoint.save(out, {"units": i + 1}, csvs)
+                checkpoint.save(out, {**STATE_FORMAT, "units": i + 1}, csvs)
 
 
 class MetaWeightedExperiment(_MetaExperiment):
