@@ -16,6 +16,7 @@ from bumarl.dynamics.data import (
     LAYOUTS,
     LEFT,
     RIGHT,
+    TAG_BOUND,
     UP,
     DataFileError,
     Transitions,
@@ -133,6 +134,17 @@ def test_tag_prey_stays_inside_the_screen_mostly(tag: dict[str, Transitions]) ->
     assert inside.mean() > 0.9
 
 
+def test_tag_agents_stay_within_90_percent_of_the_screen_mostly(
+    tag: dict[str, Transitions],
+) -> None:
+    """§3.5.1.2's rule. Measured on these 500 steps: the prey's next position is beyond 90 % in
+    6.4 % of them, the predators' in 3.0-8.0 %; a rule that tests only the next position (which
+    no action changes) left the prey there in 23.2 %."""
+    for name, t in tag.items():
+        beyond = (np.abs(t.next_obs[:, 2:4]) > TAG_BOUND).any(axis=1)
+        assert beyond.mean() < 0.12, name
+
+
 def test_tag_is_deterministic_given_the_seed(tag: dict[str, Transitions]) -> None:
     again = generate_tag(N_TAG, seed=0)
     for name in tag:
@@ -172,7 +184,7 @@ def test_prey_controller_eq_3_16_uses_the_nearest_per_axis() -> None:
 
 
 def test_controllers_return_inside_90_percent_of_the_screen() -> None:
-    # (position, velocity) -> action; the bound is tested one step (dt = 0.1) ahead
+    # (position, velocity) -> action; the bound is tested over the next three steps
     cases = {
         ((0.95, 0.0), (0.0, 0.0)): LEFT,
         ((-0.95, 0.5), (0.0, 0.0)): RIGHT,
@@ -180,6 +192,9 @@ def test_controllers_return_inside_90_percent_of_the_screen() -> None:
         ((0.0, -0.91), (0.0, 0.0)): UP,
         ((0.92, -0.97), (0.0, 0.0)): UP,  # both out: the coordinate further out first
         ((0.0, 0.85), (0.0, 1.0)): DOWN,  # inside, but heading out fast
+        # The next position (0.9) is inside; the momentum would carry it out in the one after.
+        ((0.0, 0.8), (0.0, 1.0)): DOWN,
+        ((-0.75, 0.0), (-1.0, 0.0)): RIGHT,
         ((0.0, 0.95), (0.0, -1.0)): RIGHT,  # outside, but returning: chase the prey
     }
     obs = np.zeros((len(cases), 16), dtype=np.float32)
@@ -467,6 +482,32 @@ def test_dataset_reports_a_broken_cache_file_and_regenerate_rebuilds_it(tmp_path
         len(dataset("lunar", n_transitions=300, cache=tmp_path, regenerate=True)["lander"]) == 300
     )
     D.check_cached("lunar", n_transitions=300, cache=tmp_path)
+
+
+def test_a_cache_file_of_an_earlier_generator_is_refused_until_rebuilt(tmp_path: Path) -> None:
+    """A tag file of generator version 1 (no version recorded: the 90 % rule without momentum)
+    holds other data than this version generates; a lunar one (still version 1) is read."""
+    path = D.dataset_path("tag", seed=0, n_transitions=60, cache=tmp_path)
+    path.parent.mkdir(parents=True)
+    fresh = dataset("tag", n_transitions=60, cache=tmp_path)
+    with np.load(path) as npz:
+        assert int(npz[D.VERSION_KEY]) == D.GENERATOR_VERSIONS["tag"] == 2
+        arrays = {k: npz[k] for k in npz.files if k != D.VERSION_KEY}
+    _write(path, **arrays)
+    before = path.read_bytes()
+    with pytest.raises(DataFileError, match=r"version 1 of the tag generator.*--regenerate"):
+        dataset("tag", n_transitions=60, cache=tmp_path)
+    with pytest.raises(DataFileError, match="version 1 of the tag generator"):
+        D.check_cached("tag", n_transitions=60, cache=tmp_path)
+    assert path.read_bytes() == before
+    rebuilt = dataset("tag", n_transitions=60, cache=tmp_path, regenerate=True)
+    _assert_equal(rebuilt["agent_0"], fresh["agent_0"])
+    lunar = D.dataset_path("lunar", seed=0, n_transitions=40, cache=tmp_path)
+    _write(lunar, **_arrays(generate_lunar(40, seed=0)))  # no version: 1, lunar's
+    assert len(dataset("lunar", n_transitions=40, cache=tmp_path)["lander"]) == 40
+    _write(lunar, **_arrays(generate_lunar(40, seed=0)), **{D.VERSION_KEY: np.zeros(2)})
+    with pytest.raises(DataFileError, match="expected one integer"):
+        dataset("lunar", n_transitions=40, cache=tmp_path)
 
 
 def test_a_recording_in_the_cache_is_read_under_its_own_size(tmp_path: Path) -> None:

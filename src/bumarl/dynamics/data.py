@@ -57,7 +57,13 @@ TAG_MAX_CYCLES = 25
 TAG_BOUND = 0.9
 """The controllers keep each agent within 90 % of the screen ``[-1, 1]^2`` (§3.5.1.2)."""
 MPE_DT = 0.1
-"""MPE's integration step (``World.dt``), for the controllers' one-step look-ahead."""
+"""MPE's integration step (``World.dt``), for the controllers' look-ahead."""
+MPE_DAMPING = 0.25
+"""MPE's velocity damping per step (``World.damping``), for the controllers' look-ahead."""
+PREDATOR_ACCEL, PREY_ACCEL = 3.0, 4.0
+"""``simple_tag``'s accelerations of a move (``agent.accel``; every agent's mass is 1)."""
+TAG_LOOKAHEAD = 3
+"""Steps ahead that the 90 % rule predicts (:func:`_bound_override`)."""
 
 Episode = tuple[np.ndarray, np.ndarray, np.ndarray]
 """One episode's ``(obs [T, obs_dim], act [T, act_dim], next_obs [T, obs_dim])``."""
@@ -200,17 +206,40 @@ def generate_lunar(n_transitions: int = LUNAR_N, seed: int = 0) -> Transitions:
 # ----------------------------------------------------------------------------- tag
 
 
-def _bound_override(actions: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    """Replace actions of agents heading beyond ``TAG_BOUND`` by a move back inside (§3.5.1.2).
+def _bound_override(actions: np.ndarray, obs: np.ndarray, accel: float) -> np.ndarray:
+    """Replace actions that would carry agents beyond ``TAG_BOUND`` by a move back inside
+    (§3.5.1.2: "collected to keep each agent within 90 % of the vertical and horizontal limits
+    of the screen").
 
-    The test is on the position one step ahead at the current velocity (``obs[2:4] + dt *
-    obs[0:2]``): an agent at full speed would otherwise overshoot the bound by its momentum
-    (measured: the prey then spends ~10 % of the steps outside the screen instead of ~4 %).
-    Where both coordinates are out, the one further out is corrected.
+    MPE moves an agent by the velocity it had before the step's action (``p' = p + dt v``, then
+    ``v' = (1 - damping) v + dt accel u``), so the next position is already fixed and an action
+    shows first in the one after. The rule therefore predicts each coordinate over the next
+    ``TAG_LOOKAHEAD`` steps if the agent takes its intended action now and then brakes (full
+    acceleration against its motion); where one of them lies beyond the bound, the agent brakes
+    now, along the axis furthest out (speed caps and collisions are ignored, which errs on the
+    side of braking).
+
+    Measured on 2,500 transitions per agent (seed 3): the prey's next position lies beyond
+    90 % of the screen in 7.0 % of its steps and beyond the screen in 2.1 %, the predators'
+    beyond 90 % in 4.7-6.4 %. A rule that tests only the next position, which no action can
+    change, left the prey beyond 90 % in 21.8 % and beyond the screen in 4.1 %. What remains
+    comes mostly from collisions and from episode starts outside 90 % (``simple_tag`` places
+    agents anywhere on the screen).
     """
-    ahead = obs[:, 2:4] + MPE_DT * obs[:, 0:2]
-    out = np.abs(ahead) > TAG_BOUND
-    axis = np.argmax(np.where(out, np.abs(ahead), -np.inf), axis=1)
+    pos, vel = obs[:, 2:4], obs[:, 0:2]
+    move = np.zeros_like(vel)
+    move[actions == LEFT, 0], move[actions == RIGHT, 0] = -1.0, 1.0
+    move[actions == DOWN, 1], move[actions == UP, 1] = -1.0, 1.0
+    p = pos + MPE_DT * vel
+    furthest = np.abs(p)
+    v = (1.0 - MPE_DAMPING) * vel + MPE_DT * accel * move
+    for _ in range(TAG_LOOKAHEAD - 1):
+        p = p + MPE_DT * v
+        furthest = np.maximum(furthest, np.abs(p))
+        v = (1.0 - MPE_DAMPING) * v - MPE_DT * accel * np.sign(v)
+    out = furthest > TAG_BOUND
+    axis = np.argmax(np.where(out, furthest, -np.inf), axis=1)
+    ahead = pos + MPE_DT * vel
     inward = np.where(
         axis == 0,
         np.where(ahead[:, 0] > 0, LEFT, RIGHT),
@@ -229,7 +258,7 @@ def predator_action(obs: np.ndarray) -> np.ndarray:
     dh, dv = obs[:, 12], obs[:, 13]
     horizontal = np.abs(dh) >= np.abs(dv)
     actions = np.where(horizontal, np.where(dh <= 0, LEFT, RIGHT), np.where(dv <= 0, DOWN, UP))
-    return _bound_override(actions, obs)
+    return _bound_override(actions, obs, PREDATOR_ACCEL)
 
 
 def prey_action(obs: np.ndarray) -> np.ndarray:
@@ -246,16 +275,16 @@ def prey_action(obs: np.ndarray) -> np.ndarray:
     dv = rel[rows, np.argmin(np.abs(rel[:, :, 1]), axis=1), 1]
     horizontal = np.abs(dh) <= np.abs(dv)
     actions = np.where(horizontal, np.where(dh > 0, LEFT, RIGHT), np.where(dv > 0, DOWN, UP))
-    return _bound_override(actions, obs)
+    return _bound_override(actions, obs, PREY_ACCEL)
 
 
 def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transitions]:
     """Predator-prey transitions of MPE2 ``simple_tag``, one data set per agent (§3.5.1.2).
 
     Predators ``adversary_0..2`` act by eq. 3.15 and the prey ``agent_0`` by eq. 3.16, each on
-    its own observation, overridden to move back inside where it is heading (one step ahead)
-    beyond 90 % of the screen ``[-1, 1]^2`` (the area outside which ``simple_tag`` penalises
-    the prey; agents start uniformly in it). The equations
+    its own observation, overridden to brake where its motion would carry it beyond 90 % of the
+    screen ``[-1, 1]^2`` (:func:`_bound_override`; ``simple_tag`` penalises the prey outside
+    the screen and places every agent anywhere on it at an episode's start). The equations
     are deterministic; the data vary through the random initial placement of every episode.
     Episodes last ``TAG_MAX_CYCLES = 25`` steps (unstated in the dissertation; the MPE
     default). Each agent's data set holds its own observation (16-dim predators, 14-dim prey),
@@ -296,13 +325,25 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
 # ----------------------------------------------------------------------------- storage
 
 
-def save(path: Path, data: dict[str, Transitions]) -> None:
-    """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``), atomically.
+GENERATOR_VERSIONS = {"lunar": 1, "tag": 2}
+"""The version of each data set's generator. A file records the version that wrote it
+(:data:`VERSION_KEY`; files without it, such as recordings and those of earlier versions, are
+version 1), and :func:`load_cached` refuses a cache file of another version, whose data differ
+from what this version generates. tag 2: the 90 % rule looks ahead by the agents' momentum
+(:func:`_bound_override`)."""
+VERSION_KEY = "generator_version"
+"""The array of a data file that holds its generator's version (no ``/``: not an agent's)."""
+
+
+def save(path: Path, data: dict[str, Transitions], version: int = 1) -> None:
+    """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``, and
+    :data:`VERSION_KEY` holding ``version``, that of the generator), atomically.
 
     Through :func:`~bumarl.analysis.tables.atomic_open`: a reader never sees a half-written
     cache file.
     """
     arrays = {f"{name}/{f.name}": getattr(t, f.name) for name, t in data.items() for f in fields(t)}
+    arrays[VERSION_KEY] = np.asarray(version, dtype=np.int64)
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 
@@ -331,13 +372,21 @@ _EXPECTED = (
 
 
 def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dict[str, Transitions]:
-    """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked.
+    """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked
+    (:func:`load_versioned` also returns the generator's version).
 
     Raises :class:`DataFileError`, naming the file, when it is missing or cannot be read (not a
     ``.npz`` archive, truncated, holding pickled objects), when an agent lacks one of the arrays
     of :data:`FIELD_DIMS`, they differ in rows or shape or hold NaN or inf, or, with
     ``layout`` (see :data:`LAYOUTS`), when the agents or their ``(obs_dim, act_dim)`` differ.
     """
+    return load_versioned(path, layout=layout)[0]
+
+
+def load_versioned(
+    path: Path, *, layout: dict[str, tuple[int, int]] | None = None
+) -> tuple[dict[str, Transitions], int]:
+    """:func:`load`, and the version of the generator that wrote the file (1 if unrecorded)."""
     path = Path(path)
     if not path.is_file():
         raise DataFileError(
@@ -349,9 +398,13 @@ def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dic
             f"expected {_EXPECTED}"
         )
     grouped: dict[str, dict[str, np.ndarray]] = {}
+    stored = np.asarray(1)  # files without the entry: version 1
     try:
         with np.load(path, allow_pickle=False) as npz:
             for key in npz.files:
+                if key == VERSION_KEY:
+                    stored = npz[key]
+                    continue
                 name, _, field = key.rpartition("/")
                 grouped.setdefault(name, {})[field] = npz[key]
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
@@ -360,6 +413,11 @@ def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dic
         ) from None
     if not grouped:
         raise DataFileError(f"data file {path} holds no arrays; expected {_EXPECTED}")
+    if stored.shape != () or stored.dtype.kind not in "iu":
+        raise DataFileError(
+            f"data file {path}: '{VERSION_KEY}' has shape {stored.shape} and dtype "
+            f"{stored.dtype}; expected one integer"
+        )
     for name, arrays in grouped.items():
         if not name:
             raise DataFileError(
@@ -379,7 +437,7 @@ def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dic
                     f"data file {path}: agent {name!r} has (obs_dim, act_dim) = {got}; "
                     f"expected {dims}"
                 )
-    return {name: Transitions(**arrays) for name, arrays in grouped.items()}
+    return {name: Transitions(**arrays) for name, arrays in grouped.items()}, int(stored)
 
 
 def _check_arrays(where: str, arrays: dict[str, np.ndarray]) -> None:
@@ -466,7 +524,7 @@ def dataset(
     if path.exists() and not regenerate:
         return load_cached(name, path, n)
     data = generate(n, seed)
-    save(path, data)
+    save(path, data, GENERATOR_VERSIONS[name])
     return data
 
 
@@ -484,13 +542,17 @@ def check_cached(
 def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transitions]:
     """:func:`load` of the cache file of data set ``name`` with ``n_transitions`` rows per agent,
     checked against its layout and row count; an error says how to mend the file."""
+    rebuild = f"Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed)"
     try:
-        data = load(path, layout=LAYOUTS[name])
+        data, version = load_versioned(path, layout=LAYOUTS[name])
     except DataFileError as e:
+        raise DataFileError(f"{e}. {rebuild}, or delete the file") from None
+    if version != GENERATOR_VERSIONS[name]:
         raise DataFileError(
-            f"{e}. Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed), "
-            "or delete the file"
-        ) from None
+            f"data file {path} was written by version {version} of the {name} generator, and "
+            f"this version of bumarl generates version {GENERATOR_VERSIONS[name]} (see "
+            f"bumarl.dynamics.data.GENERATOR_VERSIONS), whose data differ. {rebuild}"
+        )
     rows = {len(t) for t in data.values()}
     if rows != {n_transitions}:
         # Likely a recording (bumarl record) put in the cache: its own size, not to be rebuilt.
