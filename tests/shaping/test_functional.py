@@ -309,9 +309,10 @@ KL_NU_PAIRS = [(nu, nu) for nu in (2.1, 2.5, 3.0, 5.0, 30.0, 100.0, 1e4, 1e6)] +
     (100.0, 2.5),
     (1e4, 1e6),
     (2.1, 2.1 * (1 + 1e-3)),
+    (2.3, 2.3 + 1e-3),  # near-identical and heavy-tailed: what the bonus sees once learnt
     (5.0, 5.0 * (1 - 1e-3)),
 ]
-KL_SHIFTS = (0.0, 1e-3, -0.5, 2.0, -5.0)  # mu_q - mu_p in units of sigma_p
+KL_SHIFTS = (0.0, 1e-4, 1e-3, -0.5, 2.0, -5.0)  # mu_q - mu_p in units of sigma_p
 KL_RATIOS = (1.0, 1 + 1e-3, 1 - 1e-3, 0.1, 0.5, 2.0, 10.0)  # sigma_q / sigma_p
 
 

@@ -522,3 +522,28 @@ def test_a_state_loads_across_settings_that_shape_nothing_it_holds() -> None:
     make(3, lr=5e-3).load_state_dict(loaded)
     state["built_with"]["seed"] = 7  # a copy: the shaper's own record is unchanged
     make(3).load_state_dict(run.state_dict())
+
+
+def _tensors(obj: object, seen: set[int] | None = None) -> dict[str, torch.Tensor]:
+    """Every tensor attribute of ``obj`` and of the bumarl objects it holds, by path."""
+    seen = set() if seen is None else seen
+    found: dict[str, torch.Tensor] = {}
+    if id(obj) in seen:
+        return found
+    seen.add(id(obj))
+    for name, value in vars(obj).items():
+        if isinstance(value, torch.Tensor):
+            found[name] = value
+        elif type(value).__module__.startswith("bumarl"):
+            found.update({f"{name}.{k}": v for k, v in _tensors(value, seen).items()})
+    return found
+
+
+def test_every_state_tensor_lives_on_the_requested_device() -> None:
+    """'meta' stands in for a GPU (construction only): a counter or index made on the CPU
+    would meet the device's tensors at the first step and fail there."""
+    cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=20)))
+    shaper = RewardShaper(5, [0, 1], 2, 3, cfg, seed=0, device="meta")
+    tensors = _tensors(shaper)
+    assert {"interests.t", "interests.enabled", "interests.self_index"} <= set(tensors)
+    assert {name for name, t in tensors.items() if t.device.type != "meta"} == set()

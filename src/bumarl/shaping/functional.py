@@ -232,10 +232,12 @@ def student_t_kl(
     a KL means a predictor that diverged, and the shaper says so).
 
     Accuracy against ``scipy.integrate.quad`` (tests/shaping/test_functional.py), with 96
-    nodes, measured over 15 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
+    nodes, measured over 16 (nu_p, nu_q) pairs from 2.1 to 1e6 x sigma_q / sigma_p in
     [0.1, 10] x mean shifts up to 5 sigma_p, near-identical pairs included: worst relative error
-    1.4e-4 (heavy tails, nu = 2.1, with a 5 sigma_p shift and sigma_q / sigma_p = 0.1); below
-    5e-8 for equal nu >= 30. It grows for sharper q (1.3e-3 at sigma_q / sigma_p = 0.01).
+    4.2e-4, for a near-identical heavy-tailed pair (nu_p = 2.3 against nu_q = 2.301, equal mu
+    and sigma: a KL of 2e-8 off by 8e-12); 1.4e-4 where the KL exceeds 1e-6 (nu = 2.1, a
+    5 sigma_p shift, sigma_q / sigma_p = 0.1); below 5e-8 for equal nu >= 30. It grows for
+    sharper q (1.3e-3 at sigma_q / sigma_p = 0.01).
 
     Args:
         mu_p, sigma_p: ``[B, N]``; nu_p: ``[B]`` (the distribution under which we integrate).

@@ -12,6 +12,9 @@ the teacher ``zeta_bar_t = c_zeta zeta_bar_{t-1} + (1 - c_zeta) zeta_t``, where 
 the static estimate above run with the window ``t_max`` (short, e.g. 3, so that it follows the
 current state); the utility then uses ``zeta(x_t)``. The teacher starts at no interest in the
 others (``zeta_bar = 0``, 1 for the agent itself) and, like the window, lives across episodes.
+Reading of eq. 2.7 (SPEC §5 item 2): the teacher is this moving average of the short-window
+correlation; the printed form averages the network's own output ``zeta(x)``, which would feed
+the network's prediction back to itself as its target.
 """
 
 from __future__ import annotations
@@ -65,17 +68,20 @@ class InterestEstimator:
         if any(not 0 <= i < n_targets for i in self_index):
             raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
         self.config = config
+        device = tensor_kw.get("device")  # the counters and indices live with the statistics
         # Per-trial switch [B] (overrides config.enabled) so both conditions can share a batch.
         if enabled is None:
-            self.enabled = torch.full((batch_size,), config.enabled, dtype=torch.bool)
+            self.enabled = torch.full(
+                (batch_size,), config.enabled, dtype=torch.bool, device=device
+            )
         else:
             # A float switch (0.5, say) would be cast to True silently.
             self.enabled = check_input("interests_enabled", enabled, (batch_size,), boolean=True)
         g = len(self_index)
-        self.self_index = torch.as_tensor(self_index)
+        self.self_index = torch.as_tensor(self_index, device=device)
         self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)
         self.cov = torch.zeros(batch_size, g, n_targets, n_targets, **tensor_kw)
-        self.t = torch.zeros(batch_size, g, dtype=torch.long)
+        self.t = torch.zeros(batch_size, g, dtype=torch.long, device=device)
         # eq. 2.7's teacher zeta_bar [B, G, N] (state-dependent interests only; kept in step).
         self.teacher = torch.zeros(batch_size, g, n_targets, **tensor_kw)
         self.teacher[:, torch.arange(g), self.self_index] = 1.0
