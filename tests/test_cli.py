@@ -84,7 +84,15 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             ["run", "meta-longterm", "--set", "lunar.min_log_var=-1000"],
             "lunar.min_log_var=-1000.0 is out of range; allowed: >= -87.0 and <= 88.0",
         ),
-        (["report", "/nonexistent/run"], "holds no config.yaml"),
+        (["report", "/nonexistent/run"], "/nonexistent/run does not exist"),
+        (
+            ["run", "ball", "--set", "trials=99999999999999999999999"],
+            "trials=99999999999999999999999 is out of range; allowed: >= 1 and <= 100000",
+        ),
+        (
+            ["run", "ball", "--set", "threads=2000"],
+            "threads=2000 is out of range; allowed: >= 1 and <= 1024",
+        ),
         (["run", "ball", "--set", "conditions=interests,interests"], "at most once"),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
         (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
@@ -316,3 +324,115 @@ def test_other_runtime_errors_are_not_taken_for_out_of_memory(monkeypatch):
     monkeypatch.setattr(cli, "_cmd_run", run)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["run", "ball"])
+
+
+def test_abbreviated_options_are_refused(tmp_path, capsys):
+    """`--f` is not `--force` (which replaces a previous run), nor `--pre` `--preset`."""
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    for argv in (["run", "ball", "--out", str(busy), "--f"], ["config", "ball", "--pre", "quick"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        assert "unrecognized arguments" in capsys.readouterr().err
+    assert sorted(p.name for p in busy.iterdir()) == ["keep.txt"]
+
+
+def _no_flight(monkeypatch):
+    """Replace the recorder's flight by a stub; returns the --out paths it was called with."""
+    from bumarl.dynamics import recorder
+
+    flown = []
+
+    def record_lunar(out, episodes, seed):
+        flown.append(out)
+        return []
+
+    monkeypatch.setattr(recorder, "record_lunar", record_lunar)
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
+    return flown
+
+
+def test_record_checks_out_before_anything_is_flown(tmp_path, capsys, monkeypatch):
+    flown = _no_flight(monkeypatch)
+    earlier = tmp_path / "rec.npz"
+    earlier.write_text("an earlier recording")
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "recdir").mkdir()
+    for out, message in (
+        (earlier, "exists; choose another file or pass --force to overwrite it"),
+        (tmp_path / "recdir", "is a folder"),
+        (
+            tmp_path / "afile" / "rec.npz",
+            f"cannot be written: {tmp_path / 'afile'} is not a folder",
+        ),
+    ):
+        assert main(["record", "lunar", "--out", str(out), "--episodes", "1"]) == 2
+        assert message in capsys.readouterr().err
+    assert flown == [] and earlier.read_text() == "an earlier recording"
+    assert main(["record", "lunar", "--out", str(earlier), "--episodes", "1", "--force"]) == 0
+    assert flown == [earlier]
+
+
+def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeypatch):
+    """SDL falls back to a driver that draws nowhere where DISPLAY names no X server: no
+    window, no keys, an uncontrolled flight. Refused before the first episode."""
+    from bumarl.dynamics.recorder import NoDisplayError, check_display_driver
+
+    for driver in ("offscreen", "dummy"):
+        with pytest.raises(NoDisplayError, match=f"needs a display.*{driver!r}"):
+            check_display_driver(driver)
+    for driver in ("x11", "wayland", "windows", "cocoa"):
+        check_display_driver(driver)
+    # What SDL chooses with DISPLAY set to a server that is not there.
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    out = tmp_path / "rec.npz"
+    assert main(["record", "lunar", "--out", str(out), "--episodes", "1"]) == 2
+    assert "needs a display" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_cache_that_cannot_hold_the_data_is_refused_before_generating(
+    tmp_path, capsys, monkeypatch
+):
+    from bumarl.dynamics import data
+
+    def never(n, seed):
+        raise AssertionError("generated")
+
+    monkeypatch.setitem(data._GENERATORS, "lunar", (never, data.LUNAR_N))
+    (tmp_path / "afile").write_text("x")
+    under_a_file = tmp_path / "afile" / "sub"
+    assert main(["data", "lunar", "--n", "300", "--cache", str(under_a_file)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write data file {under_a_file / 'data' / 'lunar-seed0-n300.npz'}" in err
+    assert f"{tmp_path / 'afile'} is not a folder" in err and f"--cache {under_a_file}" in err
+    folder = tmp_path / "c5" / "data" / "lunar-seed0-n300.npz"
+    folder.mkdir(parents=True)
+    for more in ([], ["--regenerate"]):
+        argv = ["data", "lunar", "--n", "300", "--cache", str(tmp_path / "c5"), *more]
+        assert main(argv) == 2
+        assert f"data file {folder} is a folder; remove it" in capsys.readouterr().err
+    monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "afile"))
+    out = tmp_path / "run"
+    argv = ["run", "meta-longterm", "--set", "n_transitions=300", "--out", str(out)]
+    assert main(argv) == 2
+    assert f"$BUMARL_CACHE={tmp_path / 'afile'}" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_what_is_not_a_run_folder_is_named(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    assert main(["report", str(tmp_path / "afile")]) == 2
+    assert f"{tmp_path / 'afile'} is not a folder" in capsys.readouterr().err
+    assert main(["run", "--resume", str(tmp_path / "nosuch")]) == 2
+    assert f"{tmp_path / 'nosuch'} does not exist" in capsys.readouterr().err
+    (tmp_path / "config.yaml").write_text("preset: quick\ntrials: 2\n")
+    assert main(["report", str(tmp_path)]) == 2
+    assert f"{tmp_path / 'config.yaml'} names no experiment" in capsys.readouterr().err
+    (tmp_path / "config.yaml").write_bytes(b"\xff\xfe\x00binary")
+    assert main(["report", str(tmp_path)]) == 2
+    assert "config.yaml is not UTF-8 text" in capsys.readouterr().err

@@ -221,3 +221,34 @@ def test_reals_within_float32_and_zero_pass():
     for value in (0.0, 3.4e38, -1.2e-38, 1e-30, 12.5):
         assert from_dict(Unbounded, {"x": value}).x == value
     assert from_dict(Outer, {"sizes": [10**30]}).sizes == (10**30,)  # integers are not reals
+
+
+def test_list_items_typed_with_spaces_are_stripped():
+    """``--set "names=a, b"`` is how one types a list: strings are stripped as numbers are."""
+
+    @dataclass(frozen=True)
+    class Names:
+        names: tuple[str, ...] = param(("a",), "names", choices=("a", "b"))
+
+    assert from_dict(Names, parse_overrides(["names= a, b "])).names == ("a", "b")
+    assert from_dict(Outer, parse_overrides(["sizes=( 3 , 4 )"])).sizes == (3, 4)
+
+
+def test_an_empty_list_of_settings_is_refused_naming_what_is_allowed():
+    from bumarl.config import check_not_empty
+
+    @dataclass(frozen=True)
+    class Grid:
+        names: tuple[str, ...] = param(("a",), "names", choices=("a", "b"))
+        sizes: tuple[int, ...] = param((1,), "sizes", low=1)
+
+        def check_relations(self, prefix: str) -> None:
+            check_not_empty(self, prefix, "names", "sizes")
+
+    with pytest.raises(ConfigError, match=r"^names is empty; allowed: one or more of 'a', 'b'$"):
+        from_dict(Grid, parse_overrides(["names="]))
+    with pytest.raises(
+        ConfigError, match=r"^sizes is empty; allowed: one or more values, each >= 1$"
+    ):
+        from_dict(Grid, {"sizes": []})
+    assert from_dict(Grid, {"names": ["b"]}).names == ("b",)

@@ -36,20 +36,27 @@ def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    # No abbreviated options (allow_abbrev=False, on every parser): `--f` must not be taken
+    # for `--force`, which replaces a previous run.
     p = argparse.ArgumentParser(
         prog="bumarl",
         description="Bottom-up multi-agent RL: reproduce the dissertation's experiments.",
+        allow_abbrev=False,
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("list", help="list the experiments and their presets")
-    sub.add_parser("version", help="print the version")
+    sub.add_parser("list", help="list the experiments and their presets", allow_abbrev=False)
+    sub.add_parser("version", help="print the version", allow_abbrev=False)
 
-    c = sub.add_parser("config", help="print an experiment's resolved config with help texts")
+    c = sub.add_parser(
+        "config", help="print an experiment's resolved config with help texts", allow_abbrev=False
+    )
     c.add_argument("experiment", help="experiment name (see `bumarl list`)")
     c.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
     _add_set_option(c, "override config fields, as for `bumarl run`")
 
-    r = sub.add_parser("run", help="run an experiment and write the results contract")
+    r = sub.add_parser(
+        "run", help="run an experiment and write the results contract", allow_abbrev=False
+    )
     r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
     r.add_argument("--preset", help="preset: quick or paper (default quick)")
     r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
@@ -68,10 +75,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    rep = sub.add_parser("report", help="rebuild summary, figures and report from a run's CSVs")
+    rep = sub.add_parser(
+        "report", help="rebuild summary, figures and report from a run's CSVs", allow_abbrev=False
+    )
     rep.add_argument("dir", type=Path, help="the run's folder (its --out)")
 
-    d = sub.add_parser("data", help="generate (or load) a chapter-3 data set into the cache")
+    d = sub.add_parser(
+        "data", help="generate (or load) a chapter-3 data set into the cache", allow_abbrev=False
+    )
     d.add_argument("name", help="lunar or tag")
     d.add_argument("--seed", type=int, default=0, help="seed of the data set (a run's data_seed)")
     d.add_argument("--n", type=int, help="number of transitions (default: the dissertation's)")
@@ -80,9 +91,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--regenerate", action="store_true", help="rebuild even if cached")
 
-    rec = sub.add_parser("record", help="fly the lunar lander with the keyboard and save the data")
+    rec = sub.add_parser(
+        "record",
+        help="fly the lunar lander with the keyboard and save the data",
+        allow_abbrev=False,
+    )
     rec.add_argument("name", choices=["lunar"])
     rec.add_argument("--out", type=Path, required=True, help="output .npz file")
+    rec.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     rec.add_argument("--episodes", type=int, default=5, help="episodes to fly (default 5)")
     rec.add_argument("--seed", type=int, default=0, help="seed of the first episode's start")
     return p
@@ -124,12 +140,19 @@ def _cmd_run(args: argparse.Namespace) -> None:
 
     if args.resume is not None:
         given = [
-            a
+            f"--{a}"
             for a in ("preset", "trials", "episodes", "seed", "out", "epochs", "data", "device")
             if getattr(args, a) is not None
         ]
-        if args.overrides or given or args.force:
-            raise RunError("--resume takes the run's own config.yaml; drop the other options")
+        if args.overrides:
+            given.append("--set")
+        if args.force:
+            given.append("--force")
+        if given:
+            raise RunError(
+                f"--resume takes the run's own config.yaml; drop the other options "
+                f"({', '.join(given)})"
+            )
         exp, _, _ = base.read_config(args.resume)
         if args.experiment is not None and args.experiment != exp.name:
             raise RunError(f"{args.resume} holds a {exp.name!r} run, not {args.experiment!r}")
@@ -192,17 +215,32 @@ def _cmd_data(args: argparse.Namespace) -> None:
 
 
 def _cmd_record(args: argparse.Namespace) -> None:
-    from bumarl.dynamics.recorder import record_lunar
+    from bumarl.analysis.tables import write_problem
+    from bumarl.dynamics.recorder import NoDisplayError, record_lunar
 
     if args.episodes < 1:
         raise RunError(f"--episodes must be >= 1, got {args.episodes}")
     if args.seed < 0:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
+    # Every episode is flown by hand: --out is checked before the window opens, so that a
+    # flight is neither lost to an unusable path nor saved over an earlier recording.
+    if args.out.is_dir():
+        raise RunError(f"--out {args.out} is a folder; name the .npz file to write")
+    if args.out.exists() and not args.force:
+        raise RunError(
+            f"--out {args.out} exists; choose another file or pass --force to overwrite it"
+        )
+    problem = write_problem(args.out.parent)
+    if problem is not None:
+        raise RunError(f"--out {args.out} cannot be written: {problem}")
     if os.environ.get("SDL_VIDEODRIVER") == "dummy" or not (
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform != "linux"
     ):
         raise RunError("bumarl record needs a display to fly the lander (no DISPLAY is set)")
-    data = record_lunar(args.out, args.episodes, args.seed)
+    try:
+        data = record_lunar(args.out, args.episodes, args.seed)
+    except NoDisplayError as e:
+        raise RunError(str(e)) from None
     print(f"saved {len(data)} transitions to {args.out}")
 
 
@@ -259,7 +297,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 130
     except OSError as e:
         # A write error (disk full, permissions): the last complete checkpoint is intact.
-        print(f"bumarl: error writing results: {e}{_checkpoint_hint(args)}", file=sys.stderr)
+        what = {"data": "the data cache", "record": "the recording"}.get(args.command, "results")
+        print(f"bumarl: error writing {what}: {e}{_checkpoint_hint(args)}", file=sys.stderr)
         return 1
     except (MemoryError, RuntimeError) as e:
         cause = _out_of_memory(e)

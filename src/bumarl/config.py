@@ -44,6 +44,16 @@ magnitude (float32's largest and smallest normal numbers), or it overflows to in
 0 (or loses its precision) once it meets a tensor."""
 
 
+MAX_TRIALS = 100_000
+"""The upper bound of every experiment's ``trials``, far above any study (the dissertation's
+largest is 50): an absurd value is refused with its range before anything is written, instead
+of overflowing or growing into the machine's memory (a value within it may still need more
+memory than the machine has: the run then stops with an out-of-memory error)."""
+MAX_THREADS = 1024
+"""The upper bound of every experiment's ``threads`` (torch CPU threads): each costs a stack,
+and beyond the machine's cores they only compete."""
+
+
 def param(
     default: Any,
     help: str,
@@ -127,7 +137,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if origin is tuple:
         args = typing.get_args(tp)
         if isinstance(value, str):
-            value = [v for v in value.strip("()[] ").split(",") if v.strip()]
+            # "a, b" is what one types: strings are stripped as numbers are by int()/float().
+            value = [v.strip() for v in value.strip("()[] ").split(",") if v.strip()]
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         elem = args[0] if args else Any
@@ -222,6 +233,21 @@ def check_unique(cfg: Any, prefix: str, *names: str) -> None:
         if repeated:
             shown = ", ".join(repr(v) for v in repeated)
             raise ConfigError(f"{prefix}{name} repeats {shown}; list each value once")
+
+
+def check_not_empty(cfg: Any, prefix: str, *names: str) -> None:
+    """Raise :class:`ConfigError` if a tuple field among ``names`` is empty: a list of settings
+    (conditions, methods, grid values) that names none would run nothing (``--set methods=``
+    gives an empty tuple)."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    for name in names:
+        if not getattr(cfg, name):
+            meta = fields[name].metadata
+            if meta.get("choices") is not None:
+                allowed = "one or more of " + ", ".join(repr(c) for c in meta["choices"])
+            else:
+                allowed = "one or more values, each " + _allowed(meta)
+            raise ConfigError(f"{prefix}{name} is empty; allowed: {allowed}")
 
 
 def from_dict(

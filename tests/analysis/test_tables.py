@@ -78,6 +78,27 @@ def test_read_rejects_ragged_files(tmp_path: Path) -> None:
         read_csv(path)
 
 
+def test_read_with_the_label_columns_known_names_a_bad_cell(tmp_path: Path) -> None:
+    path = tmp_path / "t.csv"
+    labels = {"condition": ("interests", "no-interests")}
+    path.write_text("condition,episode\ninterests,0\nno-interests,x\n")
+    with pytest.raises(ValueError, match=r"t\.csv line 3, column 'episode': 'x' is not a number$"):
+        read_csv(path, labels)
+    assert read_csv(path)["episode"].tolist() == ["0", "x"]  # unchecked: as its cells say
+    path.write_text("condition,episode\nbogus,0\n")
+    with pytest.raises(ValueError, match=r"line 2, column 'condition': 'bogus' is not allowed"):
+        read_csv(path, labels)
+    table = read_csv(path, {"condition": None})  # any label
+    assert table["condition"].tolist() == ["bogus"] and table["episode"].tolist() == [0.0]
+
+
+def test_read_of_a_binary_file_says_so_in_a_line(tmp_path: Path) -> None:
+    path = tmp_path / "t.csv"
+    path.write_bytes(bytes(range(128, 256)) * 20)
+    with pytest.raises(ValueError, match=r"t\.csv is not \S+ text \(a binary or damaged file\)$"):
+        read_csv(path)
+
+
 def test_appender_writes_header_once_and_resumes(tmp_path: Path) -> None:
     path = tmp_path / "sub" / "episodes.csv"
     with CsvAppender(path, ["trial", "episode", "return"]) as out:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ from bumarl.dynamics.meta import longterm_objective, weighted_objective
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import EpochLog, ModelTrainer
 from bumarl.experiments import checkpoint, meta
-from bumarl.experiments.base import get_experiment, resolve_config
+from bumarl.experiments.base import RunError, get_experiment, resolve_config
 from bumarl.experiments.meta import (
     EPOCH_COLUMNS,
     MO_METHODS,
@@ -215,6 +217,73 @@ def test_cli_errors_name_the_field(capsys: pytest.CaptureFixture[str], tmp_path:
         out = tmp_path / "b"
         assert main(["run", "meta-weighted", "--set", "device=cuda", "--out", str(out)]) == 2
         assert "device='cuda'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("name", "setting", "message"),
+    [
+        ("meta-weighted", "methods=", "methods is empty; allowed: one or more of 'IDMO+MO'"),
+        ("meta-weighted", "w_wm=", "w_wm is empty; allowed: one or more values, each >= 0.0"),
+        ("meta-longterm", "methods=", "methods is empty; allowed: one or more of 'SPMO+MO'"),
+        ("meta-longterm", "horizons=", "horizons is empty; allowed: one or more values, each >= 1"),
+        (
+            "meta-longterm",
+            "threads=1025",
+            "threads=1025 is out of range; allowed: >= 1 and <= 1024",
+        ),
+    ],
+)
+def test_a_config_that_would_run_nothing_or_too_much_is_refused(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, name: str, setting: str, message: str
+) -> None:
+    out = tmp_path / "run"
+    argv = ["run", name, "--set", "n_transitions=1500", setting, "--out", str(out)]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_huge_trials_is_refused_with_its_range_not_blamed_on_the_data(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    argv = ["run", "meta-weighted", "--trials", "99999999999999999999999", "--out", str(out)]
+    assert main([*argv, "--set", "n_transitions=1500"]) == 2
+    err = capsys.readouterr().err
+    assert "trials=99999999999999999999999 is out of range; allowed: >= 1 and <= 100000" in err
+    assert "split" not in err and not out.exists()
+
+
+def test_the_check_blames_a_split_only_for_its_own_problems(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A split too short for a horizon is the data's problem; any other error of the
+    meta-objective is not, and is not reported as one."""
+    exp = get_experiment("meta-longterm")
+    cfg = resolve_config(exp, "quick", overrides=["n_transitions=1500", "horizons=1000"])
+    with pytest.raises(RunError, match=r"validation split .*no window of H=1000 fits"):
+        exp.check(cfg)
+
+    def broken(self: Any, cfg: Any, part: Any, device: Any) -> None:
+        raise ValueError("not the data's fault")
+
+    monkeypatch.setattr(type(exp), "objective", broken)
+    cfg = resolve_config(exp, "quick", overrides=["n_transitions=1500"])
+    with pytest.raises(ValueError, match="not the data's fault") as error:
+        exp.check(cfg)
+    assert not isinstance(error.value, RunError)
+
+
+def test_alpha_curves_of_methods_without_alpha_draw_without_a_warning(tmp_path: Path) -> None:
+    """Mean and Worst have no alpha: their panels are empty, with no legend to warn about."""
+    from bumarl.analysis import figures_meta
+
+    rows = [[m, "H=1", 0, e, math.nan, math.nan, 1, 2, 3, 0] for m in ("Mean",) for e in (0, 1)]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows)
+    with warnings.catch_warnings():  # here, not in a mark: also under pytest -p no:warnings
+        warnings.simplefilter("error")
+        figures_meta.alpha_curves(epochs, tmp_path / "alpha.png", panel="setting")
+    assert (tmp_path / "alpha.png").is_file()
 
 
 def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
@@ -436,7 +505,7 @@ def test_a_partial_tag_run_takes_each_agent_at_its_own_epochs(tmp_path: Path) ->
     assert "its last 2 epochs, 1-2" in lagging.statement and lagging.holds
     assert claims["mean_loss_rises_with_w_wm[IDMO+MO, a1]"].holds  # p = 1/120
     missing = claims["alpha_rises_with_w_wm[SPMO+MO, a1]"]
-    assert "not evaluated: the run has no SPMO+MO for agent a1" in missing.statement
+    assert "not evaluated: the run has not reached SPMO+MO for agent a1 yet" in missing.statement
 
 
 def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:

@@ -101,9 +101,10 @@ def test_resume_errors(reference, tmp_path, capsys):
     assert main(["run", "--resume", str(tmp_path)]) == 2
     assert "holds no config.yaml" in capsys.readouterr().err
     assert main(["run", "--resume", str(reference), "--trials", "3"]) == 2
-    assert "drop the other options" in capsys.readouterr().err
-    assert main(["run", "--resume", str(reference), "--preset", "paper"]) == 2
-    assert "drop the other options" in capsys.readouterr().err
+    assert "drop the other options (--trials)" in capsys.readouterr().err
+    argv = ["run", "--resume", str(reference), "--preset", "paper", "--set", "seed=1", "--force"]
+    assert main(argv) == 2
+    assert "drop the other options (--preset, --set, --force)" in capsys.readouterr().err
 
 
 def test_a_stopped_run_can_be_reported_and_still_resumed(reference, tmp_path, capsys):
@@ -325,3 +326,88 @@ def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, cap
     with checkpoint.exclusive(out):
         assert (out / ".lock").read_text() == str(os.getpid())
     assert not (out / ".lock").exists()
+
+
+def _files(out: Path) -> dict[Path, bytes]:
+    return {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "not-a-checkpoint"])
+def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
+    tmp_path, monkeypatch, capsys, damage
+):
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    path = out / "checkpoint.pt"
+    if damage == "not-a-checkpoint":
+        torch.save([1, 2, 3], path)
+    else:
+        path.write_bytes(path.read_bytes()[:1000] if damage == "truncated" else b"")
+    before = _files(out)
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} is unreadable (" in err and "restore it from a copy" in err
+    assert "--force" in err and err.count("\n") == 1  # one line, no traceback
+    assert _files(out) == before
+
+
+def test_a_damaged_elapsed_time_is_named_by_report_and_resume(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    assert main(["report", str(out)]) == 0
+    (out / ".elapsed_s").write_text("abc\n")
+    before = _files(out)
+    for argv in (["report", str(out)], ["run", "--resume", str(out), "--no-progress"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"{out / '.elapsed_s'} is damaged: it holds 'abc'" in err and "delete it" in err
+        assert _files(out) == before
+    (out / ".elapsed_s").unlink()  # the way out the message gives
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("cell", "episodes.csv line 3, column 'episode': 'x' is not a number"),
+        (
+            "condition",
+            "episodes.csv line 3, column 'condition': 'bogus' is not allowed; allowed: "
+            "'interests', 'no-interests'",
+        ),
+        ("binary", "episodes.csv is not "),
+    ],
+)
+def test_a_damaged_csv_is_named_and_the_old_report_kept(
+    reference, tmp_path, capsys, damage, message
+):
+    out = tmp_path / "run"
+    _copy_run(reference, out)
+    assert main(["report", str(out)]) == 0
+    path = out / "episodes.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    cells = lines[2].split(",")
+    if damage == "cell":
+        cells[2] = "x"
+    elif damage == "condition":
+        cells[0] = "bogus"
+    lines[2] = ",".join(cells)
+    path.write_text("".join(lines))
+    if damage == "binary":
+        path.write_bytes(random.Random(0).randbytes(3000))
+    before = _files(out)
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and len(err) < 400, err
+    assert _files(out) == before
+
+
+def test_the_lock_file_is_not_executable(tmp_path):
+    from bumarl.experiments import checkpoint
+
+    umask = os.umask(0o022)
+    try:
+        with checkpoint.exclusive(tmp_path):
+            assert (tmp_path / ".lock").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(umask)

@@ -238,7 +238,8 @@ def alpha_curves(epochs: Table, out_png: str | os.PathLike[str], panel: str = "s
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.set_title(_agent_title(agent, title))
             ax.grid(alpha=0.3)
-            ax.legend(loc="best", fontsize="x-small", ncol=2 if len(curves) > 6 else 1)
+            if curves:  # a panel without alpha curves (only Mean, Worst) has nothing to name
+                ax.legend(loc="best", fontsize="x-small", ncol=2 if len(curves) > 6 else 1)
         for ax in row[len(panels) :]:
             ax.set_axis_off()
         row[0].set_ylabel("E[alpha]")

@@ -20,7 +20,7 @@ import math
 import numbers
 import os
 import secrets
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import TracebackType
@@ -60,6 +60,21 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def write_problem(folder: str | os.PathLike[str]) -> str | None:
+    """Why files could not be written into ``folder`` (None: they can, as far as a check
+    beforehand can tell): the nearest part of it that exists, where :func:`atomic_open` would
+    create the rest, must be a folder that this process may write into. For a check before a
+    long task, whose result would otherwise be lost when it is written."""
+    nearest = Path(folder)
+    while not nearest.exists() and nearest != nearest.parent:
+        nearest = nearest.parent
+    if not nearest.is_dir():
+        return f"{nearest} is not a folder"
+    if not os.access(nearest, os.W_OK | os.X_OK):
+        return f"{nearest} is not writable"
+    return None
 
 
 def format_cell(x: object) -> str:
@@ -110,28 +125,73 @@ def _column(cells: list[str]) -> np.ndarray:
         return np.array(cells, dtype=str)
 
 
-def read_csv(path: str | os.PathLike[str]) -> Table:
+def read_csv(
+    path: str | os.PathLike[str], text: Mapping[str, Sequence[str] | None] | None = None
+) -> Table:
     """Read a CSV with a header row into columns (see :data:`Table`).
 
     Integer columns such as ``trial`` or ``agent`` come back as floats too (NaN must fit);
-    cast them with ``astype(int)`` where needed.
+    cast them with ``astype(int)`` where needed. ``text``, where the caller knows its table,
+    names the label columns, each with its allowed values (None: any string); every other
+    column must then hold numbers or empty cells. Without it, each column's kind follows its
+    cells. Raises ValueError naming the file (and the line and column of a bad cell) for a
+    file that is not text, a row of the wrong width, or a cell ``text`` does not allow.
     """
+    lines: list[int] = []  # each row's line, for the errors
     with open(path, newline="") as f:
         reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"{path}: empty file, no header")
-        if len(set(header)) != len(header):
-            raise ValueError(f"{path}: duplicate column names in {header}")
-        cells: list[list[str]] = [[] for _ in header]
-        for row in reader:
-            if len(row) != len(header):
-                raise ValueError(
-                    f"{path} line {reader.line_num}: {len(row)} cells, header has {len(header)}"
-                )
-            for column, cell in zip(cells, row, strict=True):
-                column.append(cell)
-    return {name: _column(column) for name, column in zip(header, cells, strict=True)}
+        try:
+            header = next(reader, None)
+            if header is None:
+                raise ValueError(f"{path}: empty file, no header")
+            if len(set(header)) != len(header):
+                raise ValueError(f"{path}: duplicate column names in {header}")
+            cells: list[list[str]] = [[] for _ in header]
+            for row in reader:
+                if len(row) != len(header):
+                    raise ValueError(
+                        f"{path} line {reader.line_num}: {len(row)} cells, header has {len(header)}"
+                    )
+                lines.append(reader.line_num)
+                for column, cell in zip(cells, row, strict=True):
+                    column.append(cell)
+        except UnicodeDecodeError:
+            # Said in a line: the error's own text quotes the undecodable bytes.
+            raise ValueError(
+                f"{path} is not {f.encoding} text (a binary or damaged file)"
+            ) from None
+        except csv.Error as e:  # e.g. a NUL byte
+            raise ValueError(f"{path} line {reader.line_num}: {e}") from None
+    if text is None:
+        return {name: _column(column) for name, column in zip(header, cells, strict=True)}
+    table: Table = {}
+    for name, column in zip(header, cells, strict=True):
+        if name in text:
+            allowed = text[name]
+            table[name] = np.array(column, dtype=str)
+            if allowed is None:
+                continue
+            bad = next((i for i, c in enumerate(column) if c not in allowed), None)
+            what = "is not allowed; allowed: " + ", ".join(map(repr, allowed))
+        else:
+            table[name] = _column(column)
+            if table[name].dtype.kind == "f":  # every cell a number (or empty)
+                continue
+            bad = next(i for i, c in enumerate(column) if c != "" and not _is_number(c))
+            what = "is not a number"
+        if bad is not None:
+            raise ValueError(
+                f"{path} line {lines[bad]}, column {name!r}: {column[bad][:40]!r} {what}"
+            )
+    return table
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
 
 
 class CsvAppender:

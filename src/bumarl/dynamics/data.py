@@ -34,7 +34,7 @@ from gymnasium.envs.box2d.lunar_lander import heuristic
 from mpe2 import simple_tag_v3
 from torch import Tensor
 
-from bumarl.analysis.tables import atomic_open
+from bumarl.analysis.tables import atomic_open, write_problem
 
 LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
@@ -517,15 +517,46 @@ def dataset(
 
     Generated once and cached as ``{cache}/data/{name}-seed{seed}-n{n}.npz`` (``cache``
     defaults to :func:`cache_dir`, ``n`` to the dissertation's size); ``regenerate`` rebuilds
-    the file.
+    the file. Raises :class:`DataFileError` for a cached file that is broken and
+    :class:`CacheError` for a cache that cannot hold the file, before generating anything.
     """
     generate, n = _generator(name, n_transitions)
     path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
+    if path.is_dir():  # neither loaded nor rebuilt: it is no file of ours
+        raise CacheError(
+            f"data file {path} is a folder; remove it or choose another cache folder "
+            f"({_cache_source(cache)})"
+        )
     if path.exists() and not regenerate:
         return load_cached(name, path, n)
+    _check_writable(path, cache)  # before the minutes that generating may take
     data = generate(n, seed)
     save(path, data, GENERATOR_VERSIONS[name])
     return data
+
+
+class CacheError(DataFileError):
+    """The cache cannot hold a data file: a file where a folder of its path should be, a
+    folder where the file should be, or a folder that cannot be written."""
+
+
+def _cache_source(cache: Path | None) -> str:
+    """Where the cache folder was chosen, for an error that asks for another one."""
+    if cache is not None:
+        return f"--cache {cache}"
+    if os.environ.get("BUMARL_CACHE"):
+        return f"$BUMARL_CACHE={os.environ['BUMARL_CACHE']}"
+    return f"the default {cache_dir()}; set $BUMARL_CACHE to choose another"
+
+
+def _check_writable(path: Path, cache: Path | None) -> None:
+    """Raise :class:`CacheError` if ``path`` cannot be written (:func:`write_problem`)."""
+    problem = write_problem(path.parent)
+    if problem is not None:
+        raise CacheError(
+            f"cannot write data file {path}: {problem}; choose another cache folder "
+            f"({_cache_source(cache)})"
+        )
 
 
 def check_cached(

@@ -33,13 +33,49 @@ def keys_to_action(up: bool, left: bool, right: bool) -> np.ndarray:
     return np.array([1.0 if up else -1.0, float(right) - float(left)], dtype=np.float32)
 
 
+HEADLESS_DRIVERS = ("offscreen", "dummy")
+"""SDL video drivers that draw nowhere: SDL falls back to them when it finds no display, and
+then no window opens and no key can be pressed, while the lander falls on its own."""
+
+
+class NoDisplayError(RuntimeError):
+    """There is no display on which a person could fly the lander."""
+
+
+def check_display_driver(driver: str) -> None:
+    """Raise :class:`NoDisplayError` if ``driver`` (``pygame.display.get_driver()``) shows
+    no window."""
+    if driver in HEADLESS_DRIVERS:
+        raise NoDisplayError(
+            f"bumarl record needs a display to fly the lander: SDL found none and chose its "
+            f"{driver!r} video driver, which shows no window (is DISPLAY that of a running X "
+            "server?)"
+        )
+
+
+def open_display() -> None:
+    """Start pygame's display, raising :class:`NoDisplayError` (display closed again) where it
+    has none to show a window on: before anything is flown, not after a flight nobody saw."""
+    try:
+        pygame.display.init()
+    except pygame.error as e:
+        raise NoDisplayError(f"bumarl record needs a display to fly the lander: {e}") from None
+    try:
+        check_display_driver(pygame.display.get_driver())
+    except NoDisplayError:
+        pygame.display.quit()
+        raise
+
+
 def record_lunar(out_path: Path, episodes: int, seed: int) -> Transitions:
     """Fly ``episodes`` episodes with the keyboard and save them to ``out_path``.
 
     The environment is seeded with ``seed`` on its first reset. Stopping early keeps what
     was flown so far, the unfinished episode included (its rows are valid transitions).
-    Returns the recorded transitions.
+    Returns the recorded transitions. Raises :class:`NoDisplayError` first if there is no
+    display (:func:`open_display`).
     """
+    open_display()
     env = gym.make("LunarLanderContinuous-v3", render_mode="human")
     recorded: list[Episode] = []
     stop = False

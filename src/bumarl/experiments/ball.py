@@ -31,7 +31,15 @@ from bumarl.analysis.stats import Claim, paired_ttest
 from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
 from bumarl.checks import all_finite
 from bumarl.comm.exchange import CommConfig, RewardExchange
-from bumarl.config import FLOAT32_MAX, FLOAT32_TINY, ConfigError, param, validate
+from bumarl.config import (
+    FLOAT32_MAX,
+    FLOAT32_TINY,
+    MAX_THREADS,
+    MAX_TRIALS,
+    ConfigError,
+    param,
+    validate,
+)
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
@@ -50,6 +58,9 @@ EPISODE_COLUMNS = [
     "dropped_steps",
 ]
 INTEREST_COLUMNS = ["condition", "trial", "episode", "observer", "target", "zeta"]
+TEXT_COLUMNS = {"condition": CONDITIONS}
+"""The label column of both CSVs, with its values; every other column holds numbers (what
+``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
 LEFT, RIGHT = (0, 1), (2, 3)
 # Observation [own_x, own_y, ball_x, ball_y, ball_vx, ball_vy] scaled to about [-1, 1].
 OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
@@ -59,7 +70,9 @@ OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
 class BallExperimentConfig:
     """``bumarl run ball``: conditions x trials x episodes of the 2 v 2 ball game."""
 
-    trials: int = param(50, "independent trials per condition (advanced as one batch)", low=1)
+    trials: int = param(
+        50, "independent trials per condition (advanced as one batch)", low=1, high=MAX_TRIALS
+    )
     episodes: int = param(500, "episodes per trial", low=1)
     seed: int = param(0, "seed of everything random in the run", low=0)
     conditions: tuple[str, ...] = param(CONDITIONS, "conditions to run", choices=CONDITIONS)
@@ -70,7 +83,12 @@ class BallExperimentConfig:
     shaper: ShaperConfig = param(ShaperConfig(), "reward shaping (SPEC §1)")
     learner: ActorCriticConfig = param(ActorCriticConfig(), "actor-critic (SPEC §3)")
     comm: CommConfig = param(CommConfig(), "reward communication")
-    threads: int = param(2, "torch CPU threads (results are reproducible for a fixed value)", low=1)
+    threads: int = param(
+        2,
+        "torch CPU threads (results are reproducible for a fixed value)",
+        low=1,
+        high=MAX_THREADS,
+    )
     compile: bool = param(
         False,
         "fuse each step's elementwise work with torch.compile (needs a C++ compiler; about "
@@ -563,12 +581,13 @@ class BallExperiment:
             run_trials(cfg, out, bar, start=start, on_checkpoint=save, stop=stop)
 
     def claims(self, cfg: BallExperimentConfig, out: Path) -> list[Claim]:
-        return ball_claims(cfg, read_csv(out / "episodes.csv"), read_csv(out / "interests.csv"))
+        episodes = read_csv(out / "episodes.csv", TEXT_COLUMNS)
+        return ball_claims(cfg, episodes, read_csv(out / "interests.csv", TEXT_COLUMNS))
 
     def figures(self, cfg: BallExperimentConfig, out: Path) -> list[Path]:
         fig_dir = out / "figures"
-        episodes = read_csv(out / "episodes.csv")
-        interests = read_csv(out / "interests.csv")
+        episodes = read_csv(out / "episodes.csv", TEXT_COLUMNS)
+        interests = read_csv(out / "interests.csv", TEXT_COLUMNS)
         init = cfg.learner.init_scale * cfg.env.max_speed
         return [
             figs.learning_curves(episodes, fig_dir / "learning_curves.png"),

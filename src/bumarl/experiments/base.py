@@ -30,7 +30,7 @@ from typing import Any, Protocol
 
 from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
-from bumarl.analysis.tables import atomic_open
+from bumarl.analysis.tables import atomic_open, write_problem
 from bumarl.config import (
     ConfigError,
     dump_yaml,
@@ -168,14 +168,11 @@ def _check_out(out: Path, force: bool) -> None:
                 f"--force refuses to clear {out}: it does not hold a bumarl run (no config.yaml "
                 "naming a bumarl experiment)"
             )
-    # The nearest folder that exists must let us create (or write into) ``out``.
-    parent = out
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise RunError(f"--out {out} cannot be created: {parent} is not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise RunError(f"--out {out} cannot be written: {parent} is not writable")
+    problem = write_problem(out)
+    if problem is not None:
+        raise RunError(
+            f"--out {out} cannot be {'written' if out.is_dir() else 'created'}: {problem}"
+        )
 
 
 def _holds_a_run(out: Path) -> bool:
@@ -217,10 +214,22 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
     them (``resume``).
     """
     path = out / "config.yaml"
+    if not out.exists():
+        raise RunError(f"{out} does not exist")
+    if not out.is_dir():
+        raise RunError(f"{out} is not a folder (a run folder holds config.yaml and the CSVs)")
     if not path.is_file():
         raise RunError(f"{out} holds no config.yaml: it is not a bumarl run folder")
-    data = load_yaml(path.read_text())
-    exp = get_experiment(str(data.pop("experiment", "")))
+    try:
+        data = load_yaml(path.read_text())
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not UTF-8 text: it is not a bumarl run's config") from None
+    if "experiment" not in data:
+        raise RunError(
+            f"{path} names no experiment (no 'experiment:' key): it is not a bumarl run's "
+            f"config; allowed experiments: {', '.join(sorted(registry()))}"
+        )
+    exp = get_experiment(str(data.pop("experiment")))
     preset = str(data.pop("preset", ""))
     # Keys and types are checked as for a new run in either case.
     cfg = from_dict(exp.config_class, data, check_values=False)
@@ -302,9 +311,10 @@ def resume(out: Path, *, progress: bool = True) -> Path:
         _restore_interrupted_report(out)
         try:
             checkpoint.verify(out, getattr(exp, "check_resume", None))
+            before = checkpoint.read_elapsed(out) or 0.0
         except checkpoint.CheckpointError as e:
             raise RunError(str(e)) from None
-        return _execute(exp, preset, cfg, out, progress, resume=True)
+        return _execute(exp, preset, cfg, out, progress, resume=True, before=before)
 
 
 def _check_machine(exp: Experiment, cfg: Any) -> None:
@@ -317,10 +327,17 @@ def _check_machine(exp: Experiment, cfg: Any) -> None:
 
 
 def _execute(
-    exp: Experiment, preset: str, cfg: Any, out: Path, progress: bool, resume: bool
+    exp: Experiment,
+    preset: str,
+    cfg: Any,
+    out: Path,
+    progress: bool,
+    resume: bool,
+    before: float = 0.0,
 ) -> Path:
+    """Run (``resume``: continue) ``exp`` in ``out``, which has taken ``before`` seconds in
+    earlier sessions, then write its report and remove what marks it unfinished."""
     elapsed_file = out / checkpoint.ELAPSED
-    before = float(elapsed_file.read_text()) if resume and elapsed_file.is_file() else 0.0
     # Wall time accumulates over interrupted and resumed sessions: every checkpoint records it
     # (a session killed by SIGKILL counts up to its last checkpoint), and so does every stop.
     # A resume has verified that config.yaml is the one its checkpoint recorded.
@@ -350,8 +367,12 @@ def report(out: Path) -> Path:
     wall_s = float("nan")
     if _is_incomplete(out):
         preset = f"{preset} (partial)"
-        if (out / checkpoint.ELAPSED).is_file():  # the run's time so far
-            wall_s = float((out / checkpoint.ELAPSED).read_text())
+        try:
+            so_far = checkpoint.read_elapsed(out)  # the run's time so far
+        except checkpoint.CheckpointError as e:
+            raise RunError(str(e)) from None
+        if so_far is not None:
+            wall_s = so_far
     elif (out / "summary.json").is_file():
         try:
             wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
@@ -367,7 +388,15 @@ def report(out: Path) -> Path:
     except FileNotFoundError as e:
         raise RunError(f"{out}: cannot rebuild the report: {e.filename} is missing") from None
     except (KeyError, ValueError) as e:
-        raise RunError(f"{out}: cannot rebuild the report from its CSVs: {e!r}") from None
+        # read_csv's errors name the file, line and column; a KeyError is a missing name.
+        why = _first_line(str(e) if isinstance(e, ValueError) else repr(e))
+        raise RunError(f"{out}: cannot rebuild the report from its CSVs: {why}") from None
+
+
+def _first_line(text: str, limit: int = 300) -> str:
+    """``text``'s first line, cut to ``limit`` characters: one line on the terminal."""
+    line = text.splitlines()[0] if text else ""
+    return line if len(line) <= limit else line[: limit - 4] + " ..."
 
 
 def _data_rows(path: Path) -> int:

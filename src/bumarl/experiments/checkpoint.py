@@ -72,7 +72,29 @@ def write_elapsed(out: Path, seconds: float) -> None:
 
 
 class CheckpointError(ValueError):
-    """A checkpoint does not match the files beside it."""
+    """A checkpoint is unreadable or does not match the files beside it."""
+
+
+def read_elapsed(out: Path) -> float | None:
+    """The run's wall time so far, as :func:`write_elapsed` recorded it (None: not recorded).
+
+    Raises :class:`CheckpointError`, naming the file, when it does not hold a number of seconds
+    (a damaged file would otherwise fail every resume and report alike)."""
+    path = out / ELAPSED
+    if not path.is_file():
+        return None
+    text = path.read_bytes().decode("utf-8", "replace").strip()
+    try:
+        seconds = float(text)
+    except ValueError:
+        seconds = math.nan
+    if not (math.isfinite(seconds) and seconds >= 0):
+        shown = repr(text[:40]) + (" ..." if len(text) > 40 else "")
+        raise CheckpointError(
+            f"{path} is damaged: it holds {shown}, not the run's time so far in seconds; "
+            "delete it (the time of the run's earlier sessions is then not counted)"
+        )
+    return seconds
 
 
 class StopRequested(Exception):
@@ -123,14 +145,39 @@ def _check_matches(out: Path, saved: dict[str, Any]) -> None:
             )
 
 
+def _read(path: Path) -> dict[str, Any]:
+    """The checkpoint file's contents; CheckpointError, naming the file and what can be done,
+    if it cannot be read (truncated, emptied, overwritten)."""
+    try:
+        saved = torch.load(path, weights_only=False)
+    except MemoryError:
+        raise
+    except Exception as e:  # a damaged pickle or zip fails in whatever way its bytes lead to
+        # One line: the first sentence of torch's (or pickle's) own words.
+        first = (str(e).splitlines() or [""])[0].split(". ")[0][:120]
+        why = "an empty file" if path.stat().st_size == 0 else f"{type(e).__name__}: {first}"
+        raise _unreadable(path, why) from None
+    if not (isinstance(saved, dict) and {"state", "csv_sizes"} <= saved.keys()):
+        raise _unreadable(path, "not a bumarl checkpoint")
+    return saved
+
+
+def _unreadable(path: Path, why: str) -> CheckpointError:
+    return CheckpointError(
+        f"{path} is unreadable ({why}); restore it from a copy to resume the run, or start the "
+        f"run again into {path.parent} with --force"
+    )
+
+
 def verify(out: Path, check_state: Callable[[dict[str, Any]], None] | None = None) -> None:
-    """Raise CheckpointError unless ``config.yaml`` is the one the checkpoint in ``out`` was
-    written under and every CSV holds at least what it recorded (changes nothing; no checkpoint
-    passes). ``check_state``, given the saved state, raises CheckpointError for a state that
-    the experiment cannot continue (one written by an earlier version of it)."""
+    """Raise CheckpointError if the checkpoint in ``out`` cannot be read, or unless
+    ``config.yaml`` is the one it was written under and every CSV holds at least what it
+    recorded (changes nothing; no checkpoint passes). ``check_state``, given the saved state,
+    raises CheckpointError for a state that the experiment cannot continue (one written by an
+    earlier version of it)."""
     path = out / CHECKPOINT
     if path.is_file():
-        saved = torch.load(path, weights_only=False)
+        saved = _read(path)
         _check_matches(out, saved)
         if check_state is not None:
             check_state(saved["state"])
@@ -144,7 +191,7 @@ def load(out: Path) -> dict[str, Any] | None:
     path = out / CHECKPOINT
     if not path.is_file():
         return None
-    saved = torch.load(path, weights_only=False)
+    saved = _read(path)
     _check_matches(out, saved)  # every CSV before any is cut
     for name, size in saved["csv_sizes"].items():
         if (out / name).exists():
@@ -216,7 +263,8 @@ def exclusive(out: Path) -> Iterator[None]:
 def _take(path: Path) -> bool:
     """Create the lock file with this process's id; False if it exists."""
     try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        # Not executable: os.open's default mode is 0o777.
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
     except FileExistsError:
         return False
     with os.fdopen(fd, "w") as f:

@@ -89,7 +89,15 @@ from bumarl.analysis.stats import (
     welch_ttest,
 )
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
-from bumarl.config import ConfigError, check_unique, param, validate
+from bumarl.config import (
+    MAX_THREADS,
+    MAX_TRIALS,
+    ConfigError,
+    check_not_empty,
+    check_unique,
+    param,
+    validate,
+)
 from bumarl.dynamics.data import (
     MIN_EPISODES,
     DataFileError,
@@ -147,6 +155,9 @@ SCORE_COLUMNS = [
     "test_nll_mean",
     "test_nll_max",
 ]
+TEXT_COLUMNS: dict[str, tuple[str, ...] | None] = {"method": tuple(METHODS), "setting": None}
+"""The label columns of both CSVs (a setting's label is free-form); every other column holds
+numbers (what ``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
 W_WM_PAPER = tuple(round(0.05 * k, 2) for k in range(21))
 """w_wm = 0, 0.05, ..., 1 (§3.5.2)."""
 
@@ -155,7 +166,9 @@ W_WM_PAPER = tuple(round(0.05 * k, 2) for k in range(21))
 class MetaExperimentConfig:
     """What both chapter-3 experiments share (§3.5.1; Tables 3.3 and 3.4)."""
 
-    trials: int = param(10, "independent trials per method and setting (§3.5.1: 10)", low=1)
+    trials: int = param(
+        10, "independent trials per method and setting (§3.5.1: 10)", low=1, high=MAX_TRIALS
+    )
     epochs: int = param(200, "training epochs per trial (§3.5.1: 200)", low=1)
     seed: int = param(0, "seed of the models' initialisation, minibatch order and alphas", low=0)
     data: str = param(
@@ -186,6 +199,7 @@ class MetaExperimentConfig:
         "torch CPU threads (measured on 2 cores: a second thread gains ~20 % when the machine "
         "is idle and costs up to 20x when another process holds a core)",
         low=1,
+        high=MAX_THREADS,
     )
     lunar: TrainerConfig = param(
         TrainerConfig(),
@@ -220,6 +234,7 @@ class MetaWeightedConfig(MetaExperimentConfig):
 
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
+        check_not_empty(self, prefix, "methods", "w_wm")
         check_unique(self, prefix, "methods", "w_wm")
 
 
@@ -232,6 +247,7 @@ class MetaLongtermConfig(MetaExperimentConfig):
 
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
+        check_not_empty(self, prefix, "methods", "horizons")
         check_unique(self, prefix, "methods", "horizons")
 
 
@@ -255,12 +271,16 @@ def load_agents(cfg: MetaExperimentConfig) -> dict[str, Split]:
     return {name: split_by_episode(t, cfg.data_seed) for name, t in data.items()}
 
 
+class SplitError(ValueError):
+    """A data split on which the meta-objective is not defined (no window of a horizon fits)."""
+
+
 def _windows(part: Transitions, horizon: int, device: torch.device) -> tuple[Tensor, Tensor]:
     obs, act = windows(part, horizon)
     if len(obs) == 0:
         _, lengths = np.unique(part.episode, return_counts=True)
         longest = int(lengths.max()) if lengths.size else 0
-        raise ValueError(
+        raise SplitError(
             f"no window of H={horizon} fits in its {lengths.size} episode(s) (the longest has "
             f"{longest} transitions): lower the horizons or raise n_transitions"
         )
@@ -417,6 +437,15 @@ def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) ->
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
 
 
+def _missing_reason(cfg: MetaExperimentConfig, method: str, of: str) -> str:
+    """Why a claim on ``method`` (``of``: for which agent) is not evaluated: the run's methods
+    leave it out, or a partial run has not reached it yet."""
+    methods: tuple[str, ...] = getattr(cfg, "methods", ())
+    if method in methods:
+        return f"the run has not reached {method}{of} yet"
+    return f"the run has no {method}{of}"
+
+
 def _epochs_phrase(first: int, last: int) -> str:
     """The final epochs a claim averages, as its statement names them."""
     n = last - first + 1
@@ -438,8 +467,9 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
         of = f" for agent {agent}" if agent else ""
         for method in [m for m in MO_METHODS if m not in present]:
             key = f"[{method}{', ' + agent if agent else ''}]"
+            reason = _missing_reason(cfg, method, of)
             claims += [
-                _weighted_not_evaluated(name, key, f"{method}{at}", f"the run has no {method}{of}")
+                _weighted_not_evaluated(name, key, f"{method}{at}", reason)
                 for name in _WEIGHTED_CLAIMS
             ]
         for method in [m for m in present if m in MO_METHODS]:
@@ -526,7 +556,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
         if "SPMO+MO" not in present:
-            reason = f"the run has no SPMO+MO{of}"
+            reason = _missing_reason(cfg, "SPMO+MO", of)
             claims += [
                 _below_not_evaluated(horizon, agent, other, reason) for other in ("IDMO+MO", "Mean")
             ]
@@ -543,7 +573,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
             if other not in present:
                 claims.append(
-                    _below_not_evaluated(horizon, agent, other, f"the run has no {other}{of}")
+                    _below_not_evaluated(horizon, agent, other, _missing_reason(cfg, other, of))
                 )
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
@@ -576,6 +606,11 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
             )
         )
     return claims
+
+
+def _read_csvs(out: Path) -> tuple[Table, Table]:
+    """``epochs.csv`` and ``scores.csv`` of the run in ``out``."""
+    return read_csv(out / "epochs.csv", TEXT_COLUMNS), read_csv(out / "scores.csv", TEXT_COLUMNS)
 
 
 # -- experiments ---------------------------------------------------------------------------------
@@ -626,7 +661,7 @@ class _MetaExperiment(ABC):
             for name, piece in (("validation", split.val), ("test", split.test)):
                 try:
                     self.objective(cfg, piece, torch.device("cpu"))
-                except ValueError as e:
+                except SplitError as e:  # the split's own problem; other errors are not the data's
                     raise RunError(
                         f"{agent}'s {name} split ({len(piece)} transitions): {e}"
                     ) from None
@@ -732,11 +767,11 @@ class MetaWeightedExperiment(_MetaExperiment):
         return weighted_objective(part.tensors(device), w.to(device))
 
     def claims(self, cfg: MetaWeightedConfig, out: Path) -> list[Claim]:
-        return weighted_claims(cfg, read_csv(out / "epochs.csv"), read_csv(out / "scores.csv"))
+        return weighted_claims(cfg, *_read_csvs(out))
 
     def figures(self, cfg: MetaWeightedConfig, out: Path) -> list[Path]:
         fig_dir = out / "figures"
-        epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+        epochs, scores = _read_csvs(out)
         n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
         return [
             figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", n_final),
@@ -773,11 +808,11 @@ class MetaLongtermExperiment(_MetaExperiment):
         )
 
     def claims(self, cfg: MetaLongtermConfig, out: Path) -> list[Claim]:
-        return longterm_claims(cfg, read_csv(out / "epochs.csv"), read_csv(out / "scores.csv"))
+        return longterm_claims(cfg, *_read_csvs(out))
 
     def figures(self, cfg: MetaLongtermConfig, out: Path) -> list[Path]:
         fig_dir = out / "figures"
-        epochs, scores = read_csv(out / "epochs.csv"), read_csv(out / "scores.csv")
+        epochs, scores = _read_csvs(out)
         return [
             figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="setting"),
             figs.score_boxes(scores, fig_dir / "scores.png"),
