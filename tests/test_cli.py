@@ -94,6 +94,15 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             "threads=2000 is out of range; allowed: >= 1 and <= 1024",
         ),
         (["run", "ball", "--set", "conditions=interests,interests"], "at most once"),
+        (
+            ["run", "ball", "--set", "conditions="],
+            "conditions is empty; allowed: one or more of 'interests', 'no-interests'",
+        ),
+        (
+            ["run", "meta-longterm", "--set", "n_transitions=20000000"],
+            "n_transitions=20000000 is out of range; allowed: >= 1 and <= 10000000",
+        ),
+        (["data", "lunar", "--n", "20000000"], "--n must be >= 2 and <= 10000000"),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
         (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
         (

@@ -13,7 +13,7 @@ from types import ModuleType
 import pytest
 import torch
 
-from bumarl.dynamics.data import dataset, split_by_episode
+from bumarl.dynamics.data import dataset, dataset_path, split_by_episode
 from bumarl.dynamics.meta import weighted_objective
 from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
 
@@ -146,7 +146,7 @@ def test_broken_cached_data_file_exits_2(
     tmp_path: Path,
 ) -> None:
     monkeypatch.setenv("BUMARL_CACHE", str(tmp_path))
-    path = tmp_path / "data" / "tag-seed0-n500.npz"
+    path = dataset_path("tag", n_transitions=500, cache=tmp_path)
     path.parent.mkdir(parents=True)
     path.write_bytes(b"half a file")
     with pytest.raises(SystemExit) as done:

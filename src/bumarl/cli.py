@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TextIO
 
 from bumarl import __version__
-from bumarl.config import ConfigError, describe
+from bumarl.config import MAX_TRANSITIONS, ConfigError, describe
 from bumarl.experiments.base import ConfigWarning, RunError
 from bumarl.experiments.checkpoint import StopRequested
 
@@ -190,8 +190,8 @@ def _cmd_data(args: argparse.Namespace) -> None:
         raise RunError(f"unknown data set {args.name!r}; allowed: lunar, tag")
     if args.seed < 0:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
-    if args.n is not None and args.n < 2:
-        raise RunError(f"--n must be >= 2, got {args.n}")
+    if args.n is not None and not 2 <= args.n <= MAX_TRANSITIONS:
+        raise RunError(f"--n must be >= 2 and <= {MAX_TRANSITIONS}, got {args.n}")
     if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
         raise RunError(f"--cache {args.cache} exists and is not a folder")
     start = time.perf_counter()

@@ -49,6 +49,9 @@ MAX_TRIALS = 100_000
 largest is 50): an absurd value is refused with its range before anything is written, instead
 of overflowing or growing into the machine's memory (a value within it may still need more
 memory than the machine has: the run then stops with an out-of-memory error)."""
+MAX_TRANSITIONS = 10_000_000
+"""The upper bound of a chapter-3 data set's size (``n_transitions``, ``bumarl data --n``):
+over 100 times the dissertation's 70,394, refused with its range instead of generating for days."""
 MAX_THREADS = 1024
 """The upper bound of every experiment's ``threads`` (torch CPU threads): each costs a stack,
 and beyond the machine's cores they only compete."""

@@ -192,8 +192,9 @@ def test_controllers_return_inside_90_percent_of_the_screen() -> None:
         ((0.0, -0.91), (0.0, 0.0)): UP,
         ((0.92, -0.97), (0.0, 0.0)): UP,  # both out: the coordinate further out first
         ((0.0, 0.85), (0.0, 1.0)): DOWN,  # inside, but heading out fast
-        # The next position (0.9) is inside; the momentum would carry it out in the one after.
-        ((0.0, 0.8), (0.0, 1.0)): DOWN,
+        # The next position (0.85) is inside; the momentum would carry it out in the one after
+        # (a rule testing only the next position chases or flees instead).
+        ((0.0, 0.75), (0.0, 1.0)): DOWN,
         ((-0.75, 0.0), (-1.0, 0.0)): RIGHT,
         ((0.0, 0.95), (0.0, -1.0)): RIGHT,  # outside, but returning: chase the prey
     }
@@ -334,7 +335,7 @@ def test_dataset_uses_the_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert D.cache_dir() == tmp_path
     data = dataset("tag", n_transitions=50)
     assert set(data) == {"adversary_0", "adversary_1", "adversary_2", "agent_0"}
-    assert (tmp_path / "data" / "tag-seed0-n50.npz").is_file()
+    assert (tmp_path / "data" / "tag-v2-seed0-n50.npz").is_file()
     monkeypatch.delenv("BUMARL_CACHE")
     assert D.cache_dir() == Path.home() / ".cache" / "bumarl"
 
@@ -484,30 +485,21 @@ def test_dataset_reports_a_broken_cache_file_and_regenerate_rebuilds_it(tmp_path
     D.check_cached("lunar", n_transitions=300, cache=tmp_path)
 
 
-def test_a_cache_file_of_an_earlier_generator_is_refused_until_rebuilt(tmp_path: Path) -> None:
-    """A tag file of generator version 1 (no version recorded: the 90 % rule without momentum)
-    holds other data than this version generates; a lunar one (still version 1) is read."""
+def test_each_generator_version_names_its_own_cache_files(tmp_path: Path) -> None:
+    """tag's data changed with its generator's version 2 (the 90 % rule's look-ahead): its
+    files are named tag-v2-..., so a file of an earlier version, under the old name, is neither
+    read nor overwritten; lunar's (version 1) keep their names, recordings' too."""
+    assert D.GENERATOR_VERSIONS == {"lunar": 1, "tag": 2}
     path = D.dataset_path("tag", seed=0, n_transitions=60, cache=tmp_path)
-    path.parent.mkdir(parents=True)
+    assert path.name == "tag-v2-seed0-n60.npz"
+    assert D.dataset_path("lunar", seed=3, n_transitions=40).name == "lunar-seed3-n40.npz"
+    earlier = path.with_name("tag-seed0-n60.npz")
+    earlier.parent.mkdir(parents=True)
+    earlier.write_bytes(b"the data of an earlier version")
     fresh = dataset("tag", n_transitions=60, cache=tmp_path)
-    with np.load(path) as npz:
-        assert int(npz[D.VERSION_KEY]) == D.GENERATOR_VERSIONS["tag"] == 2
-        arrays = {k: npz[k] for k in npz.files if k != D.VERSION_KEY}
-    _write(path, **arrays)
-    before = path.read_bytes()
-    with pytest.raises(DataFileError, match=r"version 1 of the tag generator.*--regenerate"):
-        dataset("tag", n_transitions=60, cache=tmp_path)
-    with pytest.raises(DataFileError, match="version 1 of the tag generator"):
-        D.check_cached("tag", n_transitions=60, cache=tmp_path)
-    assert path.read_bytes() == before
-    rebuilt = dataset("tag", n_transitions=60, cache=tmp_path, regenerate=True)
-    _assert_equal(rebuilt["agent_0"], fresh["agent_0"])
-    lunar = D.dataset_path("lunar", seed=0, n_transitions=40, cache=tmp_path)
-    _write(lunar, **_arrays(generate_lunar(40, seed=0)))  # no version: 1, lunar's
-    assert len(dataset("lunar", n_transitions=40, cache=tmp_path)["lander"]) == 40
-    _write(lunar, **_arrays(generate_lunar(40, seed=0)), **{D.VERSION_KEY: np.zeros(2)})
-    with pytest.raises(DataFileError, match="expected one integer"):
-        dataset("lunar", n_transitions=40, cache=tmp_path)
+    assert earlier.read_bytes() == b"the data of an earlier version"
+    _assert_equal(load(path)["agent_0"], fresh["agent_0"])
+    assert D.cached_sizes("tag", cache=tmp_path) == {60: path}
 
 
 def test_a_recording_in_the_cache_is_read_under_its_own_size(tmp_path: Path) -> None:

@@ -202,7 +202,7 @@ def test_a_checkpoint_of_an_earlier_version_is_refused_and_nothing_changes(
     torch.save(saved, path)
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
-    assert "written by an earlier version of bumarl" in capsys.readouterr().err
+    assert "written by another version of bumarl" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 

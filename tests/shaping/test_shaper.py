@@ -543,7 +543,11 @@ def test_every_state_tensor_lives_on_the_requested_device() -> None:
     """'meta' stands in for a GPU (construction only): a counter or index made on the CPU
     would meet the device's tensors at the first step and fail there."""
     cfg = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=20)))
-    shaper = RewardShaper(5, [0, 1], 2, 3, cfg, seed=0, device="meta")
-    tensors = _tensors(shaper)
-    assert {"interests.t", "interests.enabled", "interests.self_index"} <= set(tensors)
-    assert {name for name, t in tensors.items() if t.device.type != "meta"} == set()
+    switch = torch.tensor([True, False, True])  # a per-trial switch given on the CPU
+    for enabled in (None, switch):
+        shaper = RewardShaper(
+            5, [0, 1], 2, 3, cfg, seed=0, device="meta", interests_enabled=enabled
+        )
+        tensors = _tensors(shaper)
+        assert {"interests.t", "interests.enabled", "interests.self_index"} <= set(tensors)
+        assert {name for name, t in tensors.items() if t.device.type != "meta"} == set()

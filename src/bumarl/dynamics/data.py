@@ -216,8 +216,9 @@ def _bound_override(actions: np.ndarray, obs: np.ndarray, accel: float) -> np.nd
     shows first in the one after. The rule therefore predicts each coordinate over the next
     ``TAG_LOOKAHEAD`` steps if the agent takes its intended action now and then brakes (full
     acceleration against its motion); where one of them lies beyond the bound, the agent brakes
-    now, along the axis furthest out (speed caps and collisions are ignored, which errs on the
-    side of braking).
+    now, along the axis furthest out (speed caps and collisions are ignored, which mostly errs
+    on the side of braking; the prediction brakes both axes at once, which can err the other
+    way).
 
     Measured on 2,500 transitions per agent (seed 3): the prey's next position lies beyond
     90 % of the screen in 7.0 % of its steps and beyond the screen in 2.1 %, the predators'
@@ -283,8 +284,8 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
 
     Predators ``adversary_0..2`` act by eq. 3.15 and the prey ``agent_0`` by eq. 3.16, each on
     its own observation, overridden to brake where its motion would carry it beyond 90 % of the
-    screen ``[-1, 1]^2`` (:func:`_bound_override`; ``simple_tag`` penalises the prey outside
-    the screen and places every agent anywhere on it at an episode's start). The equations
+    screen ``[-1, 1]^2`` (:func:`_bound_override`; ``simple_tag`` penalises the prey beyond
+    90 % of it and places every agent anywhere on it at an episode's start). The equations
     are deterministic; the data vary through the random initial placement of every episode.
     Episodes last ``TAG_MAX_CYCLES = 25`` steps (unstated in the dissertation; the MPE
     default). Each agent's data set holds its own observation (16-dim predators, 14-dim prey),
@@ -326,24 +327,26 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
 
 
 GENERATOR_VERSIONS = {"lunar": 1, "tag": 2}
-"""The version of each data set's generator. A file records the version that wrote it
-(:data:`VERSION_KEY`; files without it, such as recordings and those of earlier versions, are
-version 1), and :func:`load_cached` refuses a cache file of another version, whose data differ
-from what this version generates. tag 2: the 90 % rule looks ahead by the agents' momentum
-(:func:`_bound_override`)."""
-VERSION_KEY = "generator_version"
-"""The array of a data file that holds its generator's version (no ``/``: not an agent's)."""
+"""The version of each data set's generator, which names its cache files (:func:`file_stem`):
+a generator whose data changed writes files of another name, so that no version reads the
+data of another as its own, and each keeps its own files. tag 2: the 90 % rule looks ahead by
+the agents' momentum (:func:`_bound_override`)."""
 
 
-def save(path: Path, data: dict[str, Transitions], version: int = 1) -> None:
-    """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``, and
-    :data:`VERSION_KEY` holding ``version``, that of the generator), atomically.
+def file_stem(name: str) -> str:
+    """The start of data set ``name``'s cache file names: ``name`` at version 1 (the names of
+    every earlier version, and of recordings put in the cache), ``name-vK`` at version K."""
+    version = GENERATOR_VERSIONS[name]
+    return name if version == 1 else f"{name}-v{version}"
+
+
+def save(path: Path, data: dict[str, Transitions]) -> None:
+    """Write ``data`` as a compressed ``.npz`` (keys ``"{name}/{field}"``), atomically.
 
     Through :func:`~bumarl.analysis.tables.atomic_open`: a reader never sees a half-written
     cache file.
     """
     arrays = {f"{name}/{f.name}": getattr(t, f.name) for name, t in data.items() for f in fields(t)}
-    arrays[VERSION_KEY] = np.asarray(version, dtype=np.int64)
     with atomic_open(path, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 
@@ -372,21 +375,13 @@ _EXPECTED = (
 
 
 def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dict[str, Transitions]:
-    """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked
-    (:func:`load_versioned` also returns the generator's version).
+    """Read a file written by :func:`save` (or :mod:`bumarl.dynamics.recorder`), checked.
 
     Raises :class:`DataFileError`, naming the file, when it is missing or cannot be read (not a
     ``.npz`` archive, truncated, holding pickled objects), when an agent lacks one of the arrays
     of :data:`FIELD_DIMS`, they differ in rows or shape or hold NaN or inf, or, with
     ``layout`` (see :data:`LAYOUTS`), when the agents or their ``(obs_dim, act_dim)`` differ.
     """
-    return load_versioned(path, layout=layout)[0]
-
-
-def load_versioned(
-    path: Path, *, layout: dict[str, tuple[int, int]] | None = None
-) -> tuple[dict[str, Transitions], int]:
-    """:func:`load`, and the version of the generator that wrote the file (1 if unrecorded)."""
     path = Path(path)
     if not path.is_file():
         raise DataFileError(
@@ -398,13 +393,9 @@ def load_versioned(
             f"expected {_EXPECTED}"
         )
     grouped: dict[str, dict[str, np.ndarray]] = {}
-    stored = np.asarray(1)  # files without the entry: version 1
     try:
         with np.load(path, allow_pickle=False) as npz:
             for key in npz.files:
-                if key == VERSION_KEY:
-                    stored = npz[key]
-                    continue
                 name, _, field = key.rpartition("/")
                 grouped.setdefault(name, {})[field] = npz[key]
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
@@ -413,11 +404,6 @@ def load_versioned(
         ) from None
     if not grouped:
         raise DataFileError(f"data file {path} holds no arrays; expected {_EXPECTED}")
-    if stored.shape != () or stored.dtype.kind not in "iu":
-        raise DataFileError(
-            f"data file {path}: '{VERSION_KEY}' has shape {stored.shape} and dtype "
-            f"{stored.dtype}; expected one integer"
-        )
     for name, arrays in grouped.items():
         if not name:
             raise DataFileError(
@@ -437,7 +423,7 @@ def load_versioned(
                     f"data file {path}: agent {name!r} has (obs_dim, act_dim) = {got}; "
                     f"expected {dims}"
                 )
-    return {name: Transitions(**arrays) for name, arrays in grouped.items()}, int(stored)
+    return {name: Transitions(**arrays) for name, arrays in grouped.items()}
 
 
 def _check_arrays(where: str, arrays: dict[str, np.ndarray]) -> None:
@@ -479,9 +465,14 @@ _GENERATORS: dict[str, tuple[Callable[[int, int], dict[str, Transitions]], int]]
 def dataset_path(
     name: str, *, seed: int = 0, n_transitions: int | None = None, cache: Path | None = None
 ) -> Path:
-    """Where :func:`dataset` caches ``name``: ``{cache}/data/{name}-seed{seed}-n{n}.npz``."""
+    """Where :func:`dataset` caches ``name``: ``{cache}/data/{stem}-seed{seed}-n{n}.npz``, the
+    stem :func:`file_stem` (``lunar``, ``tag-v2``)."""
     _, n = _generator(name, n_transitions)
-    return (cache_dir() if cache is None else Path(cache)) / "data" / f"{name}-seed{seed}-n{n}.npz"
+    return (
+        (cache_dir() if cache is None else Path(cache))
+        / "data"
+        / f"{file_stem(name)}-seed{seed}-n{n}.npz"
+    )
 
 
 def _generator(
@@ -497,10 +488,11 @@ def _generator(
 def cached_sizes(name: str, *, seed: int = 0, cache: Path | None = None) -> dict[int, Path]:
     """The sizes of ``name`` at ``seed`` already in the cache, each with its file."""
     folder = dataset_path(name, seed=seed, n_transitions=1, cache=cache).parent
-    pattern = re.compile(rf"{re.escape(name)}-seed{seed}-n(\d+)\.npz")
+    stem = file_stem(name)
+    pattern = re.compile(rf"{re.escape(stem)}-seed{seed}-n(\d+)\.npz")
     return {
         int(m.group(1)): path
-        for path in folder.glob(f"{name}-seed{seed}-n*.npz")
+        for path in folder.glob(f"{stem}-seed{seed}-n*.npz")
         if (m := pattern.fullmatch(path.name))
     }
 
@@ -515,7 +507,7 @@ def dataset(
 ) -> dict[str, Transitions]:
     """The data set ``name`` (``"lunar"`` -> ``{"lander": ...}``, ``"tag"`` -> one per agent).
 
-    Generated once and cached as ``{cache}/data/{name}-seed{seed}-n{n}.npz`` (``cache``
+    Generated once and cached as :func:`dataset_path` says (``cache``
     defaults to :func:`cache_dir`, ``n`` to the dissertation's size); ``regenerate`` rebuilds
     the file. Raises :class:`DataFileError` for a cached file that is broken and
     :class:`CacheError` for a cache that cannot hold the file, before generating anything.
@@ -531,7 +523,7 @@ def dataset(
         return load_cached(name, path, n)
     _check_writable(path, cache)  # before the minutes that generating may take
     data = generate(n, seed)
-    save(path, data, GENERATOR_VERSIONS[name])
+    save(path, data)
     return data
 
 
@@ -573,17 +565,13 @@ def check_cached(
 def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transitions]:
     """:func:`load` of the cache file of data set ``name`` with ``n_transitions`` rows per agent,
     checked against its layout and row count; an error says how to mend the file."""
-    rebuild = f"Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed)"
     try:
-        data, version = load_versioned(path, layout=LAYOUTS[name])
+        data = load(path, layout=LAYOUTS[name])
     except DataFileError as e:
-        raise DataFileError(f"{e}. {rebuild}, or delete the file") from None
-    if version != GENERATOR_VERSIONS[name]:
         raise DataFileError(
-            f"data file {path} was written by version {version} of the {name} generator, and "
-            f"this version of bumarl generates version {GENERATOR_VERSIONS[name]} (see "
-            f"bumarl.dynamics.data.GENERATOR_VERSIONS), whose data differ. {rebuild}"
-        )
+            f"{e}. Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed), "
+            "or delete the file"
+        ) from None
     rows = {len(t) for t in data.values()}
     if rows != {n_transitions}:
         # Likely a recording (bumarl record) put in the cache: its own size, not to be rebuilt.
@@ -591,7 +579,8 @@ def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transiti
         raise DataFileError(
             f"data file {path} holds {sorted(rows)} transitions per agent, not the "
             f"{n_transitions} its name says; if that is its size, rename it to "
-            f"{name}-seed<S>-n{k}.npz and pass --set n_transitions={k} (bumarl data: --n {k})"
+            f"{file_stem(name)}-seed<S>-n{k}.npz and pass --set n_transitions={k} "
+            f"(bumarl data: --n {k})"
         )
     return data
 

@@ -325,9 +325,9 @@ class ModelTrainer:
         if state.get("log_var_bounds") != "fixed":
             # Its model and optimiser would load, and the run would go on under other dynamics.
             raise ValueError(
-                "the state was saved by an earlier version, which trained the log-variance "
-                "bounds; this version keeps them fixed, so it cannot continue that training "
-                "(the version that started it can)"
+                "the state was saved by another version of bumarl (the earlier ones trained "
+                "the log-variance bounds, which this one keeps fixed), so this version cannot "
+                "continue that training (the version that saved it can)"
             )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])

@@ -37,6 +37,7 @@ from bumarl.config import (
     MAX_THREADS,
     MAX_TRIALS,
     ConfigError,
+    check_not_empty,
     param,
     validate,
 )
@@ -104,7 +105,8 @@ class BallExperimentConfig:
 
     def check_relations(self, prefix: str) -> None:
         """At least one condition, each once; the interests switch belongs to the condition."""
-        if not self.conditions or len(set(self.conditions)) != len(self.conditions):
+        check_not_empty(self, prefix, "conditions")
+        if len(set(self.conditions)) != len(self.conditions):
             raise ConfigError(
                 f"{prefix}conditions must name each of {CONDITIONS} at most once, got "
                 f"{self.conditions}"

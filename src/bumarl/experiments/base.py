@@ -306,14 +306,16 @@ def resume(out: Path, *, progress: bool = True) -> Path:
             f"{out} holds no unfinished run (neither a checkpoint nor the {INCOMPLETE} marker "
             "of a run that has not ended); nothing to resume"
         )
-    _check_machine(exp, cfg)
     with _locked(out):
-        _restore_interrupted_report(out)
         try:
+            # The checkpoint first: a refused one must not have sent the user to rebuild data
+            # (the machine check may generate or point at a data set) for nothing.
             checkpoint.verify(out, getattr(exp, "check_resume", None))
             before = checkpoint.read_elapsed(out) or 0.0
         except checkpoint.CheckpointError as e:
             raise RunError(str(e)) from None
+        _check_machine(exp, cfg)
+        _restore_interrupted_report(out)
         return _execute(exp, preset, cfg, out, progress, resume=True, before=before)
 
 

@@ -164,8 +164,9 @@ def _read(path: Path) -> dict[str, Any]:
 
 def _unreadable(path: Path, why: str) -> CheckpointError:
     return CheckpointError(
-        f"{path} is unreadable ({why}); restore it from a copy to resume the run, or start the "
-        f"run again into {path.parent} with --force"
+        f"{path} is unreadable ({why}); restore it from a copy to resume the run, or run the "
+        f"experiment afresh with the options of {path.parent / 'config.yaml'} and --out "
+        f"{path.parent} --force"
     )
 
 

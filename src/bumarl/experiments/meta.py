@@ -91,6 +91,7 @@ from bumarl.analysis.stats import (
 from bumarl.analysis.tables import CsvAppender, Table, read_csv
 from bumarl.config import (
     MAX_THREADS,
+    MAX_TRANSITIONS,
     MAX_TRIALS,
     ConfigError,
     check_not_empty,
@@ -178,7 +179,10 @@ class MetaExperimentConfig:
         0, "seed of the data set and its episode split (one data set for all trials)", low=0
     )
     n_transitions: int | None = param(
-        None, "transitions per agent (None: the dissertation's 70,394 lunar / 30,000 tag)", low=1
+        None,
+        "transitions per agent (None: the dissertation's 70,394 lunar / 30,000 tag)",
+        low=1,
+        high=MAX_TRANSITIONS,
     )
     last_epochs: int = param(
         5, "final epochs averaged for final alpha and losses (§3.5.2.1: five)", low=1
@@ -671,9 +675,10 @@ class _MetaExperiment(ABC):
         their log-variance bounds: continued here, the run's units would follow two dynamics."""
         if any(state.get(key) != value for key, value in STATE_FORMAT.items()):
             raise checkpoint.CheckpointError(
-                "the checkpoint was written by an earlier version of bumarl, whose models "
-                "trained their log-variance bounds; this version keeps them fixed and cannot "
-                "continue the run (the version that started it can; `bumarl report` reads it)"
+                "the checkpoint was written by another version of bumarl (the earlier ones "
+                "trained the models' log-variance bounds, which this one keeps fixed), so this "
+                "version cannot continue the run; the version that started it can, and "
+                "`bumarl report` reads it"
             )
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:

@@ -76,7 +76,9 @@ class InterestEstimator:
             )
         else:
             # A float switch (0.5, say) would be cast to True silently.
-            self.enabled = check_input("interests_enabled", enabled, (batch_size,), boolean=True)
+            self.enabled = check_input(
+                "interests_enabled", enabled, (batch_size,), boolean=True
+            ).to(device)
         g = len(self_index)
         self.self_index = torch.as_tensor(self_index, device=device)
         self.mean = torch.zeros(batch_size, g, n_targets, **tensor_kw)
