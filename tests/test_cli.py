@@ -390,8 +390,9 @@ def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeyp
     window, no keys, an uncontrolled flight. Refused before the first episode."""
     from bumarl.dynamics.recorder import NoDisplayError, check_display_driver
 
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
     for driver in ("offscreen", "dummy"):
-        with pytest.raises(NoDisplayError, match=f"needs a display.*{driver!r}"):
+        with pytest.raises(NoDisplayError, match=f"SDL found none and chose its {driver!r}"):
             check_display_driver(driver)
     for driver in ("x11", "wayland", "windows", "cocoa"):
         check_display_driver(driver)
@@ -400,7 +401,10 @@ def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeyp
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     out = tmp_path / "rec.npz"
     assert main(["record", "lunar", "--out", str(out), "--episodes", "1"]) == 2
-    assert "needs a display" in capsys.readouterr().err
+    # The driver was the user's choice: the message says so, not that SDL found no display.
+    assert "needs a display to fly the lander: SDL_VIDEODRIVER='offscreen' shows no window" in (
+        capsys.readouterr().err
+    )
     assert not out.exists()
 
 

@@ -192,8 +192,6 @@ def _cmd_data(args: argparse.Namespace) -> None:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
     if args.n is not None and not 2 <= args.n <= MAX_TRANSITIONS:
         raise RunError(f"--n must be >= 2 and <= {MAX_TRANSITIONS}, got {args.n}")
-    if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
-        raise RunError(f"--cache {args.cache} exists and is not a folder")
     start = time.perf_counter()
     try:
         data = dataset(
@@ -233,8 +231,9 @@ def _cmd_record(args: argparse.Namespace) -> None:
     problem = write_problem(args.out.parent)
     if problem is not None:
         raise RunError(f"--out {args.out} cannot be written: {problem}")
-    if os.environ.get("SDL_VIDEODRIVER") == "dummy" or not (
-        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform != "linux"
+    # The cheap test first (pygame not imported); record_lunar checks the driver SDL chose.
+    if sys.platform == "linux" and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     ):
         raise RunError("bumarl record needs a display to fly the lander (no DISPLAY is set)")
     try:

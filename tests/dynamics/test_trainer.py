@@ -194,7 +194,7 @@ def test_state_dict_round_trip_continues_the_same_run(config: TrainerConfig) -> 
     # A state of an earlier version (trained log-variance bounds) is refused, not continued.
     earlier = whole.state_dict()
     del earlier["log_var_bounds"]
-    with pytest.raises(ValueError, match="another version of bumarl .the earlier ones trained"):
+    with pytest.raises(ValueError, match=r"another version of bumarl \(the earlier ones trained"):
         build().load_state_dict(earlier)
 
 

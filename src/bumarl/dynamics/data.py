@@ -555,7 +555,8 @@ def check_cached(
     name: str, *, seed: int = 0, n_transitions: int | None = None, cache: Path | None = None
 ) -> None:
     """Raise :class:`DataFileError` if the cache file that :func:`dataset` would read is there
-    but broken (a run checks this before it writes anything); a missing file is fine."""
+    but broken (what a script can check before it trains, as the benchmarks do); a missing
+    file is fine."""
     _, n = _generator(name, n_transitions)
     path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
     if path.exists():

@@ -14,6 +14,7 @@ Keys: up arrow = main engine (full throttle), left / right arrow = left / right 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -46,11 +47,14 @@ def check_display_driver(driver: str) -> None:
     """Raise :class:`NoDisplayError` if ``driver`` (``pygame.display.get_driver()``) shows
     no window."""
     if driver in HEADLESS_DRIVERS:
-        raise NoDisplayError(
-            f"bumarl record needs a display to fly the lander: SDL found none and chose its "
-            f"{driver!r} video driver, which shows no window (is DISPLAY that of a running X "
-            "server?)"
-        )
+        if os.environ.get("SDL_VIDEODRIVER") == driver:
+            why = f"SDL_VIDEODRIVER={driver!r} shows no window"
+        else:
+            why = (
+                f"SDL found none and chose its {driver!r} video driver, which shows no window "
+                "(is DISPLAY that of a running X server?)"
+            )
+        raise NoDisplayError(f"bumarl record needs a display to fly the lander: {why}")
 
 
 def open_display() -> None:
