@@ -44,19 +44,19 @@ def _parser() -> argparse.ArgumentParser:
         allow_abbrev=False,
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("list", help="list the experiments and their presets", allow_abbrev=False)
-    sub.add_parser("version", help="print the version", allow_abbrev=False)
 
-    c = sub.add_parser(
-        "config", help="print an experiment's resolved config with help texts", allow_abbrev=False
-    )
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, allow_abbrev=False)
+
+    command("list", "list the experiments and their presets")
+    command("version", "print the version")
+
+    c = command("config", "print an experiment's resolved config with help texts")
     c.add_argument("experiment", help="experiment name (see `bumarl list`)")
     c.add_argument("--preset", default="quick", help="preset: quick or paper (default quick)")
     _add_set_option(c, "override config fields, as for `bumarl run`")
 
-    r = sub.add_parser(
-        "run", help="run an experiment and write the results contract", allow_abbrev=False
-    )
+    r = command("run", "run an experiment and write the results contract")
     r.add_argument("experiment", nargs="?", help="experiment name (see `bumarl list`)")
     r.add_argument("--preset", help="preset: quick or paper (default quick)")
     r.add_argument("--trials", type=int, help="trials per condition (overrides the preset)")
@@ -75,14 +75,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    rep = sub.add_parser(
-        "report", help="rebuild summary, figures and report from a run's CSVs", allow_abbrev=False
-    )
+    rep = command("report", "rebuild summary, figures and report from a run's CSVs")
     rep.add_argument("dir", type=Path, help="the run's folder (its --out)")
 
-    d = sub.add_parser(
-        "data", help="generate (or load) a chapter-3 data set into the cache", allow_abbrev=False
-    )
+    d = command("data", "generate (or load) a chapter-3 data set into the cache")
     d.add_argument("name", help="lunar or tag")
     d.add_argument("--seed", type=int, default=0, help="seed of the data set (a run's data_seed)")
     d.add_argument("--n", type=int, help="number of transitions (default: the dissertation's)")
@@ -91,11 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     d.add_argument("--regenerate", action="store_true", help="rebuild even if cached")
 
-    rec = sub.add_parser(
-        "record",
-        help="fly the lunar lander with the keyboard and save the data",
-        allow_abbrev=False,
-    )
+    rec = command("record", "fly the lunar lander with the keyboard and save the data")
     rec.add_argument("name", choices=["lunar"])
     rec.add_argument("--out", type=Path, required=True, help="output .npz file")
     rec.add_argument("--force", action="store_true", help="overwrite an existing --out file")

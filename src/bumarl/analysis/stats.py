@@ -143,7 +143,11 @@ SPEARMAN_RESAMPLES = 99_999
 
 
 def _pearson(x: NDArray[np.float64], y: NDArray[np.float64], axis: int = -1) -> Any:
-    """Pearson correlation along ``axis`` (of ranks: Spearman's rho), vectorised over the rest."""
+    """Pearson correlation along ``axis`` (of ranks: Spearman's rho), vectorised over the rest.
+
+    Written out rather than ``scipy.stats.pearsonr(..., method=PermutationMethod(...))``,
+    whose p miscounts pairings tied at a rho of exactly 0 (5 points: 0.5 instead of the exact
+    63/120 for "rho >= 0"); this form gives exact zeros for them."""
     xc = x - x.mean(axis=axis, keepdims=True)
     yc = y - y.mean(axis=axis, keepdims=True)
     num = (xc * yc).sum(axis=axis)

@@ -171,7 +171,8 @@ def read_csv(
             table[name] = np.array(column, dtype=str)
             if allowed is None:
                 continue
-            bad = next((i for i, c in enumerate(column) if c not in allowed), None)
+            outside = np.flatnonzero(~np.isin(table[name], np.asarray(allowed, dtype=str)))
+            bad = int(outside[0]) if outside.size else None
             what = "is not allowed; allowed: " + ", ".join(map(repr, allowed))
         else:
             table[name] = _column(column)

@@ -231,7 +231,8 @@ def _bound_override(actions: np.ndarray, obs: np.ndarray, accel: float) -> np.nd
     move = np.zeros_like(vel)
     move[actions == LEFT, 0], move[actions == RIGHT, 0] = -1.0, 1.0
     move[actions == DOWN, 1], move[actions == UP, 1] = -1.0, 1.0
-    p = pos + MPE_DT * vel
+    ahead = pos + MPE_DT * vel  # the next position, which no action changes
+    p = ahead
     furthest = np.abs(p)
     v = (1.0 - MPE_DAMPING) * vel + MPE_DT * accel * move
     for _ in range(TAG_LOOKAHEAD - 1):
@@ -240,7 +241,6 @@ def _bound_override(actions: np.ndarray, obs: np.ndarray, accel: float) -> np.nd
         v = (1.0 - MPE_DAMPING) * v - MPE_DT * accel * np.sign(v)
     out = furthest > TAG_BOUND
     axis = np.argmax(np.where(out, furthest, -np.inf), axis=1)
-    ahead = pos + MPE_DT * vel
     inward = np.where(
         axis == 0,
         np.where(ahead[:, 0] > 0, LEFT, RIGHT),

@@ -135,7 +135,6 @@ class GaussianDynamicsModel(nn.Module):
         self.activation = activation()
         if not isinstance(learn_log_var_bounds, bool):
             raise ValueError(f"learn_log_var_bounds must be a bool, got {learn_log_var_bounds!r}")
-        self.learn_log_var_bounds = learn_log_var_bounds
         self.max_log_var: Tensor
         self.min_log_var: Tensor
         for name, value in (("max_log_var", max_log_var), ("min_log_var", min_log_var)):

@@ -22,7 +22,7 @@ that every minibatch's worst loss is a maximum over the same number of samples.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +46,17 @@ from bumarl.rng import TrialRNG
 # TrialRNG streams of this module: one purpose each, so that changing one use of randomness
 # (e.g. n_alpha_samples) leaves the others' draws unchanged.
 _STREAM_MODEL_INIT, _STREAM_POLICY_INIT, _STREAM_ORDER, _STREAM_ALPHA = 30, 31, 32, 33
+
+
+TRAINING_FORMAT = {"log_var_bounds": "fixed"}
+"""What this version's training is, written into every state that continues it (the trainer's
+and a chapter-3 run's checkpoints): earlier versions trained the log-variance bounds, and their
+states, which lack the entry, are refused rather than continued under other dynamics."""
+
+
+def is_this_training(state: Mapping[str, Any]) -> bool:
+    """Whether ``state`` records :data:`TRAINING_FORMAT` (was saved by this version's training)."""
+    return all(state.get(key) == value for key, value in TRAINING_FORMAT.items())
 
 
 @dataclass(frozen=True)
@@ -310,8 +321,7 @@ class ModelTrainer:
         """
         return {
             "epochs_done": self.epochs_done,
-            # Earlier versions trained the log-variance bounds (their states lack this entry).
-            "log_var_bounds": "fixed",
+            **TRAINING_FORMAT,
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "order_rng": self._order_rng.get_state(),
@@ -322,7 +332,7 @@ class ModelTrainer:
         """Restore :meth:`state_dict` into a trainer built with the same arguments."""
         if (state["meta"] is None) != (self.meta is None):
             raise ValueError("the state was saved with a different meta_optimize setting")
-        if state.get("log_var_bounds") != "fixed":
+        if not is_this_training(state):
             # Its model and optimiser would load, and the run would go on under other dynamics.
             raise ValueError(
                 "the state was saved by another version of bumarl (the earlier ones trained "

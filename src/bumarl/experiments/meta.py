@@ -115,7 +115,13 @@ from bumarl.dynamics.meta import (
     weighted_objective,
 )
 from bumarl.dynamics.model import GaussianDynamicsModel
-from bumarl.dynamics.trainer import EpochLog, ModelTrainer, TrainerConfig
+from bumarl.dynamics.trainer import (
+    TRAINING_FORMAT,
+    EpochLog,
+    ModelTrainer,
+    TrainerConfig,
+    is_this_training,
+)
 from bumarl.experiments import checkpoint
 from bumarl.experiments.base import RunError
 from bumarl.rng import derive_seed
@@ -128,9 +134,6 @@ METHODS: dict[str, tuple[str, bool]] = {
 }
 """Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
 MO_METHODS = ("IDMO+MO", "SPMO+MO")
-STATE_FORMAT = {"log_var_bounds": "fixed"}
-"""Written into every checkpoint: what the training of this version is, so that a resume refuses
-a checkpoint of another (``check_resume``)."""
 EPOCH_COLUMNS = [
     "method",
     "setting",
@@ -425,15 +428,15 @@ def _trend(
     return w, means
 
 
+SIGNIFICANCE = 0.05
+"""Every trend and comparison claim also needs its one-sided p below this."""
 _WEIGHTED_CLAIMS = {
     "alpha_rises_with_w_wm": ("E[alpha] rises with w_wm", 0.8),
-    "mean_loss_rises_with_w_wm": ("the mean loss rises with w_wm", 0.05),
-    "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", 0.05),
+    "mean_loss_rises_with_w_wm": ("the mean loss rises with w_wm", SIGNIFICANCE),
+    "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", SIGNIFICANCE),
 }
 """Each ``meta-weighted`` claim's statement in brief (where it is not evaluated) and threshold:
 rho for the alpha trend (the issue's 0.8), the one-sided p for the loss trends."""
-SIGNIFICANCE = 0.05
-"""Every trend and comparison claim also needs its one-sided p below this."""
 
 
 def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) -> Claim:
@@ -673,7 +676,7 @@ class _MetaExperiment(ABC):
     def check_resume(self, state: dict[str, Any]) -> None:
         """Refuse (CheckpointError) a checkpoint of an earlier version, whose models trained
         their log-variance bounds: continued here, the run's units would follow two dynamics."""
-        if any(state.get(key) != value for key, value in STATE_FORMAT.items()):
+        if not is_this_training(state):
             raise checkpoint.CheckpointError(
                 "the checkpoint was written by another version of bumarl (the earlier ones "
                 "trained the models' log-variance bounds, which this one keeps fixed), so this "
@@ -721,7 +724,9 @@ class _MetaExperiment(ABC):
                 seed = derive_seed(cfg.seed, k)
 
                 def save_unit(state: dict[str, Any], units: int = i) -> None:
-                    checkpoint.save(out, {**STATE_FORMAT, "units": units, "partial": state}, csvs)
+                    checkpoint.save(
+                        out, {**TRAINING_FORMAT, "units": units, "partial": state}, csvs
+                    )
 
                 rows = run_method(
                     cfg,
@@ -737,7 +742,7 @@ class _MetaExperiment(ABC):
                     resume=partial_unit if i == done else None,
                 )
                 score_csv.extend(rows)
-                checkpoint.save(out, {**STATE_FORMAT, "units": i + 1}, csvs)
+                checkpoint.save(out, {**TRAINING_FORMAT, "units": i + 1}, csvs)
 
 
 class MetaWeightedExperiment(_MetaExperiment):
