@@ -375,6 +375,8 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     text.write_text("obs,act\n1,2\n")
     nan = good["lander/next_obs"].copy()
     nan[3, 1] = np.nan
+    unchained = good["lander/next_obs"].copy()
+    unchained[1, 2] += 0.5  # row 1 of the first episode no longer leads to row 2
     return {
         "missing": (tmp_path / "absent.npz", "does not exist"),
         "folder": (tmp_path, "is not a file"),
@@ -415,6 +417,11 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
             _write(tmp_path / "next.npz", **{**good, "lander/next_obs": good["lander/obs"][:, :3]}),
             "'next_obs' has shape (7, 3); expected that of 'obs', (7, 8)",
         ),
+        "unchained": (
+            _write(tmp_path / "unchained.npz", **{**good, "lander/next_obs": unchained}),
+            "row 2 is step 2 of episode 0, the step after row 1, but its 'obs' differs from "
+            "row 1's 'next_obs' by up to 0.5 (1 such rows)",
+        ),
     }
 
 
@@ -437,6 +444,7 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         "ndim",
         "dtype",
         "next_obs",
+        "unchained",
     ],
 )
 def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) -> None:

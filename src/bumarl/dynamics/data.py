@@ -449,6 +449,33 @@ def _check_arrays(where: str, arrays: dict[str, np.ndarray]) -> None:
     rows = {field: len(a) for field, a in arrays.items()}
     if len(set(rows.values())) != 1:
         raise DataFileError(f"{where}: the arrays differ in rows {rows}; expected one count")
+    _check_chained(where, arrays)
+
+
+CHAIN_RTOL, CHAIN_ATOL = 1e-5, 1e-6
+"""How closely ``next_obs[i]`` must equal ``obs[i + 1]`` where row ``i + 1`` is the next step of
+row ``i``'s episode (the generators and the recorder store the same float32 numbers twice)."""
+
+
+def _check_chained(where: str, arrays: dict[str, np.ndarray]) -> None:
+    """Rows that are consecutive steps of one episode must continue each other's state: the
+    long-term objective (eq. 3.18, :func:`windows`) rolls a model through such rows and scores
+    it on their states, so a file whose rows do not chain would score a rollout against states
+    of another trajectory, silently."""
+    episode, step = arrays["episode"], arrays["step"]
+    obs, next_obs = arrays["obs"], arrays["next_obs"]
+    linked = (episode[1:] == episode[:-1]) & (step[1:] == step[:-1] + 1)
+    close = np.isclose(next_obs[:-1], obs[1:], rtol=CHAIN_RTOL, atol=CHAIN_ATOL).all(axis=1)
+    broken = np.flatnonzero(linked & ~close)
+    if broken.size:
+        i = int(broken[0])
+        gap = float(np.abs(next_obs[i] - obs[i + 1]).max())
+        raise DataFileError(
+            f"{where}: row {i + 1} is step {int(step[i + 1])} of episode {int(episode[i + 1])}, "
+            f"the step after row {i}, but its 'obs' differs from row {i}'s 'next_obs' by up to "
+            f"{gap:.3g} ({broken.size} such rows); expected next_obs[i] == obs[i + 1] within an "
+            "episode"
+        )
 
 
 def cache_dir() -> Path:
