@@ -83,7 +83,7 @@ GRID = tuple(round(0.1 * k, 1) for k in range(11))
 DEFAULT_OUT = Path("benchmarks/results/meta_vs_search.json")
 MO_ORDER = ("SPMO+MO", "IDMO+MO")
 TARGET_GAP = 0.02
-"""The issue's target: SPMO+MO within 2 % of the grid's validation-selected best."""
+"""The target: SPMO+MO within 2 % of the grid's validation-selected best."""
 
 
 # -- settings ------------------------------------------------------------------------------------

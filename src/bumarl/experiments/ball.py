@@ -93,7 +93,7 @@ class BallExperimentConfig:
     compile: bool = param(
         False,
         "fuse each step's elementwise work with torch.compile (needs a C++ compiler; about "
-        "25 s of compilation, then ~1.4x faster steps; results equal eager to rounding)",
+        "25 s of compilation, then ~1.5x faster steps; results equal eager to rounding)",
     )
     nonfinite: str = param(
         "stop",
@@ -440,7 +440,7 @@ def _not_evaluated(reason: str, *ids: str) -> list[Claim]:
 
 
 def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
-    """Claims C1-C4 of the ball issue, from the CSVs alone."""
+    """Claims C1-C4 of the ball experiment, from the CSVs alone."""
     n_ep = int(np.nanmax(episodes["episode"])) + 1
     last = np.arange(n_ep - max(1, round(cfg.last_fraction * n_ep)), n_ep)
     final = np.array([n_ep - 1])

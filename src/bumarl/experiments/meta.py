@@ -436,7 +436,7 @@ _WEIGHTED_CLAIMS = {
     "worst_loss_falls_with_w_wm": ("the worst loss falls with w_wm", SIGNIFICANCE),
 }
 """Each ``meta-weighted`` claim's statement in brief (where it is not evaluated) and threshold:
-rho for the alpha trend (the issue's 0.8), the one-sided p for the loss trends."""
+rho for the alpha trend (0.8), the one-sided p for the loss trends."""
 
 
 def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) -> Claim:
@@ -629,8 +629,8 @@ class _MetaExperiment(ABC):
     config_class: ClassVar[type[MetaExperimentConfig]]
     presets: ClassVar[dict[str, dict[str, Any]]]
     # tag trains one model set per agent (4) at half lunar's minibatch size: ~8x the work per
-    # transition, so its quick budget has a quarter of the transitions (measured: 5 min 22 s
-    # for meta-weighted, 5 min 28 s for meta-longterm, run side by side on 2 cores).
+    # transition, so its quick budget has a quarter of the transitions (the README's
+    # Performance table gives the measured times).
     data_presets: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {
         "quick": {"tag": {"n_transitions": 2_500}}
     }
@@ -757,8 +757,8 @@ class MetaWeightedExperiment(_MetaExperiment):
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data.
         "paper": {},
-        # Under 10 minutes on 2 cores: measured 4 min 20 s on lunar (tag: see data_presets);
-        # less data, time and trials, 5 w_wm; the hyper-parameters stay those of the tables.
+        # Under 10 minutes on 2 cores (times in the README's Performance table); less data,
+        # time and trials, 5 w_wm; the hyper-parameters stay those of the tables.
         "quick": {
             "trials": 3,
             "epochs": 80,
@@ -802,8 +802,8 @@ class MetaLongtermExperiment(_MetaExperiment):
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
         "paper": {},
-        # Under 10 minutes on 2 cores: measured 4 min 17 s on lunar (tag: see data_presets);
-        # less data and time; 5 trials for the Welch tests; the tables' hyper-parameters.
+        # Under 10 minutes on 2 cores (times in the README's Performance table); less data
+        # and time; 5 trials for the Welch tests; the tables' hyper-parameters.
         "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
     }
 
