@@ -33,7 +33,7 @@ thread (for the meta-optimised runs also :func:`run_method`'s end-of-run statist
 training and test splits).
 
     python benchmarks/meta_vs_search.py [--data lunar] [--setting H=10 | w_wm=0.5 ...]
-        [--trials 3] [--epochs 60] [--n-transitions 10000] [--loss spmo|idmo]
+        [--trials 3] [--epochs 60] [--n-transitions 10000] [--loss spmo|idmo] [--device cpu|cuda]
         [--out benchmarks/results/meta_vs_search.json]
 """
 
@@ -100,6 +100,7 @@ def experiment_config(
         "data_seed": args.data_seed,
         "n_transitions": args.n_transitions,
         "methods": MO_METHODS,
+        "device": args.device,
     }
     # from_dict coerces the value and checks it against the field's range (ConfigError, a
     # ValueError, naming both).
@@ -374,8 +375,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--tpe-trials", type=int, default=len(GRID), help="sequential TPE trials")
     p.add_argument("--seed", type=int, default=0, help="seed of models, orders and samplers")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the data and its split")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = p.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda but torch finds no GPU; allowed here: cpu")
     if args.setting is None:
         args.setting = ["H=10"]
     if min(args.trials, args.epochs, args.n_transitions, args.tpe_trials) < 1:
@@ -403,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     retain_freed_memory()  # as the bumarl command does
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    device = torch.device("cpu")
+    device = torch.device(args.device)
     settings = [experiment_config(label, args) for label in args.setting]
     started = time.perf_counter()
     agents = load_agents(settings[0][1])  # data and split depend on data / data_seed / n only

@@ -56,7 +56,9 @@ t-Adam's step fused (``ModelTrainer(compile=True)``, :class:`~bumarl.optim.tadam
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
 that epoch spent in t-Adam's step. ``page_faults_per_step_batched`` counts the process's minor
-page faults per minibatch step of the batched rounds (``getrusage``).
+page faults per minibatch step of the batched rounds (``getrusage``). Both describe the host's
+work, so on ``cuda`` (whose kernels run asynchronously, and whose memory is not the process's
+pages) they are null.
 
 Output: the JSON below on stdout; it is written to ``--out`` (default
 ``benchmarks/results/model_sweep.json``) when every option is at its default (the reference run
@@ -364,8 +366,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     spread = max(max(rounds) / min(rounds) - 1.0 for rounds in (rounds_batched, rounds_sequential))
     model_epochs = m_total * epochs
     weight_diff = max_weight_diff(batched, singles)
-    share_batched = optimizer_share(batched, alphas)
-    share_single = optimizer_share(singles[0], alphas[:1])
+    on_host = device.type == "cpu"
+    share_batched = optimizer_share(batched, alphas) if on_host else None
+    share_single = optimizer_share(singles[0], alphas[:1]) if on_host else None
     wall = time.perf_counter() - started
 
     result: dict[str, Any] = {
@@ -403,11 +406,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "max_abs_weight_diff": weight_diff,
         # Measured after the timing, on one more epoch of each (profiling slows it down).
         # Memory handed back to the system and touched again shows as minor page faults.
-        "page_faults_per_step_batched": round(
-            faults_batched / (args.repeats * epochs * batched.n_batches), 1
+        "page_faults_per_step_batched": (
+            round(faults_batched / (args.repeats * epochs * batched.n_batches), 1)
+            if on_host
+            else None
         ),
-        "optimizer_share_batched": round(share_batched, 3),
-        "optimizer_share_single": round(share_single, 3),
+        "optimizer_share_batched": None if share_batched is None else round(share_batched, 3),
+        "optimizer_share_single": None if share_single is None else round(share_single, 3),
         "loss": args.loss,
         "alphas": f"linspace(0, 1, {m_total}), one per model",
         "minibatches_per_epoch": batched.n_batches,

@@ -97,6 +97,21 @@ def test_setting_parsing(bench: ModuleType) -> None:
             bench.experiment_config(bad, args)
 
 
+def test_the_device_reaches_every_training(
+    bench: ModuleType, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    args = bench.parse_args([])
+    assert args.device == "cpu" and bench.experiment_config("H=10", args)[1].device == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    args = bench.parse_args(["--device", "cuda"])
+    assert bench.experiment_config("w_wm=0.5", args)[1].device == "cuda"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit) as done:
+        bench.parse_args(["--device", "cuda"])
+    assert done.value.code == 2
+    assert "--device cuda but torch finds no GPU; allowed here: cpu" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("setting", "message"),
     [

@@ -306,6 +306,24 @@ def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
         checkpoint.verify(tmp_path)
 
 
+def test_a_checkpoint_saved_on_a_gpu_is_read_onto_the_cpu(tmp_path, monkeypatch):
+    """A GPU run's checkpoint names cuda storages; read back it must not need a GPU (the run's
+    device check, not an unreadable-checkpoint message, then says what is missing)."""
+    import torch.serialization
+
+    from bumarl.experiments import checkpoint
+
+    checkpoint.start_clock(0.0)
+    with monkeypatch.context() as m:  # what torch.save writes for tensors on cuda:0
+        m.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
+        checkpoint.save(tmp_path, {"weights": torch.arange(3.0)}, [])
+    checkpoint.stop_clock()
+    state = checkpoint.load(tmp_path)
+    assert state is not None
+    assert state["weights"].device.type == "cpu"
+    assert state["weights"].tolist() == [0.0, 1.0, 2.0]
+
+
 def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, capsys):
     from bumarl.experiments import checkpoint
 

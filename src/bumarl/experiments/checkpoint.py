@@ -147,9 +147,13 @@ def _check_matches(out: Path, saved: dict[str, Any]) -> None:
 
 def _read(path: Path) -> dict[str, Any]:
     """The checkpoint file's contents; CheckpointError, naming the file and what can be done,
-    if it cannot be read (truncated, emptied, overwritten)."""
+    if it cannot be read (truncated, emptied, overwritten).
+
+    Tensors are read onto the CPU: a run on a GPU saves its tensors there, and torch would
+    restore them to the GPU, which fails where none is present before the run's own device
+    check could say so. Every restore copies them into the live tensors on the run's device."""
     try:
-        saved = torch.load(path, weights_only=False)
+        saved = torch.load(path, weights_only=False, map_location="cpu")
     except MemoryError:
         raise
     except Exception as e:  # a damaged pickle or zip fails in whatever way its bytes lead to
