@@ -51,7 +51,10 @@ Like the ``bumarl`` command, the script first raises glibc's allocator threshold
 the step's large temporaries are reused instead of page-faulted back in every step;
 ``--system-allocator`` measures with glibc's defaults. ``--compile`` runs both ways with
 t-Adam's step fused (``ModelTrainer(compile=True)``, :class:`~bumarl.optim.tadam.TAdam`
-``fused=True``); the warm-up then also compiles it, for both shapes.
+``fused=True``). Each optimiser compiles its own step (:mod:`bumarl.optim.tadam`), so the
+warm-up's throwaway trainers cannot compile it for the timed ones: with ``--compile`` one more
+round of ``--epochs`` epochs runs first, untimed, in which every timed trainer compiles its
+step (it took the 42 one-model trainers about 10 s, half of that round's sequential time).
 
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
@@ -204,7 +207,7 @@ def warm_up(
     compile: bool,
 ) -> None:
     """One epoch of throwaway trainers of M and of 1 model(s) on ``n_batches`` minibatches
-    (with ``compile``, this also compiles t-Adam's step for both shapes)."""
+    (allocations, first touch, thread pools; with ``compile``, inductor's caches)."""
     rows = min(n_batches * config.batch_size, train[0].shape[0])
     head = [t[:rows] for t in train]
     for m in sorted({n_models, 1}):
@@ -343,6 +346,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     rounds_batched: list[float] = []
     rounds_sequential: list[float] = []  # the timed K models, not extrapolated
     faults_batched = 0  # minor page faults during the batched rounds
+    if args.compile:  # every trainer compiles its own step: in a round of its own, untimed
+        train_timed(batched, alphas, epochs, device)
+        for m, single in enumerate(singles):
+            train_timed(single, alphas[m : m + 1], epochs, device)
+        _log("compiling round done (untimed)")
     for r in range(args.repeats):
         faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         rounds_batched.append(train_timed(batched, alphas, epochs, device))
@@ -388,7 +396,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "sequential_models_timed": m_seq,
         "sequential_extrapolated": m_seq < m_total,
         "timing": (
-            f"fastest of {args.repeats} rounds of {epochs} epochs each, warm-up excluded; "
+            f"fastest of {args.repeats} rounds of {epochs} epochs each, warm-up excluded"
+            + (
+                ", after an untimed round that compiles each trainer's step; "
+                if args.compile
+                else "; "
+            )
             + (
                 f"sequential: the first {m_seq} of {m_total} models timed, seconds scaled by "
                 f"{m_total}/{m_seq} (linear extrapolation)"
