@@ -5,9 +5,10 @@ dynamics models has 4 MB gradients and autograd buffers. glibc's allocator hands
 its mmap threshold (128 KB, adjusted upwards at run time) straight back to the operating system
 when they are freed, and trims the top of its heap once more than a few MB lie free there; the
 next step then page-faults the same memory back in, zero-filled. Measured by
-``benchmarks/model_sweep.py`` (42 models, 2 threads, t-Adam's temporaries already kept): 388
-page faults per training step with glibc's defaults, 11.6 with the thresholds raised, and the
-batched epochs 20 % faster (1.63 s against 2.02 s for two).
+``benchmarks/model_sweep.py`` (42 models, 2 threads, t-Adam's temporaries already kept): 289
+page faults per training step with glibc's defaults (``--system-allocator``), 11.5 with the
+thresholds raised, and the batched epochs 12 % faster (1.45 s against 1.62 s for two; in an
+earlier version with more parameters, 388 and 11.6 faults, 1.63 s against 2.02 s).
 
 :func:`retain_freed_memory` raises both thresholds, as the allocators that PyTorch's CPU
 performance guides recommend (jemalloc, tcmalloc) do by default. The ``bumarl`` command calls it
