@@ -289,6 +289,7 @@ def test_alpha_curves_of_methods_without_alpha_draw_without_a_warning(tmp_path: 
 def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
     paper = resolve_config(get_experiment("meta-weighted"), "paper")
     assert (paper.trials, paper.epochs, len(paper.w_wm)) == (10, 200, 21)
+    assert paper.compile and not resolve_config(get_experiment("meta-weighted"), "quick").compile
     assert paper.w_wm[1] == 0.05 and paper.w_wm[-1] == 1.0
     assert (paper.lunar.lr, paper.lunar.batch_size, paper.lunar.beta) == (1e-4, 64, 1e-4)
     assert (paper.tag.lr, paper.tag.batch_size, paper.tag.meta.lr) == (1e-5, 32, 1e-4)
@@ -299,6 +300,7 @@ def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
         "Mean",
         "Worst",
     )
+    assert longterm.compile
     for name in ("meta-weighted", "meta-longterm"):
         quick = resolve_config(get_experiment(name), "quick")
         assert quick.n_transitions is not None and quick.epochs < 200

@@ -198,8 +198,8 @@ class MetaExperimentConfig:
     )
     compile: bool = param(
         False,
-        "fuse t-Adam's step with torch.compile (needs a C++ compiler; see "
-        "benchmarks/model_sweep.py --compile for what it gains)",
+        "fuse t-Adam's step with torch.compile (needs a C++ compiler, on cuda Triton; "
+        "without, a warning and the eager step; see benchmarks/model_sweep.py --compile)",
     )
     threads: int = param(
         1,
@@ -755,8 +755,10 @@ class MetaWeightedExperiment(_MetaExperiment):
     )
     config_class = MetaWeightedConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data.
-        "paper": {},
+        # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data. t-Adam's
+        # step compiled: its eager step is a dozen passes over 420 models' parameters per
+        # method (measured, lunar, 1 thread: 117 s per method and epoch against 134 s eager).
+        "paper": {"compile": True},
         # Under 10 minutes on 2 cores (times in the README's Performance table); less data,
         # time and trials, 5 w_wm; the hyper-parameters stay those of the tables.
         "quick": {
@@ -801,7 +803,9 @@ class MetaLongtermExperiment(_MetaExperiment):
     config_class = MetaLongtermConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
-        "paper": {},
+        # Compiled as meta-weighted's, for the same step on a GPU (measured on 1 CPU thread it
+        # gained nothing: 40 models per method, about 17 s per method and epoch either way).
+        "paper": {"compile": True},
         # Under 10 minutes on 2 cores (times in the README's Performance table); less data
         # and time; 5 trials for the Welch tests; the tables' hyper-parameters.
         "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
