@@ -53,8 +53,9 @@ the step's large temporaries are reused instead of page-faulted back in every st
 t-Adam's step fused (``ModelTrainer(compile=True)``, :class:`~bumarl.optim.tadam.TAdam`
 ``fused=True``). Each optimiser compiles its own step (:mod:`bumarl.optim.tadam`), so the
 warm-up's throwaway trainers cannot compile it for the timed ones: with ``--compile`` one more
-round of ``--epochs`` epochs runs first, untimed, in which every timed trainer compiles its
-step (it took the 42 one-model trainers about 10 s, half of that round's sequential time).
+epoch of every timed trainer runs first, untimed, in which it compiles its step (in a first
+timed round, the 42 one-model trainers' compilations took about 10 s, as long as their two
+epochs).
 
 After the timing, one more epoch of the batched trainer and of the first one-model trainer
 runs under the torch profiler: ``optimizer_share_batched`` / ``_single`` is the fraction of
@@ -346,10 +347,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     rounds_batched: list[float] = []
     rounds_sequential: list[float] = []  # the timed K models, not extrapolated
     faults_batched = 0  # minor page faults during the batched rounds
-    if args.compile:  # every trainer compiles its own step: in a round of its own, untimed
-        train_timed(batched, alphas, epochs, device)
+    if args.compile:  # every trainer compiles its own step: in an epoch of its own, untimed
+        train_timed(batched, alphas, 1, device)
         for m, single in enumerate(singles):
-            train_timed(single, alphas[m : m + 1], epochs, device)
+            train_timed(single, alphas[m : m + 1], 1, device)
         _log("compiling round done (untimed)")
     for r in range(args.repeats):
         faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -398,7 +399,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "timing": (
             f"fastest of {args.repeats} rounds of {epochs} epochs each, warm-up excluded"
             + (
-                ", after an untimed round that compiles each trainer's step; "
+                ", after an untimed epoch in which each trainer compiles its step; "
                 if args.compile
                 else "; "
             )

@@ -455,6 +455,29 @@ def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) ->
     assert isinstance(err.value, ValueError)
 
 
+def test_rows_that_are_not_consecutive_steps_need_not_chain(tmp_path: Path) -> None:
+    """Only a row that is the next step of its episode must continue the row before: a gap in
+    the steps, an episode's end and a step count restarting (in a narrow integer type too)
+    break the chain, as they do for the long-term objective's windows."""
+    good = _arrays(_toy([4, 3], obs_dim=8))
+    step, next_obs = good["lander/step"].copy(), good["lander/next_obs"].copy()
+    step[2:4] += 1  # episode 0 skips its step 2 ...
+    next_obs[1] += 9.0  # ... so row 1 need not lead to row 2
+    # episode 0 counted in uint8 from 254, so it restarts after 255: no link across the restart
+    wrapped = np.where(good["lander/episode"] == 0, [254, 255, 0, 1, 0, 0, 0], step).astype(
+        np.uint8
+    )
+    for name, steps in (("gap", step), ("wrapped", wrapped)):
+        path = _write(
+            tmp_path / f"{name}.npz", **{**good, "lander/step": steps, "lander/next_obs": next_obs}
+        )
+        np.testing.assert_array_equal(load(path)["lander"].next_obs, next_obs)
+    with pytest.raises(DataFileError, match="row 3 is step 4 of episode 0, the step after row 2"):
+        bad = next_obs.copy()
+        bad[2] += 1.0  # rows 2 and 3 are still steps 3 and 4
+        load(_write(tmp_path / "bad.npz", **{**good, "lander/step": step, "lander/next_obs": bad}))
+
+
 def test_load_checks_agents_and_widths_against_a_layout(tmp_path: Path) -> None:
     path = _write(tmp_path / "x.npz", **_arrays(_toy([4, 3], obs_dim=8)))
     assert len(load(path, layout=LAYOUTS["lunar"])["lander"]) == 7

@@ -300,7 +300,7 @@ def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
         "Mean",
         "Worst",
     )
-    assert longterm.compile
+    assert not longterm.compile
     for name in ("meta-weighted", "meta-longterm"):
         quick = resolve_config(get_experiment(name), "quick")
         assert quick.n_transitions is not None and quick.epochs < 200

@@ -457,6 +457,13 @@ CHAIN_RTOL, CHAIN_ATOL = 1e-5, 1e-6
 row ``i``'s episode (the generators and the recorder store the same float32 numbers twice)."""
 
 
+def _linked(episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """``[n - 1]``: whether row ``i + 1`` is the next step of row ``i``'s episode (in int64, so
+    that a narrow integer type cannot wrap a restart round into a link)."""
+    episode, step = episode.astype(np.int64), step.astype(np.int64)
+    return (episode[1:] == episode[:-1]) & (step[1:] == step[:-1] + 1)
+
+
 def _check_chained(where: str, arrays: dict[str, np.ndarray]) -> None:
     """Rows that are consecutive steps of one episode must continue each other's state: the
     long-term objective (eq. 3.18, :func:`windows`) rolls a model through such rows and scores
@@ -464,7 +471,7 @@ def _check_chained(where: str, arrays: dict[str, np.ndarray]) -> None:
     of another trajectory, silently."""
     episode, step = arrays["episode"], arrays["step"]
     obs, next_obs = arrays["obs"], arrays["next_obs"]
-    linked = (episode[1:] == episode[:-1]) & (step[1:] == step[:-1] + 1)
+    linked = _linked(episode, step)
     close = np.isclose(next_obs[:-1], obs[1:], rtol=CHAIN_RTOL, atol=CHAIN_ATOL).all(axis=1)
     broken = np.flatnonzero(linked & ~close)
     if broken.size:
@@ -650,7 +657,7 @@ def windows(data: Transitions, length: int) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"window length must be >= 1, got {length}")
     n = len(data)
     # linked[i]: row i + 1 continues row i's episode; a window needs length - 1 links in a row.
-    linked = (data.episode[1:] == data.episode[:-1]) & (data.step[1:] == data.step[:-1] + 1)
+    linked = _linked(data.episode, data.step)
     links = np.concatenate([[0], np.cumsum(linked)])
     starts = np.arange(max(n - length + 1, 0))
     starts = starts[links[starts + length - 1] - links[starts] == length - 1]

@@ -93,7 +93,7 @@ class BallExperimentConfig:
     compile: bool = param(
         False,
         "fuse each step's elementwise work with torch.compile (needs a C++ compiler; about "
-        "25 s of compilation, then ~1.5x faster steps; results equal eager to rounding)",
+        "25 s of compilation, then ~1.5-1.6x faster steps; results equal eager to rounding)",
     )
     nonfinite: str = param(
         "stop",

@@ -151,7 +151,8 @@ def _read(path: Path) -> dict[str, Any]:
 
     Tensors are read onto the CPU: a run on a GPU saves its tensors there, and torch would
     restore them to the GPU, which fails where none is present before the run's own device
-    check could say so. Every restore copies them into the live tensors on the run's device."""
+    check could say so. Chapter 3's restore copies or moves them into the live tensors on the
+    run's device; the ball experiment runs on the CPU only."""
     try:
         saved = torch.load(path, weights_only=False, map_location="cpu")
     except MemoryError:

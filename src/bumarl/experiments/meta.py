@@ -803,9 +803,9 @@ class MetaLongtermExperiment(_MetaExperiment):
     config_class = MetaLongtermConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
-        # Compiled as meta-weighted's, for the same step on a GPU (measured on 1 CPU thread it
-        # gained nothing: 40 models per method, about 17 s per method and epoch either way).
-        "paper": {"compile": True},
+        # Eager: compiling t-Adam's step gained nothing measurable here (lunar, 2 epochs, 1
+        # thread: about 14 s per method and epoch either way; 40 or 20 models per method).
+        "paper": {},
         # Under 10 minutes on 2 cores (times in the README's Performance table); less data
         # and time; 5 trials for the Welch tests; the tables' hyper-parameters.
         "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
