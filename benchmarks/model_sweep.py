@@ -351,7 +351,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         train_timed(batched, alphas, 1, device)
         for m, single in enumerate(singles):
             train_timed(single, alphas[m : m + 1], 1, device)
-        _log("compiling round done (untimed)")
+        _log("compiling epoch done (untimed)")
     for r in range(args.repeats):
         faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         rounds_batched.append(train_timed(batched, alphas, epochs, device))
