@@ -9,6 +9,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 import torch
@@ -95,6 +96,34 @@ def test_setting_parsing(bench: ModuleType) -> None:
     for bad in ("H10", "alpha=0.5", "w_wm=2"):
         with pytest.raises(ValueError):
             bench.experiment_config(bad, args)
+
+
+def test_main_trains_every_method_on_the_device(
+    bench: ModuleType, cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What ``main`` hands the trainings: the meta-optimised runs' config and the grid's and
+    TPE's device (each stub stops the run once it has seen its device)."""
+    seen: dict[str, str] = {}
+
+    class Seen(Exception):
+        pass
+
+    def stub(name: str, device_of: Any) -> Any:
+        def call(*args: Any) -> Any:
+            seen[name] = str(device_of(args))
+            if len(seen) < 3:
+                return {"wall_s": 0.0}
+            raise Seen
+
+        return call
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(bench, "run_mo", stub("mo", lambda a: a[0].device))
+    monkeypatch.setattr(bench, "run_grid", stub("grid", lambda a: a[-1]))
+    monkeypatch.setattr(bench, "run_tpe", stub("tpe", lambda a: a[-1]))
+    with pytest.raises(Seen):
+        bench.main(["--device", "cuda", "--n-transitions", str(N_TRANSITIONS)])
+    assert seen == {"mo": "cuda", "grid": "cuda", "tpe": "cuda"}
 
 
 def test_the_device_reaches_every_training(
