@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from bumarl import __version__
 from bumarl.cli import main
 
 # compile=false: a fused step compiles for tens of seconds, far longer than these runs.
@@ -449,3 +450,12 @@ def test_what_is_not_a_run_folder_is_named(tmp_path, capsys):
     (tmp_path / "config.yaml").write_bytes(b"\xff\xfe\x00binary")
     assert main(["report", str(tmp_path)]) == 2
     assert "config.yaml is not UTF-8 text" in capsys.readouterr().err
+
+
+def test_the_command_loads_torch_only_in_the_commands_that_need_it():
+    """So ``bumarl version`` and ``--help`` start at once, and a Ctrl-C while torch loads falls
+    inside the command's own handling (exit 130, one line) instead of a traceback."""
+    probe = "import sys; from bumarl.cli import main; main(['version']); "
+    probe += "print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["bumarl", __version__, "False"]

@@ -18,8 +18,7 @@ from typing import TextIO
 
 from bumarl import __version__
 from bumarl.config import MAX_TRANSITIONS, ConfigError, describe
-from bumarl.experiments.base import ConfigWarning, RunError
-from bumarl.experiments.checkpoint import StopRequested
+from bumarl.errors import ConfigWarning, RunError, StopRequested
 
 
 def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:

@@ -20,6 +20,7 @@ from bumarl.cli import main
 from bumarl.dynamics.meta import longterm_objective, weighted_objective
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import EpochLog, ModelTrainer
+from bumarl.errors import StopRequested
 from bumarl.experiments import checkpoint, meta
 from bumarl.experiments.base import RunError, get_experiment, resolve_config
 from bumarl.experiments.meta import (
@@ -116,7 +117,7 @@ def test_interrupted_run_resumes_to_the_same_csvs(
         return original(*args[:-1], [len(calls) == 2], **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(meta, "run_method", ctrl_c_in_second_method)
-    with pytest.raises(checkpoint.StopRequested, match=r"stopped in SPMO\+MO after epoch 1 of 2$"):
+    with pytest.raises(StopRequested, match=r"stopped in SPMO\+MO after epoch 1 of 2$"):
         exp.run(cfg, part, False, False)
     assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
     monkeypatch.setattr(meta, "run_method", original)
@@ -168,7 +169,7 @@ def test_run_stopped_in_the_middle_of_a_method_resumes_to_the_same_csvs(
     with monkeypatch.context() as m:
         m.setattr(meta, "ModelTrainer", Interrupted)
         m.setattr(checkpoint, "stop_on_interrupt", fake_interrupt)
-        with pytest.raises(_Killed if how == "kill" else checkpoint.StopRequested):
+        with pytest.raises(_Killed if how == "kill" else StopRequested):
             exp.run(cfg, part, False, False)
     saved = torch.load(part / checkpoint.CHECKPOINT, weights_only=False)["state"]
     assert saved["units"] == 1 and saved["partial"]["epoch"] == 2

@@ -42,6 +42,7 @@ from bumarl.config import (
     validate,
 )
 from bumarl.envs.ball import BallConfig, BallGame
+from bumarl.errors import StopRequested
 from bumarl.experiments import checkpoint
 from bumarl.rng import TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
@@ -412,7 +413,7 @@ def run_trials(
             ):
                 on_checkpoint(done, trials)
             if stopping and done < cfg.episodes:
-                raise checkpoint.StopRequested(f"stopped after episode {done}")
+                raise StopRequested(f"stopped after episode {done}")
 
 
 # -- claims --------------------------------------------------------------------------------------

@@ -40,6 +40,7 @@ from bumarl.config import (
     parse_overrides,
     validate,
 )
+from bumarl.errors import ConfigWarning, RunError
 from bumarl.experiments import checkpoint
 
 INCOMPLETE = ".incomplete"
@@ -58,10 +59,6 @@ CONTRACT_FILES = (
     "summary.json",
     "report.md",
 )
-
-
-class RunError(ValueError):
-    """A run cannot start as asked (the message says why and what is allowed)."""
 
 
 class Experiment(Protocol):
@@ -85,7 +82,7 @@ class Experiment(Protocol):
         """Run every condition, writing the experiment's CSVs and checkpoints into ``out``.
 
         With ``resume``, continue from the checkpoint in ``out`` (see :mod:`.checkpoint`);
-        Ctrl-C raises :class:`~.checkpoint.StopRequested` after saving one.
+        Ctrl-C raises :class:`~bumarl.errors.StopRequested` after saving one.
         """
         ...
 
@@ -248,10 +245,6 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
             stacklevel=2,
         )
     return exp, preset, cfg
-
-
-class ConfigWarning(UserWarning):
-    """A run folder's config holds a value that this version refuses for new runs."""
 
 
 def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:

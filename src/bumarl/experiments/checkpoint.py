@@ -97,10 +97,6 @@ def read_elapsed(out: Path) -> float | None:
     return seconds
 
 
-class StopRequested(Exception):
-    """Raised at a boundary after Ctrl-C (or SIGTERM), once the checkpoint is saved."""
-
-
 def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
     """Write ``state`` plus the current sizes of ``csvs`` (names in ``out``) atomically.
 

@@ -122,8 +122,8 @@ from bumarl.dynamics.trainer import (
     TrainerConfig,
     is_this_training,
 )
+from bumarl.errors import RunError, StopRequested
 from bumarl.experiments import checkpoint
-from bumarl.experiments.base import RunError
 from bumarl.rng import derive_seed
 
 METHODS: dict[str, tuple[str, bool]] = {
@@ -348,7 +348,7 @@ def run_method(
     ``cfg.checkpoint_every`` epochs (except after the last, which the caller's end-of-unit
     checkpoint covers) it calls ``save`` with the epochs done and the trainer's state; once
     ``stop[0]`` is set (by :func:`~bumarl.experiments.checkpoint.stop_on_interrupt`) it saves
-    after the epoch and raises :class:`~bumarl.experiments.checkpoint.StopRequested`.
+    after the epoch and raises :class:`~bumarl.errors.StopRequested`.
     ``resume``: such a saved state, from which training continues with the next epoch.
     """
     validate(cfg)  # also a config built directly, as the components do
@@ -387,9 +387,7 @@ def run_method(
         if stop[0]:
             # The command adds where the checkpoint is and how to continue.
             how = "" if save is not None else ": no checkpoint was saved"
-            raise checkpoint.StopRequested(
-                f"stopped in {method} after epoch {done} of {cfg.epochs}{how}"
-            )
+            raise StopRequested(f"stopped in {method} after epoch {done} of {cfg.epochs}{how}")
     if trainer.meta is not None:
         with torch.no_grad():
             alpha = trainer.meta.policy.mean().cpu().numpy()
