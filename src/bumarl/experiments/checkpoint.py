@@ -251,7 +251,8 @@ def exclusive(out: Path) -> Iterator[None]:
     path = out / LOCK
     if not _take(path):
         pid, started = _holder(path)
-        if pid is not None and _alive(pid) and started in (None, _start_of(pid)):
+        # A start that was not recorded, or that /proc no longer shows, proves nothing.
+        if pid is not None and _alive(pid) and started in (None, _start_of(pid) or started):
             raise LockedError(
                 f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
             )
