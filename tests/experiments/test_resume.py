@@ -237,7 +237,7 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     assert main(["report", str(out)]) == 0
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
-    def broken(self, cfg, out):
+    def broken(self, cfg, tables, out):
         (out / "figures").mkdir(exist_ok=True)
         (out / "figures" / "half.png").write_bytes(b"half")
         raise ValueError("a figure could not be drawn")

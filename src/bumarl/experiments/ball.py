@@ -528,14 +528,6 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
     return claims
 
 
-def _read_csvs(out: Path) -> tuple[Table, Table]:
-    """``episodes.csv`` and ``interests.csv`` of the run in ``out``."""
-    return (
-        read_csv(out / "episodes.csv", TEXT_COLUMNS),
-        read_csv(out / "interests.csv", TEXT_COLUMNS),
-    )
-
-
 class BallExperiment:
     """The experiment object the runner drives (see :mod:`bumarl.experiments.base`)."""
 
@@ -591,12 +583,22 @@ class BallExperiment:
         ):
             run_trials(cfg, out, bar, start=start, on_checkpoint=save, stop=stop)
 
-    def claims(self, cfg: BallExperimentConfig, out: Path) -> list[Claim]:
-        return ball_claims(cfg, *_read_csvs(out))
+    def read_tables(self, out: Path) -> tuple[Table, Table]:
+        """``episodes.csv`` and ``interests.csv`` of the run in ``out``."""
+        return (
+            read_csv(out / "episodes.csv", TEXT_COLUMNS),
+            read_csv(out / "interests.csv", TEXT_COLUMNS),
+        )
 
-    def figures(self, cfg: BallExperimentConfig, out: Path) -> list[Path]:
+    def claims(self, cfg: BallExperimentConfig, tables: tuple[Table, ...]) -> list[Claim]:
+        episodes, interests = tables
+        return ball_claims(cfg, episodes, interests)
+
+    def figures(
+        self, cfg: BallExperimentConfig, tables: tuple[Table, ...], out: Path
+    ) -> list[Path]:
         fig_dir = out / "figures"
-        episodes, interests = _read_csvs(out)
+        episodes, interests = tables
         init = cfg.learner.init_scale * cfg.env.max_speed
         return [
             figs.learning_curves(episodes, fig_dir / "learning_curves.png"),

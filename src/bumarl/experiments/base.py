@@ -30,7 +30,7 @@ from typing import Any, Protocol
 
 from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
-from bumarl.analysis.tables import atomic_open, write_problem
+from bumarl.analysis.tables import Table, atomic_open, write_problem
 from bumarl.config import (
     ConfigError,
     dump_yaml,
@@ -86,12 +86,17 @@ class Experiment(Protocol):
         """
         ...
 
-    def claims(self, cfg: Any, out: Path) -> list[Claim]:
-        """The experiment's claims, computed from the CSVs in ``out``."""
+    def read_tables(self, out: Path) -> tuple[Table, ...]:
+        """The CSVs of the run in ``out``, checked (a bad cell raises ValueError naming it);
+        read once for both the claims and the figures."""
         ...
 
-    def figures(self, cfg: Any, out: Path) -> list[Path]:
-        """Figures computed from the CSVs in ``out``, written to ``out/figures``."""
+    def claims(self, cfg: Any, tables: tuple[Table, ...]) -> list[Claim]:
+        """The experiment's claims, computed from its CSVs (:meth:`read_tables`)."""
+        ...
+
+    def figures(self, cfg: Any, tables: tuple[Table, ...], out: Path) -> list[Path]:
+        """Figures computed from its CSVs (:meth:`read_tables`), written to ``out/figures``."""
         ...
 
 
@@ -249,9 +254,10 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
 
 def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
     """Claims, figures and report from the CSVs in ``out``; returns the report's path."""
-    claims = exp.claims(cfg, out)
+    tables = exp.read_tables(out)
+    claims = exp.claims(cfg, tables)
     write_summary(out, exp.name, preset, claims, wall_s)
-    figures = exp.figures(cfg, out)
+    figures = exp.figures(cfg, tables, out)
     summary = json.loads((out / "summary.json").read_text())
     return write_report(out, f"bumarl {exp.name} ({preset})", summary, [str(f) for f in figures])
 

@@ -613,11 +613,6 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
     return claims
 
 
-def _read_csvs(out: Path) -> tuple[Table, Table]:
-    """``epochs.csv`` and ``scores.csv`` of the run in ``out``."""
-    return read_csv(out / "epochs.csv", TEXT_COLUMNS), read_csv(out / "scores.csv", TEXT_COLUMNS)
-
-
 # -- experiments ---------------------------------------------------------------------------------
 class _MetaExperiment(ABC):
     """What both experiments share; they differ in their settings, objective, claims, figures."""
@@ -640,6 +635,12 @@ class _MetaExperiment(ABC):
     @abstractmethod
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
+
+    def read_tables(self, out: Path) -> tuple[Table, Table]:
+        """``epochs.csv`` and ``scores.csv`` of the run in ``out``."""
+        return read_csv(out / "epochs.csv", TEXT_COLUMNS), read_csv(
+            out / "scores.csv", TEXT_COLUMNS
+        )
 
     def check(self, cfg: Any) -> None:
         """What the config alone cannot know, before the run writes anything: whether this
@@ -776,12 +777,13 @@ class MetaWeightedExperiment(_MetaExperiment):
         w = torch.tensor(cfg.w_wm, dtype=torch.float64).repeat_interleave(cfg.trials)
         return weighted_objective(part.tensors(device), w.to(device))
 
-    def claims(self, cfg: MetaWeightedConfig, out: Path) -> list[Claim]:
-        return weighted_claims(cfg, *_read_csvs(out))
+    def claims(self, cfg: MetaWeightedConfig, tables: tuple[Table, ...]) -> list[Claim]:
+        epochs, scores = tables
+        return weighted_claims(cfg, epochs, scores)
 
-    def figures(self, cfg: MetaWeightedConfig, out: Path) -> list[Path]:
+    def figures(self, cfg: MetaWeightedConfig, tables: tuple[Table, ...], out: Path) -> list[Path]:
         fig_dir = out / "figures"
-        epochs, scores = _read_csvs(out)
+        epochs, scores = tables
         n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
         return [
             figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", n_final),
@@ -819,12 +821,13 @@ class MetaLongtermExperiment(_MetaExperiment):
             [longterm_objective(_windows(part, h, device), h) for h in cfg.horizons], cfg.trials
         )
 
-    def claims(self, cfg: MetaLongtermConfig, out: Path) -> list[Claim]:
-        return longterm_claims(cfg, *_read_csvs(out))
+    def claims(self, cfg: MetaLongtermConfig, tables: tuple[Table, ...]) -> list[Claim]:
+        epochs, scores = tables
+        return longterm_claims(cfg, epochs, scores)
 
-    def figures(self, cfg: MetaLongtermConfig, out: Path) -> list[Path]:
+    def figures(self, cfg: MetaLongtermConfig, tables: tuple[Table, ...], out: Path) -> list[Path]:
         fig_dir = out / "figures"
-        epochs, scores = _read_csvs(out)
+        epochs, scores = tables
         return [
             figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="setting"),
             figs.score_boxes(scores, fig_dir / "scores.png"),
