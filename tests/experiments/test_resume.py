@@ -342,25 +342,8 @@ def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, cap
     )
     (out / ".lock").write_text(dead.stdout.strip())  # its process is gone: a stale lock
     with checkpoint.exclusive(out):
-        assert (out / ".lock").read_text().splitlines()[0] == str(os.getpid())
+        assert (out / ".lock").read_text() == str(os.getpid())
     assert not (out / ".lock").exists()
-
-
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc")
-def test_a_lock_whose_process_id_was_reused_is_taken_over(tmp_path):
-    """A lock records when its process started: a live process with the same id that started
-    at another time (ids are reused, after a reboot soon) does not hold it."""
-    from bumarl.experiments import checkpoint
-
-    with checkpoint.exclusive(tmp_path):
-        pid, started = (tmp_path / ".lock").read_text().splitlines()
-        assert pid == str(os.getpid()) and started == checkpoint._start_of(os.getpid())
-        with pytest.raises(checkpoint.LockedError, match="in use by another bumarl process"):
-            with checkpoint.exclusive(tmp_path):
-                pass
-    (tmp_path / ".lock").write_text(f"{os.getpid()}\nanother-boot 12\n")  # the id, reused
-    with checkpoint.exclusive(tmp_path):
-        assert (tmp_path / ".lock").read_text().splitlines()[1] != "another-boot 12"
 
 
 def _files(out: Path) -> dict[Path, bytes]:

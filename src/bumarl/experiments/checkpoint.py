@@ -245,14 +245,11 @@ LOCK = ".lock"
 def exclusive(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` (with this process's id) for the block: a second run or resume of the
     same folder is refused while the first is alive. A lock whose process has died (a run
-    killed by SIGKILL) is taken over, also when its process id now belongs to another process
-    (ids are reused, after a reboot soon): where Linux's ``/proc`` tells, the lock records when
-    its process started, in which boot, and a process that started otherwise is not its."""
+    killed by SIGKILL) is taken over."""
     path = out / LOCK
     if not _take(path):
-        pid, started = _holder(path)
-        # A start that was not recorded, or that /proc no longer shows, proves nothing.
-        if pid is not None and _alive(pid) and started in (None, _start_of(pid) or started):
+        pid = _holder(path)
+        if pid is not None and _alive(pid):
             raise LockedError(
                 f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
             )
@@ -272,34 +269,18 @@ def _take(path: Path) -> bool:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
     except FileExistsError:
         return False
-    pid = os.getpid()
     with os.fdopen(fd, "w") as f:
-        f.write(f"{pid}\n{_start_of(pid) or ''}\n")
+        f.write(str(os.getpid()))
     return True
 
 
-def _holder(path: Path) -> tuple[int | None, str | None]:
-    """The process id in a lock file (None: unreadable) and its recorded start (None: not
-    recorded, as by versions before it was, or where ``/proc`` is missing)."""
+def _holder(path: Path) -> int | None:
+    """The process id in a lock file (None: unreadable)."""
     try:
-        lines = path.read_text().splitlines()
-        pid = int(lines[0])
-    except (OSError, ValueError, IndexError):
-        return None, None
-    started = lines[1].strip() if len(lines) > 1 and lines[1].strip() else None
-    return (pid if pid > 0 else None), started
-
-
-def _start_of(pid: int) -> str | None:
-    """``"<boot id> <start time>"`` of process ``pid`` (its start in clock ticks since boot,
-    field 22 of ``/proc/<pid>/stat``); None where ``/proc`` cannot tell."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        # Field 2, the command name, may hold spaces and parentheses: count after its last ")".
-        return f"{boot} {stat[stat.rindex(')') + 2 :].split()[19]}"
-    except (OSError, ValueError, IndexError):
+        pid = int(path.read_text())
+    except (OSError, ValueError):
         return None
+    return pid if pid > 0 else None
 
 
 class LockedError(ValueError):
