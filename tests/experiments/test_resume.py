@@ -429,3 +429,44 @@ def test_the_lock_file_is_not_executable(tmp_path):
             assert (tmp_path / ".lock").stat().st_mode & 0o777 == 0o644
     finally:
         os.umask(umask)
+
+
+def _hold_lock(folder, barrier, inside, most):
+    from bumarl.experiments import checkpoint
+
+    barrier.wait()
+    try:
+        with checkpoint.exclusive(folder):
+            with inside.get_lock():
+                inside.value += 1
+                most.value = max(most.value, inside.value)
+            time.sleep(0.05)
+            with inside.get_lock():
+                inside.value -= 1
+    except checkpoint.LockedError:
+        pass
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="forks worker processes")
+@pytest.mark.parametrize("stale", [False, True], ids=["free", "stale"])
+def test_runs_started_together_never_hold_a_folder_at_once(tmp_path, stale):
+    """Eight processes released at once, ten times: at most one holds the lock at any moment,
+    whether the folder is free or holds a stale lock (a lock is never seen before its id is
+    in it, and judging a lock stale is one process's step at a time)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    inside, most = ctx.Value("i", 0), ctx.Value("i", 0)
+    for _ in range(10):
+        if stale:
+            (tmp_path / ".lock").write_text("999999999")  # no such process
+        barrier = ctx.Barrier(8)
+        workers = [
+            ctx.Process(target=_hold_lock, args=(tmp_path, barrier, inside, most)) for _ in range(8)
+        ]
+        for w in workers:
+            w.start()
+        for w in workers:
+            w.join(timeout=30)
+        assert all(w.exitcode == 0 for w in workers)
+    assert most.value == 1

@@ -248,30 +248,70 @@ def exclusive(out: Path) -> Iterator[None]:
     killed by SIGKILL) is taken over."""
     path = out / LOCK
     if not _take(path):
-        pid = _holder(path)
-        if pid is not None and _alive(pid):
-            raise LockedError(
-                f"{out} is in use by another bumarl process (pid {pid}); wait for it to end"
-            )
-        path.unlink(missing_ok=True)  # stale: its process is gone
-        if not _take(path):
-            raise LockedError(f"could not take {path}: another process took it meanwhile")
+        # Judging a lock stale and removing it is one step for one process at a time (else a
+        # second process, having judged the same stale lock, removes the first one's new lock).
+        with _one_at_a_time(out):
+            pid = _holder(path)
+            if pid is not None and _alive(pid):
+                raise LockedError(
+                    f"{out} is in use by another bumarl process (pid {pid}); wait for it to "
+                    f"end (if no bumarl process has that id, the lock is stale: delete {path})"
+                )
+            path.unlink(missing_ok=True)  # stale: its process is gone
+            if not _take(path):
+                raise LockedError(f"could not take {path}: another process took it meanwhile")
     try:
         yield
     finally:
         path.unlink(missing_ok=True)
 
 
-def _take(path: Path) -> bool:
-    """Create the lock file with this process's id; False if it exists."""
+@contextmanager
+def _one_at_a_time(folder: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``folder`` itself for the block (nothing is left behind; the
+    kernel releases it if the process dies). Where ``fcntl`` is missing, the block runs as is."""
     try:
-        # Not executable: os.open's default mode is 0o777.
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-        return False
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the flock
+
+
+def _take(path: Path) -> bool:
+    """Create the lock file with this process's id; False if it exists.
+
+    The id is written to a file of this process's own first and then linked to ``path``
+    (atomic; it fails if ``path`` exists), so no process ever reads a lock before its id is in
+    it: an empty lock, read as stale, let two runs started together both take the folder."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        _write_new(tmp, exclusive=False)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError:  # a file system without hard links: created in place, as before
+            try:
+                _write_new(path, exclusive=True)
+            except FileExistsError:
+                return False
+    finally:
+        tmp.unlink(missing_ok=True)
+    return True
+
+
+def _write_new(path: Path, exclusive: bool) -> None:
+    """Write this process's id to ``path`` (``exclusive``: which must not exist yet)."""
+    flags = os.O_CREAT | os.O_WRONLY | (os.O_EXCL if exclusive else os.O_TRUNC)
+    fd = os.open(path, flags, 0o644)  # not executable: os.open's default mode is 0o777
     with os.fdopen(fd, "w") as f:
         f.write(str(os.getpid()))
-    return True
 
 
 def _holder(path: Path) -> int | None:
