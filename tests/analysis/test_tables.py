@@ -90,14 +90,15 @@ def test_read_with_the_label_columns_known_names_a_bad_cell(tmp_path: Path) -> N
         read_csv(path, labels)
     table = read_csv(path, {"condition": None})  # any label
     assert table["condition"].tolist() == ["bogus"] and table["episode"].tolist() == [0.0]
-    for spelled in ("nan", "-inf", "Infinity"):
+    for spelled in ("nan", "NaN", "-nan"):
         path.write_text(f"condition,episode,zeta\ninterests,0,\ninterests,1,{spelled}\n")
         with pytest.raises(
-            ValueError,
-            match=rf"line 3, column 'zeta': '{spelled}' is not a finite number \(an empty cell",
+            ValueError, match=rf"line 3, column 'zeta': '{spelled}' is not a number \(an empty"
         ):
             read_csv(path, labels)
         assert read_csv(path)["zeta"].shape == (2,)  # unchecked: as its cells say
+    path.write_text("condition,episode,zeta\ninterests,0,inf\ninterests,1,-inf\n")
+    assert read_csv(path, labels)["zeta"].tolist() == [np.inf, -np.inf]  # as written
 
 
 def test_read_of_a_binary_file_says_so_in_a_line(tmp_path: Path) -> None:

@@ -133,8 +133,9 @@ def read_csv(
     Integer columns such as ``trial`` or ``agent`` come back as floats too (NaN must fit);
     cast them with ``astype(int)`` where needed. ``text``, where the caller knows its table,
     names the label columns, each with its allowed values (None: any string); every other
-    column must then hold finite numbers or empty cells (:func:`write_csv` writes NaN as an
-    empty cell, and a run's tables hold no infinities, so "nan" or "inf" is a damaged cell).
+    column must then hold numbers or empty cells, and no NaN spelled out (:func:`write_csv`
+    writes NaN as an empty cell, so a "nan" cell is damage; an infinity is what it wrote for
+    an overflowed score, and stays).
     Without it, each column's kind follows its cells. Raises ValueError naming the file (and
     the line and column of a bad cell) for a file that is not text, a row of the wrong width,
     or a cell ``text`` does not allow.
@@ -179,9 +180,9 @@ def read_csv(
         else:
             table[name] = _column(column)
             if table[name].dtype.kind == "f":  # every cell a number (or empty)
-                nonfinite = np.flatnonzero(~np.isfinite(table[name]))
-                bad = next((int(i) for i in nonfinite if column[i] != ""), None)
-                what = "is not a finite number (an empty cell is a missing value)"
+                missing = np.flatnonzero(np.isnan(table[name]))
+                bad = next((int(i) for i in missing if column[i] != ""), None)
+                what = "is not a number (an empty cell is a missing value)"
             else:
                 bad = next(i for i, c in enumerate(column) if c != "" and not _is_number(c))
                 what = "is not a number"
