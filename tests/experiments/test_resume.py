@@ -447,6 +447,21 @@ def _hold_lock(folder, barrier, inside, most):
         pass
 
 
+def test_a_stale_lock_is_taken_over_where_the_folder_cannot_be_flocked(tmp_path, monkeypatch):
+    import fcntl
+
+    from bumarl.experiments import checkpoint
+
+    def refuse(fd, op):
+        raise OSError(37, "No locks available")  # ENOLCK, as some network file systems
+
+    monkeypatch.setattr(fcntl, "flock", refuse)
+    (tmp_path / ".lock").write_text("999999999")  # no such process
+    with checkpoint.exclusive(tmp_path):
+        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 @pytest.mark.skipif(sys.platform != "linux", reason="forks worker processes")
 @pytest.mark.parametrize("stale", [False, True], ids=["free", "stale"])
 def test_runs_started_together_never_hold_a_folder_at_once(tmp_path, stale):

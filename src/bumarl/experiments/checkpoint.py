@@ -269,7 +269,8 @@ def exclusive(out: Path) -> Iterator[None]:
 @contextmanager
 def _one_at_a_time(folder: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``folder`` itself for the block (nothing is left behind; the
-    kernel releases it if the process dies). Where ``fcntl`` is missing, the block runs as is."""
+    kernel releases it if the process dies). Where ``fcntl`` is missing or the file system
+    refuses the flock (some network file systems), the block runs as is, as it did before."""
     try:
         import fcntl
     except ImportError:  # not POSIX
@@ -277,7 +278,10 @@ def _one_at_a_time(folder: Path) -> Iterator[None]:
         return
     fd = os.open(folder, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass
         yield
     finally:
         os.close(fd)  # releases the flock
