@@ -347,21 +347,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     rounds_batched: list[float] = []
     rounds_sequential: list[float] = []  # the timed K models, not extrapolated
     faults_batched = 0  # minor page faults during the batched rounds
+
+    def sequential(n_epochs: int) -> float:
+        return sum(
+            train_timed(single, alphas[m : m + 1], n_epochs, device)
+            for m, single in enumerate(singles)
+        )
+
     if args.compile:  # every trainer compiles its own step: in an epoch of its own, untimed
         train_timed(batched, alphas, 1, device)
-        for m, single in enumerate(singles):
-            train_timed(single, alphas[m : m + 1], 1, device)
+        sequential(1)
         _log("compiling epoch done (untimed)")
     for r in range(args.repeats):
         faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         rounds_batched.append(train_timed(batched, alphas, epochs, device))
         faults_batched += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before
-        rounds_sequential.append(
-            sum(
-                train_timed(single, alphas[m : m + 1], epochs, device)
-                for m, single in enumerate(singles)
-            )
-        )
+        rounds_sequential.append(sequential(epochs))
         _log(
             f"round {r + 1}/{args.repeats}: batched {rounds_batched[-1]:.2f} s, sequential "
             f"{rounds_sequential[-1]:.2f} s ({m_seq} of {m_total} models)"
@@ -376,8 +377,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     model_epochs = m_total * epochs
     weight_diff = max_weight_diff(batched, singles)
     on_host = device.type == "cpu"
-    share_batched = optimizer_share(batched, alphas) if on_host else None
-    share_single = optimizer_share(singles[0], alphas[:1]) if on_host else None
+    share_batched = round(optimizer_share(batched, alphas), 3) if on_host else None
+    share_single = round(optimizer_share(singles[0], alphas[:1]), 3) if on_host else None
     wall = time.perf_counter() - started
 
     result: dict[str, Any] = {
@@ -425,8 +426,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             if on_host
             else None
         ),
-        "optimizer_share_batched": None if share_batched is None else round(share_batched, 3),
-        "optimizer_share_single": None if share_single is None else round(share_single, 3),
+        "optimizer_share_batched": share_batched,
+        "optimizer_share_single": share_single,
         "loss": args.loss,
         "alphas": f"linspace(0, 1, {m_total}), one per model",
         "minibatches_per_epoch": batched.n_batches,

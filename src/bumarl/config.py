@@ -227,9 +227,11 @@ def validate(cfg: Any, prefix: str = "") -> None:
 
 
 def check_unique(cfg: Any, prefix: str, *names: str) -> None:
-    """Raise :class:`ConfigError` if a tuple field among ``names`` repeats a value: a list of
-    settings (conditions, methods, grid values) names each once, since a repeat would run a
-    second set of trials under the same label and pool them with the first."""
+    """Raise :class:`ConfigError` if a tuple field among ``names`` is empty
+    (:func:`check_not_empty`) or repeats a value: a list of settings (conditions, methods, grid
+    values) names each once, since a repeat would run a second set of trials under the same
+    label and pool them with the first."""
+    check_not_empty(cfg, prefix, *names)
     for name in names:
         values = getattr(cfg, name)
         repeated = sorted({v for v in values if values.count(v) > 1}, key=str)

@@ -54,6 +54,13 @@ and a chapter-3 run's checkpoints): earlier versions trained the log-variance bo
 states, which lack the entry, are refused rather than continued under other dynamics."""
 
 
+OTHER_TRAINING = (
+    "another version of bumarl (the earlier ones trained the log-variance bounds, which this "
+    "one keeps fixed)"
+)
+"""Who saved a state that :func:`is_this_training` refuses, for the messages that say so."""
+
+
 def is_this_training(state: Mapping[str, Any]) -> bool:
     """Whether ``state`` records :data:`TRAINING_FORMAT` (was saved by this version's training)."""
     return all(state.get(key) == value for key, value in TRAINING_FORMAT.items())
@@ -335,9 +342,8 @@ class ModelTrainer:
         if not is_this_training(state):
             # Its model and optimiser would load, and the run would go on under other dynamics.
             raise ValueError(
-                "the state was saved by another version of bumarl (the earlier ones trained "
-                "the log-variance bounds, which this one keeps fixed), so this version cannot "
-                "continue that training (the version that saved it can)"
+                f"the state was saved by {OTHER_TRAINING}, so this version cannot continue "
+                "that training (the version that saved it can)"
             )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])

@@ -60,6 +60,8 @@ EPISODE_COLUMNS = [
     "dropped_steps",
 ]
 INTEREST_COLUMNS = ["condition", "trial", "episode", "observer", "target", "zeta"]
+CSVS = ("episodes.csv", "interests.csv")
+"""The run's CSVs: checkpointed as they grow, read back for the report."""
 TEXT_COLUMNS = {"condition": CONDITIONS}
 """The label column of both CSVs, with its values; every other column holds numbers (what
 ``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
@@ -564,12 +566,11 @@ class BallExperiment:
     def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:
         """All conditions as one batch; checkpoints in ``out``; ``resume`` continues from one."""
         torch.set_num_threads(cfg.threads)
-        csvs = ["episodes.csv", "interests.csv"]
-        saved = checkpoint.start(out, csvs, resume)
+        saved = checkpoint.start(out, CSVS, resume)
         start = (saved["episode"], saved["trials"]) if saved is not None else None
 
         def save(next_episode: int, trials: BallTrials) -> None:
-            checkpoint.save(out, {"episode": next_episode, "trials": trials.state_dict()}, csvs)
+            checkpoint.save(out, {"episode": next_episode, "trials": trials.state_dict()}, CSVS)
 
         with (
             checkpoint.stop_on_interrupt() as stop,
@@ -585,10 +586,8 @@ class BallExperiment:
 
     def read_tables(self, out: Path) -> tuple[Table, Table]:
         """``episodes.csv`` and ``interests.csv`` of the run in ``out``."""
-        return (
-            read_csv(out / "episodes.csv", TEXT_COLUMNS),
-            read_csv(out / "interests.csv", TEXT_COLUMNS),
-        )
+        episodes, interests = (read_csv(out / name, TEXT_COLUMNS) for name in CSVS)
+        return episodes, interests
 
     def claims(self, cfg: BallExperimentConfig, tables: tuple[Table, ...]) -> list[Claim]:
         episodes, interests = tables

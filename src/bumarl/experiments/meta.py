@@ -94,7 +94,6 @@ from bumarl.config import (
     MAX_TRANSITIONS,
     MAX_TRIALS,
     ConfigError,
-    check_not_empty,
     check_unique,
     param,
     validate,
@@ -116,6 +115,7 @@ from bumarl.dynamics.meta import (
 )
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import (
+    OTHER_TRAINING,
     TRAINING_FORMAT,
     EpochLog,
     ModelTrainer,
@@ -159,6 +159,8 @@ SCORE_COLUMNS = [
     "test_nll_mean",
     "test_nll_max",
 ]
+CSVS = ("epochs.csv", "scores.csv")
+"""The run's CSVs: checkpointed as they grow, read back for the report."""
 TEXT_COLUMNS: dict[str, tuple[str, ...] | None] = {"method": tuple(METHODS), "setting": None}
 """The label columns of both CSVs (a setting's label is free-form); every other column holds
 numbers (what ``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
@@ -241,7 +243,6 @@ class MetaWeightedConfig(MetaExperimentConfig):
 
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
-        check_not_empty(self, prefix, "methods", "w_wm")
         check_unique(self, prefix, "methods", "w_wm")
 
 
@@ -254,7 +255,6 @@ class MetaLongtermConfig(MetaExperimentConfig):
 
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
-        check_not_empty(self, prefix, "methods", "horizons")
         check_unique(self, prefix, "methods", "horizons")
 
 
@@ -442,11 +442,10 @@ def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) ->
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
 
 
-def _missing_reason(cfg: MetaExperimentConfig, method: str, of: str) -> str:
+def _missing_reason(cfg: MetaWeightedConfig | MetaLongtermConfig, method: str, of: str) -> str:
     """Why a claim on ``method`` (``of``: for which agent) is not evaluated: the run's methods
     leave it out, or a partial run has not reached it yet."""
-    methods: tuple[str, ...] = getattr(cfg, "methods", ())
-    if method in methods:
+    if method in cfg.methods:
         return f"the run has not reached {method}{of} yet"
     return f"the run has no {method}{of}"
 
@@ -638,9 +637,8 @@ class _MetaExperiment(ABC):
 
     def read_tables(self, out: Path) -> tuple[Table, Table]:
         """``epochs.csv`` and ``scores.csv`` of the run in ``out``."""
-        return read_csv(out / "epochs.csv", TEXT_COLUMNS), read_csv(
-            out / "scores.csv", TEXT_COLUMNS
-        )
+        epochs, scores = (read_csv(out / name, TEXT_COLUMNS) for name in CSVS)
+        return epochs, scores
 
     def check(self, cfg: Any) -> None:
         """What the config alone cannot know, before the run writes anything: whether this
@@ -677,10 +675,8 @@ class _MetaExperiment(ABC):
         their log-variance bounds: continued here, the run's units would follow two dynamics."""
         if not is_this_training(state):
             raise checkpoint.CheckpointError(
-                "the checkpoint was written by another version of bumarl (the earlier ones "
-                "trained the models' log-variance bounds, which this one keeps fixed), so this "
-                "version cannot continue the run; the version that started it can, and "
-                "`bumarl report` reads it"
+                f"the checkpoint was written by {OTHER_TRAINING}, so this version cannot "
+                "continue the run; the version that started it can, and `bumarl report` reads it"
             )
 
     def run(self, cfg: Any, out: Path, progress: bool, resume: bool) -> None:
@@ -695,8 +691,7 @@ class _MetaExperiment(ABC):
         the next epoch's end, after saving a checkpoint.
         """
         torch.set_num_threads(cfg.threads)
-        csvs = ["epochs.csv", "scores.csv"]
-        saved = checkpoint.start(out, csvs, resume)
+        saved = checkpoint.start(out, CSVS, resume)
         done = 0 if saved is None else int(saved["units"])
         partial_unit: dict[str, Any] | None = None if saved is None else saved.get("partial")
         agents = load_agents(cfg)
@@ -724,7 +719,7 @@ class _MetaExperiment(ABC):
 
                 def save_unit(state: dict[str, Any], units: int = i) -> None:
                     checkpoint.save(
-                        out, {**TRAINING_FORMAT, "units": units, "partial": state}, csvs
+                        out, {**TRAINING_FORMAT, "units": units, "partial": state}, CSVS
                     )
 
                 rows = run_method(
@@ -741,7 +736,7 @@ class _MetaExperiment(ABC):
                     resume=partial_unit if i == done else None,
                 )
                 score_csv.extend(rows)
-                checkpoint.save(out, {**TRAINING_FORMAT, "units": i + 1}, csvs)
+                checkpoint.save(out, {**TRAINING_FORMAT, "units": i + 1}, CSVS)
 
 
 class MetaWeightedExperiment(_MetaExperiment):

@@ -116,7 +116,7 @@ def own_interests(cov: Tensor, self_index: Tensor, enabled: Tensor) -> Tensor:
     """Each observer's row of its correlation matrix, ``[B, G, N]`` (1 where not ``enabled``)."""
     b, g, n = cov.shape[:3]
     zeta = correlation_matrices(cov)
-    idx = self_index.to(zeta.device).view(1, g, 1, 1).expand(b, g, 1, n)
+    idx = self_index.view(1, g, 1, 1).expand(b, g, 1, n)
     own = zeta.gather(2, idx).squeeze(2)
     return torch.where(enabled[:, None, None], own, torch.ones_like(own))
 
@@ -158,6 +158,6 @@ def state_dependent_interests(zeta_x: Tensor, self_index: Tensor, enabled: Tenso
     """The interests the utility uses in state-dependent mode: the predictor's ``zeta(x_t)``
     ``[B, G, N]`` with 1 for the agent itself, and 1 everywhere where not ``enabled [B]``."""
     _, g, n = zeta_x.shape
-    own = torch.arange(n, device=zeta_x.device) == self_index.to(zeta_x.device).view(1, g, 1)
+    own = torch.arange(n, device=zeta_x.device) == self_index.view(1, g, 1)
     zeta = torch.where(own, torch.ones_like(zeta_x), zeta_x)
     return torch.where(enabled[:, None, None], zeta, torch.ones_like(zeta))
