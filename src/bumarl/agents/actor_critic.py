@@ -58,7 +58,9 @@ Layout. The ``B * G`` (trial, agent) pairs are rows ``R``: the critic is ``[R, F
 ``[R, 2 act_dim, F]``, and one step is a fixed sequence of batched tensor operations, with no
 Python loop over trials, agents or steps. Exploration noise for a whole episode,
 ``[B, max_steps, G, act_dim]``, is drawn at :meth:`ActorCritic.reset` from a per-trial
-:class:`bumarl.rng.TrialRNG`, so a batch of ``B`` equals ``B`` single runs stacked.
+:class:`bumarl.rng.TrialRNG`, so a batch of ``B`` equals ``B`` single runs stacked; it is kept
+as ``[max_steps, R, act_dim]``, step t's rows one contiguous slice. A trial passed as inactive
+advances nothing, its reservoir and features included.
 """
 
 from __future__ import annotations
@@ -473,7 +475,8 @@ class ActorCritic:
         return self._pol.scale.mean(-1).reshape(self.batch_size, self.n_groups)
 
     def state_dict(self) -> dict[str, Tensor]:
-        """Readouts, traces, features, the episode's noise and step, reservoir and RNG states.
+        """Readouts, traces, features, the episode's noise (``[max_steps, R, act_dim]``) and
+        step, reservoir and RNG states.
 
         The reservoir's fixed weights are not included: they are a function of ``seed``.
         """

@@ -83,7 +83,12 @@ class MetaConfig:
         low=0.0,
         low_open=True,
     )
-    lr: float = param(1e-4, "meta-policy learning rate (Tables 3.3 and 3.4)", low=0.0)
+    lr: float = param(
+        1e-4,
+        "meta-policy learning rate of t-Adam (Tables 3.3 and 3.4; betas (0.9, 0.999) and eps "
+        "1e-8, t-Adam's defaults)",
+        low=0.0,
+    )
     k_dof: float = param(
         1.0,
         "t-Adam degrees of freedom per element of the meta-policy (inf = Adam)",
@@ -140,8 +145,9 @@ class BetaMetaPolicy(nn.Module):
 
     A 1-hidden-layer ReLU MLP (``hidden`` units, §3.5.1) on the constant input 1 outputs ``o``;
     the concentrations are ``softplus(output_scale * o + offset) + 1`` (SPEC §2 step 1), so both
-    exceed 1 and the density is unimodal. The output layer starts at zero and ``offset`` is fixed
-    to ``softplus^-1(init_concentration - 1)``, so every policy starts at
+    exceed 1 and the density is unimodal; output 0 gives ``c1`` (the one that raises alpha),
+    output 1 ``c0``. The output layer starts at zero and ``offset`` is fixed to
+    ``softplus^-1(init_concentration - 1)``, so every policy starts at
     ``Beta(init_concentration, init_concentration)``, ``E[alpha] = 0.5`` (see :class:`MetaConfig`
     for why). The hidden layer is ``nn.Linear``'s ``U(-1, 1)`` at fan-in 1; ``generators`` (one
     per policy) make each policy's draw independent of ``E``.

@@ -1,12 +1,14 @@
 """Batched diagonal-Gaussian dynamics model ``p_m(s' | s, a; theta)`` (SPEC §2, dissertation 3.5.1).
 
 An MLP (3 hidden layers x 100, ReLU, as in §3.5.1) maps the normalised ``(s, a)`` to the mean
-and log-variance of the normalised state difference ``s' - s``. One instance holds ``E``
-independent models: every weight is ``[E, in, out]`` and every layer is one ``torch.baddbmm``,
-so a whole sweep (or the twin models of eq. 3.14) trains in one vectorised pass; all tensors are
-batch-first ``[E, n, dim]``. Summing the per-model losses before ``backward`` keeps the models
-independent, since each parameter slice only receives its own model's gradient (use
-``TAdam(..., n_batch_dims=1)`` so that t-Adam's weights are per model too).
+and log-variance of the normalised state difference ``s' - s`` (the output layer's first
+``obs_dim`` columns are the mean, the last ``obs_dim`` the raw log-variance). One instance
+holds ``E`` independent models: every weight is ``[E, in, out]`` and every layer is one
+``torch.baddbmm``, so a whole sweep (or the twin models of eq. 3.14) trains in one vectorised
+pass; all tensors are batch-first ``[E, n, dim]``. Summing the per-model losses before
+``backward`` keeps the models independent, since each parameter slice only receives its own
+model's gradient (use ``TAdam(..., n_batch_dims=1)`` so that t-Adam's weights are per model
+too).
 
 Log-variance soft bounds follow PETS (Chua et al. 2018) and mbrl-lib's ``GaussianMLP``: the raw
 output is squashed between per-dimension bounds,

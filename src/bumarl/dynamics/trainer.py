@@ -81,7 +81,10 @@ class TrainerConfig:
     )
     beta: float = param(1e-4, "beta of SPMO (eq. 3.8; Tables 3.3 and 3.4)", low=0.0)
     lr: float = param(
-        1e-4, "model learning rate (Table 3.3 lunar 1e-4; Table 3.4 tag 1e-5)", low=0.0
+        1e-4,
+        "model learning rate of t-Adam (Table 3.3 lunar 1e-4; Table 3.4 tag 1e-5; its betas "
+        "(0.9, 0.999) and eps 1e-8 are t-Adam's defaults, as for the meta-policy)",
+        low=0.0,
     )
     batch_size: int = param(64, "minibatch size (Table 3.3 lunar 64; Table 3.4 tag 32)", low=1)
     k_dof: float = param(

@@ -10,7 +10,8 @@ action is a 2-D velocity, clipped to ``+-max_speed``. Every agent observes
 each step and the right team ``-ball_x / 2``, so the game is zero-sum between the teams. The
 ball starts at rest at ``x = 0``, ``y ~ U(-1, 1)``; the agents start at the centres of their
 strips at ``y = 0``. An episode ends when ``|ball_x| > end_x`` (termination) or after
-``max_steps`` steps (truncation).
+``max_steps`` steps (truncation); an episode that does both on its last step is terminated,
+not truncated.
 
 One step follows the original's order of operations, because that order shapes the dynamics
 the published results were obtained on:
@@ -39,12 +40,16 @@ the published results were obtained on:
      the ball is approaching: a ball resting against a paddle is pushed out.
    - *Ball advance.* The original advances the ball by ``v_b * dt`` inside this loop, once
      per agent (in the colliding branch too, after the push-out), so the ball travels four
-     times its nominal speed. With ``advance_ball_per_agent=True`` (the default) this quirk
-     is kept, since the published results were obtained with it; with ``False`` the ball is
-     advanced once per step, after the loop.
+     times its nominal speed. (SPEC §4 says "once per non-colliding agent"; the original's
+     colliding branch advances the ball too, and this follows the original.) With
+     ``advance_ball_per_agent=True`` (the default) this quirk is kept, since the published
+     results were obtained with it; with ``False`` the ball is advanced once per step, after
+     the loop, and the walls below are then applied once more, after that advance.
    - *Walls.* A ball beyond an x-wall is mirrored back and its ``v_x`` multiplied by
      ``-wall_restitution_x`` (0.72, the original's ``0.8 * 0.9``); beyond a y-wall, ``v_y``
-     by ``-restitution``.
+     by ``-restitution``. The x-walls are tested first; the mirror is about the wall line,
+     for the ball's centre. A ball exactly at an agent's centre (``l = 0``) is pushed out in
+     ``+x``, as the original's ``atan2(0, 0) = 0`` does.
 
 3. Clip every agent to its strip (its centre stays half its size inside the strip and the
    field), the ball's position to the field and each axis of its velocity to

@@ -33,8 +33,9 @@ class BonusConfig:
 
 
 class ExplorationBonus:
-    """The bonus's state, ``beta`` per (trial, agent), and its config; :func:`bonus_step`
-    advances it (the shaper calls it inside its fused step)."""
+    """The bonus's state, ``beta`` per (trial, agent), starting at 0 and kept across episodes,
+    and its config; :func:`bonus_step` advances it (the shaper calls it inside its fused
+    step)."""
 
     def __init__(self, batch_size: int, n_groups: int, config: BonusConfig, **tensor_kw) -> None:
         validate(config)

@@ -4,7 +4,9 @@ Static interests (SPEC §1 iii): agent ``i`` keeps a windowed online covariance 
 predicted reward vector ``mu(x_t)`` over the states it visits; its interest in agent ``j`` is
 the Pearson correlation of ``mu_i`` and ``mu_j``: about +1 for an ally, 0 for an irrelevant
 agent, -1 for an opponent. The window count ``t`` runs over the agent's lifetime (it is not
-reset per episode). ``enabled=False`` is the "no interests" ablation: ``zeta = 1`` for all j.
+reset per episode). Each step first adds ``mu(x_t)`` to the window (the first step has
+``t = 1``) and then correlates, so the step's zeta already includes its own prediction.
+``enabled=False`` is the "no interests" ablation: ``zeta = 1`` for all j.
 
 State-dependent interests (eq. 2.7, SPEC §1 iii; ``state_dependent=True``): the reward
 predictor gets N more outputs ``zeta(x) = tanh(g_eta(x))``, trained by a squared error towards

@@ -18,6 +18,12 @@ KL between consecutive parameters stays large and the exploration bonus sits at 
 by ``sqrt(n_res)`` so ``|phi|^2 ~ 1`` at any reservoir size and the streaming step is stable
 down to ``sigma ~ 0.03``; Table 2.2 gives the learning rate but not the feature scale.
 
+Initial state. The readout starts at zero except for the biases of the scale and of ``nu``,
+which are set so that every prediction starts at ``mu = 0``, ``sigma = sigma_init`` and
+``nu = nu_init`` whatever the input (the state-dependent interests' outputs, when present, start
+at 0); before the first update ``eta_old`` equals ``eta``. At an episode's first step nothing is
+learned, so ``eta_old`` stays the parameters before the previous episode's last update.
+
 Parameters are held per (trial, agent) row, ``R = B * G`` rows in all, and every operation is
 a batched matrix product over those rows.
 """
