@@ -78,6 +78,15 @@ def test_read_rejects_ragged_files(tmp_path: Path) -> None:
         read_csv(path)
 
 
+def test_read_skips_blank_lines_and_names_the_lines_of_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "blank.csv"
+    path.write_text("a,b\n1,2\n\n3,x\n\n")  # an editor's trailing blank line, one between
+    table = read_csv(path)
+    assert table["a"].tolist() == [1.0, 3.0]
+    with pytest.raises(ValueError, match="line 4, column 'b'"):
+        read_csv(path, text={})
+
+
 def test_read_with_the_label_columns_known_names_a_bad_cell(tmp_path: Path) -> None:
     path = tmp_path / "t.csv"
     labels = {"condition": ("interests", "no-interests")}

@@ -132,6 +132,40 @@ def test_claims_follow_the_data():
     assert claims["C2"].value == 1.0 and claims["C3"].holds  # interests and scales unchanged
 
 
+def _without(table, drop):
+    """``table`` without the rows of the (condition, trial) pairs in ``drop``."""
+    keep = np.ones(len(table["trial"]), dtype=bool)
+    for cond, trial in drop:
+        keep &= ~((table["condition"] == cond) & (table["trial"] == trial))
+    return {c: v[keep] for c, v in table.items()}
+
+
+@pytest.mark.parametrize(
+    "missing",
+    [{("interests", 1), ("no-interests", 2)}, {("interests", 1)}, {("no-interests", 5)}],
+)
+def test_claims_pair_the_conditions_by_trial_id(missing):
+    """A trial that one condition lacks is left out of the paired tests; the others stay paired
+    by trial id (position would pair trial k of one condition with trial k + 1 of the other)."""
+    cfg = _cfg()
+    episodes, interests = _fake_tables(left_wins=True)
+    # Per-trial differences, so that pairing the wrong trials changes the statistics.
+    rng = np.random.default_rng(1)
+    episodes["policy_scale"] = (
+        episodes["policy_scale"] + rng.normal(0, 0.3, 8)[episodes["trial"].astype(int)]
+    )
+    gone = {t for _, t in missing}
+    both = {(c, t) for c in ("interests", "no-interests") for t in gone}
+    got = ball_claims(cfg, _without(episodes, missing), _without(interests, missing))
+    want = ball_claims(cfg, _without(episodes, both), _without(interests, both))
+    for g, w in zip(got, want, strict=True):
+        if g.id in ("C3", "C4"):
+            assert g.value == pytest.approx(w.value, rel=1e-12), g.id
+        assert np.isfinite(g.value), g.id
+    full = {c.id: c.value for c in ball_claims(cfg, episodes, interests)}
+    assert {c.id: c.value for c in got}["C3"] != full["C3"]  # the trial was left out
+
+
 def test_claims_with_one_condition_only():
     episodes, interests = _fake_tables(left_wins=True)
     keep = episodes["condition"] == "interests"

@@ -136,7 +136,8 @@ def read_csv(
     column must then hold numbers or empty cells, and no NaN spelled out (:func:`write_csv`
     writes NaN as an empty cell, so a "nan" cell is damage; an infinity is what it wrote for
     an overflowed score, and stays).
-    Without it, each column's kind follows its cells. Raises ValueError naming the file (and
+    Without it, each column's kind follows its cells. Blank lines are skipped. Raises
+    ValueError naming the file (and
     the line and column of a bad cell) for a file that is not text, a row of the wrong width,
     or a cell ``text`` does not allow.
     """
@@ -151,6 +152,8 @@ def read_csv(
                 raise ValueError(f"{path}: duplicate column names in {header}")
             cells: list[list[str]] = [[] for _ in header]
             for row in reader:
+                if not row:  # a blank line (as csv.DictReader, skipped: it holds no cells)
+                    continue
                 if len(row) != len(header):
                     raise ValueError(
                         f"{path} line {reader.line_num}: {len(row)} cells, header has {len(header)}"
@@ -277,9 +280,19 @@ def ordered_values(column: np.ndarray) -> list[str]:
     return [str(n) for n in names[np.argsort(first)]]
 
 
-def per_trial_mean(table: Table, column: str, rows: np.ndarray) -> np.ndarray:
-    """Per trial (in trial order), the mean of ``column`` over the selected ``rows`` (a mask)."""
+def per_trial_mean(
+    table: Table, column: str, rows: np.ndarray, n_trials: int | None = None
+) -> np.ndarray:
+    """Per trial, the mean of ``column`` over the selected ``rows`` (a mask).
+
+    Without ``n_trials``: one entry per trial that has rows, in trial order. With it: entry k is
+    trial k's mean (``n_trials`` entries), NaN where trial k has no rows, so that two such
+    arrays pair the same trials for a paired test even when one lacks a trial.
+    """
     trials = table["trial"][rows].astype(int)
-    sums = np.bincount(trials, weights=table[column][rows])
-    counts = np.bincount(trials)
-    return sums[counts > 0] / counts[counts > 0]
+    length = 0 if n_trials is None else n_trials
+    sums = np.bincount(trials, weights=table[column][rows], minlength=length)
+    counts = np.bincount(trials, minlength=length)
+    if n_trials is None:
+        return sums[counts > 0] / counts[counts > 0]
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)

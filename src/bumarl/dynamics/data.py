@@ -183,7 +183,13 @@ def generate_lunar(n_transitions: int = LUNAR_N, seed: int = 0) -> Transitions:
     - action noise: ``N(0, 0.1^2)`` added to both commands, then clipped to ``[-1, 1]``;
     - lapses: with probability 0.01 per step a lapse of ``U{3, ..., 10}`` steps starts, during
       which the operator either does nothing (``a = 0``: all engines off) or holds its last
-      action (each with probability 1/2).
+      action (each with probability 1/2; a hold at the episode's start holds zeros). Lapses do
+      not overlap, but one may start right after another ends.
+
+    Each episode draws, at its start and in this order, the delay, the noise ``[1000, 2]``, and
+    the lapse starts, lengths and kinds ``[1000]`` each. The heuristic runs as Gymnasium
+    computes it (float32 under NumPy 2), so the data depend on the Gymnasium and NumPy versions
+    through it.
 
     The recorded action is the executed one. Whole episodes are collected (terminated on
     landing at rest or crash, truncated at 1000 steps) until ``n_transitions`` is reached;
@@ -216,9 +222,10 @@ def _bound_override(actions: np.ndarray, obs: np.ndarray, accel: float) -> np.nd
     shows first in the one after. The rule therefore predicts each coordinate over the next
     ``TAG_LOOKAHEAD`` steps if the agent takes its intended action now and then brakes (full
     acceleration against its motion); where one of them lies beyond the bound, the agent brakes
-    now, along the axis furthest out (speed caps and collisions are ignored, which mostly errs
-    on the side of braking; the prediction brakes both axes at once, which can err the other
-    way).
+    now, along the axis furthest out, by the move towards the centre on that axis (by the sign
+    of the next position; x where both axes are equally far out). Speed caps and collisions
+    are ignored, which mostly errs on the side of braking; the prediction brakes both axes at
+    once, which can err the other way.
 
     Measured on 2,500 transitions per agent (seed 3): the prey's next position lies beyond
     90 % of the screen in 7.0 % of its steps and beyond the screen in 2.1 %, the predators'
@@ -267,8 +274,11 @@ def prey_action(obs: np.ndarray) -> np.ndarray:
 
     ``d_{4,i}`` are the predators' positions relative to the prey (``obs[8:14]``). The
     horizontal offset is taken from the horizontally nearest predator ``i_min^h`` and the
-    vertical one from the vertically nearest ``i_min^v`` (the definitions below eq. 3.16). The
-    prey flees along the axis of the smaller offset, then the 90 % bound applies.
+    vertical one from the vertically nearest ``i_min^v`` (the definitions below eq. 3.16; of
+    equally near predators the lower-numbered one). The prey flees along the axis of the
+    smaller offset, then the 90 % bound applies. Its 14-dim observation holds the obstacles'
+    relative positions (``obs[4:8]``), although §3.5.1.2 says the prey does not know them: the
+    dissertation's own dimension, 14, counts them, and MPE2's observation has them.
     """
     rel = obs[:, 8:14].reshape(-1, 3, 2)
     rows = np.arange(len(obs))
@@ -292,7 +302,8 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
     its one-hot action (no-op, left, right, down, up) and its next observation, with episode ids
     shared across agents. Whole episodes are collected until ``n_transitions`` rows per agent
     (the last one cut). Deterministic given ``seed`` (the environment is seeded on its first
-    reset).
+    reset). The environment is ``simple_tag_v3`` with its defaults otherwise
+    (``dynamic_rescaling``, no curriculum); N = 30,000 is read as per agent.
     """
     env = simple_tag_v3.parallel_env(max_cycles=TAG_MAX_CYCLES, continuous_actions=False)
     names = list(env.possible_agents)
@@ -630,7 +641,9 @@ def split_by_episode(data: Transitions, seed: int = 0) -> Split:
     ``N_val : N_tst = 7 : 3``, i.e. 70 % / 21 % / 9 %. SPEC §2 applies this to episodes, not
     rows, so that no window crosses the split: the episodes are shuffled with
     ``numpy.random.default_rng(seed)`` and cut by count (rounded), so the row proportions are
-    only approximately 70 / 21 / 9 where episode lengths differ. Rows keep their order. The
+    only approximately 70 / 21 / 9 where episode lengths differ; the counts are Python's
+    ``round`` (half to even) of ``0.7 n`` and ``0.7 (n - n_train)``, clamped so that validation
+    and test keep at least one episode each (with few episodes). Rows keep their order. The
     split depends only on the episode ids and ``seed``, so the agents of ``tag`` (which share
     episode ids) are split alike.
     """

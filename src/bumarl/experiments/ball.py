@@ -81,7 +81,11 @@ class BallExperimentConfig:
     seed: int = param(0, "seed of everything random in the run", low=0)
     conditions: tuple[str, ...] = param(CONDITIONS, "conditions to run", choices=CONDITIONS)
     last_fraction: float = param(
-        0.1, "fraction of final episodes that the return claims average", low=0.0, high=1.0
+        0.1,
+        "fraction of final episodes that the return claims (C1, C4) average: the last "
+        "max(1, round(fraction x episodes reached)) episodes",
+        low=0.0,
+        high=1.0,
     )
     env: BallConfig = param(BallConfig(), "the ball game (SPEC §4)")
     shaper: ShaperConfig = param(ShaperConfig(), "reward shaping (SPEC §1)")
@@ -420,13 +424,15 @@ def run_trials(
 
 # -- claims --------------------------------------------------------------------------------------
 def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: np.ndarray) -> Any:
-    """Mean of ``col`` over ``agents`` and the episodes ``eps``, per trial: ``[trials]``."""
+    """Mean of ``col`` over ``agents`` and the episodes ``eps``, per trial id: entry k is trial
+    k's (NaN if the table lacks it), so that the paired tests pair trials by id, as the
+    conditions' seeds are, and drop a trial that one side lacks."""
     sel = (
         (table["condition"] == cond)
         & np.isin(table["agent"], agents)
         & np.isin(table["episode"], eps)
     )
-    return per_trial_mean(table, col, sel)
+    return per_trial_mean(table, col, sel, n_trials=int(np.nanmax(table["trial"])) + 1)
 
 
 _CLAIMS = {
@@ -463,7 +469,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
             Claim(
                 "C1",
                 f"with interests, the left team's mean return over the last {len(last)} "
-                f"episodes ({left.mean():+.3f}) exceeds the right team's ({right.mean():+.3f})",
+                f"episodes ({np.nanmean(left):+.3f}) exceeds the right team's "
+                f"({np.nanmean(right):+.3f})",
                 "one-sided paired t-test p over trials",
                 p,
                 _CLAIMS["C1"][1],
@@ -501,8 +508,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
         claims.append(
             Claim(
                 "C3",
-                f"the left team's final policy scale is lower with interests ({s_int.mean():.3f})"
-                f" than without ({s_no.mean():.3f})",
+                "the left team's final policy scale is lower with interests "
+                f"({np.nanmean(s_int):.3f}) than without ({np.nanmean(s_no):.3f})",
                 "one-sided paired t-test p over trials",
                 p3,
                 _CLAIMS["C3"][1],
@@ -519,8 +526,8 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
             Claim(
                 "C4",
                 f"the left team's advantage over the last {len(last)} episodes is larger with "
-                f"interests ({adv['interests'].mean():+.3f}) than without "
-                f"({adv['no-interests'].mean():+.3f})",
+                f"interests ({np.nanmean(adv['interests']):+.3f}) than without "
+                f"({np.nanmean(adv['no-interests']):+.3f})",
                 "one-sided paired t-test p over trials",
                 p4,
                 _CLAIMS["C4"][1],
