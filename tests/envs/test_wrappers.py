@@ -75,6 +75,27 @@ def test_utilities_equal_shapers_driven_by_hand_in_alg1_order():
     assert episode == 1
 
 
+def test_a_box_action_beyond_its_bounds_is_shaped_as_the_clipped_action_it_executes():
+    """ball_v0 clips actions to +-max_speed; the shapers see the same clipped action, so an
+    action beyond the bounds and the bound itself give the same utilities."""
+    runs = []
+    for factor in (1.0, 3.0):
+        env = RewardShapingWrapper(ball_v0(max_steps=20), CFG, seed=1, max_steps=20)
+        env.reset(seed=0)
+        rng = np.random.default_rng(2)
+        utilities = []
+        while env.agents:
+            actions = {
+                a: np.sign(v) * env.action_space(a).high
+                for a, v in random_actions(env, rng).items()
+            }
+            _, u, *_ = env.step({a: v * factor for a, v in actions.items()})
+            utilities.append(u)
+        runs.append(utilities)
+    assert runs[0] == runs[1]
+    assert any(v != 0.0 for u in runs[0] for v in u.values())
+
+
 def test_the_interests_of_the_ball_game_are_found():
     env = RewardShapingWrapper(ball_v0(), CFG, seed=0, max_steps=100)
     rng = np.random.default_rng(1)

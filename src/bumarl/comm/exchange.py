@@ -8,7 +8,14 @@ reward predictor never learns from a reward that was not sent. An agent knows it
 exactly: noise and drops apply to the others' rewards only.
 
 Noise and drops are drawn for a whole episode at :meth:`RewardExchange.reset`, one generator
-per trial, so that a batch of B trials equals B single runs stacked.
+per trial, so that a batch of B trials equals B single runs stacked: first the noise
+``normal([T, G, N])``, then ``uniform([T, G, N])``, whose entries below ``drop_prob`` drop
+the message; entry ``k`` belongs to the rewards published at step ``k``.
+
+Call order. :meth:`RewardExchange.receive` returns the rewards last published, so a step
+receives before it publishes (Alg. 1 prints line 8, publish, before lines 9-13; received after
+it, the delay would vanish). A dropped or unsent entry still carries a value behind its mask
+(``r + eps``, or ``eps`` where nothing was sent); only the mask says whether to use it.
 """
 
 from __future__ import annotations
@@ -21,6 +28,10 @@ from torch import Tensor
 from bumarl.checks import all_finite, check_input
 from bumarl.config import param, validate
 from bumarl.rng import TrialRNG
+
+COMM_STREAM = 12
+"""The stream number of the exchange's noise and drops (:class:`bumarl.rng.TrialRNG`) in the
+ball experiment and the shaping wrapper."""
 
 
 @dataclass(frozen=True)

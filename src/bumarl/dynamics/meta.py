@@ -495,8 +495,11 @@ def longterm_objective(
     """Eq. 3.18: the NLL of ``s_H`` after an ``H - 1``-step open-loop mean rollout, over K windows.
 
     ``val_windows = (obs [K, L+1, obs_dim], act [K, L, act_dim])`` with ``L >= H`` (the first
-    ``H`` steps of each window are used, so one set of windows serves every ``H``), or with a
-    leading per-trial dimension ``E``. Per row: ``(1/K) sum_k NLL_k``, not utopia-shifted
+    ``H`` steps of each window are used), or with a leading per-trial dimension ``E``. The
+    experiments cut windows of exactly ``L = H`` for each horizon
+    (:func:`bumarl.dynamics.data.windows`), so that ``H = 1`` scores every transition of the
+    split, not only those with ``H_max`` steps after them in their episode. Per row:
+    ``(1/K) sum_k NLL_k``, not utopia-shifted
     (:func:`~bumarl.dynamics.losses.longterm_meta_objective` says why); ``H = 1`` is the mean
     one-step NLL. Index reading as in
     :meth:`~bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`.

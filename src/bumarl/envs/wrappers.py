@@ -19,9 +19,11 @@ learned). An agent that has left the episode stops being shaped and publishes no
 reward reaches the others masked.
 
 Inputs. Observation and action spaces must be ``Box`` (flattened) or, for actions, ``Discrete``
-(one-hot). Each bounded entry is divided by the larger of ``|low|`` and ``|high|`` (the
-reservoir expects inputs of order 1); unbounded entries pass as they are, and ``input_scale``
-overrides the scale per agent.
+(one-hot, at index ``a - start``); a ``Box`` action enters clipped to its space's bounds, as
+an environment executes it (the environment itself gets the action as given). Each bounded
+entry is divided by the larger of ``|low|`` and ``|high|`` (the reservoir expects inputs of
+order 1); unbounded entries pass as they are, and ``input_scale`` overrides the scale per
+agent.
 
 Each agent has its own shaper of batch size 1 (agents may differ in their inputs), so the step
 is a Python loop over the agents: it serves one environment; the batched experiments
@@ -39,15 +41,12 @@ from gymnasium.spaces import Box, Discrete, Space
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
-from bumarl.comm.exchange import CommConfig, RewardExchange
+from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import validate
 from bumarl.rng import TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig, ShapingOutput
 
 AgentID = Any
-
-_STREAM_COMM = 12
-"""The exchange's random stream (the ball experiment's number for the same use)."""
 
 
 def _space_scale(space: Box) -> np.ndarray:
@@ -80,6 +79,8 @@ class _Encoder:
                 scales.append(np.ones(self.n_actions))
             elif isinstance(act_space, Box):
                 self.act_shape = act_space.shape
+                self.act_low = act_space.low.reshape(-1).astype(np.float64)
+                self.act_high = act_space.high.reshape(-1).astype(np.float64)
                 scales.append(_space_scale(act_space))
             else:
                 raise ValueError(
@@ -117,7 +118,9 @@ class _Encoder:
                     raise ValueError(
                         f"actions[{self.agent!r}] must have shape {self.act_shape}, got {a.shape}"
                     )
-                parts.append(a.reshape(-1))
+                # What a well-behaved environment executes (SB3 clips likewise), and what the
+                # ball experiment's shapers see: the action clipped to its space.
+                parts.append(np.clip(a.reshape(-1), self.act_low, self.act_high))
         return np.concatenate(parts)
 
 
@@ -131,7 +134,8 @@ class RewardShapingWrapper(BaseParallelWrapper):
             are its own).
         comm: noise and drops of the reward exchange.
         seed: seeds each agent's reservoir (or mlp) draw, ``derive_seed(seed, i)`` for the
-            i-th of ``possible_agents``, and the exchange's noise.
+            i-th of ``possible_agents``, and the exchange's noise and drops
+            (``TrialRNG(seed, 1, COMM_STREAM)``).
         max_steps: the longest episode; None reads the environment's ``max_cycles`` (MPE's
             and ``ball_v0``'s).
         input_scale: per agent, a factor (scalar or one per input entry) that replaces the
@@ -200,7 +204,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
                 enc.n_inputs, [i], n, 1, self.config, seed=derive_seed(seed, i), dtype=dtype
             )
         self.exchange = RewardExchange(
-            1, list(range(n)), n, max_steps, self.comm, TrialRNG(seed, 1, _STREAM_COMM)
+            1, list(range(n)), n, max_steps, self.comm, TrialRNG(seed, 1, COMM_STREAM)
         )
         self._dtype = dtype
         self._obs: dict[AgentID, Any] = {}

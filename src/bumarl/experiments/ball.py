@@ -30,7 +30,7 @@ from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_ttest
 from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
 from bumarl.checks import all_finite
-from bumarl.comm.exchange import CommConfig, RewardExchange
+from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import (
     FLOAT32_MAX,
     FLOAT32_TINY,
@@ -66,8 +66,14 @@ TEXT_COLUMNS = {"condition": CONDITIONS}
 """The label column of both CSVs, with its values; every other column holds numbers (what
 ``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
 LEFT, RIGHT = (0, 1), (2, 3)
-# Observation [own_x, own_y, ball_x, ball_y, ball_vx, ball_vy] scaled to about [-1, 1].
 OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
+"""Factors that scale an observation ``[own_x, own_y, ball_x, ball_y, ball_vx, ball_vy]`` to
+about ``[-1, 1]`` for the reservoirs; a shaper's input is ``[obs * OBS_SCALE, a / max_speed]``
+(the executed, clipped action; without it where ``shaper.use_action`` is off)."""
+ENV_STREAM, EXPLORATION_STREAM = 10, 11
+"""Per-trial random streams (:class:`bumarl.rng.TrialRNG`, keyed by trial id alone, so the
+conditions are paired) of the ball's start height and the learners' exploration noise; the
+exchange's noise and drops draw from :data:`bumarl.comm.exchange.COMM_STREAM`."""
 
 
 @dataclass(frozen=True)
@@ -258,7 +264,7 @@ class BallTrials:
 
         agents = list(range(n))
         self.env = BallGame(b, cfg.env, compile=cfg.compile)
-        self.env_rng = streams(10)
+        self.env_rng = streams(ENV_STREAM)
         self.obs_scale = torch.tensor(OBS_SCALE)
         obs_dim, act_dim = BallGame.obs_dim, BallGame.act_dim
         self.use_action = cfg.shaper.use_action
@@ -279,13 +285,15 @@ class BallTrials:
             b,
             cfg.learner,
             derive_seed(cfg.seed, LEARNER_SEED_STREAM),
-            rng=streams(11),
+            rng=streams(EXPLORATION_STREAM),
             obs_scale=self.obs_scale,
             action_scale=cfg.env.max_speed,
             max_steps=cfg.env.max_steps,
             compile=cfg.compile,
         )
-        self.exchange = RewardExchange(b, agents, n, cfg.env.max_steps, cfg.comm, streams(12))
+        self.exchange = RewardExchange(
+            b, agents, n, cfg.env.max_steps, cfg.comm, streams(COMM_STREAM)
+        )
         self.episodes_done = 0
 
     def state_dict(self) -> dict[str, Any]:

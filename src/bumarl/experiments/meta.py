@@ -22,10 +22,11 @@ Batching. For each agent, each method trains ``E = len(settings) * trials`` mode
 batch (:class:`~bumarl.dynamics.trainer.ModelTrainer`; trial ``e`` is setting ``e // trials``,
 trial ``e % trials`` of it), so the ``w_wm`` sweep or both horizons advance in one vectorised
 pass; the meta-objective gathers each model's own ``w_wm`` or ``H``. Methods differ in their
-loss and so run as separate batches, with the same seed: model ``e`` of every method starts from
-the same weights and sees the same minibatch order (common random numbers), which pairs the
-methods' comparison. The baselines' training does not depend on the setting, yet they too train
-one model per setting and trial, which keeps this pairing in every setting for ~1/6 more compute
+loss and so run as separate batches, with the same seed (``derive_seed(seed, k)`` for the k-th
+agent, ``k = 0`` for lunar): model ``e`` of every method starts from the same weights and sees
+the same minibatch order (common random numbers), which pairs the methods' comparison. The
+baselines' training does not depend on the setting, yet they too train one model per setting
+and trial, which keeps this pairing in every setting for ~1/6 more compute
 in ``meta-longterm``. Agents of ``tag`` differ in their observation size, hence one batch per
 agent. Everything runs in float32 on ``device``; ``cuda`` is checked when the run starts (not in
 the config, so that ``bumarl report`` of a GPU run works on a machine without one).
@@ -146,6 +147,9 @@ EPOCH_COLUMNS = [
     "val_meta",
     "delta_meta",
 ]
+# scores.csv: the final model of each (method, setting, trial) (after eq. 3.14 the surviving
+# twin; no selection on validation); alpha is E[pi] after the last meta-step (empty for Mean
+# and Worst), train_* over the whole training split, test_* on the test split.
 SCORE_COLUMNS = [
     "method",
     "setting",
