@@ -256,6 +256,22 @@ def test_bad_arguments_and_actions_are_refused():
         env.step({"a": 0, "b": 0, "z": 0})
 
 
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_a_non_finite_box_action_is_refused_before_the_env_steps(bad):
+    """MPE steps with whatever it is given; the wrapper refuses the action first (an infinity
+    would otherwise pass as the bound it is clipped to)."""
+    env = RewardShapingWrapper(
+        simple_spread_v3.parallel_env(max_cycles=10, continuous_actions=True), CFG, seed=0
+    )
+    env.reset(seed=0)
+    actions = {a: np.full(env.action_space(a).shape, 0.5, np.float32) for a in env.agents}
+    before = env.unwrapped.steps
+    with pytest.raises(ValueError, match=r"actions\['agent_1'\] is not finite"):
+        env.step({**actions, "agent_1": np.full_like(actions["agent_1"], bad)})
+    assert env.unwrapped.steps == before
+    env.step(actions)  # the episode goes on
+
+
 def test_input_scale_replaces_the_scale_from_the_spaces():
     """``a``'s inputs: 2 observation entries (bounds 1) and a one-hot of 3 actions."""
     plain = RewardShapingWrapper(TwoAgents(), CFG, seed=0)

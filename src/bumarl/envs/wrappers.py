@@ -118,6 +118,8 @@ class _Encoder:
                     raise ValueError(
                         f"actions[{self.agent!r}] must have shape {self.act_shape}, got {a.shape}"
                     )
+                if not np.isfinite(a).all():  # checked before the clip would make it finite
+                    raise ValueError(f"actions[{self.agent!r}] is not finite: {a.tolist()}")
                 # What a well-behaved environment executes (SB3 clips likewise), and what the
                 # ball experiment's shapers see: the action clipped to its space.
                 parts.append(np.clip(a.reshape(-1), self.act_low, self.act_high))
