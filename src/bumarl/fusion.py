@@ -8,8 +8,8 @@ process and shape (tens of seconds, cached on disk across processes), so it is o
 components take a ``compile`` flag and run eagerly by default.
 
 Compiled and eager results agree to rounding, not bit for bit (vectorised ``exp``/``log``
-differ in the last ulp), and a compiled batch of B trials is not bit-identical to B single
-trials; both are in eager mode.
+differ in the last ulp); so do batches of different sizes, whose matrix products BLAS may
+round differently.
 """
 
 from __future__ import annotations

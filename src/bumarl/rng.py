@@ -1,4 +1,4 @@
-"""Per-trial random streams, so that a batch of B trials equals B single runs stacked.
+"""Per-trial random streams, so that a batch of B trials makes the draws of B single runs.
 
 Every trial ``b`` owns a ``torch.Generator`` seeded from ``(seed, b)`` through NumPy's
 ``SeedSequence``. Random numbers are drawn per trial in blocks (a whole episode's noise at its

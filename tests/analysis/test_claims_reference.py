@@ -217,6 +217,11 @@ def ball_claims(folder: Path) -> dict[str, dict]:
             out.append(np.nanmean(vals) if np.any(~np.isnan(vals)) else math.nan)
         return np.array(out)
 
+    def paired_means(a, b):
+        """The statement's means: over the trials both sides have (the paired test's sample)."""
+        both = ~(np.isnan(a) | np.isnan(b))
+        return [a[both].mean(), b[both].mean()] if both.any() else [math.nan, math.nan]
+
     last = range(first, last_ep + 1)
     res: dict[str, dict] = {}
     if "interests" in conds:
@@ -225,7 +230,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
         res["C1"] = dict(
             value=ttest("rel", left, right, alternative="greater"),
             approx=False,
-            numbers=[np.nanmean(left), np.nanmean(right)],
+            numbers=paired_means(left, right),
         )
         # C2: the interests of the last episode in interests.csv, self pairs not counted
         irows = [r for r in ints if r["condition"] == "interests"]
@@ -254,7 +259,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
         res["C3"] = dict(
             value=ttest("rel", s_int, s_no, alternative="less"),
             approx=False,
-            numbers=[np.nanmean(s_int), np.nanmean(s_no)],
+            numbers=paired_means(s_int, s_no),
         )
         adv_int = per_trial("interests", (0, 1), "return", last) - per_trial(
             "interests", (2, 3), "return", last
@@ -265,7 +270,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
         res["C4"] = dict(
             value=ttest("rel", adv_int, adv_no, alternative="greater"),
             approx=False,
-            numbers=[np.nanmean(adv_int), np.nanmean(adv_no)],
+            numbers=paired_means(adv_int, adv_no),
         )
     else:
         res["C3"] = _not_evaluated()

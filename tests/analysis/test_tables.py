@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bumarl.analysis.tables import CsvAppender, atomic_open, format_cell, read_csv, write_csv
+from bumarl.analysis.tables import (
+    CsvAppender,
+    atomic_open,
+    format_cell,
+    per_trial_mean,
+    read_csv,
+    write_csv,
+)
 
 COLUMNS = ["condition", "trial", "episode", "agent", "return", "steps", "utility_return"]
 
@@ -80,10 +87,10 @@ def test_read_rejects_ragged_files(tmp_path: Path) -> None:
 
 def test_read_skips_blank_lines_and_names_the_lines_of_the_file(tmp_path: Path) -> None:
     path = tmp_path / "blank.csv"
-    path.write_text("a,b\n1,2\n\n3,x\n\n")  # an editor's trailing blank line, one between
+    path.write_text("\na,b\n1,2\n\n3,x\n\n")  # blank lines first, between and last
     table = read_csv(path)
     assert table["a"].tolist() == [1.0, 3.0]
-    with pytest.raises(ValueError, match="line 4, column 'b'"):
+    with pytest.raises(ValueError, match="line 5, column 'b'"):
         read_csv(path, text={})
 
 
@@ -140,3 +147,14 @@ def test_appender_drops_a_row_cut_short_by_a_crash(tmp_path: Path) -> None:
     with CsvAppender(path, ["trial", "return"]) as out:
         out.append([1, 2.25])
     assert path.read_text() == "trial,return\n0,1.5\n1,2.25\n"
+
+
+def test_per_trial_mean_by_trial_id_fills_missing_trials_and_refuses_bad_ids() -> None:
+    table = {"trial": np.array([0.0, 0.0, 2.0]), "x": np.array([1.0, 3.0, 5.0])}
+    rows = np.ones(3, dtype=bool)
+    assert per_trial_mean(table, "x", rows).tolist() == [2.0, 5.0]
+    dense = per_trial_mean(table, "x", rows, n_trials=4)
+    np.testing.assert_array_equal(dense, [2.0, np.nan, 5.0, np.nan])
+    for bad in ([0.0, 1.5, 2.0], [0.0, np.nan, 2.0], [0.0, 1.0, 4.0], [-1.0, 0.0, 1.0]):
+        with pytest.raises(ValueError, match=r"trial ids must be integers in \[0, 4\)"):
+            per_trial_mean({**table, "trial": np.array(bad)}, "x", rows, n_trials=4)

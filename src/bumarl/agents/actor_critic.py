@@ -58,9 +58,10 @@ Layout. The ``B * G`` (trial, agent) pairs are rows ``R``: the critic is ``[R, F
 ``[R, 2 act_dim, F]``, and one step is a fixed sequence of batched tensor operations, with no
 Python loop over trials, agents or steps. Exploration noise for a whole episode,
 ``[B, max_steps, G, act_dim]``, is drawn at :meth:`ActorCritic.reset` from a per-trial
-:class:`bumarl.rng.TrialRNG`, so a batch of ``B`` equals ``B`` single runs stacked; it is kept
-as ``[max_steps, R, act_dim]``, step t's rows one contiguous slice. A trial passed as inactive
-advances nothing, its reservoir and features included.
+:class:`bumarl.rng.TrialRNG`, so a batch of ``B`` makes the draws of ``B`` single runs; it is
+kept as ``[max_steps, R, act_dim]``, step t's rows one contiguous slice. A trial passed as
+inactive keeps its readouts, traces and features; its reservoir row moves on, unused until the
+next reset zeroes it.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ advanced in lock-step, so every tensor is batch-first ``[B, G, ...]``. One episo
 ``terminated`` (no bootstrap) and ``active`` (False once a trial's episode has ended: that row
 is left unchanged) are per trial, ``[B]``; a truncated episode bootstraps from ``next_obs``.
 All randomness comes from a :class:`bumarl.rng.TrialRNG` drawn per trial at :meth:`reset`, so
-that a batch of ``B`` trials equals ``B`` single runs stacked.
+that a batch of ``B`` trials makes the draws of ``B`` single runs.
 """
 
 from __future__ import annotations

@@ -135,17 +135,16 @@ def read_csv(
     names the label columns, each with its allowed values (None: any string); every other
     column must then hold numbers or empty cells, and no NaN spelled out (:func:`write_csv`
     writes NaN as an empty cell, so a "nan" cell is damage; an infinity is what it wrote for
-    an overflowed score, and stays).
-    Without it, each column's kind follows its cells. Blank lines are skipped. Raises
-    ValueError naming the file (and
-    the line and column of a bad cell) for a file that is not text, a row of the wrong width,
-    or a cell ``text`` does not allow.
+    an overflowed score, and stays). Without it, each column's kind follows its cells. Blank
+    lines are skipped. Raises ValueError naming the file (and the line and column of a bad
+    cell) for a file that is not text, a row of the wrong width, or a cell ``text`` does not
+    allow.
     """
     lines: list[int] = []  # each row's line, for the errors
     with open(path, newline="") as f:
         reader = csv.reader(f)
         try:
-            header = next(reader, None)
+            header = next((row for row in reader if row), None)  # after any blank lines
             if header is None:
                 raise ValueError(f"{path}: empty file, no header")
             if len(set(header)) != len(header):
@@ -289,7 +288,21 @@ def per_trial_mean(
     trial k's mean (``n_trials`` entries), NaN where trial k has no rows, so that two such
     arrays pair the same trials for a paired test even when one lacks a trial.
     """
-    trials = table["trial"][rows].astype(int)
+    ids = table["trial"][rows]
+    if (
+        n_trials is not None
+        and ids.size
+        and not (
+            np.isfinite(ids).all()
+            and (ids == np.round(ids)).all()
+            and 0 <= ids.min()
+            and ids.max() < n_trials
+        )
+    ):
+        raise ValueError(
+            f"trial ids must be integers in [0, {n_trials}), got {sorted(set(ids.tolist()))[:5]}"
+        )
+    trials = ids.astype(int)
     length = 0 if n_trials is None else n_trials
     sums = np.bincount(trials, weights=table[column][rows], minlength=length)
     counts = np.bincount(trials, minlength=length)

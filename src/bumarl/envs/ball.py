@@ -40,15 +40,15 @@ the published results were obtained on:
      the ball is approaching: a ball resting against a paddle is pushed out.
    - *Ball advance.* The original advances the ball by ``v_b * dt`` inside this loop, once
      per agent (in the colliding branch too, after the push-out), so the ball travels four
-     times its nominal speed. (SPEC §4 says "once per non-colliding agent"; the original's
-     colliding branch advances the ball too, and this follows the original.) With
+     times its nominal speed (docs/SPEC.md §4 corrects the shared SPEC's "once per
+     non-colliding agent": the original's colliding branch advances the ball too). With
      ``advance_ball_per_agent=True`` (the default) this quirk is kept, since the published
      results were obtained with it; with ``False`` the ball is advanced once per step, after
      the loop, and the walls below are then applied once more, after that advance.
    - *Walls.* A ball beyond an x-wall is mirrored back and its ``v_x`` multiplied by
      ``-wall_restitution_x`` (0.72, the original's ``0.8 * 0.9``); beyond a y-wall, ``v_y``
-     by ``-restitution``. The x-walls are tested first; the mirror is about the wall line,
-     for the ball's centre. A ball exactly at an agent's centre (``l = 0``) is pushed out in
+     by ``-restitution``; each axis independently (a corner mirrors both), about the wall
+     line, for the ball's centre. A ball exactly at an agent's centre (``l = 0``) is pushed out in
      ``+x``, as the original's ``atan2(0, 0) = 0`` does.
 
 3. Clip every agent to its strip (its centre stays half its size inside the strip and the

@@ -431,7 +431,9 @@ def run_trials(
 
 
 # -- claims --------------------------------------------------------------------------------------
-def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: np.ndarray) -> Any:
+def _per_trial(
+    table: Table, cond: str, agents: tuple[int, ...], col: str, eps: np.ndarray, n_trials: int
+) -> Any:
     """Mean of ``col`` over ``agents`` and the episodes ``eps``, per trial id: entry k is trial
     k's (NaN if the table lacks it), so that the paired tests pair trials by id, as the
     conditions' seeds are, and drop a trial that one side lacks."""
@@ -440,7 +442,16 @@ def _per_trial(table: Table, cond: str, agents: tuple[int, ...], col: str, eps: 
         & np.isin(table["agent"], agents)
         & np.isin(table["episode"], eps)
     )
-    return per_trial_mean(table, col, sel, n_trials=int(np.nanmax(table["trial"])) + 1)
+    return per_trial_mean(table, col, sel, n_trials)
+
+
+def _paired_means(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """The means of ``a`` and ``b`` over the trials both have: the sample the paired test
+    uses (NaN where there is none)."""
+    both = ~(np.isnan(a) | np.isnan(b))
+    if not both.any():
+        return np.nan, np.nan
+    return float(a[both].mean()), float(b[both].mean())
 
 
 _CLAIMS = {
@@ -459,6 +470,7 @@ def _not_evaluated(reason: str, *ids: str) -> list[Claim]:
 def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
     """Claims C1-C4 of the ball experiment, from the CSVs alone."""
     n_ep = int(np.nanmax(episodes["episode"])) + 1
+    n_trials = int(np.nanmax(episodes["trial"])) + 1
     last = np.arange(n_ep - max(1, round(cfg.last_fraction * n_ep)), n_ep)
     final = np.array([n_ep - 1])
     conds = set(episodes["condition"].tolist())
@@ -466,19 +478,19 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
     nan = float("nan")
 
     if "interests" in conds:
-        left = _per_trial(episodes, "interests", LEFT, "return", last)
-        right = _per_trial(episodes, "interests", RIGHT, "return", last)
+        left = _per_trial(episodes, "interests", LEFT, "return", last, n_trials)
+        right = _per_trial(episodes, "interests", RIGHT, "return", last, n_trials)
         # Paired, not Welch's two-sample test: both teams' returns come from the same trials
         # and are exact negatives (zero-sum rewards), so the samples are perfectly correlated;
         # Welch's test would take them as independent and inflate t by sqrt(2) at twice the
         # degrees of freedom.
         _, p = paired_ttest(left, right, alternative="greater")
+        m_left, m_right = _paired_means(left, right)
         claims.append(
             Claim(
                 "C1",
                 f"with interests, the left team's mean return over the last {len(last)} "
-                f"episodes ({np.nanmean(left):+.3f}) exceeds the right team's "
-                f"({np.nanmean(right):+.3f})",
+                f"episodes ({m_left:+.3f}) exceeds the right team's ({m_right:+.3f})",
                 "one-sided paired t-test p over trials",
                 p,
                 _CLAIMS["C1"][1],
@@ -509,15 +521,16 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
         reason = "C3 and C4 compare the 'interests' and 'no-interests' conditions"
         claims += _not_evaluated(reason, "C3", "C4")
     else:
-        s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final)
-        s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final)
+        s_int = _per_trial(episodes, "interests", LEFT, "policy_scale", final, n_trials)
+        s_no = _per_trial(episodes, "no-interests", LEFT, "policy_scale", final, n_trials)
         # Paired: trial k of both conditions shares its seeds (ball starts, noise, reservoirs).
         _, p3 = paired_ttest(s_int, s_no, alternative="less")
+        m_int, m_no = _paired_means(s_int, s_no)
         claims.append(
             Claim(
                 "C3",
                 "the left team's final policy scale is lower with interests "
-                f"({np.nanmean(s_int):.3f}) than without ({np.nanmean(s_no):.3f})",
+                f"({m_int:.3f}) than without ({m_no:.3f})",
                 "one-sided paired t-test p over trials",
                 p3,
                 _CLAIMS["C3"][1],
@@ -525,17 +538,17 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
             )
         )
         adv = {
-            c: _per_trial(episodes, c, LEFT, "return", last)
-            - _per_trial(episodes, c, RIGHT, "return", last)
+            c: _per_trial(episodes, c, LEFT, "return", last, n_trials)
+            - _per_trial(episodes, c, RIGHT, "return", last, n_trials)
             for c in ("interests", "no-interests")
         }
         _, p4 = paired_ttest(adv["interests"], adv["no-interests"], alternative="greater")
+        a_int, a_no = _paired_means(adv["interests"], adv["no-interests"])
         claims.append(
             Claim(
                 "C4",
                 f"the left team's advantage over the last {len(last)} episodes is larger with "
-                f"interests ({np.nanmean(adv['interests']):+.3f}) than without "
-                f"({np.nanmean(adv['no-interests']):+.3f})",
+                f"interests ({a_int:+.3f}) than without ({a_no:+.3f})",
                 "one-sided paired t-test p over trials",
                 p4,
                 _CLAIMS["C4"][1],
