@@ -1,5 +1,6 @@
 """Shared test set-up."""
 
+import csv
 import importlib.util
 from collections.abc import Callable
 from pathlib import Path
@@ -12,6 +13,15 @@ import torch
 torch.set_num_threads(1)
 
 CHECKER = Path(__file__).resolve().parents[2] / "shared" / "check_results.py"
+
+
+def read_csv_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a CSV file as dicts by its header, with the csv module alone (no bumarl):
+    the reference tests read a run's CSVs with it. Imported as ``from tests.conftest import
+    read_csv_rows`` (``--import-mode=importlib`` puts no test folder on ``sys.path``, so a
+    plain ``from conftest import`` fails; pytest registers this module as ``tests.conftest``)."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 @pytest.fixture(scope="module")

@@ -162,9 +162,8 @@ def run_compare(cfg, *, B=3, G=2, obs_dim=3, act_dim=2, c=1.0, max_steps=5, seed
     # episodes: per trial, the step at which it terminates (None: runs to the episode's end,
     # i.e. truncation with bootstrap); episode lengths <= max_steps
     episodes = [
-        dict(
-            length=5, term_at={0: 2, 1: 5}
-        ),  # trial 0 terminal at t=2, trial 1 at t=5, trial 2 truncated
+        # trial 0 terminal at t=2, trial 1 at t=5, trial 2 truncated
+        dict(length=5, term_at={0: 2, 1: 5}),
         dict(length=3, term_at={2: 1}),  # trial 2 terminal at t=1, trials 0,1 truncated at t=3
         dict(length=4, term_at={}),  # all truncated
     ]
@@ -172,12 +171,15 @@ def run_compare(cfg, *, B=3, G=2, obs_dim=3, act_dim=2, c=1.0, max_steps=5, seed
     first_bad = []
 
     def cmp(name, mine, theirs, where):
-        d = float(np.max(np.abs(np.asarray(mine) - np.asarray(theirs)))) if np.size(mine) else 0.0
+        mine, theirs = np.asarray(mine), np.asarray(theirs)
+        # an empty comparison (everything masked out) would pass silently
+        assert mine.size > 0 and mine.shape == theirs.shape, (name, where, mine.shape, theirs.shape)
+        d = float(np.max(np.abs(mine - theirs)))
         worst[name] = max(worst.get(name, 0.0), d)
         if d > TOL and not first_bad:
-            first_bad.append((where, name, d, np.asarray(mine), np.asarray(theirs)))
+            first_bad.append((where, name, d, mine, theirs))
 
-    def sd():
+    def bumarl_state():
         return {
             k: v.detach().clone().numpy()
             for k, v in ac.state_dict().items()
@@ -192,18 +194,18 @@ def run_compare(cfg, *, B=3, G=2, obs_dim=3, act_dim=2, c=1.0, max_steps=5, seed
         for bb in range(B):
             for gg in range(G):
                 ref[bb][gg].reset()
-        s = sd()
-        noise = s["noise"]  # [max_steps, R, act_dim] (documented hook: state_dict has the noise)
-        cmp("features", phi.reshape(B * G, F), s["features"], (ep_i, 0))
+        state = bumarl_state()
+        # [max_steps, R, act_dim] (documented hook: state_dict has the noise)
+        noise = state["noise"]
+        cmp("features", phi.reshape(B * G, F), state["features"], (ep_i, 0))
         active = np.ones(B, bool)
         for t in range(ep["length"]):
             a_bum = ac.act().numpy()
             # reference action; noise from state_dict, cross-checked by recovery from a_bum
             a_ref = np.zeros((B, G, act_dim))
             for bb in range(B):
-                if not active[
-                    bb
-                ]:  # an ended trial's action is not used (documented: rows unchanged)
+                # an ended trial's action is not used (documented: rows unchanged)
+                if not active[bb]:
                     a_ref[bb] = a_bum[bb]
                     continue
                 for gg in range(G):
@@ -237,28 +239,29 @@ def run_compare(cfg, *, B=3, G=2, obs_dim=3, act_dim=2, c=1.0, max_steps=5, seed
                         phi[bb, gg], phi_next[bb, gg], rew[bb, gg], term[bb], noise[t, bb * G + gg]
                     )
                     delta_ref[bb, gg], v_ref[bb, gg] = d, v
-            s = sd()
+            state = bumarl_state()
             where = (ep_i, t)
             cmp("delta", delta_ref, out["td_error"].numpy(), where)
             m = np.isfinite(v_ref)
             cmp("value", v_ref[m], out["value"].numpy()[m], where)
-            W = np.stack([ref[b][g].w for b in range(B) for g in range(G)])
-            E = np.stack([ref[b][g].e for b in range(B) for g in range(G)])
-            VO = np.array([ref[b][g].v_old for b in range(B) for g in range(G)])
-            TH = np.stack([ref[b][g].theta for b in range(B) for g in range(G)])
-            ETH = np.stack([ref[b][g].e_th for b in range(B) for g in range(G)])
-            cmp("w", W, s["critic_w"], where)
-            cmp("e", E, s["critic_trace"], where)
+            agents = [ref[b][g] for b in range(B) for g in range(G)]
+            critic_w = np.stack([ag.w for ag in agents])
+            critic_trace = np.stack([ag.e for ag in agents])
+            v_old = np.array([ag.v_old for ag in agents])
+            actor_theta = np.stack([ag.theta for ag in agents])
+            actor_trace = np.stack([ag.e_th for ag in agents])
+            cmp("w", critic_w, state["critic_w"], where)
+            cmp("e", critic_trace, state["critic_trace"], where)
             rows_act = np.repeat(active, G)
             # V_old only matters for active rows (reset zeroes it)
-            cmp("v_old", VO[rows_act], s["v_old"][rows_act], where)
-            cmp("theta", TH, s["actor_theta"], where)
-            cmp("e_theta", ETH, s["actor_trace"], where)
+            cmp("v_old", v_old[rows_act], state["v_old"][rows_act], where)
+            cmp("theta", actor_theta, state["actor_theta"], where)
+            cmp("e_theta", actor_trace, state["actor_trace"], where)
             newly_active = active & ~term
             cmp(
                 "features",
                 phi_next.reshape(B * G, F)[np.repeat(active, G)],
-                s["features"][np.repeat(active, G)],
+                state["features"][np.repeat(active, G)],
                 where,
             )
             phi = phi_next

@@ -3,11 +3,13 @@
 Small hand-made run folders (ball, meta-weighted and meta-longterm, with and without per-agent
 settings, with trials missing) are summarised by ``bumarl report`` (through the CLI's entry
 function, :func:`bumarl.cli.main`), and every claim of their summary.json is recomputed here
-from the CSVs and config.yaml alone, with numpy, scipy.stats and the csv module. Compared per
-claim: the value (a p-value, a fraction or Spearman's rho; to 1e-9 relative, or to the Monte
-Carlo error where the p-value is a Monte Carlo estimate), ``holds``, "not evaluated" where a
-condition or method is missing, and the numbers that the statement prints (to their printed
-precision).
+from the CSVs and config.yaml alone, with numpy, scipy.stats, PyYAML and the csv module.
+Compared per claim: the value (a p-value, a fraction or Spearman's rho; to 1e-9 relative, or to
+the Monte Carlo error where the p-value is a Monte Carlo estimate), ``holds``, "not evaluated"
+where a condition or method is missing, and every number that the statement prints, in the
+order it prints them (each to its printed precision, a Monte Carlo p also to its Monte Carlo
+error; the figure, equation and SPEC references are not counted). The reports are built without
+their figures (:func:`no_figures`), which would take nearly all of the time and hold no claims.
 
 The definitions are taken from the README's claim tables, SPEC §4-§6 and the documented
 conventions (the docstrings and config field descriptions of ``bumarl.experiments.ball``,
@@ -27,7 +29,6 @@ Spearman p, Student's t-test in place of Welch's, and the alpha test against 0.4
 
 from __future__ import annotations
 
-import csv
 import itertools
 import json
 import math
@@ -37,18 +38,18 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+import pytest
+import yaml
 from scipy import stats
+from tests.conftest import read_csv_rows
 
 from bumarl.cli import main as bumarl_main
+from bumarl.experiments.ball import BallExperiment
+from bumarl.experiments.meta import MetaLongtermExperiment, MetaWeightedExperiment
 
 RTOL = 1e-9
 
 # --------------------------------------------------------------------------- reading
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return [r for r in csv.DictReader(f) if any(v.strip() for v in r.values() if v)]
 
 
 def num(cell: str | None) -> float:
@@ -58,27 +59,9 @@ def num(cell: str | None) -> float:
 
 
 def read_config(path: Path) -> dict:
-    """Top-level scalars and block lists of config.yaml (enough for the claims)."""
-    cfg: dict = {}
-    key = None
-    for line in path.read_text().splitlines():
-        if line.startswith("#") or not line.strip():
-            continue
-        m = re.match(r"^([A-Za-z_][\w\-]*):\s*(.*)$", line)
-        if m:
-            key, val = m.group(1), m.group(2).strip()
-            if val == "":
-                cfg[key] = []
-            elif val.startswith("["):
-                cfg[key] = [v.strip().strip("'\"") for v in val.strip("[]").split(",") if v.strip()]
-            else:
-                cfg[key] = val.strip("'\"")
-            continue
-        m = re.match(r"^- (.*)$", line)
-        if m and key is not None and isinstance(cfg.get(key), list):
-            cfg[key].append(m.group(1).strip().strip("'\""))
-        elif not line.startswith(" "):
-            key = None
+    """config.yaml, by PyYAML."""
+    cfg = yaml.safe_load(path.read_text())
+    assert isinstance(cfg, dict), path
     return cfg
 
 
@@ -127,18 +110,45 @@ def _avg_ranks2(x: np.ndarray) -> np.ndarray:
     return np.rint(2 * stats.rankdata(x)).astype(np.int64)
 
 
-def spearman_exact(x, y, alternative: str, mc_seed: int = 12345, mc_n: int = 400_000):
-    """(rho, p, exact?) of Spearman's rho with a one-sided permutation p.
-
-    Exact enumeration of all n! pairings for n <= 9 (integer arithmetic on doubled
-    ranks, so ties at the observed rho are counted exactly); Monte Carlo beyond."""
+def _defined_pairs(x, y) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pairs without a NaN; None where rho is undefined (fewer than 2, a constant side)."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     keep = ~(np.isnan(x) | np.isnan(y))
     x, y = x[keep], y[keep]
-    n = len(x)
-    if n < 2 or np.all(x == x[0]) or np.all(y == y[0]):
+    if len(x) < 2 or np.all(x == x[0]) or np.all(y == y[0]):
+        return None
+    return x, y
+
+
+def spearman_rho(x, y) -> float:
+    """Spearman's rho alone (no p), NaN where undefined."""
+    pairs = _defined_pairs(x, y)
+    return math.nan if pairs is None else float(stats.spearmanr(*pairs).statistic)
+
+
+MC_THEIRS, MC_MINE = 99_999, 400_000
+"""Resamples of bumarl's Monte Carlo Spearman p (its documented SPEARMAN_RESAMPLES) and of
+:func:`spearman_exact`'s."""
+
+
+def mc_tol(p: float) -> float:
+    """How far two Monte Carlo estimates of p, bumarl's and this module's, may differ: 4
+    standard errors of each (a floor at p(1 - p) = 1e-6 for a p of 0 or 1)."""
+    var = max(p * (1 - p), 1e-6)
+    return 4 * math.sqrt(var / MC_THEIRS) + 4 * math.sqrt(var / MC_MINE)
+
+
+def spearman_exact(x, y, alternative: str, mc_seed: int = 12345, mc_n: int = MC_MINE):
+    """(rho, p, exact?) of Spearman's rho with a one-sided permutation p.
+
+    Exact enumeration of all n! pairings for n <= 9 (integer arithmetic on doubled
+    ranks, so ties at the observed rho are counted exactly); Monte Carlo beyond."""
+    pairs = _defined_pairs(x, y)
+    if pairs is None:
         return math.nan, math.nan, True
+    x, y = pairs
+    n = len(x)
     rx, ry = _avg_ranks2(x), _avg_ranks2(y)
     rho = float(stats.spearmanr(x, y).statistic)
     s_obs = int(rx @ ry)
@@ -190,8 +200,8 @@ def _not_evaluated() -> dict:
 
 def ball_claims(folder: Path) -> dict[str, dict]:
     cfg = read_config(folder / "config.yaml")
-    eps = read_rows(folder / "episodes.csv")
-    ints = read_rows(folder / "interests.csv")
+    eps = read_csv_rows(folder / "episodes.csv")
+    ints = read_csv_rows(folder / "interests.csv")
     frac = float(cfg["last_fraction"])
     conds = {r["condition"] for r in eps}
     trials = sorted({int(r["trial"]) for r in eps})
@@ -220,7 +230,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
     def paired_means(a, b):
         """The statement's means: over the trials both sides have (the paired test's sample)."""
         both = ~(np.isnan(a) | np.isnan(b))
-        return [a[both].mean(), b[both].mean()] if both.any() else [math.nan, math.nan]
+        return [float(a[both].mean()), float(b[both].mean())] if both.any() else [math.nan] * 2
 
     last = range(first, last_ep + 1)
     res: dict[str, dict] = {}
@@ -230,7 +240,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
         res["C1"] = dict(
             value=ttest("rel", left, right, alternative="greater"),
             approx=False,
-            numbers=paired_means(left, right),
+            numbers=[float(n_last), *paired_means(left, right)],
         )
         # C2: the interests of the last episode in interests.csv, self pairs not counted
         irows = [r for r in ints if r["condition"] == "interests"]
@@ -248,7 +258,9 @@ def ball_claims(folder: Path) -> dict[str, dict]:
                 ok += bool(z > 0.5)
             else:
                 ok += bool(z < -0.5)
-        res["C2"] = dict(value=ok / tot if tot else math.nan, approx=False, numbers=[])
+        res["C2"] = dict(
+            value=ok / tot if tot else math.nan, approx=False, numbers=[0.5, -0.5, 90.0]
+        )
     else:
         res["C1"] = _not_evaluated()
         res["C2"] = _not_evaluated()
@@ -270,7 +282,7 @@ def ball_claims(folder: Path) -> dict[str, dict]:
         res["C4"] = dict(
             value=ttest("rel", adv_int, adv_no, alternative="greater"),
             approx=False,
-            numbers=paired_means(adv_int, adv_no),
+            numbers=[float(n_last), *paired_means(adv_int, adv_no)],
         )
     else:
         res["C3"] = _not_evaluated()
@@ -321,8 +333,8 @@ def _agents(epochs: list[dict[str, str]]) -> list[str | None]:
 def weighted_claims(folder: Path) -> dict[str, dict]:
     cfg = read_config(folder / "config.yaml")
     last_epochs = int(cfg["last_epochs"])
-    epochs = read_rows(folder / "epochs.csv")
-    scores = read_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
+    epochs = read_csv_rows(folder / "epochs.csv")
+    scores = read_csv_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
     res: dict[str, dict] = {}
     for agent in _agents(epochs):
         for method in ("IDMO+MO", "SPMO+MO"):
@@ -364,8 +376,11 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                         for st in settings
                     ]
                 )
-                return spearman_exact(w, m, "greater")[0]
+                return spearman_rho(w, m)
 
+            # The final epochs as the statements name them: "the mean of its last n epochs, lo-hi".
+            _, lo, hi = _final_per_trial(rows, "alpha_mean", last_epochs)
+            window = [float(hi - lo + 1), float(lo), float(hi)]
             a = trend("alpha_mean")
             rho, p, exact = spearman_exact(w, a, "greater")
             res["alpha_rises_with_w_wm" + sfx] = dict(
@@ -374,7 +389,8 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                 approx=False,
                 p=p,
                 p_exact=exact,
-                numbers=[a[0], a[-1], p],
+                # a Monte Carlo p is printed as bumarl's estimate: to its Monte Carlo error
+                numbers=[*window, a[0], w[0], a[-1], w[-1], p if exact else (p, mc_tol(p)), 0.05],
             )
             lm = trend("train_mean")
             rho, p, exact = spearman_exact(w, lm, "greater")
@@ -382,7 +398,7 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                 value=p,
                 holds=bool(np.isfinite(p) and p < 0.05),
                 approx=not exact,
-                numbers=[rho, test_rho("test_mean"), test_rho("test_nll_mean")] if srows else [rho],
+                numbers=[*window, rho, test_rho("test_mean"), test_rho("test_nll_mean")],
             )
             lw = trend("train_worst")
             rho, p, exact = spearman_exact(w, lw, "less")
@@ -390,7 +406,7 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                 value=p,
                 holds=bool(np.isfinite(p) and p < 0.05),
                 approx=not exact,
-                numbers=[rho, test_rho("test_worst"), test_rho("test_nll_max")] if srows else [rho],
+                numbers=[*window, rho, test_rho("test_worst"), test_rho("test_nll_max")],
             )
     return res
 
@@ -400,8 +416,8 @@ def longterm_claims(folder: Path) -> dict[str, dict]:
     last_epochs = int(cfg["last_epochs"])
     horizons = [int(h) for h in cfg["horizons"]]
     h_max = max(horizons)
-    epochs = read_rows(folder / "epochs.csv")
-    scores = read_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
+    epochs = read_csv_rows(folder / "epochs.csv")
+    scores = read_csv_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
     res: dict[str, dict] = {}
     for agent in _agents(epochs):
         sfx = _suffix(None, agent)
@@ -429,7 +445,7 @@ def longterm_claims(folder: Path) -> dict[str, dict]:
                 value=p,
                 holds=bool(np.isfinite(p) and p < 0.05),
                 approx=False,
-                numbers=[np.mean(sp), np.mean(o)],
+                numbers=[float(h_max), float(np.mean(sp)), float(np.mean(o))],
             )
         rows = [
             r
@@ -447,30 +463,52 @@ def longterm_claims(folder: Path) -> dict[str, dict]:
             value=p,
             holds=bool(np.isfinite(p) and p < 0.05),
             approx=False,
-            numbers=[lo, hi, np.nanmean(x)],
+            numbers=[float(h_max), float(hi - lo + 1), float(lo), float(hi), np.nanmean(x), 0.5],
         )
     return res
 
 
 # --------------------------------------------------------------------------- comparison
 
-_NUM = re.compile(r"[-+−]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+# A printed number: not part of a word or label ("agent a0", "w_wm"), a sign only where it is
+# not a range's dash ("epochs, 2-3"); NaN as Python prints it.
+_NUM = re.compile(r"(?<![\w.])[-+]?(?:\d+(?:\.\d+)?(?:e[-+]?\d+)?|nan)(?!\w)")
+# References to the dissertation's figures and equations and to SPEC sections, not numbers of
+# the run: "(Fig. 3.6/3.8)", "eq. 3.18", "SPEC §5 item 5".
+_REFS = re.compile(r"\b(?:Fig|eq)\. \d+(?:\.\d+)?(?:/\d+(?:\.\d+)?)*|SPEC §\d+(?: item \d+)?")
 
 
-def _printed_close(statement: str, x: float) -> bool:
-    """Is some number printed in the statement x to its printed precision?"""
-    for s in _NUM.findall(statement.replace("−", "-")):
-        dec = len(s.split(".")[1]) if "." in s and "e" not in s else 0
-        v = float(s)
-        if "e" in s:
-            if math.isclose(v, x, rel_tol=1e-2):
-                return True
-        elif abs(v - x) <= 0.5 * 10 ** (-dec) * 1.0001 + 1e-12:
-            return True
-        # 4 significant digits printed as an integer, e.g. 3242
-        elif dec == 0 and abs(x) >= 1000 and abs(v - x) <= 0.5 * 10 ** (len(str(int(abs(v)))) - 4):
-            return True
-    return False
+def printed_numbers(statement: str) -> list[tuple[str, float, float]]:
+    """(text, value, half a unit of its last printed digit) of each number that the statement
+    prints, in order, references left out."""
+    out = []
+    for s in _NUM.findall(_REFS.sub(" ", statement.replace("−", "-"))):
+        if s.lstrip("+-") == "nan":
+            out.append((s, math.nan, 0.0))
+            continue
+        mantissa, _, exp = s.partition("e")
+        dec = len(mantissa.split(".")[1]) if "." in mantissa else 0
+        out.append((s, float(s), 0.5 * 10.0 ** (int(exp or 0) - dec)))
+    return out
+
+
+def numbers_problem(statement: str, expected: list) -> str | None:
+    """None if the statement prints exactly the ``expected`` numbers in this order, each to its
+    printed precision (an entry ``(x, tol)``: to ``tol`` more); else what differs. An expected
+    NaN must be printed as ``nan``."""
+    printed = printed_numbers(statement)
+    if len(printed) != len(expected):
+        return f"prints {len(printed)} numbers {[t for t, _, _ in printed]}, expected {expected}"
+    for k, ((text, v, half), want) in enumerate(zip(printed, expected, strict=True)):
+        x, tol = want if isinstance(want, tuple) else (want, 0.0)
+        x = float(x)
+        if math.isnan(x) or math.isnan(v):
+            ok = math.isnan(x) and math.isnan(v)
+        else:
+            ok = abs(v - x) <= half * 1.0001 + 1e-12 + tol
+        if not ok:
+            return f"number {k + 1} is {text}, expected {x:.6g}" + (f" ± {tol:.2g}" if tol else "")
+    return None
 
 
 def recompute(folder: Path) -> dict[str, dict]:
@@ -511,8 +549,7 @@ def compare(folder: Path, check_numbers: bool = True) -> list[str]:
         elif tv is None:
             problems.append(f"{cid}: mine {mv!r}, theirs null")
         elif m.get("approx"):
-            var = max(mv * (1 - mv), 1e-6)
-            tol = 4 * math.sqrt(var / 99_999) + 4 * math.sqrt(var / 400_000)
+            tol = mc_tol(mv)
             if abs(mv - tv) > tol:
                 problems.append(
                     f"{cid}: Monte Carlo p mine {mv:.5f} vs theirs {tv:.5f} (tol {tol:.4f})"
@@ -523,15 +560,9 @@ def compare(folder: Path, check_numbers: bool = True) -> list[str]:
         if m["holds"] != t["holds"] and not (p_mc is not None and abs(p_mc - 0.05) < 0.005):
             problems.append(f"{cid}: holds mine {m['holds']} vs theirs {t['holds']}")
         if check_numbers:
-            for x in m.get("numbers", []):
-                if (
-                    isinstance(x, float | np.floating)
-                    and np.isfinite(x)
-                    and not _printed_close(t["statement"], float(x))
-                ):
-                    if m.get("p_exact") is False and x == m.get("p"):
-                        continue
-                    problems.append(f"{cid}: statement lacks {x:.6g}: {t['statement']!r}")
+            why = numbers_problem(t["statement"], m["numbers"])
+            if why is not None:
+                problems.append(f"{cid}: statement {why}: {t['statement']!r}")
     return problems
 
 
@@ -554,6 +585,16 @@ SCORE_COLS = (
 def bumarl_report(folder: Path) -> None:
     """``bumarl report FOLDER``."""
     assert bumarl_main(["report", str(folder)]) == 0
+
+
+@pytest.fixture
+def no_figures(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bumarl report`` without its figures: every experiment's ``figures`` (which
+    ``bumarl.experiments.base`` calls after writing summary.json and whose paths only go into
+    report.md) returns none. Drawing them took ~98 % of these tests' time, and the tests check
+    the claims only."""
+    for experiment in (BallExperiment, MetaWeightedExperiment, MetaLongtermExperiment):
+        monkeypatch.setattr(experiment, "figures", lambda self, cfg, tables, out: [])
 
 
 def _cell(c) -> str:
@@ -598,13 +639,27 @@ def _toy_ball(
     return tmp
 
 
-def _toy_meta(tmp: Path, kind: str, agents=(None,), n_trials=4, n_epochs=4, last_epochs=2, seed=0):
+def _toy_meta(
+    tmp: Path,
+    kind: str,
+    agents=(None,),
+    n_trials=4,
+    n_epochs=4,
+    last_epochs=2,
+    seed=0,
+    w_wm=(0.0, 0.25, 0.5, 0.75, 1.0),
+    slope=0.1,
+    worst_slope=1.0,
+    falling=(),
+):
+    """slope, worst_slope: the training L_mean's rise and L_worst's fall per setting (noise 0.1
+    and 1); falling: the methods whose E[alpha] tends to fall with the setting."""
     rng = np.random.default_rng(seed)
     tmp.mkdir(parents=True, exist_ok=True)
     if kind == "meta-weighted":
         methods = ["IDMO+MO", "SPMO+MO"]
-        settings = [f"w_wm={w:g}" for w in (0, 0.25, 0.5, 0.75, 1)]
-        extra = "w_wm: [0.0, 0.25, 0.5, 0.75, 1.0]\n"
+        settings = [f"w_wm={w:g}" for w in w_wm]
+        extra = f"w_wm: [{', '.join(repr(float(w)) for w in w_wm)}]\n"
     else:
         methods, settings = ["SPMO+MO", "IDMO+MO", "Mean", "Worst"], ["H=1", "H=10"]
         extra = "horizons: [1, 10]\n"
@@ -619,11 +674,12 @@ def _toy_meta(tmp: Path, kind: str, agents=(None,), n_trials=4, n_epochs=4, last
         for ag in agents:
             for m in methods:
                 mo = m.endswith("+MO")
+                sign = -1 if m in falling else 1
                 for si, st in enumerate(settings):
                     label = st + (f" agent={ag}" if ag else "")
                     for k in range(n_trials):
                         for e in range(n_epochs):
-                            a = 0.5 + 0.01 * si * e * rng.uniform(-1, 2) if mo else math.nan
+                            a = 0.5 + sign * 0.01 * si * e * rng.uniform(-1, 2) if mo else math.nan
                             cells = [
                                 m,
                                 label,
@@ -631,8 +687,8 @@ def _toy_meta(tmp: Path, kind: str, agents=(None,), n_trials=4, n_epochs=4, last
                                 e,
                                 a,
                                 rng.uniform() if mo else math.nan,
-                                1 + si * 0.1 + rng.normal(0, 0.1),
-                                50 - si + rng.normal(0, 1),
+                                1 + si * slope + rng.normal(0, 0.1),
+                                50 - si * worst_slope + rng.normal(0, 1),
                                 rng.normal(),
                                 rng.normal(),
                             ]
@@ -666,13 +722,66 @@ def test_spearman_exact_small():
     assert p == 1 / 120
     assert not rho_exceeds([0, 1, 2, 3, 4], [2, 1, 4, 3, 5], "0.8")  # rho == 0.8 exactly
     assert rho_exceeds([0, 1, 2, 3, 4], [1, 2, 3, 5, 4], "0.8")
+    assert not rho_exceeds([0, 1, 2, 3, 4], [5, 4, 3, 2, 1], "0.8")  # rho = -1
+    assert not rho_exceeds([0, 1, 2, 3, 4], [5, 4, 3, 2, 1], "-0.5")
+    assert rho_exceeds([0, 1, 2, 3, 4], [1, 2, 3, 4, 5], "-0.5")
+    assert rho_exceeds([0, 1, 2, 3, 4], [2, 4, 3, 1, 5], "-0.5")  # rho = 0.3
+    assert rho_exceeds([0, 1, 2, 3, 4], [4, 2, 3, 5, 1], "-0.5")  # rho = -0.3
+    assert not rho_exceeds([0, 1, 2, 3, 4], [5, 2, 4, 1, 3], "-0.5")  # rho = -0.5 exactly
+
+
+def test_spearman_monte_carlo():
+    """From 10 pairs on, p is a Monte Carlo estimate: within 4 standard errors of the exact
+    share of the 10! pairings, counted here by a dynamic programme over the sums
+    sum_i i * y_pi(i) (ranks 0-9, no ties)."""
+    n = 10
+    top = sum(i * i for i in range(n))
+    counts = np.zeros((1 << n, top + 1), np.int64)  # by the set of y-ranks used, the sum
+    counts[0, 0] = 1
+    for used in range((1 << n) - 1):
+        i = bin(used).count("1")  # the next x-rank
+        for j in (j for j in range(n) if not used >> j & 1):
+            counts[used | 1 << j, i * j :] += counts[used, : top + 1 - i * j]
+    dist = counts[-1]
+    assert dist.sum() == math.factorial(n)
+    y = np.array([3, 0, 5, 9, 2, 7, 1, 4, 6, 8])
+    s_obs = int(np.arange(n) @ y)
+    for alternative, exact_p in (
+        ("greater", dist[s_obs:].sum() / dist.sum()),
+        ("less", dist[: s_obs + 1].sum() / dist.sum()),
+    ):
+        rho, p, exact = spearman_exact(np.arange(n), y, alternative)
+        assert not exact and math.isclose(rho, 1 - 6 * ((np.arange(n) - y) ** 2).sum() / 990)
+        assert abs(p - exact_p) < 4 * math.sqrt(exact_p * (1 - exact_p) / MC_MINE), alternative
+
+
+def test_printed_numbers_in_order():
+    """Each expected number is matched by the statement's next one, to its printed precision:
+    not by another number of the statement (a threshold, a reference)."""
+    st = (
+        "X, agent a0: the final E[alpha] (the mean of its last 2 epochs, 2-3, trial mean) rises "
+        "with w_wm (Fig. 3.6/3.8): from 0.500 at w_wm=0 to 0.568 at w_wm=1; one-sided Spearman "
+        "p = 8.33e-05, which must also be < 0.05"
+    )
+    good = [2, 2, 3, 0.5, 0, 0.568, 1, 8.33e-5, 0.05]
+    assert [t for t, _, _ in printed_numbers(st)] == [
+        "2", "2", "3", "0.500", "0", "0.568", "1", "8.33e-05", "0.05"
+    ]  # fmt: skip
+    assert numbers_problem(st, good) is None
+    assert numbers_problem(st, [*good[:7], 8.34e-5, 0.05]) is not None  # beyond 3 digits
+    assert numbers_problem(st, [*good[:7], (8.4e-5, 1e-6), 0.05]) is None  # a Monte Carlo p
+    assert numbers_problem(st, [*good[:7], 0.05, 0.05]) is not None  # p = the threshold
+    assert numbers_problem(st, [*good[:3], 0.568, 0, 0.5, *good[6:]]) is not None  # order
+    assert numbers_problem(st, good[3:]) is not None  # the epoch window left out
+    assert numbers_problem("rho = +nan for", [math.nan]) is None
+    assert numbers_problem("rho = +0.100 for", [math.nan]) is not None
 
 
 def test_toy_ball_by_hand(tmp_path):
     folder = _toy_ball(tmp_path / "b")
     res = ball_claims(folder)
     assert res["C2"]["value"] == 1 - 1 / (4 * 4 * 3)  # self pairs are not counted
-    rows = read_rows(folder / "episodes.csv")
+    rows = read_csv_rows(folder / "episodes.csv")
     left = [
         np.mean(
             [
@@ -690,7 +799,7 @@ def test_toy_ball_by_hand(tmp_path):
     assert math.isclose(res["C1"]["value"], expected, rel_tol=1e-12)
 
 
-def test_toy_runs_match_bumarl(tmp_path):
+def test_toy_runs_match_bumarl(tmp_path, no_figures):
     folders = [
         _toy_ball(tmp_path / "ball"),
         _toy_ball(tmp_path / "ball1", conds=("interests",)),
@@ -706,9 +815,37 @@ def test_toy_runs_match_bumarl(tmp_path):
         assert compare(f) == [], f
 
 
-def test_missing_trial_is_paired_by_trial_id(tmp_path):
+def test_missing_trial_is_paired_by_trial_id(tmp_path, no_figures):
     """Interests lacks trial 1, no-interests lacks trial 2: C3/C4 must pair trials 0 and 3
     (and 4, 5) by their id, not by position."""
     f = _toy_ball(tmp_path / "gap", n_trials=6, skip={("interests", 1), ("no-interests", 2)})
     bumarl_report(f)
+    assert compare(f) == []
+
+
+def test_monte_carlo_spearman_matches_bumarl(tmp_path, no_figures):
+    """10 w_wm settings, beyond the exact enumeration: the trends' p-values are Monte Carlo
+    estimates on both sides, compared to their Monte Carlo error (the value of the loss
+    claims, the printed p of the alpha claims); IDMO+MO's E[alpha] falls (rho < 0)."""
+    f = _toy_meta(
+        tmp_path / "mw10",
+        "meta-weighted",
+        n_trials=2,
+        n_epochs=2,
+        last_epochs=1,
+        w_wm=tuple(k / 10 for k in range(10)),
+        slope=0.02,
+        worst_slope=0.2,
+        falling=("IDMO+MO",),
+    )
+    bumarl_report(f)
+    mine = recompute(f)
+    assert len(mine) == 6
+    for cid, c in mine.items():
+        if cid.startswith("alpha"):
+            assert c["p_exact"] is False, cid
+        else:
+            assert c["approx"], cid
+    assert mine["alpha_rises_with_w_wm[IDMO+MO]"]["value"] < 0
+    assert any(0.01 < c["value"] < 0.99 for cid, c in mine.items() if "loss" in cid)
     assert compare(f) == []

@@ -419,14 +419,18 @@ def _split_checks(data, seed):
             np.testing.assert_array_equal(ow[:, :h], p.obs[idx])
             np.testing.assert_array_equal(ow[:, h], p.next_obs[idx[:, -1]])
             np.testing.assert_array_equal(aw, p.act[idx])
-    return mine
+    return sp
 
 
 def test_split_tag(tag0):
     for seed in (0, 7):
-        mine = [_split_checks(tag0[a], seed) for a in TAG_LAYOUT]
-        for m in mine[1:]:  # agents split alike
-            assert all(np.array_equal(x, y) for x, y in zip(m, mine[0], strict=True))
+        splits = {a: _split_checks(tag0[a], seed) for a in TAG_LAYOUT}
+        first = splits["adversary_0"]
+        for a, sp in splits.items():  # bumarl splits the agents alike: the same rows per part
+            for name in ("train", "val", "test"):
+                p, q = getattr(sp, name), getattr(first, name)
+                assert np.array_equal(p.episode, q.episode), (a, seed, name)
+                assert np.array_equal(p.step, q.step), (a, seed, name)
 
 
 def test_split_lunar(lunar0):

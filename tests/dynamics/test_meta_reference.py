@@ -4,10 +4,39 @@ The reference trains one trial with ordinary torch modules and loops; ModelTrain
 (meta_optimize=True) must agree with it epoch by epoch.
 
 The reference below is written from SPEC §2 / §3 and the dissertation (eq. 3.6-3.14, 3.17) only;
-conventions SPEC leaves open are taken from bumarl's docstrings / config descriptions (see
-CONVENTIONS). Only the random draws are copied from bumarl: the initial weights (model and
+conventions SPEC leaves open are taken from bumarl's docstrings / config descriptions (listed
+below). Only the random draws are copied from bumarl: the initial weights (model and
 meta-policy), the minibatch order of each epoch (recorded by a forward pre-hook on the first
-layer) and the alpha sampled in each epoch (from the EpochLog).
+layer) and the alpha sampled in each epoch (from the EpochLog; checked only to lie in
+[eps, 1 - eps]).
+
+Conventions [source]:
+
+ 1. inputs (s, a) and delta s' - s normalised by the training set's mean / population std,
+    std < 1e-6 -> 1 [GaussianDynamicsModel.set_normalizer].
+ 2. the model predicts the normalised delta; layer = x @ W[in, out] + b [model module].
+ 3. log-var soft bounds lv = max - softplus(max - raw), lv = min + softplus(lv - min), in
+    normalised delta units, max 0.5, min -10 [model module; TrainerConfig.min/max_log_var].
+ 4. NLL in original delta units: mean = mu_d + std_d mu_n, logvar = lv + 2 log std_d
+    [_predict_delta / nll].
+ 5. the first half of the 2 obs outputs is the mean (undocumented).
+ 6. init U(-1/sqrt(in), 1/sqrt(in)) [BatchedLinear]; copied from bumarl.
+ 7. minibatches: one permutation per epoch shared by the twins, the last n mod bs dropped
+    [trainer module]; the generator stream is undocumented -> recorded.
+ 8. t-Adam betas (0.9, 0.999), eps 1e-8 [TrainerConfig.lr, MetaConfig.lr]; model lr
+    TrainerConfig.lr, k_dof TrainerConfig.k_dof; w uses the previous m, v [tadam module];
+    one t-Adam per model slice [n_batch_dims].
+ 9. meta-policy Linear(1, 100)-ReLU-Linear(100, 2) on input 1,
+    c = softplus(10 o + softplus^-1(c0 - 1)) + 1, output layer zero at init, hidden U(-1, 1)
+    [BetaMetaPolicy, MetaConfig]; output 0 is c1, the alpha concentration (undocumented).
+10. meta optimiser t-Adam, lr MetaConfig.lr, k_dof MetaConfig.k_dof; d = numel of the one
+    policy's tensor.
+11. alpha sample clipped to [eps, 1 - eps] [BetaMetaPolicy.sample]; copied from the log.
+12. alpha_bar = E[pi] with phi before the meta step; J = dL ln pi(alpha) [TwinMetaOptimizer].
+13. ties dL <= 0 -> the sample wins (eq. 3.14; TwinMetaOptimizer); the loser copies the
+    winner's weights and optimiser state (m, v, W; shared step count) [copy_slot_].
+14. validation objective eq. 3.17 over the whole validation set, utopia = min NLL of that set
+    [weighted_objective]; val_meta = meta-objective of the surviving twin [MetaEpochResult].
 
 Each of these mistakes fails the comparison: t-Adam's weight from the new v instead of the
 previous one, the journal form of the W recursion, a utopia point that is not detached, SPMO
@@ -29,38 +58,12 @@ from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
 DT = torch.float64
 OBS, ACT = 4, 1
 
-CONVENTIONS = """
- 1. inputs (s,a) and delta s'-s normalised by training-set mean / population std, std<1e-6 -> 1
-    [GaussianDynamicsModel.set_normalizer docstring]
- 2. model predicts normalised delta; layer = x @ W[in,out] + b
-    [model module docstring: baddbmm, [E,in,out]]
- 3. log-var soft bounds lv = max - softplus(max - raw); lv = min + softplus(lv - min), in normalised
-    delta units, max 0.5, min -10, fixed  [model module docstring; TrainerConfig.min/max_log_var]
- 4. NLL in original delta units: mean = mu_d + std_d*mu_n, logvar = lv + 2 log std_d
-    [_predict_delta / nll docstrings]; (a per-dim constant; cancels in every utopia-shifted
-    quantity)
- 5. which half of the 2*obs outputs is the mean: UNDOCUMENTED (assumed first half = mean)
- 6. init: nn.Linear-like U(-1/sqrt(in), 1/sqrt(in)) [BatchedLinear docstring]; copied from bumarl
- 7. minibatches: one permutation per epoch shared by the twins, last n mod bs dropped
-    [trainer module docstring]; generator stream UNDOCUMENTED -> recorded
- 8. t-Adam betas (0.9, 0.999), eps 1e-8: UNDOCUMENTED for the trainer (TAdam's defaults; read off
-    trainer.optimizer.defaults at run time); model lr = TrainerConfig.lr,
-    k_dof = TrainerConfig.k_dof; w uses the previous m, v [tadam module docstring]; t-Adam per
-    model slice [n_batch_dims]
- 9. meta-policy: Linear(1,100)-ReLU-Linear(100,2) on input 1,
-    c = softplus(10*o + softplus^-1(c0-1)) + 1, output layer zero at init, hidden U(-1,1)
-    [BetaMetaPolicy, MetaConfig]; which output is c1 (the alpha concentration): UNDOCUMENTED
-    (assumed output 0 = c1)
-10. meta optimiser: t-Adam lr MetaConfig.lr (1e-4), k_dof MetaConfig.k_dof (1), betas/eps
-    UNDOCUMENTED (defaults); per-tensor d = numel of the one policy's tensor
-11. alpha sample clipped to [eps, 1-eps] [BetaMetaPolicy.sample]; stream UNDOCUMENTED -> copied
-    from log
-12. alpha_bar = E[pi] with phi before the meta step; J = dL * ln pi(alpha) [TwinMetaOptimizer]
-13. ties: dL <= 0 -> sample wins (eq. 3.14; TwinMetaOptimizer docstring); copy weights AND optimiser
-    state (m, v, W; step count shared) [copy_slot_ docstring]
-14. val objective: eq. 3.17 over whole val set, utopia = min NLL of that set [weighted_objective]
-15. val_meta = meta-objective of the surviving twin [MetaEpochResult]
-"""
+# t-Adam's documented betas and eps (TrainerConfig.lr, MetaConfig.lr help texts), for the model
+# and the meta-policy alike
+BETAS = (0.9, 0.999)
+EPS = 1e-8
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ----------------------------------------------------------------------------- data
@@ -87,7 +90,7 @@ class TAdamRef:
     """SPEC §3: nu = k*d, w = (d+nu)/(nu + sum((g-m)^2/(v+eps))), m = W/(W+w) m + w/(W+w) g,
     W = (2-1/b1) W + w, W0 = b1/(1-b1), v and step as Adam."""
 
-    def __init__(self, params, lr, k_dof, betas=(0.9, 0.999), eps=1e-8):
+    def __init__(self, params, lr, k_dof, betas=BETAS, eps=EPS):
         self.params = list(params)
         self.lr, self.k, (self.b1, self.b2), self.eps = lr, k_dof, betas, eps
         self.t = 0
@@ -185,7 +188,7 @@ class BetaPolicyRef(torch.nn.Module):
         )
 
 
-def reference_run(init, train, val, cfg: TrainerConfig, w_wm, perms, alpha_samples, betas, eps):
+def reference_run(init, train, val, cfg: TrainerConfig, w_wm, perms, alpha_samples):
     """ONE trial. init: dict with model layer weights, normaliser, policy params.
 
     Returns per-epoch dicts.
@@ -201,16 +204,16 @@ def reference_run(init, train, val, cfg: TrainerConfig, w_wm, perms, alpha_sampl
 
     norm = (x.mean(0), fix(x.std(0, unbiased=False)), d.mean(0), fix(d.std(0, unbiased=False)))
     base = GaussMLP(init["layers"], norm, cfg.min_log_var, cfg.max_log_var)
-    opt_b = TAdamRef(base.parameters(), cfg.lr, cfg.k_dof, betas, eps)
+    opt_b = TAdamRef(base.parameters(), cfg.lr, cfg.k_dof, BETAS, EPS)
     sample = copy.deepcopy(base)
     opt_s = copy.deepcopy(opt_b)
     opt_s.params = list(sample.parameters())
     m = cfg.meta
     pol = BetaPolicyRef(*init["policy"], m.output_scale, m.init_concentration)
-    opt_pol = TAdamRef(pol.parameters(), m.lr, m.k_dof, betas, eps)
+    opt_pol = TAdamRef(pol.parameters(), m.lr, m.k_dof, BETAS, EPS)
     bs = cfg.batch_size
     logs = []
-    for _, (perm, alpha_s) in enumerate(zip(perms, alpha_samples, strict=True)):
+    for perm, alpha_s in zip(perms, alpha_samples, strict=True):
         with torch.no_grad():
             alpha_bar = pol.mean().item()
         assert len(perm) == n // bs * bs
@@ -241,11 +244,9 @@ def reference_run(init, train, val, cfg: TrainerConfig, w_wm, perms, alpha_sampl
         logs.append(
             dict(
                 alpha_mean=alpha_bar,
-                alpha_sample=alpha_s,
                 delta_meta=dL,
                 val_meta=val_meta,
                 base=[p.detach().clone() for p in base.parameters()],
-                sample=[p.detach().clone() for p in sample.parameters()],
                 policy=[p.detach().clone() for p in pol.parameters()],
             )
         )
@@ -311,48 +312,45 @@ def bumarl_run(train, val, cfg, w_wm, n_epochs, seed):
             )
         )
     h.remove()
-    d = tr.optimizer.defaults
-    return dict(layers=init_layers, policy=init_pol), out, d["betas"], d["eps"], buf
+    optimizers = dict(model=tr.optimizer.defaults, meta=tr.meta.meta_optimizer.defaults)
+    return dict(layers=init_layers, policy=init_pol), out, optimizers, buf
 
 
-def compare(cfg, w_wm=0.5, n_epochs=4, seed=0, verbose=False, rtol=1e-9):
+def compare(cfg, w_wm=0.5, n_epochs=4, seed=0, rtol=1e-9):
     train = make_data(10, 30, seed=11)  # 300 transitions
     val = make_data(4, 25, seed=12)
-    init, bl, betas, eps, buf = bumarl_run(train, val, cfg, w_wm, n_epochs, seed)
+    init, bl, optimizers, buf = bumarl_run(train, val, cfg, w_wm, n_epochs, seed)
+    for name, d in optimizers.items():
+        assert tuple(d["betas"]) == BETAS and d["eps"] == EPS, (name, d["betas"], d["eps"])
+    # the alpha samples are bumarl's own draws (copied into the reference, so not compared):
+    # BetaMetaPolicy.sample documents them clipped to [eps, 1 - eps] of the dtype
+    tiny = torch.finfo(DT).eps
+    for ep, o in enumerate(bl):
+        assert tiny <= o["alpha_sample"] <= 1.0 - tiny, (ep, o["alpha_sample"])
     ref = reference_run(
-        init,
-        train,
-        val,
-        cfg,
-        w_wm,
-        [o["perm"] for o in bl],
-        [o["alpha_sample"] for o in bl],
-        betas,
-        eps,
+        init, train, val, cfg, w_wm, [o["perm"] for o in bl], [o["alpha_sample"] for o in bl]
     )
     report = []
     first_bad = None
     for ep, (b, r) in enumerate(zip(bl, ref, strict=True)):
         row = {}
-        for k in ("alpha_mean", "alpha_sample", "delta_meta", "val_meta"):
+        for k in ("alpha_mean", "delta_meta", "val_meta"):
             row[k] = (b[k], r[k], abs(b[k] - r[k]) / max(1e-300, abs(r[k])))
-        # twins after overwrite: both bumarl rows vs reference base (== sample)
+        # twins after the overwrite: both bumarl rows vs the reference's surviving weights
         rw = []
         nL = len(r["base"]) // 2
         for i in range(nL):
             rw += [r["base"][i], r["base"][nL + i]]
-        for i in range(nL):
-            assert torch.equal(r["base"][i], r["sample"][i])
         err_w = max(
             float(((bb.reshape(-1) - rr.reshape(-1)).abs().max()) / rr.abs().max())
             for row_b in b["rows"]
             for bb, rr in zip(row_b, rw, strict=True)
         )
         twins_equal = all(torch.equal(x, y) for x, y in zip(*b["rows"], strict=True))
-        pol_r = r["policy"]  # W1 [1,100], b1 [100], W2 [100,2], b2 [2]
-        pol_b = b[
-            "policy"
-        ]  # hidden weight [1,100], hidden bias [1,100], out weight [100,2], out bias [1,2]
+        # W1 [1,100], b1 [100], W2 [100,2], b2 [2]
+        pol_r = r["policy"]
+        # hidden weight [1,100], hidden bias [1,100], out weight [100,2], out bias [1,2]
+        pol_b = b["policy"]
         err_p = max(
             float((pb.reshape(-1) - pr.reshape(-1)).abs().max())
             for pb, pr in zip(pol_b, pol_r, strict=True)
@@ -361,7 +359,7 @@ def compare(cfg, w_wm=0.5, n_epochs=4, seed=0, verbose=False, rtol=1e-9):
         row["twins_identical_bumarl"] = twins_equal
         row["policy_maxabs"] = err_p
         report.append(row)
-        bad = [k for k in ("alpha_mean", "alpha_sample", "val_meta") if row[k][2] > rtol]
+        bad = [k for k in ("alpha_mean", "val_meta") if row[k][2] > rtol]
         # dL is a difference of two O(val_meta) numbers: compare it on val_meta's scale
         if abs(b["delta_meta"] - r["delta_meta"]) > rtol * abs(r["val_meta"]):
             bad.append("delta_meta")
@@ -376,12 +374,6 @@ def compare(cfg, w_wm=0.5, n_epochs=4, seed=0, verbose=False, rtol=1e-9):
     # normaliser check
     x = torch.cat(train[:2], -1)
     assert torch.allclose(buf["input_std"][0, 0], x.std(0, unbiased=False))
-    if verbose:
-        for ep, row in enumerate(report):
-            print(f"epoch {ep}:")
-            for k, v in row.items():
-                print(f"   {k}: {v}")
-        print("first difference:", first_bad)
     return first_bad, report
 
 
@@ -395,14 +387,6 @@ CONFIGS = {
         loss="spmo", meta_optimize=True, batch_size=32, lr=1e-3, beta=0.1, meta=MetaConfig(lr=1e-2)
     ),
 }
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))

@@ -198,18 +198,8 @@ def chase_actions(rng, obs, kind):
 class Stats:
     def __init__(self):
         self.hits = np.zeros(4, int)
-        self.steps = self.term = self.trunc = self.both = self.clip_act = self.strip_clip = 0
+        self.term = self.trunc = self.strip_clip = 0
         self.multi_hit = self.wall_x = self.wall_y = self.frozen_checked = 0
-        self.max_free_err = 0.0
-
-    def line(self):
-        return (
-            f"steps={self.steps} hits/agent={self.hits.tolist()} multi-hit-steps={self.multi_hit}"
-            f" wall_x={self.wall_x} wall_y={self.wall_y} term={self.term} trunc-only={self.trunc}"
-            f" term+trunc={self.both} steps-with-|a|>5={self.clip_act}"
-            f" strip-clipped-steps={self.strip_clip} frozen-steps={self.frozen_checked}"
-            f" max-free-err={self.max_free_err:.1e}"
-        )
 
 
 def _maxerr(a, b):
@@ -313,18 +303,14 @@ def run_core_vs_ref(
                 if was_done:
                     st.frozen_checked += 1
                     continue
-                st.max_free_err = max(st.max_free_err, eo, er)
-                st.steps += 1
                 st.hits += np.array(r.hits, int)
                 st.multi_hit += sum(r.hits) > 1
                 st.wall_x += r.walls.count("x")
                 st.wall_y += r.walls.count("y")
-                st.clip_act += bool(np.any(np.abs(acts[b]) > 5))
                 free = before[b][0] + np.clip(acts[b], -5, 5) * 0.02
                 st.strip_clip += bool(np.any(np.abs(free - r.pos) > 1e-12))
                 st.term += r.terminated and not r.truncated
                 st.trunc += r.truncated and not r.terminated
-                st.both += r.terminated and r.truncated
             obs = obs_c
             if done_c.all():
                 break
@@ -396,19 +382,19 @@ def setups():
 
 def run_facade(advance, seeds, episodes):
     """ball_v0 (float32 inside) vs a float32 BallGame(1) (bitwise) and vs the ref (one step from
-    the facade's own state, tolerance 1e-5 for float32)."""
+    the facade's own state, tolerance 1e-5 for float32). Returns None on agreement, else the
+    message of the first difference."""
     rng = np.random.default_rng(7)
     env = ball_v0(advance_ball_per_agent=advance)
     core = BallGame(1, BallConfig(advance_ball_per_agent=advance))
     ref = RefBall(advance_per_agent=advance)
-    worst, n = 0.0, 0
     for s in seeds:
         for ep in range(episodes):
             obs, _ = env.reset(seed=s * 10 + ep)
             oc = core.reset(seeds=[s * 10 + ep]).numpy()[0]
             o = np.stack([obs[f"agent_{i}"] for i in range(4)])
             if not np.array_equal(o, oc):
-                return f"facade reset obs != core reset obs (seed {s * 10 + ep}):\n{o}\n{oc}", worst
+                return f"facade reset obs != core reset obs (seed {s * 10 + ep}):\n{o}\n{oc}"
             passive = ep % 3 == 2
             for t in range(110):
                 a = chase_actions(rng, o.astype(np.float64), 4 if passive else (t // 5) % 4)
@@ -422,35 +408,31 @@ def run_facade(advance, seeds, episodes):
                 r2 = np.array([rew[f"agent_{i}"] for i in range(4)])
                 tm = [term[f"agent_{i}"] for i in range(4)]
                 tr = [trunc[f"agent_{i}"] for i in range(4)]
-                n += 1
                 if not (
                     np.array_equal(o2, oc2.numpy()[0]) and np.allclose(r2, rc.numpy()[0], 0, 1e-7)
                 ):
                     return (
                         f"facade vs core(float32) seed={s} ep={ep} t={t}\n{o2}\n{oc2.numpy()[0]}"
                         f"\n{r2} {rc.numpy()[0]}"
-                    ), worst
+                    )
                 e = max(_maxerr(o2, ro), _maxerr(r2, rr))
-                worst = max(worst, e)
                 if e > 1e-5:
                     return (
                         f"facade vs ref one-step seed={s} ep={ep} t={t} err={e:.3e}\n"
                         f" state={o.tolist()}\n a={a.tolist()}\n facade={o2.tolist()}\n"
                         f" ref={ro.tolist()}\n rew facade={r2} ref={rr}"
-                    ), worst
+                    )
                 if tm != [ref.terminated] * 4 or tr != [ref.truncated] * 4:
                     return (
-                        f"facade term/trunc {tm} {tr} vs ref {ref.terminated} {ref.truncated} "
-                        f"t={t}",
-                        worst,
+                        f"facade term/trunc {tm} {tr} vs ref {ref.terminated} {ref.truncated} t={t}"
                     )
                 o = o2
                 if ref.done:
                     if env.agents:
-                        return f"agents not removed at episode end: {env.agents}", worst
+                        return f"agents not removed at episode end: {env.agents}"
                     break
             else:
-                return "facade episode did not end", worst
+                return "facade episode did not end"
     # termination and truncation on the same step, through the facade
     env.reset(seed=5)
     env.game.ball_pos[0] = torch.tensor([1.79, 0.5])
@@ -464,19 +446,8 @@ def run_facade(advance, seeds, episodes):
         or list(trunc.values()) != [ref.truncated] * 4
         or env.agents
     ):
-        return f"facade term+trunc step: term={term} trunc={trunc} agents={env.agents}", worst
-    return None, (worst, n)
-
-
-if __name__ == "__main__":
-    for adv in (True, False):
-        for resync in (True, False):
-            msg, st = run_core_vs_ref(adv, seeds=list(range(8)), episodes=6, resync=resync)
-            print(f"[core vs ref random] advance={adv} resync={resync}:", msg or "AGREE", st.line())
-        msg, st = run_core_vs_ref(adv, seeds=[11, 12], episodes=5, resync=False, setups=setups())
-        print(f"[core vs ref setups] advance={adv}:", msg or "AGREE", st.line())
-        msg, w = run_facade(adv, seeds=[1, 2, 3], episodes=3)
-        print(f"[facade] advance={adv}:", msg or "AGREE", f"(worst one-step err, steps)={w}")
+        return f"facade term+trunc step: term={term} trunc={trunc} agents={env.agents}"
+    return None
 
 
 # -- tests ---
@@ -503,7 +474,7 @@ def test_core_matches_reference_setups(advance):
 
 @pytest.mark.parametrize("advance", [True, False])
 def test_facade_matches_core_and_reference(advance):
-    msg, _ = run_facade(advance, seeds=[1, 2], episodes=3)
+    msg = run_facade(advance, seeds=[1, 2], episodes=3)
     assert msg is None, msg
 
 

@@ -24,12 +24,17 @@ conditions).
 and its ``episodes.csv`` (return, utility return, mean policy scale, steps, dropped steps per
 agent and episode) and ``interests.csv`` (each observer's zeta per episode) are compared with
 the reference's; each zeta is also checked against a Pearson correlation computed here from the
-interests' windowed covariance (SPEC §1 iii). A single trial of one condition (eager, B = 1)
-runs the same float32 operations at the same batch size, so it must equal the reference exactly
-(the CSVs hold the shortest repr of each float32, which round-trips). A batch of several trials
-and conditions agrees with its trials run alone to rounding only -- its reservoirs' float32
-products round differently from a batch of one's, and learning carries that on -- so it is
-compared to a tolerance.
+interests' windowed covariance (SPEC §1 iii). Both come from bumarl's own interests: the
+reference's zeta is ``interests.matrix()`` and that Pearson correlation is computed from
+``interests.cov``, so this module checks only the covariance-to-correlation step here (and
+which zeta the run logs for which episode); the windowed covariance recursion itself is checked
+against an independent reference in ``tests/shaping/test_shaper_reference.py``.
+
+A single trial of one condition (eager, B = 1) runs the same float32 operations at the same
+batch size, so it must equal the reference exactly (the CSVs hold the shortest repr of each
+float32, which round-trips). A batch of several trials and conditions agrees with its trials
+run alone to rounding only -- its reservoirs' float32 products round differently from a batch
+of one's, and learning carries that on -- so it is compared to a tolerance.
 
 Each of these mistakes, made deliberately in the reference loop, fails the exact comparisons:
 training the learner on the environment's reward instead of the utility; not bootstrapping at
@@ -39,7 +44,6 @@ step's; logging the policy scale after the update rather than for the policy tha
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -48,6 +52,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from tests.conftest import read_csv_rows
 
 from bumarl.agents.actor_critic import ActorCritic
 from bumarl.analysis.tables import CsvAppender
@@ -192,11 +197,6 @@ def _play_reference(cfg: BallExperimentConfig, condition: str, trial: int) -> li
     return episodes
 
 
-def read(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def compare(
     cfg: BallExperimentConfig,
     out: Path,
@@ -214,7 +214,7 @@ def compare(
 
     eps = {
         (r["condition"], int(r["trial"]), int(r["episode"]), int(r["agent"])): r
-        for r in read(out / "episodes.csv")
+        for r in read_csv_rows(out / "episodes.csv")
     }
     zetas = {
         (
@@ -224,7 +224,7 @@ def compare(
             int(r["observer"]),
             int(r["target"]),
         ): float(r["zeta"])
-        for r in read(out / "interests.csv")
+        for r in read_csv_rows(out / "interests.csv")
     }
     trial_ids = list(range(cfg.trials)) if trial_ids is None else trial_ids
     n_rows = len(cfg.conditions) * cfg.trials * cfg.episodes
@@ -290,7 +290,7 @@ def test_batched_run_matches_reference(tmp_path):
     learning carries that on)."""
     cfg = make_cfg({**CFG, "trials": 2, "conditions": list(CONDITIONS)})
     run_trials(cfg, tmp_path)
-    steps = {int(r["steps"]) for r in read(tmp_path / "episodes.csv")}
+    steps = {int(r["steps"]) for r in read_csv_rows(tmp_path / "episodes.csv")}
     assert len(steps) > 1 and max(steps) == cfg.env.max_steps  # ended rows wait in the batch
     problems = compare(cfg, tmp_path, rtol=1e-4, atol=1e-5)
     assert not problems, "\n".join(problems[:20])

@@ -39,7 +39,6 @@ empty cell for the baselines.
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -49,6 +48,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from tests.conftest import read_csv_rows
 from torch import Tensor
 
 from bumarl.cli import main
@@ -264,8 +264,7 @@ def run_bumarl(kind: str, out: Path) -> tuple[list[dict[str, str]], list[dict[st
     assert main([*argv, "--set", *sets]) == 0
 
     def read(name: str) -> list[dict[str, str]]:
-        with open(out / name, newline="") as f:
-            return [{k: v or "nan" for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: v or "nan" for k, v in row.items()} for row in read_csv_rows(out / name)]
 
     return read("epochs.csv"), read("scores.csv")
 

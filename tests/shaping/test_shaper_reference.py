@@ -47,6 +47,7 @@ import math
 import warnings
 
 import numpy as np
+import pytest
 import torch
 from scipy import integrate
 
@@ -262,7 +263,7 @@ def make_config(kind: str, n_res=N_RES):
 FIELDS = ("utility", "bonus", "zeta", "mu", "sigma", "nu")
 
 
-def run_both(kind: str, seed=3, compile=False):
+def run_both(kind: str, seed=3):
     from bumarl.shaping.shaper import RewardShaper
 
     cfg = make_config(kind)
@@ -274,7 +275,6 @@ def run_both(kind: str, seed=3, compile=False):
         config=cfg,
         seed=seed,
         dtype=torch.float64,
-        compile=compile,
     )
     res = sh.predictor.reservoir
     w_rec, w_in, bias = (
@@ -318,20 +318,12 @@ def first_mismatch(rows, rtol=1e-8, atol=1e-12, bonus_rtol=1e-6, bonus_atol=1e-1
     return None
 
 
-def max_errors(rows):
-    out = {}
-    for e, t, f, theirs, mine in rows:
-        d = np.max(np.abs(theirs - mine))
-        rel = np.max(np.abs(theirs - mine) / np.maximum(np.abs(mine), 1e-300))
-        if d > out.get(f, (0, 0, None))[0]:
-            out[f] = (d, rel, (e, t))
-    return out
-
-
-def test_shaper_matches_reference():
-    for kind in ("default", "no_interests", "short_window", "fast_lr", "state_dependent"):
-        mm = first_mismatch(run_both(kind))
-        assert mm is None, (
-            f"{kind}: first mismatch at episode {mm[0]} step {mm[1]} in {mm[2]}:\n"
-            f"bumarl={mm[3]}\nref={mm[4]}"
-        )
+@pytest.mark.parametrize(
+    "kind", ["default", "no_interests", "short_window", "fast_lr", "state_dependent"]
+)
+def test_shaper_matches_reference(kind):
+    mm = first_mismatch(run_both(kind))
+    assert mm is None, (
+        f"{kind}: first mismatch at episode {mm[0]} step {mm[1]} in {mm[2]}:\n"
+        f"bumarl={mm[3]}\nref={mm[4]}"
+    )
