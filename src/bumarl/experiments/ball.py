@@ -70,10 +70,6 @@ OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
 """Factors that scale an observation ``[own_x, own_y, ball_x, ball_y, ball_vx, ball_vy]`` to
 about ``[-1, 1]`` for the reservoirs; a shaper's input is ``[obs * OBS_SCALE, a / max_speed]``
 (the executed, clipped action; without it where ``shaper.use_action`` is off)."""
-ENV_STREAM, EXPLORATION_STREAM = 10, 11
-"""Per-trial random streams (:class:`bumarl.rng.TrialRNG`, keyed by trial id alone, so the
-conditions are paired) of the ball's start height and the learners' exploration noise; the
-exchange's noise and drops draw from :data:`bumarl.comm.exchange.COMM_STREAM`."""
 
 
 @dataclass(frozen=True)
@@ -142,6 +138,10 @@ class BallExperimentConfig:
 
 SHAPER_SEED_STREAM, LEARNER_SEED_STREAM = 1, 2
 """``derive_seed(cfg.seed, stream)`` seeds the shapers' and the learners' weights."""
+ENV_STREAM, EXPLORATION_STREAM = 10, 11
+"""Per-trial random streams (:class:`bumarl.rng.TrialRNG`, keyed by trial id alone, so the
+conditions are paired) of the ball's start height and the learners' exploration noise; the
+exchange's noise and drops draw from :data:`bumarl.comm.exchange.COMM_STREAM`."""
 
 
 def shaper_inputs(cfg: BallExperimentConfig) -> int:
