@@ -98,6 +98,17 @@ def apply_allocator(args: argparse.Namespace) -> bool:
     return False if args.system_allocator else retain_freed_memory()
 
 
+def add_device_option(p: argparse.ArgumentParser) -> None:
+    """``--device cpu|cuda`` of the chapter-3 benchmarks."""
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device")
+
+
+def check_device(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Exit 2 (argparse's error) for ``--device cuda`` where torch finds no GPU."""
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda but torch finds no GPU; allowed here: cpu")
+
+
 def add_run_options(p: argparse.ArgumentParser, name: str) -> None:
     """The options every step benchmark takes: threads, modes, rounds and where to save."""
     add_allocator_option(p)

@@ -57,6 +57,7 @@ import torch
 from numpy.typing import ArrayLike
 from torch import Tensor
 
+from _common import add_device_option, check_device
 from bumarl.allocator import retain_freed_memory
 from bumarl.analysis.stats import mean_ci
 from bumarl.config import from_dict
@@ -375,11 +376,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--tpe-trials", type=int, default=len(GRID), help="sequential TPE trials")
     p.add_argument("--seed", type=int, default=0, help="seed of models, orders and samplers")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the data and its split")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device")
+    add_device_option(p)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = p.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        p.error("--device cuda but torch finds no GPU; allowed here: cpu")
+    check_device(p, args)
     if args.setting is None:
         args.setting = ["H=10"]
     if min(args.trials, args.epochs, args.n_transitions, args.tpe_trials) < 1:

@@ -92,7 +92,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from _common import add_allocator_option, apply_allocator
+from _common import add_allocator_option, add_device_option, apply_allocator, check_device
 from bumarl.dynamics.data import (
     LUNAR_N,
     Episode,
@@ -242,7 +242,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=2, help="timed epochs per round")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--n-transitions", type=int, default=10_000, help="rows before the split")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    add_device_option(p)
     p.add_argument("--loss", default="spmo", choices=("spmo", "idmo"), help="fixed-alpha loss")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds; the fastest counts")
     p.add_argument(
@@ -274,8 +274,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         args.sequential_models = args.models
     if not 1 <= args.sequential_models <= args.models:
         p.error("--sequential-models must lie in [1, --models]")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        p.error("--device cuda but torch finds no GPU")
+    check_device(p, args)
     if args.n_transitions > LUNAR_N:
         p.error(f"--n-transitions must be <= {LUNAR_N} (the lunar data set's size)")
     return args

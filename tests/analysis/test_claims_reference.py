@@ -169,17 +169,15 @@ def spearman_exact(x, y, alternative: str, mc_seed: int = 12345, mc_n: int = MC_
 def rho_exceeds(x, y, threshold: str) -> bool:
     """Exactly (integer arithmetic on doubled ranks) whether Spearman's rho > threshold,
     a decimal string: rho = 0.8 exactly (ties, or some rank orders) must not hold."""
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    keep = ~(np.isnan(x) | np.isnan(y))
-    rx, ry = (_avg_ranks2(v[keep]).tolist() for v in (x, y))
+    pairs = _defined_pairs(x, y)
+    if pairs is None:
+        return False
+    rx, ry = (_avg_ranks2(v).tolist() for v in pairs)
     n = len(rx)
     num_ = n * sum(a * b for a, b in zip(rx, ry, strict=True)) - sum(rx) * sum(ry)
     var_x = n * sum(a * a for a in rx) - sum(rx) ** 2
     var_y = n * sum(b * b for b in ry) - sum(ry) ** 2
     t = Fraction(threshold)
-    if var_x == 0 or var_y == 0:
-        return False
     if t >= 0 and num_ <= 0:
         return False
     if t < 0 and num_ >= 0:
@@ -330,6 +328,13 @@ def _agents(epochs: list[dict[str, str]]) -> list[str | None]:
     return sorted(found, key=lambda a: (a is None, a or ""))
 
 
+LOSS_TRENDS = (
+    ("mean_loss_rises_with_w_wm", "train_mean", "greater", ("test_mean", "test_nll_mean")),
+    ("worst_loss_falls_with_w_wm", "train_worst", "less", ("test_worst", "test_nll_max")),
+)
+"""The loss-trend claims: (id, training column, Spearman alternative, test columns printed)."""
+
+
 def weighted_claims(folder: Path) -> dict[str, dict]:
     cfg = read_config(folder / "config.yaml")
     last_epochs = int(cfg["last_epochs"])
@@ -345,11 +350,7 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
             ]
             sfx = _suffix(method, agent)
             if not rows:
-                for k in (
-                    "alpha_rises_with_w_wm",
-                    "mean_loss_rises_with_w_wm",
-                    "worst_loss_falls_with_w_wm",
-                ):
+                for k in ("alpha_rises_with_w_wm", *(t[0] for t in LOSS_TRENDS)):
                     res[k + sfx] = _not_evaluated()
                 continue
             settings = sorted(
@@ -392,22 +393,14 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                 # a Monte Carlo p is printed as bumarl's estimate: to its Monte Carlo error
                 numbers=[*window, a[0], w[0], a[-1], w[-1], p if exact else (p, mc_tol(p)), 0.05],
             )
-            lm = trend("train_mean")
-            rho, p, exact = spearman_exact(w, lm, "greater")
-            res["mean_loss_rises_with_w_wm" + sfx] = dict(
-                value=p,
-                holds=bool(np.isfinite(p) and p < 0.05),
-                approx=not exact,
-                numbers=[*window, rho, test_rho("test_mean"), test_rho("test_nll_mean")],
-            )
-            lw = trend("train_worst")
-            rho, p, exact = spearman_exact(w, lw, "less")
-            res["worst_loss_falls_with_w_wm" + sfx] = dict(
-                value=p,
-                holds=bool(np.isfinite(p) and p < 0.05),
-                approx=not exact,
-                numbers=[*window, rho, test_rho("test_worst"), test_rho("test_nll_max")],
-            )
+            for key, column, alternative, test_columns in LOSS_TRENDS:
+                rho, p, exact = spearman_exact(w, trend(column), alternative)
+                res[key + sfx] = dict(
+                    value=p,
+                    holds=bool(np.isfinite(p) and p < 0.05),
+                    approx=not exact,
+                    numbers=[*window, rho, *(test_rho(c) for c in test_columns)],
+                )
     return res
 
 

@@ -29,47 +29,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tests._reference_exchange import RefExchange
 
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.rng import TrialRNG
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-class RefExchange:
-    """``r~_{t-1}`` for ``len(self_index)`` receivers of ``N`` rewards in ``B`` trials."""
-
-    def __init__(self, B, self_index, N, T, noise, drop_prob, rng):
-        self.B, self.G, self.N, self.T = B, len(self_index), N, T
-        self.self_index = list(self_index)
-        self.noise, self.drop_prob, self.rng = float(noise), float(drop_prob), rng
-
-    def reset(self):
-        # one generator per trial; a whole episode drawn at once, [B, T, G, N]
-        self.eps = self.rng.normal([self.T, self.G, self.N])
-        u = self.rng.uniform([self.T, self.G, self.N])
-        self.dropped = u < self.drop_prob
-        for g, i in enumerate(self.self_index):  # own reward exact
-            self.eps[:, :, g, i] = 0.0
-            self.dropped[:, :, g, i] = False
-        self.k = 0  # steps published this episode
-        self.last = None  # (rewards [B, N], sent [B, N], step) of the last publish
-
-    def publish(self, rewards, sent=None):
-        rewards = torch.as_tensor(rewards)
-        if sent is None:
-            sent = torch.ones(self.B, self.N, dtype=torch.bool)
-        self.last = (rewards.clone(), sent.clone(), self.k)
-        self.k += 1
-
-    def receive(self):
-        if self.last is None:  # t = 0 (also right after reset): zeros, all masked
-            shape = (self.B, self.G, self.N)
-            return torch.zeros(shape), torch.zeros(shape, dtype=torch.bool)
-        r, sent, k = self.last
-        val = r[:, None, :] + self.noise * self.eps[:, k]
-        mask = sent[:, None, :] & ~self.dropped[:, k]
-        return val, mask
 
 
 def _episode_len(ep, T):

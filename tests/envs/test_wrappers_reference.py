@@ -4,7 +4,8 @@
 below, a plain loop around a second copy of the same environment that encodes and scales each
 agent's input itself, drives one :class:`bumarl.shaping.shaper.RewardShaper` per agent and
 passes the rewards through its own exchange, :class:`RefExchange` (the reference that
-``tests/comm/test_exchange_reference.py`` checks against bumarl's exchange, repeated here). Both
+``tests/comm/test_exchange_reference.py`` checks against bumarl's exchange, shared from
+``tests/_reference_exchange.py``). Both
 play the same random actions for two episodes on ``ball_v0``, MPE2's ``simple_tag_v3``
 (discrete actions), :class:`EarlyLeaveEnv` (an agent terminates early; observation bounds
 finite, unbounded, half-bounded and ``[0, 0]``; Box and Discrete actions) and
@@ -54,6 +55,7 @@ from gymnasium import spaces
 from mpe2 import simple_tag_v3
 from pettingzoo import ParallelEnv
 from pettingzoo.test import parallel_api_test
+from tests._reference_exchange import RefExchange
 
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.comm.exchange import COMM_STREAM, CommConfig
@@ -68,34 +70,6 @@ CFG = ShaperConfig(predictor=PredictorConfig(reservoir=ReservoirConfig(n_res=24)
 
 
 # ---------------------------------------------------------------- reference
-class RefExchange:
-    """``r~_{t-1}`` for ``len(self_index)`` receivers of ``N`` rewards in ``B`` trials."""
-
-    def __init__(self, B, self_index, N, T, noise, drop_prob, rng):
-        self.B, self.G, self.N, self.T = B, len(self_index), N, T
-        self.self_index = list(self_index)
-        self.noise, self.drop_prob, self.rng = float(noise), float(drop_prob), rng
-
-    def reset(self):
-        self.eps = self.rng.normal([self.T, self.G, self.N])  # [B, T, G, N]
-        self.dropped = self.rng.uniform([self.T, self.G, self.N]) < self.drop_prob
-        for g, i in enumerate(self.self_index):  # own reward exact
-            self.eps[:, :, g, i] = 0.0
-            self.dropped[:, :, g, i] = False
-        self.k, self.last = 0, None
-
-    def publish(self, rewards, sent):
-        self.last = (torch.as_tensor(rewards).clone(), sent.clone(), self.k)
-        self.k += 1
-
-    def receive(self):
-        if self.last is None:  # t = 0: zeros, all masked
-            shape = (self.B, self.G, self.N)
-            return torch.zeros(shape), torch.zeros(shape, dtype=torch.bool)
-        r, sent, k = self.last
-        return r[:, None, :] + self.noise * self.eps[:, k], sent[:, None, :] & ~self.dropped[:, k]
-
-
 def box_scale(space):
     lo = np.asarray(space.low, dtype=np.float64).ravel()
     hi = np.asarray(space.high, dtype=np.float64).ravel()

@@ -44,6 +44,7 @@ step's; logging the policy scale after the update rather than for the policy tha
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -99,18 +100,13 @@ def make_cfg(data: dict[str, Any]) -> BallExperimentConfig:
     return from_dict(BallExperimentConfig, data)
 
 
-_REFERENCE: dict[tuple[BallExperimentConfig, str, int], list[dict]] = {}
-
-
 def reference_trial(cfg: BallExperimentConfig, condition: str, trial: int) -> list[dict]:
     """The episodes of trial ``trial`` of ``condition``, played at batch size 1 (once per
     module: they do not depend on the run's trials and conditions, so tests share them)."""
-    key = (replace(cfg, trials=1, conditions=CONDITIONS), condition, trial)
-    if key not in _REFERENCE:
-        _REFERENCE[key] = _play_reference(cfg, condition, trial)
-    return _REFERENCE[key]
+    return _play_reference(replace(cfg, trials=1, conditions=CONDITIONS), condition, trial)
 
 
+@functools.cache
 def _play_reference(cfg: BallExperimentConfig, condition: str, trial: int) -> list[dict]:
     seed = cfg.seed
     env = BallGame(1, cfg.env)

@@ -65,14 +65,15 @@ def inv_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
 
-def t_logpdf(r: float, mu: float, sigma: float, nu: float) -> float:
+def t_logpdf(r, mu, sigma, nu, ops=math):
+    """log t(r | mu, sigma, nu); ``ops=torch`` for tensors (autograd)."""
     z = (r - mu) / sigma
     return (
-        math.lgamma((nu + 1) / 2)
-        - math.lgamma(nu / 2)
-        - 0.5 * math.log(nu * math.pi)
-        - math.log(sigma)
-        - (nu + 1) / 2 * math.log1p(z * z / nu)
+        ops.lgamma((nu + 1) / 2)
+        - ops.lgamma(nu / 2)
+        - 0.5 * ops.log(nu * math.pi)
+        - ops.log(sigma)
+        - (nu + 1) / 2 * ops.log1p(z * z / nu)
     )
 
 
@@ -105,14 +106,7 @@ def nll_grad(out: np.ndarray, r, mask, sigma_min, nu_eps) -> np.ndarray:
     loss = torch.zeros((), dtype=torch.float64)
     for j in range(N):
         if mask[j]:
-            z = (float(r[j]) - mu[j]) / sig[j]
-            loss = loss - (
-                torch.lgamma((nu + 1) / 2)
-                - torch.lgamma(nu / 2)
-                - 0.5 * torch.log(nu * math.pi)
-                - torch.log(sig[j])
-                - (nu + 1) / 2 * torch.log1p(z * z / nu)
-            )
+            loss = loss - t_logpdf(float(r[j]), mu[j], sig[j], nu, ops=torch)
     if not loss.requires_grad:
         return np.zeros_like(out)
     loss.backward()
