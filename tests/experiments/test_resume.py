@@ -342,8 +342,40 @@ def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, cap
     )
     (out / ".lock").write_text(dead.stdout.strip())  # its process is gone: a stale lock
     with checkpoint.exclusive(out):
-        assert (out / ".lock").read_text() == str(os.getpid())
+        assert (out / ".lock").read_text().split()[0] == str(os.getpid())
     assert not (out / ".lock").exists()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="needs /proc start times")
+def test_a_lock_whose_process_id_was_given_to_a_later_process_is_stale(tmp_path):
+    """A run killed by SIGKILL leaves its lock; when the operating system gives its id to a
+    later process, that process's other start time shows the lock is stale."""
+    from bumarl.experiments import checkpoint
+
+    started = checkpoint._start_time(os.getpid())
+    assert started is not None and started > 0
+    (tmp_path / ".lock").write_text(f"{os.getpid()} {started - 1}")  # an earlier holder's
+    with checkpoint.exclusive(tmp_path):
+        assert (tmp_path / ".lock").read_text() == f"{os.getpid()} {started}"
+    (tmp_path / ".lock").write_text(f"{os.getpid()} {started}")  # this process holds it
+    with pytest.raises(checkpoint.LockedError, match="in use by another bumarl process"):
+        with checkpoint.exclusive(tmp_path):
+            pass
+    assert (tmp_path / ".lock").read_text() == f"{os.getpid()} {started}"  # left as it was
+
+
+def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_path):
+    from bumarl.experiments import checkpoint
+
+    (tmp_path / ".lock").write_text(str(os.getpid()))  # an id alone: alive
+    with pytest.raises(checkpoint.LockedError):
+        with checkpoint.exclusive(tmp_path):
+            pass
+    for garbled in ("", "x", "1 2 3", "-5", "0 7"):
+        (tmp_path / ".lock").write_text(garbled)  # unreadable: stale
+        with checkpoint.exclusive(tmp_path):
+            pass
+        assert not (tmp_path / ".lock").exists()
 
 
 def _files(out: Path) -> dict[Path, bytes]:
@@ -458,7 +490,7 @@ def test_a_stale_lock_is_taken_over_where_the_folder_cannot_be_flocked(tmp_path,
     monkeypatch.setattr(fcntl, "flock", refuse)
     (tmp_path / ".lock").write_text("999999999")  # no such process
     with checkpoint.exclusive(tmp_path):
-        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+        assert (tmp_path / ".lock").read_text().split()[0] == str(os.getpid())
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 

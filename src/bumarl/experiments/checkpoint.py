@@ -245,14 +245,16 @@ LOCK = ".lock"
 def exclusive(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` (with this process's id) for the block: a second run or resume of the
     same folder is refused while the first is alive. A lock whose process has died (a run
-    killed by SIGKILL) is taken over."""
+    killed by SIGKILL) is taken over, also when a later process has been given its id: the lock
+    records the holder's start time as well (where ``/proc`` has it, i.e. on Linux), and a
+    process of that id that started at another time is not the holder."""
     path = out / LOCK
     if not _take(path):
         # Judging a lock stale and removing it is one step for one process at a time (else a
         # second process, having judged the same stale lock, removes the first one's new lock).
         with _one_at_a_time(out):
-            pid = _holder(path)
-            if pid is not None and _alive(pid):
+            pid, started = _holder(path)
+            if pid is not None and _alive(pid, started):
                 raise LockedError(
                     f"{out} is in use by another bumarl process (pid {pid}); wait for it to "
                     f"end (if no bumarl process has that id, the lock is stale: delete {path})"
@@ -311,31 +313,54 @@ def _take(path: Path) -> bool:
 
 
 def _write_new(path: Path, exclusive: bool) -> None:
-    """Write this process's id to ``path`` (``exclusive``: which must not exist yet)."""
+    """Write this process's id and start time to ``path`` (``exclusive``: which must not exist
+    yet)."""
     flags = os.O_CREAT | os.O_WRONLY | (os.O_EXCL if exclusive else os.O_TRUNC)
     fd = os.open(path, flags, 0o644)  # not executable: os.open's default mode is 0o777
+    pid = os.getpid()
+    started = _start_time(pid)
     with os.fdopen(fd, "w") as f:
-        f.write(str(os.getpid()))
+        f.write(str(pid) if started is None else f"{pid} {started}")
 
 
-def _holder(path: Path) -> int | None:
-    """The process id in a lock file (None: unreadable)."""
+def _holder(path: Path) -> tuple[int | None, int | None]:
+    """The process id in a lock file and its start time, if recorded (None: unreadable; locks
+    of earlier versions hold the id alone)."""
     try:
-        pid = int(path.read_text())
+        fields = [int(f) for f in path.read_text().split()]
     except (OSError, ValueError):
+        return None, None
+    if len(fields) not in (1, 2) or fields[0] <= 0:
+        return None, None
+    return fields[0], fields[1] if len(fields) == 2 else None
+
+
+def _start_time(pid: int) -> int | None:
+    """When process ``pid`` started, in clock ticks since boot (``/proc/PID/stat``, field 22);
+    None where ``/proc`` does not tell (not Linux, or no such process)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        # The command name (field 2) is parenthesised and may hold spaces or parentheses.
+        return int(stat[stat.rindex(")") + 2 :].split()[19])
+    except (OSError, ValueError, IndexError):
         return None
-    return pid if pid > 0 else None
 
 
 class LockedError(ValueError):
     """Another process runs in the folder."""
 
 
-def _alive(pid: int) -> bool:
+def _alive(pid: int, started: int | None = None) -> bool:
+    """Whether the lock's holder runs: process ``pid`` exists and, where both start times are
+    known, is the process that started at ``started`` (not a later one given the same id)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass
+    if started is not None:
+        now = _start_time(pid)
+        if now is not None and now != started:
+            return False
     return True
