@@ -399,7 +399,8 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
                     value=p,
                     holds=bool(np.isfinite(p) and p < 0.05),
                     approx=not exact,
-                    numbers=[*window, rho, *(test_rho(c) for c in test_columns)],
+                    # then the final models' rho over the whole training split (scores.csv)
+                    numbers=[*window, rho, *(test_rho(c) for c in (column, *test_columns))],
                 )
     return res
 
@@ -440,24 +441,34 @@ def longterm_claims(folder: Path) -> dict[str, dict]:
                 approx=False,
                 numbers=[float(h_max), float(np.mean(sp)), float(np.mean(o))],
             )
-        rows = [
-            r
-            for r in epochs
-            if r["method"] == "SPMO+MO" and _split_setting(r["setting"]) == (f"H={h_max}", agent)
-        ]
-        cid = f"H{h_max}_alpha_above_half{sfx}"
-        if not rows:
-            res[cid] = _not_evaluated()
-            continue
-        fin, lo, hi = _final_per_trial(rows, "alpha_mean", last_epochs)
-        x = np.array(list(fin.values()))
-        p = ttest("1samp", x, 0.5, alternative="greater")
-        res[cid] = dict(
-            value=p,
-            holds=bool(np.isfinite(p) and p < 0.05),
-            approx=False,
-            numbers=[float(h_max), float(hi - lo + 1), float(lo), float(hi), np.nanmean(x), 0.5],
-        )
+        for method, cid in (
+            ("SPMO+MO", f"H{h_max}_alpha_above_half{sfx}"),
+            ("IDMO+MO", f"H{h_max}_idmo_alpha_above_half{sfx}"),
+        ):
+            rows = [
+                r
+                for r in epochs
+                if r["method"] == method and _split_setting(r["setting"]) == (f"H={h_max}", agent)
+            ]
+            if not rows:
+                res[cid] = _not_evaluated()
+                continue
+            fin, lo, hi = _final_per_trial(rows, "alpha_mean", last_epochs)
+            x = np.array(list(fin.values()))
+            p = ttest("1samp", x, 0.5, alternative="greater")
+            res[cid] = dict(
+                value=p,
+                holds=bool(np.isfinite(p) and p < 0.05),
+                approx=False,
+                numbers=[
+                    float(h_max),
+                    float(hi - lo + 1),
+                    float(lo),
+                    float(hi),
+                    np.nanmean(x),
+                    0.5,
+                ],
+            )
     return res
 
 

@@ -94,8 +94,12 @@ def test_meta_longterm_smoke_on_tag_has_one_setting_per_agent(
     assert len(scores["trial"]) == 4 * 2 * 4 * 2  # agents x settings x methods x trials
     assert np.isnan(scores["alpha"][scores["method"] == "Mean"]).all()
     ids = [c["id"] for c in summary["claims"]]
-    assert len(ids) == 3 * 4
+    assert len(ids) == 4 * 4
     assert "H10_spmo_below_idmo[agent_0]" in ids and "H10_alpha_above_half[adversary_2]" in ids
+    assert "H10_idmo_alpha_above_half[adversary_1]" in ids
+    assert all(
+        "(Fig. 3.19)" in c["statement"] for c in summary["claims"] if "below_idmo" in c["id"]
+    )
 
 
 def test_interrupted_run_resumes_to_the_same_csvs(
@@ -285,6 +289,56 @@ def test_alpha_curves_of_methods_without_alpha_draw_without_a_warning(tmp_path: 
         warnings.simplefilter("error")
         figures_meta.alpha_curves(epochs, tmp_path / "alpha.png", panel="setting")
     assert (tmp_path / "alpha.png").is_file()
+
+
+@pytest.mark.parametrize("n_settings", [5, 21])
+def test_alpha_curves_name_many_settings_by_a_colour_bar(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, n_settings: int
+) -> None:
+    """The paper's 21 w_wm are named by a colour bar per panel (a legend of 21 covered the
+    curves' ends); the quick preset's 5 by a legend."""
+    from bumarl.analysis import figures_meta
+
+    weights = np.linspace(0.0, 1.0, n_settings)
+    rows = [
+        [m, f"w_wm={w:g}", 0, e, 0.5, 0.5, 1, 2, 3, 0]
+        for m in meta.MO_METHODS
+        for w in weights
+        for e in (0, 1)
+    ]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows)
+    drawn = []
+    save = figures_meta._save
+    monkeypatch.setattr(figures_meta, "_save", lambda fig, out: drawn.append(fig) or save(fig, out))
+    figures_meta.alpha_curves(epochs, tmp_path / "alpha.png", panel="method")
+    (fig,) = drawn
+    panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
+    assert len(panels) == 2
+    if n_settings > 8:
+        assert len(bars) == 2 and all(ax.get_legend() is None for ax in panels)
+        assert bars[0].get_ylabel() == "w_wm"
+        assert [t.get_text() for t in bars[0].get_yticklabels()][::5] == ["0", "1"]
+    else:
+        assert bars == [] and all(len(ax.get_legend().texts) == 5 for ax in panels)
+
+
+def test_the_final_epochs_label_names_each_methods_window_in_a_partial_run(tmp_path: Path) -> None:
+    """A partial run's methods have reached different epochs: the label says so, instead of
+    one count that only the first method's window has."""
+    from bumarl.analysis import figures_meta
+
+    def table(last_spmo: int) -> dict:
+        rows = [
+            [m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0]
+            for m, last in (("IDMO+MO", 9), ("SPMO+MO", last_spmo))
+            for e in range(last + 1)
+        ]
+        return _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows)
+
+    assert figures_meta.final_label(table(9), 5) == "last 5 epochs"
+    assert figures_meta.final_label(table(2), 5) == "last 3-5 epochs per method"
+    assert figures_meta.final_label(table(0), 1) == "last 1 epoch"
 
 
 def test_presets_resolve_and_paper_holds_tables_3_3_and_3_4() -> None:
@@ -536,7 +590,7 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     claims = {c.id: c for c in longterm_claims(cfg, epochs, scores)}
     assert sorted(claims) == sorted(
         f"H10_{k}[{a}]"
-        for k in ("spmo_below_idmo", "spmo_below_mean", "alpha_above_half")
+        for k in ("spmo_below_idmo", "spmo_below_mean", "alpha_above_half", "idmo_alpha_above_half")
         for a in agents
     )
     below_idmo = claims["H10_spmo_below_idmo[agent_0]"]
@@ -551,6 +605,10 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert "trial mean 0.800" in alpha.statement and "its starting value" in alpha.statement
     barely = claims["H10_alpha_above_half[agent_0]"]
     assert barely.value == pytest.approx(st.t.sf(0.001 / (sd / 2), 3)) and not barely.holds
+    # IDMO+MO's alphas are the same by construction: its claim is the same test on its rows.
+    idmo = claims["H10_idmo_alpha_above_half[adversary_0]"]
+    assert idmo.value == pytest.approx(alpha.value) and idmo.holds
+    assert idmo.statement.startswith("H = 10, agent adversary_0: IDMO+MO's final E[alpha]")
 
 
 def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Path) -> None:
@@ -566,9 +624,11 @@ def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Pat
         "H10_spmo_below_idmo",
         "H10_spmo_below_mean",
         "H10_alpha_above_half",
+        "H10_idmo_alpha_above_half",
     ]
     assert all(c.value is None and not c.holds for c in claims)
-    assert all("not evaluated: the run has no SPMO+MO" in c.statement for c in claims)
+    assert all("not evaluated: the run has no SPMO+MO" in c.statement for c in claims[:3])
+    assert "not evaluated: the run has no IDMO+MO" in claims[3].statement
     weighted = MetaWeightedConfig(trials=1, epochs=2, w_wm=(0.0,), methods=("Mean", "Worst"))
     rows_w = [[m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
     epochs_w = _write(tmp_path / "epochs_w.csv", EPOCH_COLUMNS, rows_w)

@@ -7,15 +7,19 @@
 - :func:`alpha_curves`: ``E[alpha]`` over the epochs with a 95 % CI band, per setting
   (Fig. 3.10 / 3.14 / 3.18 / 3.22) or per method.
 - :func:`score_boxes`: box plots of the test scores per method and setting (Fig. 3.11 / 3.13 /
-  3.15 / 3.17 and the losses of Fig. 3.12 / 3.16).
+  3.15 / 3.17 and their multi-agent twins, Fig. 3.19 / 3.21 / 3.23 / 3.25), with the test
+  split's ``L_mean`` and ``L_worst`` beside them; the dissertation's loss figures (Fig. 3.12 /
+  3.16 / 3.20 / 3.24) show training losses, which :func:`losses_vs_weight` plots for the sweep.
 
 Both CSVs label a setting ``key=value`` (``w_wm=0.25``, ``H=10``), followed by ``agent=NAME``
-where a data set has several agents (:func:`parse_setting`); each agent gets its own row of
-panels. "Final" values are each trial's mean over its last ``last_epochs`` epochs, as the
-dissertation's figures show "the values obtained in the final five epochs" (§3.5.2.1). The
-table helpers here (:func:`per_trial`, :func:`settings_by_agent`) also serve the claims of
-:mod:`bumarl.experiments.meta`, so figures and claims read the CSVs the same way. Figures are
-drawn on bare ``Figure`` objects (Agg canvas, no pyplot), as in :mod:`bumarl.analysis.figures`.
+where a data set has several agents (:func:`parse_setting`). :func:`alpha_vs_weight` puts the
+agents' panels side by side, :func:`losses_vs_weight` and :func:`alpha_curves` give each agent
+a row of panels, and :func:`score_boxes` one panel per setting and agent. "Final" values are
+each trial's mean over its last ``last_epochs`` epochs, as the dissertation's figures show "the
+values obtained in the final five epochs" (§3.5.2.1). The table helpers here (:func:`per_trial`,
+:func:`settings_by_agent`) also serve the claims of :mod:`bumarl.experiments.meta`, so figures
+and claims read the CSVs the same way. Figures are drawn on bare ``Figure`` objects (Agg canvas,
+no pyplot), as in :mod:`bumarl.analysis.figures`.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from typing import Any
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
@@ -98,10 +104,19 @@ def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:
     return mask
 
 
-def final_epoch_count(epochs: Table, last_epochs: int) -> int:
-    """How many epochs :func:`final_rows` spans: ``last_epochs``, or every epoch of a shorter
-    run (the number that the claims and the figures' labels state)."""
-    return min(last_epochs, int(np.nanmax(epochs["epoch"])) + 1)
+def final_label(epochs: Table, last_epochs: int) -> str:
+    """How many epochs :func:`final_rows` averages, for a figure's label: ``"last 5 epochs"``;
+    in a partial run, whose methods may have reached different epochs, the range of their
+    windows' lengths (``"last 3-5 epochs per method"``)."""
+    counts = set()
+    for settings in settings_by_agent(epochs).values():
+        for method in methods(epochs, settings):
+            _, first, last = final_window(epochs, method, last_epochs, settings)
+            counts.add(last - first + 1)
+    lo, hi = min(counts, default=last_epochs), max(counts, default=last_epochs)
+    if lo == hi:
+        return f"last {lo} epoch{'s' if lo > 1 else ''}"
+    return f"last {lo}-{hi} epochs per method"
 
 
 def _weights(settings: list[str]) -> np.ndarray:
@@ -155,7 +170,7 @@ def alpha_vs_weight(epochs: Table, out_png: str | os.PathLike[str], last_epochs:
         ax.set_title(_agent_title(agent, "learned alpha"))
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize="small")
-    axes[0, 0].set_ylabel(f"E[alpha], last {last_epochs} epochs")
+    axes[0, 0].set_ylabel(f"E[alpha], {final_label(epochs, last_epochs)}")
     return _save(fig, out_png)
 
 
@@ -201,6 +216,26 @@ def _alpha_matrix(epochs: Table, method: str, setting: str) -> tuple[np.ndarray,
     return out, eps
 
 
+_SHADES = ListedColormap(colormaps["viridis"](np.linspace(0.0, 0.9, 256)))
+"""The settings' colours from the first to the last (viridis short of its palest yellow)."""
+_MAX_LEGEND = 8
+"""More curves than this (the paper's 21 w_wm) are named by a colour bar: a legend of them
+covers the ends of the curves, and neighbouring shades cannot be told apart in it."""
+
+
+def _setting_colour_bar(fig: Figure, ax: Axes, settings: list[str]) -> None:
+    """A colour bar beside ``ax`` from the first setting's value to the last (the settings are
+    evenly spaced in colour, as :func:`alpha_curves` draws them, and labelled by value)."""
+    key = settings[0].split()[0].split("=", 1)[0]
+    values = [parse_setting(s)[key] for s in settings]
+    bar = fig.colorbar(
+        ScalarMappable(norm=Normalize(0.0, len(settings) - 1), cmap=_SHADES), ax=ax, pad=0.02
+    )
+    ticks = np.unique(np.linspace(0, len(settings) - 1, min(len(settings), 6)).round())
+    bar.set_ticks(list(ticks), labels=[values[int(k)] for k in ticks])
+    bar.set_label(key)
+
+
 def alpha_curves(epochs: Table, out_png: str | os.PathLike[str], panel: str = "setting") -> Path:
     """Fig. 3.10 / 3.14 / 3.18 / 3.22: ``E[alpha]`` per epoch, mean and 95 % CI over trials.
 
@@ -222,7 +257,7 @@ def alpha_curves(epochs: Table, out_png: str | os.PathLike[str], panel: str = "s
         if panel == "setting":
             panels = [(s, [(m, s, m, _COLOURS.get(m, "k")) for m in with_alpha]) for s in settings]
         else:
-            shades = colormaps["viridis"](np.linspace(0.0, 0.9, len(settings)))
+            shades = _SHADES(np.linspace(0.0, 1.0, len(settings)))
             panels = [
                 (m, [(m, s, s.split()[0], shades[k]) for k, s in enumerate(settings)])
                 for m in with_alpha
@@ -238,7 +273,9 @@ def alpha_curves(epochs: Table, out_png: str | os.PathLike[str], panel: str = "s
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.set_title(_agent_title(agent, title))
             ax.grid(alpha=0.3)
-            if curves:  # a panel without alpha curves (only Mean, Worst) has nothing to name
+            if panel == "method" and len(curves) > _MAX_LEGEND:
+                _setting_colour_bar(fig, ax, settings)
+            elif curves:  # a panel without alpha curves (only Mean, Worst) has nothing to name
                 ax.legend(loc="best", fontsize="x-small", ncol=2 if len(curves) > 6 else 1)
         for ax in row[len(panels) :]:
             ax.set_axis_off()
@@ -253,7 +290,8 @@ SCORE_COLUMNS = ("test_meta", "test_mean", "test_worst")
 def score_boxes(
     scores: Table, out_png: str | os.PathLike[str], columns: tuple[str, ...] = SCORE_COLUMNS
 ) -> Path:
-    """Fig. 3.11 / 3.13 / 3.15 / 3.17: box plots over trials of test scores, per method.
+    """Fig. 3.11 / 3.13 / 3.15 / 3.17 (3.19 / 3.21 / 3.23 / 3.25 on tag): box plots over trials
+    of test scores, per method.
 
     One row of panels per column of ``scores.csv`` and one panel per setting (and agent); a
     log axis where the values are positive and span more than a factor of 10, since Mean's and

@@ -53,16 +53,20 @@ trend that chance gives often does not hold:
 
 - meta-weighted: Spearman's rho between ``w_wm`` and the trial-mean final ``alpha`` > 0.8
   (Fig. 3.6/3.8); the final training ``L_mean`` rises and ``L_worst`` falls with ``w_wm`` on
-  the training split, where the dissertation's loss figures are computed (§3.5.3.2). Each
+  the training split, where the dissertation's loss figures are computed (§3.5.3.2): the
+  epoch-mean minibatch losses of ``epochs.csv``, the values logged in training that the
+  dissertation's figures show; the final models' losses over the whole training split
+  (``scores.csv``) are stated beside them. Each
   trend's p is Spearman's one-sided permutation p over the settings, exact for up to 9 (so no
   trend over fewer than 4 settings can hold) and a seeded Monte Carlo estimate beyond (the
-  paper's 21). The test split's rho (``scores.csv``) is stated beside them, of the shifted
+  paper's 21). The test split's rho (``scores.csv``) is stated too, of the shifted
   losses and of the raw NLL's mean and maximum. SPEC §5 item 5: Fig. 3.7's caption has the
   opposite directions; the text's are checked.
 - meta-longterm, at the largest horizon (10 in the paper): SPMO+MO's ``test_meta`` below
-  IDMO+MO's and below Mean's (one-sided Welch over trials; Fig. 3.11 / 3.13), and SPMO+MO's
-  final ``E[alpha]`` above 0.5, its starting value (one-sided one-sample t-test over trials;
-  Fig. 3.10).
+  IDMO+MO's and below Mean's (one-sided Welch over trials; Fig. 3.11 / 3.13, on tag 3.19 /
+  3.21), and the final ``E[alpha]`` of SPMO+MO and of IDMO+MO above 0.5, their starting value
+  (one-sided one-sample t-test over trials; Fig. 3.10, on tag 3.18: "in both the SPMO+MO and
+  IDMO+MO cases, alpha converged to around 1", §3.5.3.1).
 """
 
 from __future__ import annotations
@@ -135,6 +139,32 @@ METHODS: dict[str, tuple[str, bool]] = {
 }
 """Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
 MO_METHODS = ("IDMO+MO", "SPMO+MO")
+
+FIGURES = {
+    "lunar": {
+        "alpha": "3.6",
+        "losses": "3.7",
+        "alpha_H10": "3.10",
+        "IDMO+MO": "3.11",
+        "Mean": "3.13",
+    },
+    "tag": {
+        "alpha": "3.8",
+        "losses": "3.9",
+        "alpha_H10": "3.18",
+        "IDMO+MO": "3.19",
+        "Mean": "3.21",
+    },
+}
+"""The dissertation's figure of each claim, per data set: the sweep's alpha and losses, and at
+H = 10 alpha and the box plots of SPMO+MO against IDMO+MO and against Mean."""
+
+
+def _figure(cfg: MetaWeightedConfig | MetaLongtermConfig, key: str) -> str:
+    """``"Fig. N"``, the figure of claim ``key`` on the run's data set, for its statement."""
+    return f"Fig. {FIGURES[cfg.data][key]}"
+
+
 EPOCH_COLUMNS = [
     "method",
     "setting",
@@ -504,9 +534,9 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                     Claim(
                         f"alpha_rises_with_w_wm{key}",
                         f"{method}{at}: the final E[alpha] ({over}, trial mean) rises with "
-                        f"w_wm (Fig. 3.6/3.8): from {alpha[lo]:.3f} at w_wm={w[lo]:g} to "
-                        f"{alpha[hi]:.3f} at w_wm={w[hi]:g}; one-sided Spearman p = {p:.3g}, "
-                        f"which must also be < {SIGNIFICANCE:g}",
+                        f"w_wm ({_figure(cfg, 'alpha')}): from {alpha[lo]:.3f} at "
+                        f"w_wm={w[lo]:g} to {alpha[hi]:.3f} at w_wm={w[hi]:g}; one-sided "
+                        f"Spearman p = {p:.3g}, which must also be < {SIGNIFICANCE:g}",
                         f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
                         rho,
                         threshold,
@@ -519,6 +549,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
             )
             for column, raw, word, side in trends:
                 w, train = _trend(epochs, f"train_{column}", method, settings, final)
+                _, whole = _trend(scores, f"train_{column}", method, settings, None)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
                 _, test_raw = _trend(scores, f"test_nll_{raw}", method, settings, None)
                 rho, p = spearman(w, train, alternative=side)
@@ -528,9 +559,11 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                     Claim(
                         f"{name}{key}",
                         f"{method}{at}: the {column} loss {word} with w_wm on the training "
-                        f"split ({over}: minibatch L_{column}, Fig. 3.7/3.9, SPEC §5 item 5): "
-                        f"rho = {rho:+.3f}; on the test split (whole split, final models) "
-                        f"rho = {spearman_rho(w, test):+.3f} for the shifted L_{column} and "
+                        f"split ({over}: minibatch L_{column}, {_figure(cfg, 'losses')}, "
+                        f"SPEC §5 item 5): rho = {rho:+.3f}; the final models' L_{column} over "
+                        f"the whole training split rho = {spearman_rho(w, whole):+.3f}; on the "
+                        f"test split (whole split, final models) rho = "
+                        f"{spearman_rho(w, test):+.3f} for the shifted L_{column} and "
                         f"{spearman_rho(w, test_raw):+.3f} for the raw NLL's {raw}",
                         f"one-sided Spearman p of rho(w_wm, training L_{column}) over "
                         f"{n_settings} settings",
@@ -568,46 +601,72 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
             claims += [
                 _below_not_evaluated(horizon, agent, other, reason) for other in ("IDMO+MO", "Mean")
             ]
-            claims.append(
-                Claim.not_evaluated(
-                    f"H{horizon}_alpha_above_half{suffix}",
-                    f"H = {horizon}{at}: SPMO+MO's final E[alpha] exceeds 0.5",
-                    reason,
-                    SIGNIFICANCE,
-                )
-            )
-            continue
-        spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
-        for other, fig in (("IDMO+MO", "3.11"), ("Mean", "3.13")):
-            if other not in present:
+        else:
+            claims += _spmo_below_claims(cfg, scores, present, horizon, setting, agent)
+        for method in MO_METHODS[::-1]:  # SPMO+MO's claim first, as before IDMO+MO's was added
+            name = f"H{horizon}_{_ALPHA_CLAIM_PREFIX[method]}alpha_above_half{suffix}"
+            if method not in present:
                 claims.append(
-                    _below_not_evaluated(horizon, agent, other, _missing_reason(cfg, other, of))
+                    Claim.not_evaluated(
+                        name,
+                        f"H = {horizon}{at}: {method}'s final E[alpha] exceeds 0.5",
+                        _missing_reason(cfg, method, of),
+                        SIGNIFICANCE,
+                    )
                 )
                 continue
-            rival = figs.per_trial(scores, "test_meta", other, setting)
-            _, p = welch_ttest(spmo, rival, alternative="less")
+            final, first, last = figs.final_window(epochs, method, cfg.last_epochs, settings)
+            alpha = figs.per_trial(epochs, "alpha_mean", method, setting, final)
+            _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
+            fig = f" ({_figure(cfg, 'alpha_H10')})" if horizon == 10 else ""
             claims.append(
                 Claim(
-                    f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
-                    f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
-                    f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}) (Fig. {fig})",
-                    "one-sided Welch t-test p over trials",
+                    name,
+                    f"H = {horizon}{at}: {method}'s final E[alpha] ({_epochs_phrase(first, last)}; "
+                    f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value{fig}",
+                    f"one-sided one-sample t-test p over {alpha.size} trials of the final E[alpha] "
+                    "against 0.5",
                     p,
                     SIGNIFICANCE,
                     p < SIGNIFICANCE,
                 )
             )
-        final, first, last = figs.final_window(epochs, "SPMO+MO", cfg.last_epochs, settings)
-        alpha = figs.per_trial(epochs, "alpha_mean", "SPMO+MO", setting, final)
-        _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
+    return claims
+
+
+_ALPHA_CLAIM_PREFIX = {"SPMO+MO": "", "IDMO+MO": "idmo_"}
+"""The final-alpha claim's id: ``H10_alpha_above_half`` for SPMO+MO (its id before IDMO+MO's
+claim was added), ``H10_idmo_alpha_above_half`` for IDMO+MO."""
+
+
+def _spmo_below_claims(
+    cfg: MetaLongtermConfig,
+    scores: Table,
+    present: list[str],
+    horizon: int,
+    setting: str,
+    agent: str,
+) -> list[Claim]:
+    """SPMO+MO's test meta-objective below IDMO+MO's and below Mean's at ``horizon``."""
+    at, of = (f", agent {agent}", f" for agent {agent}") if agent else ("", "")
+    suffix = f"[{agent}]" if agent else ""
+    claims: list[Claim] = []
+    spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
+    for other in ("IDMO+MO", "Mean"):
+        if other not in present:
+            claims.append(
+                _below_not_evaluated(horizon, agent, other, _missing_reason(cfg, other, of))
+            )
+            continue
+        rival = figs.per_trial(scores, "test_meta", other, setting)
+        _, p = welch_ttest(spmo, rival, alternative="less")
+        fig = f" ({_figure(cfg, other)})" if horizon == 10 else ""
         claims.append(
             Claim(
-                f"H{horizon}_alpha_above_half{suffix}",
-                f"H = {horizon}{at}: SPMO+MO's final E[alpha] ({_epochs_phrase(first, last)}; "
-                f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value "
-                f"(Fig. 3.10/3.18)",
-                f"one-sided one-sample t-test p over {alpha.size} trials of the final E[alpha] "
-                "against 0.5",
+                f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
+                f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
+                f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}){fig}",
+                "one-sided Welch t-test p over trials",
                 p,
                 SIGNIFICANCE,
                 p < SIGNIFICANCE,
@@ -783,10 +842,9 @@ class MetaWeightedExperiment(_MetaExperiment):
     def figures(self, cfg: MetaWeightedConfig, tables: tuple[Table, ...], out: Path) -> list[Path]:
         fig_dir = out / "figures"
         epochs, scores = tables
-        n_final = figs.final_epoch_count(epochs, cfg.last_epochs)
         return [
-            figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", n_final),
-            figs.losses_vs_weight(epochs, scores, fig_dir / "losses_vs_w_wm.png", n_final),
+            figs.alpha_vs_weight(epochs, fig_dir / "alpha_vs_w_wm.png", cfg.last_epochs),
+            figs.losses_vs_weight(epochs, scores, fig_dir / "losses_vs_w_wm.png", cfg.last_epochs),
             figs.alpha_curves(epochs, fig_dir / "alpha_curves.png", panel="method"),
         ]
 
