@@ -24,7 +24,9 @@ trial ``e % trials`` of it), so the ``w_wm`` sweep or both horizons advance in o
 pass; the meta-objective gathers each model's own ``w_wm`` or ``H``. Methods differ in their
 loss and so run as separate batches, with the same seed (``derive_seed(seed, k)`` for the k-th
 agent, ``k = 0`` for lunar): model ``e`` of every method starts from the same weights and sees
-the same minibatch order (common random numbers), which pairs the methods' comparison. The
+the same minibatch order (common random numbers), so that the methods differ in their loss
+alone. (The claims compare methods by Welch's two-sample test, as the dissertation's box plots
+do, and leave this pairing unused: a paired test would have more power.) The
 baselines' training does not depend on the setting, yet they too train one model per setting
 and trial, which keeps this pairing in every setting for ~1/6 more compute
 in ``meta-longterm``. Agents of ``tag`` differ in their observation size, hence one batch per
