@@ -47,6 +47,10 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
     assert main(["report", str(out)]) == 0
     assert contract_problems(out) == []
     assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
+    for other in ("[1, 2]", '"x"', "null"):  # JSON, but not a summary: rebuilt without wall_s
+        (out / "summary.json").write_text(other)
+        assert main(["report", str(out)]) == 0
+        assert json.loads((out / "summary.json").read_text())["claims"] == summary["claims"]
 
 
 @pytest.mark.parametrize(

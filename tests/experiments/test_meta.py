@@ -175,7 +175,7 @@ def test_run_stopped_in_the_middle_of_a_method_resumes_to_the_same_csvs(
         m.setattr(checkpoint, "stop_on_interrupt", fake_interrupt)
         with pytest.raises(_Killed if how == "kill" else StopRequested):
             exp.run(cfg, part, False, False)
-    saved = torch.load(part / checkpoint.CHECKPOINT, weights_only=False)["state"]
+    saved = checkpoint.read(part / checkpoint.CHECKPOINT)["state"]
     assert saved["units"] == 1 and saved["partial"]["epoch"] == 2
     assert (part / "epochs.csv").read_bytes() != (whole / "epochs.csv").read_bytes()
     if how == "kill":
@@ -201,10 +201,10 @@ def test_a_checkpoint_of_an_earlier_version_is_refused_and_nothing_changes(
         m.setattr(checkpoint, "stop_on_interrupt", stop_at_once)
         assert main(["run", "meta-weighted", *args, "--no-progress", "--out", str(out)]) == 130
     path = out / checkpoint.CHECKPOINT
-    saved = torch.load(path, weights_only=False)
+    saved = checkpoint.read(path)
     assert saved["state"]["log_var_bounds"] == "fixed"
     del saved["state"]["log_var_bounds"]
-    torch.save(saved, path)
+    torch.save(saved, path)  # as earlier versions wrote it: without a digest
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "written by another version of bumarl" in capsys.readouterr().err

@@ -300,7 +300,7 @@ def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
     (tmp_path / "config.yaml").write_text("seed: 5\n")  # edited while the run goes on
     checkpoint.save(tmp_path, {}, [])
     checkpoint.stop_clock()
-    saved = torch.load(tmp_path / checkpoint.CHECKPOINT, weights_only=False)
+    saved = checkpoint.read(tmp_path / checkpoint.CHECKPOINT)
     assert saved["config_yaml"] == b"seed: 0\n"
     with pytest.raises(checkpoint.CheckpointError, match="differs from the config"):
         checkpoint.verify(tmp_path)
@@ -398,6 +398,51 @@ def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
     err = capsys.readouterr().err
     assert f"{path} is unreadable (" in err and "restore it from a copy" in err
     assert "--force" in err and err.count("\n") == 1  # one line, no traceback
+    assert _files(out) == before
+
+
+@pytest.mark.parametrize("where", ["payload", "file"])
+def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
+    tmp_path, monkeypatch, capsys, where
+):
+    """Bytes changed on disk (bit rot) that leave the file readable: refused by its digest (or,
+    where the damage breaks the file itself, as unreadable) before the run is touched, instead
+    of a traceback from deep inside the restore or a run continued from garbage weights."""
+    from bumarl.experiments import checkpoint
+
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    path = out / "checkpoint.pt"
+    if where == "payload":
+        outer = torch.load(path, weights_only=False)
+        data = bytearray(outer["checkpoint"])
+        for k in range(len(data) // 3, len(data) // 3 + 256):
+            data[k] ^= 0xFF
+        outer["checkpoint"] = bytes(data)
+        torch.save(outer, path)
+    else:
+        raw = bytearray(path.read_bytes())
+        raw[len(raw) // 2] ^= 0xFF
+        path.write_bytes(bytes(raw))
+    before = _files(out)
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} is unreadable (" in err and err.count("\n") == 1
+    if where == "payload":
+        assert "do not match their SHA-256: the file is damaged" in err
+    assert _files(out) == before
+    with pytest.raises(checkpoint.CheckpointError):
+        checkpoint.read(path)
+
+
+def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch)
+    torch.save({"state": {}, "csv_sizes": {}}, out / "checkpoint.pt")
+    before = _files(out)
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "not a checkpoint of the ball experiment" in err and err.count("\n") == 1
     assert _files(out) == before
 
 

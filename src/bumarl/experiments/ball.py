@@ -591,6 +591,14 @@ class BallExperiment:
         torch.set_num_threads(cfg.threads)
         check_reservoir_draws(cfg)
 
+    def check_resume(self, state: dict[str, Any]) -> None:
+        """Refuse (CheckpointError) a checkpoint state that this experiment did not write."""
+        if not (isinstance(state.get("episode"), int) and isinstance(state.get("trials"), dict)):
+            raise checkpoint.CheckpointError(
+                "the checkpoint is not a checkpoint of the ball experiment (it lacks the "
+                "episode reached or the trials' state); the run cannot be resumed"
+            )
+
     def run(self, cfg: BallExperimentConfig, out: Path, progress: bool, resume: bool) -> None:
         """All conditions as one batch; checkpoints in ``out``; ``resume`` continues from one."""
         torch.set_num_threads(cfg.threads)

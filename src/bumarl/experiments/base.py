@@ -375,8 +375,10 @@ def report(out: Path) -> Path:
         if so_far is not None:
             wall_s = so_far
     elif (out / "summary.json").is_file():
+        # The old summary's wall time, if it has one; any other summary is rebuilt without.
         try:
-            wall_s = float(json.loads((out / "summary.json").read_text()).get("wall_s"))
+            old = json.loads((out / "summary.json").read_text())
+            wall_s = float(old.get("wall_s")) if isinstance(old, dict) else wall_s
         except (ValueError, TypeError):
             pass
     for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):

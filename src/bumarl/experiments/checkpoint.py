@@ -6,11 +6,16 @@ the run appends to. Resuming truncates each CSV to that length and continues, so
 at any moment (even by SIGKILL) and resumed writes the same bytes as one never interrupted.
 
 The file is written to a temporary name beside the target, fsync'ed and renamed over the old
-checkpoint, so there is always one complete checkpoint on disk.
+checkpoint, so there is always one complete checkpoint on disk. It holds the serialised
+checkpoint together with its SHA-256 digest, so that a file damaged on disk (a flipped bit that
+leaves the zip readable, and a resume that would restore garbage weights or fail deep inside
+the restore) is refused before anything of the run is touched.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
 import signal
@@ -116,8 +121,11 @@ def save(out: Path, state: dict[str, Any], csvs: Sequence[str]) -> Path:
     target = out / CHECKPOINT
     # The run's config as it started, so that a resume under an edited config.yaml is refused.
     config = None if _session is None else _session.config
+    payload = io.BytesIO()
+    torch.save({"state": state, "csv_sizes": sizes, "config_yaml": config}, payload)
+    data = payload.getvalue()
     with atomic_open(target, "wb") as f:
-        torch.save({"state": state, "csv_sizes": sizes, "config_yaml": config}, f)
+        torch.save({_PAYLOAD: data, _DIGEST: hashlib.sha256(data).hexdigest()}, f)
     if _session is not None:
         write_elapsed(out, elapsed())
     return target
@@ -141,16 +149,36 @@ def _check_matches(out: Path, saved: dict[str, Any]) -> None:
             )
 
 
-def _read(path: Path) -> dict[str, Any]:
+_PAYLOAD, _DIGEST = "checkpoint", "sha256"
+"""The file's two entries: the serialised checkpoint and its SHA-256 (hex). Checkpoints of
+earlier versions hold the checkpoint's entries directly, without a digest, and are read as
+before."""
+
+
+def read(path: Path) -> dict[str, Any]:
     """The checkpoint file's contents; CheckpointError, naming the file and what can be done,
-    if it cannot be read (truncated, emptied, overwritten).
+    if it cannot be read (truncated, emptied, overwritten) or its digest does not match.
 
     Tensors are read onto the CPU: a run on a GPU saves its tensors there, and torch would
     restore them to the GPU, which fails where none is present before the run's own device
     check could say so. Chapter 3's restore copies or moves them into the live tensors on the
     run's device; the ball experiment runs on the CPU only."""
+    saved = _load(path, path)
+    if isinstance(saved, dict) and saved.keys() == {_PAYLOAD, _DIGEST}:
+        data = saved[_PAYLOAD]
+        if not isinstance(data, bytes) or hashlib.sha256(data).hexdigest() != saved[_DIGEST]:
+            raise _unreadable(path, "its contents do not match their SHA-256: the file is damaged")
+        saved = _load(io.BytesIO(data), path)
+    if not (isinstance(saved, dict) and {"state", "csv_sizes"} <= saved.keys()):
+        raise _unreadable(path, "not a bumarl checkpoint")
+    return saved
+
+
+def _load(source: Path | io.BytesIO, path: Path) -> Any:
+    """``torch.load`` of ``source`` (the file ``path`` or its payload) onto the CPU;
+    CheckpointError naming ``path`` if it fails."""
     try:
-        saved = torch.load(path, weights_only=False, map_location="cpu")
+        return torch.load(source, weights_only=False, map_location="cpu")
     except MemoryError:
         raise
     except Exception as e:  # a damaged pickle or zip fails in whatever way its bytes lead to
@@ -158,9 +186,6 @@ def _read(path: Path) -> dict[str, Any]:
         first = (str(e).splitlines() or [""])[0].split(". ")[0][:120]
         why = "an empty file" if path.stat().st_size == 0 else f"{type(e).__name__}: {first}"
         raise _unreadable(path, why) from None
-    if not (isinstance(saved, dict) and {"state", "csv_sizes"} <= saved.keys()):
-        raise _unreadable(path, "not a bumarl checkpoint")
-    return saved
 
 
 def _unreadable(path: Path, why: str) -> CheckpointError:
@@ -179,7 +204,7 @@ def verify(out: Path, check_state: Callable[[dict[str, Any]], None] | None = Non
     earlier version of it)."""
     path = out / CHECKPOINT
     if path.is_file():
-        saved = _read(path)
+        saved = read(path)
         _check_matches(out, saved)
         if check_state is not None:
             check_state(saved["state"])
@@ -193,7 +218,7 @@ def load(out: Path) -> dict[str, Any] | None:
     path = out / CHECKPOINT
     if not path.is_file():
         return None
-    saved = _read(path)
+    saved = read(path)
     _check_matches(out, saved)  # every CSV before any is cut
     for name, size in saved["csv_sizes"].items():
         if (out / name).exists():
