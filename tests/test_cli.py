@@ -66,6 +66,18 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             "did you mean 'shaper.interests.t_max'",
         ),
         (["run", "ball", "--set", "trials=many"], "trials: expected an integer"),
+        (
+            ["run", "ball", "--set", "trials=2", "trials=7"],
+            "--set trials is given twice ('2' and '7'); give each key once",
+        ),
+        (
+            ["run", "ball", "--trials", "5", "--set", "trials=3"],
+            "trials is set twice, by --trials 5 and by --set trials=3; give it once",
+        ),
+        (
+            ["run", "ball", "--set", "shaper.interests.t_max=3", "shaper=1"],
+            "--set shaper: 'shaper' is a section",
+        ),
         (["run", "ball", "--set", "trials=0"], "trials=0 is out of range; allowed: >= 1"),
         (["run", "ball", "--set", "conditions=both"], "conditions=('both',) is not allowed"),
         (

@@ -305,7 +305,10 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """Turn ``["a.b=1", "c=x"]`` into nested ``{"a": {"b": "1"}, "c": "x"}`` (strings kept)."""
+    """Turn ``["a.b=1", "c=x"]`` into nested ``{"a": {"b": "1"}, "c": "x"}`` (strings kept).
+
+    A key given twice is refused: which of two values was meant cannot be told.
+    """
     out: dict[str, Any] = {}
     for pair in pairs:
         if "=" not in pair:
@@ -317,6 +320,14 @@ def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {key}: {p!r} is not a section")
+        if parts[-1] in node:
+            earlier = node[parts[-1]]
+            raise ConfigError(
+                f"--set {key.strip()} is given twice ({earlier!r} and {value.strip()!r}); "
+                "give each key once"
+                if not isinstance(earlier, dict)
+                else f"--set {key.strip()}: {parts[-1]!r} is a section"
+            )
         node[parts[-1]] = value.strip()
     return out
 

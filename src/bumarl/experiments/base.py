@@ -146,7 +146,14 @@ def resolve_config(
                 f"--{key} does not apply to {exp.name}, whose config has no {key!r} field "
                 f"(see `bumarl config {exp.name}`)"
             )
-    user = merge({k: v for k, v in shortcuts.items() if v is not None}, parse_overrides(overrides))
+    given = {k: v for k, v in shortcuts.items() if v is not None}
+    overridden = parse_overrides(overrides)
+    for key in given.keys() & overridden.keys():
+        raise RunError(
+            f"{key} is set twice, by --{key} {given[key]} and by --set {key}="
+            f"{overridden[key]}; give it once"
+        )
+    user = merge(given, overridden)
     data: dict[str, Any] = dict(exp.presets[preset])
     # A preset may differ by data set (``data_presets[preset][data]``, e.g. a smaller quick
     # budget for a costlier data set); what the user sets explicitly still wins.
