@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -446,6 +447,9 @@ def test_a_cache_that_cannot_hold_the_data_is_refused_before_generating(
         argv = ["data", "lunar", "--n", "300", "--cache", str(tmp_path / "c5"), *more]
         assert main(argv) == 2
         assert f"data file {folder} is a folder; remove it" in capsys.readouterr().err
+    if Path("/proc/self").is_dir():  # a folder that passes the access check but takes no entry
+        assert main(["data", "lunar", "--n", "300", "--cache", "/proc/nosuch"]) == 2
+        assert "/proc/nosuch/data cannot be created" in capsys.readouterr().err
     monkeypatch.setenv("BUMARL_CACHE", str(tmp_path / "afile"))
     out = tmp_path / "run"
     argv = ["run", "meta-longterm", "--set", "n_transitions=300", "--out", str(out)]
