@@ -189,6 +189,30 @@ def _stopped_run(out: Path, monkeypatch) -> None:
     assert (out / "checkpoint.pt").is_file()
 
 
+def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary(
+    tmp_path, monkeypatch, capsys
+):
+    """The run's last episode is done and summary.json written when Ctrl-C comes (here: while
+    the figures are drawn): nothing of the report stays, the folder still reads as unfinished,
+    and a resume writes the whole report."""
+    from bumarl.experiments.ball import BallExperiment
+
+    out = tmp_path / "run"
+
+    def interrupted(self, cfg, tables, out):
+        assert (out / "summary.json").is_file()
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(BallExperiment, "figures", interrupted)
+        assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert not (out / "summary.json").exists() and not (out / "report.md").exists()
+    assert (out / ".incomplete").is_file() and (out / "checkpoint.pt").is_file()
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 0
+    assert (out / "summary.json").is_file() and not (out / ".incomplete").exists()
+
+
 def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     _stopped_run(out, monkeypatch)

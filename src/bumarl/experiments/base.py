@@ -356,7 +356,10 @@ def _execute(
         wall_s = checkpoint.elapsed()
         checkpoint.stop_clock()
         checkpoint.write_elapsed(out, wall_s)
-    report_path = finish(out, exp, preset, cfg, wall_s)
+    # All or nothing, as `bumarl report`: a Ctrl-C while the report is written must not leave a
+    # summary.json that reads as a finished run's beside the marks of an unfinished one.
+    with _all_or_nothing(out, REPORT_FILES):
+        report_path = finish(out, exp, preset, cfg, wall_s)
     elapsed_file.unlink()
     (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
     (out / INCOMPLETE).unlink(missing_ok=True)
