@@ -426,6 +426,19 @@ def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeyp
     assert not out.exists()
 
 
+def test_a_reader_that_closes_the_pipe_early_gets_no_error_message():
+    """`bumarl config ball | head -1`: the pipe closes while bumarl still writes (here before
+    it writes at all: `true` ends while bumarl starts)."""
+    run = subprocess.run(
+        f"{sys.executable} -m bumarl.cli config ball | true",
+        shell=True,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert run.stderr == ""
+
+
 def test_a_cache_that_cannot_hold_the_data_is_refused_before_generating(
     tmp_path, capsys, monkeypatch
 ):

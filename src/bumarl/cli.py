@@ -285,6 +285,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         # A second Ctrl-C (or SIGTERM) stops at once, between checkpoints.
         print(f"bumarl: interrupted{_checkpoint_hint(args)}", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of stdout has gone (`bumarl config ball | head`): nothing to tell it. Python
+        # would report the pipe again when it flushes stdout at exit, so stdout is pointed at
+        # the null device first (the Python documentation's recipe for SIGPIPE).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except OSError as e:
         # A write error (disk full, permissions): the last complete checkpoint is intact.
         what = {"data": "the data cache", "record": "the recording"}.get(args.command, "results")
