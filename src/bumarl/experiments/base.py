@@ -388,8 +388,9 @@ def report(out: Path) -> Path:
         # The old summary's wall time, if it has one; any other summary is rebuilt without.
         try:
             old = json.loads((out / "summary.json").read_text())
-            wall_s = float(old.get("wall_s")) if isinstance(old, dict) else wall_s
-        except (ValueError, TypeError):
+            if isinstance(old, dict):
+                wall_s = float(old["wall_s"])
+        except (ValueError, TypeError, KeyError):
             pass
     for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):
         path = out / name
