@@ -811,8 +811,9 @@ def test_toy_runs_match_bumarl(tmp_path, no_figures):
         _toy_ball(tmp_path / "ball_gap", skip={("no-interests", 3), ("interests", 3)}),
         _toy_meta(tmp_path / "mw", "meta-weighted"),
         _toy_meta(tmp_path / "ml", "meta-longterm"),
-        _toy_meta(tmp_path / "mwt", "meta-weighted", agents=("a0", "a1"), n_trials=3),
-        _toy_meta(tmp_path / "mlt", "meta-longterm", agents=("a0", "a1"), n_trials=3),
+        # tag's agent names: a report refuses settings of agents that the data set lacks
+        _toy_meta(tmp_path / "mwt", "meta-weighted", agents=("adversary_0", "agent_0"), n_trials=3),
+        _toy_meta(tmp_path / "mlt", "meta-longterm", agents=("adversary_0", "agent_0"), n_trials=3),
     ]
     for f in folders:
         bumarl_report(f)

@@ -10,10 +10,13 @@ import pytest
 
 from bumarl.analysis.tables import (
     CsvAppender,
+    RowCheck,
     atomic_open,
     format_cell,
     per_trial_mean,
     read_csv,
+    read_csv_lines,
+    shortened,
     write_csv,
 )
 
@@ -158,3 +161,117 @@ def test_per_trial_mean_by_trial_id_fills_missing_trials_and_refuses_bad_ids() -
     for bad in ([0.0, 1.5, 2.0], [0.0, np.nan, 2.0], [0.0, 1.0, 4.0], [-1.0, 0.0, 1.0]):
         with pytest.raises(ValueError, match=r"trial ids must be integers in \[0, 4\)"):
             per_trial_mean({**table, "trial": np.array(bad)}, "x", rows, n_trials=4)
+
+
+def test_read_csv_lines_gives_each_rows_line_and_checks_the_header_first(tmp_path: Path) -> None:
+    path = tmp_path / "t.csv"
+    path.write_text("\ncondition,trial,zeta\ninterests,0,1\n\n\ninterests,1,0.5\n")
+    table, lines = read_csv_lines(path, {"condition": None}, ("condition", "trial"))
+    assert lines.tolist() == [3, 6]  # as an editor counts: a blank line first, two between
+    assert table["trial"].tolist() == [0.0, 1.0]
+    # A renamed column is named as missing before any cell is parsed (its cells are labels
+    # here, which would otherwise be blamed as "not a number").
+    path.write_text("cond,trial\ninterests,0\n")
+    message = (
+        r"t\.csv line 1 \(the header\), column 'condition': missing; required: condition, "
+        r"trial; it has 'cond', which no run writes$"
+    )
+    with pytest.raises(ValueError, match=message):
+        read_csv_lines(path, {"condition": None}, ("condition", "trial"), ("zeta",))
+    with pytest.raises(ValueError, match=r"columns 'condition', 'zeta': missing; required: "):
+        read_csv_lines(path, {}, ("condition", "trial", "zeta"))
+    assert read_csv(path)["cond"].tolist() == ["interests"]  # nothing required: as it is
+
+
+def _check(tmp_path: Path, text: str) -> RowCheck:
+    path = tmp_path / "t.csv"
+    path.write_text(text)
+    return RowCheck(path, *read_csv_lines(path, {"condition": None}))
+
+
+def test_row_check_names_the_first_offending_line_column_value_and_rule(tmp_path: Path) -> None:
+    check = _check(
+        tmp_path,
+        "condition,trial,zeta\ninterests,0,0.5\nbogus,3,\nother,0.5,2\n\ninterests,-1,-1\n",
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"t\.csv line 3, column 'condition': 'bogus' is not allowed; allowed: "
+        r"'interests', 'no-interests' \(conditions in config\.yaml\)$",
+    ):
+        check.labels("condition", ("interests", "no-interests"), "conditions in config.yaml")
+    with pytest.raises(ValueError, match=r"line 3, column 'condition': 'bogus' .* allowed: any$"):
+        check.labels("condition", ("interests",), rule="any")
+    with pytest.raises(
+        ValueError,
+        match=r"line 3, column 'trial': '3' is not allowed; allowed: integers 0 to 1 \(trials\)$",
+    ):
+        check.integers("trial", 0, 1, "trials")
+    with pytest.raises(ValueError, match=r"line 4, column 'trial': '0\.5' is not allowed"):
+        check.integers("trial", 0, 3)
+    with pytest.raises(
+        ValueError, match=r"line 3, column 'trial': '-1' is not allowed; allowed: integers 0$"
+    ):
+        _check(tmp_path, "condition,trial,zeta\na,0,0\na,-1,0\n").integers("trial", 0, 0)
+    with pytest.raises(
+        ValueError,
+        match=r"line 3, column 'zeta': an empty cell is not allowed; allowed: "
+        r"numbers from -1 to 1 \(a correlation\)$",
+    ):
+        check.numbers("zeta", -1.0, 1.0, "a correlation")
+    empty = np.array([False, True, False, False])
+    with pytest.raises(
+        ValueError,
+        match=r"line 4, column 'zeta': '2' is not allowed; allowed: numbers from "
+        r"-1 to 1, or an empty cell for Mean$",
+    ):
+        check.numbers("zeta", -1.0, 1.0, empty=empty, empty_why="for Mean")
+
+
+def test_row_check_passes_rows_that_fit(tmp_path: Path) -> None:
+    check = _check(tmp_path, "condition,trial,zeta\ninterests,0,0.5\nno-interests,1,\n")
+    check.labels("condition", ("interests", "no-interests"))
+    check.integers("trial", 0, 1)
+    check.numbers("zeta", -1.0, 1.0, empty=np.array([False, True]))
+    check.unique(("condition", "trial"))
+    empty = _check(tmp_path, "condition,trial,zeta\n")
+    empty.integers("trial", 0, 1)
+    empty.unique(("condition", "trial"))
+
+
+def test_row_check_finds_repeated_keys_of_labels_and_numbers(tmp_path: Path) -> None:
+    rows = ["interests,0,0.1", "interests,1,0.2", "no-interests,0,0.3", "interests,1,0.4"]
+    check = _check(tmp_path, "condition,trial,zeta\n" + "\n".join(rows * 2) + "\n")
+    with pytest.raises(
+        ValueError,
+        match=r"t\.csv line 5, columns \(condition, trial\): \('interests', '1'\) repeats line "
+        r"3; allowed: one row per \(condition, trial\)$",
+    ):
+        check.unique(("condition", "trial"))
+    with pytest.raises(ValueError, match=r"line 6, columns \(condition, trial, zeta\): "):
+        check.unique(("condition", "trial", "zeta"))
+    check.unique(("condition", "trial", "zeta"), np.full(8, 2))  # each key twice: allowed
+    with pytest.raises(ValueError, match=r"line 9, .* line 3; allowed: 3 rows per \(condition"):
+        check.unique(("condition", "trial"), np.full(8, 3))  # the third of (interests, 1)
+
+
+def test_row_check_is_vectorised_over_large_tables(tmp_path: Path) -> None:
+    """200,000 rows of labels and ids, checked by array operations (no loop per row); the
+    repeat named is the first in the file."""
+    n = 200_000
+    labels = np.where(np.arange(n) % 3 == 0, "interests", "no-interests")
+    trial = (np.arange(n) // 3).astype(float)
+    table = {"condition": labels, "trial": trial, "agent": np.arange(n) % 3.0}
+    check = RowCheck(tmp_path / "t.csv", table, np.arange(2, n + 2))
+    check.labels("condition", ("interests", "no-interests"))
+    check.integers("trial", 0, n)
+    check.unique(("condition", "trial", "agent"))
+    table["agent"][n - 1], table["trial"][n - 1] = table["agent"][10], table["trial"][10]
+    with pytest.raises(ValueError, match=rf"line {n + 1}, .* repeats line 12;"):
+        check.unique(("condition", "trial", "agent"))
+
+
+def test_shortened_keeps_the_ends_of_a_long_list() -> None:
+    assert shortened([0, 0.05, 0.1]) == "0, 0.05, 0.1"
+    assert shortened(range(21)) == "0, 1, 2, 3, ..., 20"
+    assert shortened(["a", "b", "c", "d"], 3, quote=True) == "'a', ..., 'd'"

@@ -140,6 +140,23 @@ def read_csv(
     cell) for a file that is not text, a row of the wrong width, or a cell ``text`` does not
     allow.
     """
+    return read_csv_lines(path, text)[0]
+
+
+def read_csv_lines(
+    path: str | os.PathLike[str],
+    text: Mapping[str, Sequence[str] | None] | None = None,
+    required: Sequence[str] = (),
+    optional: Sequence[str] | None = None,
+) -> tuple[Table, np.ndarray]:
+    """:func:`read_csv`, and each row's line in the file as a text editor counts them (the
+    header's is 1 unless blank lines precede it), for messages about a row (:class:`RowCheck`).
+
+    ``required``: columns the header must have, checked before any cell (a renamed column is
+    named as missing, not blamed on its cells); ``optional``: further columns the file may
+    have, where given (the message about a missing column names the others, which may be the
+    missing one renamed).
+    """
     lines: list[int] = []  # each row's line, for the errors
     with open(path, newline="") as f:
         reader = csv.reader(f)
@@ -149,6 +166,7 @@ def read_csv(
                 raise ValueError(f"{path}: empty file, no header")
             if len(set(header)) != len(header):
                 raise ValueError(f"{path}: duplicate column names in {header}")
+            _check_header(path, reader.line_num, header, required, optional)
             cells: list[list[str]] = [[] for _ in header]
             for row in reader:
                 if not row:  # a blank line (as csv.DictReader, skipped: it holds no cells)
@@ -167,9 +185,11 @@ def read_csv(
             ) from None
         except csv.Error as e:  # e.g. a NUL byte
             raise ValueError(f"{path} line {reader.line_num}: {e}") from None
+    line_numbers = np.array(lines, dtype=np.int64)
     if text is None:
-        return {name: _column(column) for name, column in zip(header, cells, strict=True)}
-    table: Table = {}
+        table = {name: _column(column) for name, column in zip(header, cells, strict=True)}
+        return table, line_numbers
+    table = {}
     for name, column in zip(header, cells, strict=True):
         if name in text:
             allowed = text[name]
@@ -192,7 +212,166 @@ def read_csv(
             raise ValueError(
                 f"{path} line {lines[bad]}, column {name!r}: {column[bad][:40]!r} {what}"
             )
-    return table
+    return table, line_numbers
+
+
+def _check_header(
+    path: str | os.PathLike[str],
+    line: int,
+    header: Sequence[str],
+    required: Sequence[str],
+    optional: Sequence[str] | None,
+) -> None:
+    missing = [c for c in required if c not in header]
+    if not missing:
+        return
+    message = (
+        f"{path} line {line} (the header), column{'s' if len(missing) > 1 else ''} "
+        f"{shortened(missing, 3, quote=True)}: missing; required: {shortened(required)}"
+    )
+    if optional is not None:
+        unknown = [c for c in header if c not in required and c not in optional]
+        if unknown:
+            message += f"; it has {shortened(unknown, 3, quote=True)}, which no run writes"
+    raise ValueError(message)
+
+
+class RowCheck:
+    """Checks that every row of a table could have come from the run that wrote it.
+
+    Built from :func:`read_csv_lines`' table and line numbers; each method raises ValueError
+    for the first row that fails, naming the file, its line (as a text editor counts them),
+    the column, the value and what is allowed (``why``: where the limit comes from, e.g.
+    ``"trials: 2 in config.yaml"``). The checks are vectorised over the columns; only the
+    first offending row is looked up, so that a table of a million rows is checked in a
+    fraction of a second.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], table: Table, lines: np.ndarray) -> None:
+        self.path, self.table, self.lines = Path(path), table, lines
+
+    def _fail(self, bad: np.ndarray, column: str, allowed: str) -> None:
+        where = np.flatnonzero(bad)
+        if where.size:
+            row = int(where[0])
+            value = _shown(self.table[column][row])
+            raise ValueError(
+                f"{self.path} line {self.lines[row]}, column {column!r}: {value} is not "
+                f"allowed; allowed: {allowed}"
+            )
+
+    def labels(
+        self, column: str, allowed: Sequence[str], why: str = "", rule: str | None = None
+    ) -> None:
+        """The label column's cells are among ``allowed`` (a long list is shortened in the
+        message; ``rule``, where given, says in words what is allowed instead)."""
+        cells = self.table[column]
+        bad = ~np.isin(cells if cells.dtype.kind == "U" else cells.astype(str), list(allowed))
+        if rule is None:
+            rule = shortened(allowed, quote=True) + (f" ({why})" if why else "")
+        self._fail(bad, column, rule)
+
+    def integers(self, column: str, low: int, high: int, why: str = "") -> None:
+        """The cells are integers from ``low`` to ``high`` (no empty cell)."""
+        x = self.table[column]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(x) & (x == np.round(x)) & (x >= low) & (x <= high)
+        span = f"{low}" if low == high else f"{low} to {high}"
+        self._fail(~ok, column, f"integers {span}" + (f" ({why})" if why else ""))
+
+    def numbers(
+        self,
+        column: str,
+        low: float,
+        high: float,
+        why: str = "",
+        empty: np.ndarray | None = None,
+        empty_why: str = "",
+    ) -> None:
+        """The cells are numbers in ``[low, high]``; an empty cell (NaN) only in the rows of
+        the mask ``empty`` (``empty_why``: which those are)."""
+        x = self.table[column]
+        blank = np.isnan(x)
+        with np.errstate(invalid="ignore"):
+            ok = (x >= low) & (x <= high)
+        if empty is not None:
+            ok |= blank & empty
+        allowed = f"numbers from {low:g} to {high:g}" + (f" ({why})" if why else "")
+        if empty is not None:
+            allowed += f", or an empty cell {empty_why}".rstrip()
+        self._fail(~ok, column, allowed)
+
+    def unique(self, key: Sequence[str], repeats: np.ndarray | None = None) -> None:
+        """No two rows share the cells of the ``key`` columns (``repeats``: per row, how many
+        rows its key may have, where the run writes several; default one)."""
+        n = len(self.lines)
+        if n == 0 or not key:
+            return
+        group, size = np.zeros(n, dtype=np.int64), 1  # a code per key: mixed radix
+        for column in key:
+            codes, width = _codes(self.table[column])
+            if size * width >= 2**62:  # renumber the keys so far densely first
+                _, group = np.unique(group, return_inverse=True)
+                group, size = group.reshape(-1), int(group.max()) + 1
+            group, size = group * width + codes, size * width
+        order = np.argsort(group, kind="stable")
+        ordered = group[order]
+        starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+        rank = np.empty(n, dtype=np.int64)
+        rank[order] = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
+        bad = np.flatnonzero(rank >= (1 if repeats is None else repeats))
+        if bad.size:
+            row = int(bad[0])
+            first = int(order[np.searchsorted(ordered, group[row])])  # stable: the earliest
+            cells = ", ".join(_shown(self.table[c][row]) for c in key)
+            names = ", ".join(key)
+            most = 1 if repeats is None else int(repeats[row])
+            raise ValueError(
+                f"{self.path} line {self.lines[row]}, columns ({names}): ({cells}) repeats line "
+                f"{self.lines[first]}; allowed: {'one row' if most == 1 else f'{most} rows'} "
+                f"per ({names})"
+            )
+
+
+def _codes(column: np.ndarray) -> tuple[np.ndarray, int]:
+    """Integer codes of a column's cells (equal cells, equal codes) and their bound: the ids
+    themselves for a column of small non-negative integers, else their rank among the
+    distinct cells."""
+    if column.dtype.kind == "f" and column.size and np.isfinite(column).all():
+        low, high = column.min(), column.max()
+        if low >= 0 and high < 2**31 and (column == np.round(column)).all():
+            return column.astype(np.int64), int(high) + 1
+    if column.dtype.kind == "U":  # labels, mostly a few: one comparison per distinct label
+        codes, left = np.empty(column.size, dtype=np.int64), np.arange(column.size)
+        for k in range(256):
+            if not left.size:
+                return codes, k
+            same = column[left] == column[left[0]]
+            codes[left[same]] = k
+            left = left[~same]
+    _, codes = np.unique(column, return_inverse=True)  # sorts: slower for strings
+    return codes.reshape(-1).astype(np.int64), int(codes.max()) + 1
+
+
+def _shown(cell: object) -> str:
+    """A cell as a message quotes it: ``'7'``, ``'0.5'``, ``'bogus'`` or ``an empty cell``."""
+    if isinstance(cell, str):  # np.str_ too
+        return "an empty cell" if cell == "" else repr(str(cell)[:40])
+    value = float(cell)  # type: ignore[arg-type]
+    if math.isnan(value):
+        return "an empty cell"
+    if value.is_integer() and abs(value) < 1e15:
+        return repr(str(int(value)))
+    return repr(repr(value))
+
+
+def shortened(values: Sequence[object], limit: int = 6, quote: bool = False) -> str:
+    """``values`` joined by commas for a message, the middle of a long list left out:
+    ``"0, 0.05, 0.1, ..., 1"``."""
+    shown = [repr(v) if quote else str(v) for v in values]
+    if len(shown) > limit:
+        shown = [*shown[: limit - 2], "...", shown[-1]]
+    return ", ".join(shown)
 
 
 def _is_number(cell: str) -> bool:

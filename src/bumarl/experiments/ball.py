@@ -28,7 +28,7 @@ from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
 from bumarl.agents.reservoir import draw_weights
 from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_ttest
-from bumarl.analysis.tables import CsvAppender, Table, per_trial_mean, read_csv
+from bumarl.analysis.tables import CsvAppender, RowCheck, Table, per_trial_mean, read_csv_lines
 from bumarl.checks import all_finite
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import (
@@ -558,6 +558,45 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
     return claims
 
 
+# -- the report's checks of the CSVs -------------------------------------------------------------
+_REQUIRED = {
+    "episodes.csv": EPISODE_COLUMNS[:-1],  # runs of earlier versions lack dropped_steps
+    "interests.csv": INTEREST_COLUMNS,
+}
+"""The columns the report needs in each CSV (SPEC §6)."""
+
+
+def _common_ids(cfg: BallExperimentConfig, check: RowCheck) -> None:
+    """What both CSVs share: the run's conditions, trial and episode ids."""
+    check.labels("condition", cfg.conditions, "conditions in config.yaml")
+    check.integers("trial", 0, cfg.trials - 1, f"trials: {cfg.trials} in config.yaml")
+    check.integers("episode", 0, cfg.episodes - 1, f"episodes: {cfg.episodes} in config.yaml")
+
+
+def _check_episodes(cfg: BallExperimentConfig, check: RowCheck) -> None:
+    """``episodes.csv``: ids within the config's ranges, step counts within an episode, one
+    row per (condition, trial, episode, agent). Returns and scales are not bounded."""
+    _common_ids(cfg, check)
+    agents = f"the ball game's {BallGame.n_agents} agents"
+    check.integers("agent", 0, BallGame.n_agents - 1, agents)
+    steps = f"env.max_steps: {cfg.env.max_steps} in config.yaml"
+    check.integers("steps", 0, cfg.env.max_steps, steps)
+    if "dropped_steps" in check.table:
+        check.integers("dropped_steps", 0, cfg.env.max_steps, steps)
+    check.unique(("condition", "trial", "episode", "agent"))
+
+
+def _check_interests(cfg: BallExperimentConfig, check: RowCheck) -> None:
+    """``interests.csv``: ids within the config's ranges, each zeta a correlation, one row per
+    (condition, trial, episode, observer, target)."""
+    _common_ids(cfg, check)
+    agents = f"the ball game's {BallGame.n_agents} agents"
+    check.integers("observer", 0, BallGame.n_agents - 1, agents)
+    check.integers("target", 0, BallGame.n_agents - 1, agents)
+    check.numbers("zeta", -1.0, 1.0, "a correlation")
+    check.unique(("condition", "trial", "episode", "observer", "target"))
+
+
 class BallExperiment:
     """The experiment object the runner drives (see :mod:`bumarl.experiments.base`)."""
 
@@ -620,9 +659,19 @@ class BallExperiment:
         ):
             run_trials(cfg, out, bar, start=start, on_checkpoint=save, stop=stop)
 
-    def read_tables(self, out: Path) -> tuple[Table, Table]:
-        """``episodes.csv`` and ``interests.csv`` of the run in ``out``."""
-        episodes, interests = (read_csv(out / name, TEXT_COLUMNS) for name in CSVS)
+    def read_tables(self, out: Path, cfg: BallExperimentConfig) -> tuple[Table, Table]:
+        """``episodes.csv`` and ``interests.csv`` of the run in ``out``, every row checked
+        against the run's ``config.yaml`` (:func:`_check_episodes`, :func:`_check_interests`):
+        a row this run cannot have written raises ValueError naming its file, line, column and
+        what is allowed. A partial run's rows (fewer episodes) pass."""
+        episodes, ep_lines = read_csv_lines(
+            out / "episodes.csv", TEXT_COLUMNS, _REQUIRED["episodes.csv"], EPISODE_COLUMNS
+        )
+        _check_episodes(cfg, RowCheck(out / "episodes.csv", episodes, ep_lines))
+        interests, int_lines = read_csv_lines(
+            out / "interests.csv", TEXT_COLUMNS, _REQUIRED["interests.csv"], INTEREST_COLUMNS
+        )
+        _check_interests(cfg, RowCheck(out / "interests.csv", interests, int_lines))
         return episodes, interests
 
     def claims(self, cfg: BallExperimentConfig, tables: tuple[Table, ...]) -> list[Claim]:

@@ -86,9 +86,11 @@ class Experiment(Protocol):
         """
         ...
 
-    def read_tables(self, out: Path) -> tuple[Table, ...]:
-        """The CSVs of the run in ``out``, checked (a bad cell raises ValueError naming it);
-        read once for both the claims and the figures."""
+    def read_tables(self, out: Path, cfg: Any) -> tuple[Table, ...]:
+        """The CSVs of the run in ``out``, checked against its config ``cfg`` (a cell that is
+        not a number, or a row that this config cannot have written, raises ValueError naming
+        the file, line, column and what is allowed); read once for both the claims and the
+        figures."""
         ...
 
     def claims(self, cfg: Any, tables: tuple[Table, ...]) -> list[Claim]:
@@ -261,7 +263,7 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
 
 def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
     """Claims, figures and report from the CSVs in ``out``; returns the report's path."""
-    tables = exp.read_tables(out)
+    tables = exp.read_tables(out, cfg)
     claims = exp.claims(cfg, tables)
     write_summary(out, exp.name, preset, claims, wall_s)
     figures = exp.figures(cfg, tables, out)

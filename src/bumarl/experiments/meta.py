@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
@@ -95,7 +96,7 @@ from bumarl.analysis.stats import (
     spearman_rho,
     welch_ttest,
 )
-from bumarl.analysis.tables import CsvAppender, Table, read_csv
+from bumarl.analysis.tables import CsvAppender, RowCheck, Table, read_csv_lines, shortened
 from bumarl.config import (
     MAX_THREADS,
     MAX_TRANSITIONS,
@@ -106,6 +107,7 @@ from bumarl.config import (
     validate,
 )
 from bumarl.dynamics.data import (
+    LAYOUTS,
     MIN_EPISODES,
     DataFileError,
     Split,
@@ -677,6 +679,67 @@ def _spmo_below_claims(
     return claims
 
 
+# -- the report's checks of the CSVs -------------------------------------------------------------
+_REQUIRED: dict[str, tuple[str, ...]] = {
+    "epochs.csv": tuple(EPOCH_COLUMNS[:-1]),  # delta_meta is not in the contract (SPEC §6)
+    "scores.csv": tuple(SCORE_COLUMNS[:7]),
+}
+"""The contract's columns of each CSV (SPEC §6), which the report needs."""
+_NEEDED: dict[tuple[str, str], tuple[str, ...]] = {
+    ("meta-weighted", "scores.csv"): tuple(SCORE_COLUMNS[7:]),
+}
+"""Further columns an experiment's claims read: meta-weighted's state the final models' losses
+over the training split and the raw test NLL."""
+
+
+def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[list[str], int, str]:
+    """The setting labels the run writes (each setting, on multi-agent data followed by
+    `` agent=NAME`` for each agent of the data set, as :meth:`_MetaExperiment.run` labels
+    them); how many settings share a label at most (``w_wm`` values that ``:g`` prints
+    alike); and what is allowed, for a message (``field``: the config's list of settings)."""
+    agents = list(LAYOUTS[data])
+    if len(agents) == 1:
+        labels = list(settings)
+        allowed = f"{shortened(settings, quote=True)} ({field} in config.yaml)"
+    else:
+        labels = [f"{s} agent={agent}" for agent in agents for s in settings]
+        key = settings[0].split("=", 1)[0]
+        values = shortened([s.split("=", 1)[1] for s in settings])
+        allowed = (
+            f"'{key}=X agent=A', X in {values} ({field} in config.yaml), A in "
+            f"{shortened(agents, limit=4)} ({data}'s agents)"
+        )
+    return labels, max(Counter(labels).values()), allowed
+
+
+def _check_rows(
+    cfg: Any, labels: tuple[list[str], int, str], check: RowCheck, epochs: bool
+) -> None:
+    """``epochs.csv`` (``epochs``) or ``scores.csv``: the run's methods and setting labels,
+    trial (and epoch) ids within the config's ranges, alpha in [0, 1] (empty only for Mean and
+    Worst, which learn none), one row per (method, setting, trial[, epoch]). Losses are not
+    bounded (the raw NLL is any real number)."""
+    names, repeats, rule = labels
+    table = check.table
+    check.labels("method", cfg.methods, "methods in config.yaml")
+    check.labels("setting", names, rule=rule)
+    check.integers("trial", 0, cfg.trials - 1, f"trials: {cfg.trials} in config.yaml")
+    no_alpha = ~np.isin(table["method"], MO_METHODS)
+    for column in ("alpha_mean", "alpha_sample") if epochs else ("alpha",):
+        check.numbers(column, 0.0, 1.0, "a weight", no_alpha, "for Mean and Worst")
+    key: tuple[str, ...] = ("method", "setting", "trial")
+    if epochs:
+        check.integers("epoch", 0, cfg.epochs - 1, f"epochs: {cfg.epochs} in config.yaml")
+        key += ("epoch",)
+    if repeats == 1:
+        check.unique(key)
+    else:  # settings that share a label each write their rows under it
+        present, which = np.unique(table["setting"], return_inverse=True)
+        count = Counter(names)
+        shared = np.array([count[str(label)] for label in present], dtype=np.int64)
+        check.unique(key, shared[which.reshape(-1)])
+
+
 # -- experiments ---------------------------------------------------------------------------------
 class _MetaExperiment(ABC):
     """What both experiments share; they differ in their settings, objective, claims, figures."""
@@ -700,9 +763,20 @@ class _MetaExperiment(ABC):
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
 
-    def read_tables(self, out: Path) -> tuple[Table, Table]:
-        """``epochs.csv`` and ``scores.csv`` of the run in ``out``."""
-        epochs, scores = (read_csv(out / name, TEXT_COLUMNS) for name in CSVS)
+    def read_tables(self, out: Path, cfg: Any) -> tuple[Table, Table]:
+        """``epochs.csv`` and ``scores.csv`` of the run in ``out``, every row checked against
+        the run's ``config.yaml`` (:func:`_check_rows`): a row this run cannot have written
+        raises ValueError naming its file, line, column and what is allowed. A partial run's
+        rows (fewer epochs, later units missing) pass."""
+        field = "w_wm" if isinstance(cfg, MetaWeightedConfig) else "horizons"
+        labels = _setting_labels(self.settings(cfg), cfg.data, field)
+        tables = []
+        for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
+            required = _REQUIRED[name] + _NEEDED.get((self.name, name), ())
+            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns)
+            _check_rows(cfg, labels, RowCheck(out / name, table, lines), name == "epochs.csv")
+            tables.append(table)
+        epochs, scores = tables
         return epochs, scores
 
     def check(self, cfg: Any) -> None:

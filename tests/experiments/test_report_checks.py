@@ -1,0 +1,310 @@
+"""``bumarl report`` refuses CSV rows that the run's config cannot have written.
+
+Tiny real runs through the command line; copies of their CSVs are damaged one way at a time
+(an id beyond the config's range, a label it does not define, a repeated row, a renamed
+column, a value beyond its range). Each report must exit 2 with one line naming the file, the
+line, the column, the value and what is allowed, and leave the folder as it was; the untouched
+runs and partial runs (rows cut at a row boundary) still report.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from bumarl.cli import main
+
+BALL = [
+    "--trials", "2", "--episodes", "3", "--no-progress",
+    "--set", "compile=false", "env.max_steps=20", "threads=1",
+    "shaper.predictor.reservoir.n_res=30", "learner.reservoir.n_res=30",
+]  # fmt: skip
+META = [
+    "--trials", "2", "--no-progress", "--set", "epochs=2", "last_epochs=1", "threads=1",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Path]]:
+    """Finished tiny runs: ball; meta-longterm on lunar; meta-weighted on tag (its settings
+    carry ``agent=NAME``)."""
+    root = tmp_path_factory.mktemp("runs")
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv("BUMARL_CACHE", str(root / "cache"))  # the data sets, not in the user's cache
+        folders = {}
+        for name, argv in (
+            ("ball", ["ball", *BALL]),
+            ("longterm", ["meta-longterm", *META, "--set", "n_transitions=1500"]),
+            ("weighted-tag", ["meta-weighted", *META, "--set", "data=tag", "n_transitions=400"]),
+        ):
+            folders[name] = root / name
+            extra = ["--set", "w_wm=0,1"] if name == "weighted-tag" else []
+            assert main(["run", *argv, *extra, "--out", str(folders[name])]) == 0
+        yield folders
+
+
+def _files(out: Path) -> dict[Path, bytes]:
+    return {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def _copy(runs: dict[str, Path], name: str, tmp_path: Path) -> Path:
+    out = tmp_path / name
+    shutil.copytree(runs[name], out)
+    return out
+
+
+def _lines(path: Path) -> list[str]:
+    return path.read_text().splitlines(keepends=True)
+
+
+def _set_cell(path: Path, line: int, column: str, value: str) -> None:
+    """Line ``line`` (1 = the header) of ``path`` with ``column``'s cell replaced."""
+    lines = _lines(path)
+    header = lines[0].rstrip("\n").split(",")
+    cells = lines[line - 1].rstrip("\n").split(",")
+    cells[header.index(column)] = value
+    lines[line - 1] = ",".join(cells) + "\n"
+    path.write_text("".join(lines))
+
+
+def _append(path: Path, row: str) -> int:
+    """Append ``row``; returns its line."""
+    with open(path, "a") as f:
+        f.write(row + "\n")
+    return len(_lines(path))
+
+
+def _refused(out: Path, capsys: pytest.CaptureFixture[str], *expected: str) -> str:
+    """``bumarl report out`` exits 2 with one line holding every ``expected`` text, and the
+    folder (summary, report, figures, CSVs) is byte for byte as before; returns the line."""
+    before = _files(out)
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. numpy's "Mean of empty slice" on a bad setting
+        assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bumarl: error: ") and err.count("\n") == 1, err
+    assert not err.rstrip().endswith(" ..."), err  # not cut short
+    for text in expected:
+        assert text in err, (text, err)
+    assert _files(out) == before
+    return err
+
+
+Damage = Callable[[Path], tuple[str, ...]]
+"""Damages the run folder; returns the texts the error must hold."""
+
+
+def _ball_appended_episode(out: Path) -> tuple[str, ...]:
+    line = _append(out / "episodes.csv", "interests,0,9999,0,1,100,0,2,0")
+    return (
+        f"episodes.csv line {line}, column 'episode': '9999' is not allowed",
+        "allowed: integers 0 to 2 (episodes: 3 in config.yaml)",
+    )
+
+
+def _cell(
+    name: str, line: int, column: str, value: str, shown: str, allowed: str
+) -> Callable[[Path], tuple[str, ...]]:
+    def damage(out: Path) -> tuple[str, ...]:
+        _set_cell(out / name, line, column, value)
+        return (f"{name} line {line}, column '{column}': {shown} is not allowed", allowed)
+
+    return damage
+
+
+def _repeated(name: str, line: int, key: str) -> Callable[[Path], tuple[str, ...]]:
+    def damage(out: Path) -> tuple[str, ...]:
+        last = _append(out / name, _lines(out / name)[line - 1].rstrip("\n"))
+        return (f"{name} line {last}, columns ({key}): (", f") repeats line {line}; allowed: one")
+
+    return damage
+
+
+def _renamed(name: str, column: str) -> Callable[[Path], tuple[str, ...]]:
+    def damage(out: Path) -> tuple[str, ...]:
+        _set_cell(out / name, 1, column, column + "_x")
+        return (
+            f"{name} line 1 (the header), column '{column}': missing; required: ",
+            f"; it has '{column}_x', which no run writes",
+        )
+
+    return damage
+
+
+def _one_condition(out: Path) -> tuple[str, ...]:
+    config = (out / "config.yaml").read_text()
+    assert "conditions:\n- interests\n- no-interests\n" in config
+    (out / "config.yaml").write_text(config.replace("- no-interests\n", "", 1))
+    line = 1 + next(i for i, row in enumerate(_lines(out / "episodes.csv")) if "no-int" in row)
+    return (
+        f"episodes.csv line {line}, column 'condition': 'no-interests' is not allowed",
+        "allowed: 'interests' (conditions in config.yaml)",
+    )
+
+
+TRIALS = "allowed: integers 0 to 1 (trials: 2 in config.yaml)"
+AGENTS = "allowed: integers 0 to 3 (the ball game's 4 agents)"
+ZETA = "allowed: numbers from -1 to 1 (a correlation)"
+BALL_DAMAGE: dict[str, Damage] = {
+    "episode-9999": _ball_appended_episode,
+    "agent-9": _cell("episodes.csv", 3, "agent", "9", "'9'", AGENTS),
+    "trial-7": _cell("episodes.csv", 4, "trial", "7", "'7'", TRIALS),
+    "trial-minus-1": _cell("episodes.csv", 2, "trial", "-1", "'-1'", TRIALS),
+    "trial-half": _cell("interests.csv", 5, "trial", "0.5", "'0.5'", TRIALS),
+    "trial-empty": _cell("episodes.csv", 6, "trial", "", "an empty cell", TRIALS),
+    "observer-4": _cell("interests.csv", 7, "observer", "4", "'4'", AGENTS),
+    "target-minus-1": _cell("interests.csv", 8, "target", "-1", "'-1'", AGENTS),
+    "zeta-1.5": _cell("interests.csv", 9, "zeta", "1.5", "'1.5'", ZETA),
+    "zeta-empty": _cell("interests.csv", 10, "zeta", "", "an empty cell", ZETA),
+    "steps-21": _cell(
+        "episodes.csv", 5, "steps", "21", "'21'", "integers 0 to 20 (env.max_steps: 20 in"
+    ),
+    "episode-repeated": _repeated("episodes.csv", 2, "condition, trial, episode, agent"),
+    "interest-repeated": _repeated(
+        "interests.csv", 20, "condition, trial, episode, observer, target"
+    ),
+    "return-renamed": _renamed("episodes.csv", "return"),
+    "zeta-renamed": _renamed("interests.csv", "zeta"),
+    "condition-not-in-config": _one_condition,
+}
+
+
+@pytest.mark.parametrize("damage", list(BALL_DAMAGE), ids=list(BALL_DAMAGE))
+def test_ball_rows_the_config_cannot_have_written_are_refused(
+    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    out = _copy(runs, "ball", tmp_path)
+    expected = BALL_DAMAGE[damage](out)
+    _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
+
+
+def _scores_h99(out: Path) -> tuple[str, ...]:
+    line = _append(out / "scores.csv", "Mean,H=99,0,,1,1,1,1,1,1,1")
+    return (
+        f"scores.csv line {line}, column 'setting': 'H=99' is not allowed",
+        "allowed: 'H=1', 'H=10' (horizons in config.yaml)",
+    )
+
+
+WEIGHT = "allowed: numbers from 0 to 1 (a weight), or an empty cell for Mean and Worst"
+LONGTERM_DAMAGE: dict[str, Damage] = {
+    "setting-H99": _scores_h99,
+    "setting-bogus": _cell(
+        "scores.csv", 3, "setting", "bogus", "'bogus'", "allowed: 'H=1', 'H=10' (horizons in"
+    ),
+    "trial-2": _cell("epochs.csv", 3, "trial", "2", "'2'", TRIALS),
+    "trial-half": _cell("scores.csv", 2, "trial", "0.5", "'0.5'", TRIALS),
+    "epoch-2": _cell(
+        "epochs.csv", 4, "epoch", "2", "'2'", "allowed: integers 0 to 1 (epochs: 2 in config"
+    ),
+    "epoch-minus-1": _cell("epochs.csv", 4, "epoch", "-1", "'-1'", "integers 0 to 1"),
+    "alpha-1.5": _cell("epochs.csv", 2, "alpha_mean", "1.5", "'1.5'", WEIGHT),
+    "alpha-sample-empty": _cell("epochs.csv", 2, "alpha_sample", "", "an empty cell", WEIGHT),
+    "alpha-minus": _cell("scores.csv", 2, "alpha", "-0.1", "'-0.1'", WEIGHT),
+    "epoch-repeated": _repeated("epochs.csv", 3, "method, setting, trial, epoch"),
+    "score-repeated": _repeated("scores.csv", 4, "method, setting, trial"),
+    "test-meta-renamed": _renamed("scores.csv", "test_meta"),
+    "epoch-renamed": _renamed("epochs.csv", "epoch"),
+}
+
+
+@pytest.mark.parametrize("damage", list(LONGTERM_DAMAGE), ids=list(LONGTERM_DAMAGE))
+def test_meta_longterm_rows_the_config_cannot_have_written_are_refused(
+    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    out = _copy(runs, "longterm", tmp_path)
+    expected = LONGTERM_DAMAGE[damage](out)
+    _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
+
+
+def _first_line_of(name: str, method: str) -> Callable[[Path], int]:
+    return lambda out: (
+        1 + next(i for i, row in enumerate(_lines(out / name)) if row.startswith(method + ","))
+    )
+
+
+AGENT_RULE = (
+    "allowed: 'w_wm=X agent=A', X in 0, 1 (w_wm in config.yaml), A in adversary_0, "
+    "adversary_1, adversary_2, agent_0 (tag's agents)"
+)
+WEIGHTED_DAMAGE: dict[str, Damage] = {
+    "unknown-agent": _cell(
+        "epochs.csv", 3, "setting", "w_wm=0 agent=zz", "'w_wm=0 agent=zz'", AGENT_RULE
+    ),
+    "no-agent": _cell("scores.csv", 2, "setting", "w_wm=0", "'w_wm=0'", AGENT_RULE),
+    "w_wm-not-in-config": _cell(
+        "scores.csv", 3, "setting", "w_wm=0.5 agent=agent_0", "'w_wm=0.5 agent=agent_0'", AGENT_RULE
+    ),
+    "method-not-in-config": _cell(
+        "epochs.csv",
+        2,
+        "method",
+        "Mean",
+        "'Mean'",
+        "allowed: 'IDMO+MO', 'SPMO+MO' (methods in config.yaml)",
+    ),
+    "nll-renamed": _renamed("scores.csv", "test_nll_max"),  # the weighted claims read it
+}
+
+
+@pytest.mark.parametrize("damage", list(WEIGHTED_DAMAGE), ids=list(WEIGHTED_DAMAGE))
+def test_meta_weighted_tag_rows_the_config_cannot_have_written_are_refused(
+    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    out = _copy(runs, "weighted-tag", tmp_path)
+    expected = WEIGHTED_DAMAGE[damage](out)
+    _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
+
+
+def test_mean_and_worst_may_leave_alpha_empty_but_not_the_meta_methods(
+    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = _copy(runs, "longterm", tmp_path)
+    mean = _first_line_of("scores.csv", "Mean")(out)
+    assert _lines(out / "scores.csv")[mean - 1].split(",")[3] == ""  # as the run writes it
+    assert main(["report", str(out)]) == 0
+    spmo = _first_line_of("scores.csv", "SPMO+MO")(out)
+    _set_cell(out / "scores.csv", spmo, "alpha", "")
+    _refused(out, capsys, f"scores.csv line {spmo}, column 'alpha': an empty cell", WEIGHT)
+
+
+@pytest.mark.parametrize("name", ["ball", "longterm", "weighted-tag"])
+def test_an_untouched_run_still_reports_the_same_claims(
+    runs: dict[str, Path], tmp_path: Path, name: str
+) -> None:
+    out = _copy(runs, name, tmp_path)
+    claims = json.loads((out / "summary.json").read_text())["claims"]
+    assert main(["report", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["claims"] == claims
+
+
+PARTIAL = {
+    # 2 conditions x 2 trials x 4 agents = 16 episode rows (x 4 targets in interests) per
+    # episode: two episodes and part of the third, one episode and part of the second.
+    "ball": {"episodes.csv": 1 + 2 * 16 + 5, "interests.csv": 1 + 64 + 10},
+    # Per (method) unit, 2 horizons x 2 trials x 2 epochs rows of epochs.csv and 4 of
+    # scores.csv: the first unit and the first epoch of the second.
+    "longterm": {"epochs.csv": 1 + 8 + 4, "scores.csv": 1 + 4},
+    # 4 agents x 2 methods units, 2 w_wm x 2 trials x 2 epochs rows each: three units in all.
+    "weighted-tag": {"epochs.csv": 1 + 3 * 8 + 2, "scores.csv": 1 + 3 * 4},
+}
+
+
+@pytest.mark.parametrize("name", list(PARTIAL))
+def test_a_partial_run_cut_at_a_row_boundary_still_reports(
+    runs: dict[str, Path], tmp_path: Path, name: str
+) -> None:
+    out = _copy(runs, name, tmp_path)
+    for csv, keep in PARTIAL[name].items():
+        lines = _lines(out / csv)
+        assert keep < len(lines)
+        (out / csv).write_text("".join(lines[:keep]))
+    (out / ".incomplete").touch()  # what a killed run leaves
+    assert main(["report", str(out)]) == 0
+    assert "(partial)" in (out / "report.md").read_text()
