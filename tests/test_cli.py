@@ -68,6 +68,10 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
         ),
         (["run", "ball", "--set", "trials=many"], "trials: expected an integer"),
         (
+            ["run", "meta-weighted", "--set", "w_wm=0.1,0.1000001"],
+            "w_wm values 0.1 and 0.1000001 are both labelled w_wm=0.1 in the results",
+        ),
+        (
             ["run", "ball", "--set", "trials=2", "trials=7"],
             "--set trials is given twice ('2' and '7'); give each key once",
         ),

@@ -250,9 +250,6 @@ def test_row_check_finds_repeated_keys_of_labels_and_numbers(tmp_path: Path) -> 
         check.unique(("condition", "trial"))
     with pytest.raises(ValueError, match=r"line 6, columns \(condition, trial, zeta\): "):
         check.unique(("condition", "trial", "zeta"))
-    check.unique(("condition", "trial", "zeta"), np.full(8, 2))  # each key twice: allowed
-    with pytest.raises(ValueError, match=r"line 9, .* line 3; allowed: 3 rows per \(condition"):
-        check.unique(("condition", "trial"), np.full(8, 3))  # the third of (interests, 1)
 
 
 def test_row_check_is_vectorised_over_large_tables(tmp_path: Path) -> None:

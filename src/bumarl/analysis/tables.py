@@ -301,56 +301,28 @@ class RowCheck:
             allowed += f", or an empty cell {empty_why}".rstrip()
         self._fail(~ok, column, allowed)
 
-    def unique(self, key: Sequence[str], repeats: np.ndarray | None = None) -> None:
-        """No two rows share the cells of the ``key`` columns (``repeats``: per row, how many
-        rows its key may have, where the run writes several; default one)."""
+    def unique(self, key: Sequence[str]) -> None:
+        """No two rows share the cells of the ``key`` columns; the message names the first
+        repeat in the file and the earlier line it repeats."""
         n = len(self.lines)
         if n == 0 or not key:
             return
-        group, size = np.zeros(n, dtype=np.int64), 1  # a code per key: mixed radix
-        for column in key:
-            codes, width = _codes(self.table[column])
-            if size * width >= 2**62:  # renumber the keys so far densely first
-                _, group = np.unique(group, return_inverse=True)
-                group, size = group.reshape(-1), int(group.max()) + 1
-            group, size = group * width + codes, size * width
-        order = np.argsort(group, kind="stable")
-        ordered = group[order]
-        starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
-        rank = np.empty(n, dtype=np.int64)
-        rank[order] = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
-        bad = np.flatnonzero(rank >= (1 if repeats is None else repeats))
-        if bad.size:
-            row = int(bad[0])
-            first = int(order[np.searchsorted(ordered, group[row])])  # stable: the earliest
+        columns = [self.table[c] for c in key]
+        order = np.lexsort(columns[::-1])  # stable: equal keys keep the file's order
+        ordered = [c[order] for c in columns]
+        same = np.logical_and.reduce([c[1:] == c[:-1] for c in ordered])
+        repeat = np.flatnonzero(np.r_[False, same])  # positions in ``order``
+        if repeat.size:
+            starts = np.flatnonzero(np.r_[True, ~same])
+            first_of = starts[np.searchsorted(starts, repeat, side="right") - 1]
+            k = int(np.argmin(order[repeat]))  # the repeat that comes first in the file
+            row, first = int(order[repeat[k]]), int(order[first_of[k]])
             cells = ", ".join(_shown(self.table[c][row]) for c in key)
             names = ", ".join(key)
-            most = 1 if repeats is None else int(repeats[row])
             raise ValueError(
                 f"{self.path} line {self.lines[row]}, columns ({names}): ({cells}) repeats line "
-                f"{self.lines[first]}; allowed: {'one row' if most == 1 else f'{most} rows'} "
-                f"per ({names})"
+                f"{self.lines[first]}; allowed: one row per ({names})"
             )
-
-
-def _codes(column: np.ndarray) -> tuple[np.ndarray, int]:
-    """Integer codes of a column's cells (equal cells, equal codes) and their bound: the ids
-    themselves for a column of small non-negative integers, else their rank among the
-    distinct cells."""
-    if column.dtype.kind == "f" and column.size and np.isfinite(column).all():
-        low, high = column.min(), column.max()
-        if low >= 0 and high < 2**31 and (column == np.round(column)).all():
-            return column.astype(np.int64), int(high) + 1
-    if column.dtype.kind == "U":  # labels, mostly a few: one comparison per distinct label
-        codes, left = np.empty(column.size, dtype=np.int64), np.arange(column.size)
-        for k in range(256):
-            if not left.size:
-                return codes, k
-            same = column[left] == column[left[0]]
-            codes[left[same]] = k
-            left = left[~same]
-    _, codes = np.unique(column, return_inverse=True)  # sorts: slower for strings
-    return codes.reshape(-1).astype(np.int64), int(codes.max()) + 1
 
 
 def _shown(cell: object) -> str:

@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
@@ -282,6 +281,15 @@ class MetaWeightedConfig(MetaExperimentConfig):
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
         check_unique(self, prefix, "methods", "w_wm")
+        # The CSVs label a setting w_wm={w:g}: two values that print alike would be pooled.
+        labels: dict[str, float] = {}
+        for w in self.w_wm:
+            other = labels.setdefault(f"{w:g}", w)
+            if other != w:
+                raise ConfigError(
+                    f"{prefix}w_wm values {other!r} and {w!r} are both labelled w_wm={w:g} "
+                    "in the results; use values that differ within 6 significant digits"
+                )
 
 
 @dataclass(frozen=True)
@@ -692,34 +700,33 @@ _NEEDED: dict[tuple[str, str], tuple[str, ...]] = {
 over the training split and the raw test NLL."""
 
 
-def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[list[str], int, str]:
-    """The setting labels the run writes (each setting, on multi-agent data followed by
-    `` agent=NAME`` for each agent of the data set, as :meth:`_MetaExperiment.run` labels
-    them); how many settings share a label at most (``w_wm`` values that ``:g`` prints
-    alike); and what is allowed, for a message (``field``: the config's list of settings)."""
+def agent_labels(settings: Sequence[str], agent: str, agents: Sequence[str]) -> list[str]:
+    """The CSVs' setting labels of ``agent``'s units: the settings themselves on single-agent
+    data, else each followed by `` agent=NAME``."""
+    return list(settings) if len(agents) == 1 else [f"{s} agent={agent}" for s in settings]
+
+
+def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[list[str], str]:
+    """The setting labels the run writes (:func:`agent_labels` for every agent of the data
+    set) and what is allowed, for a message (``field``: the config's list of settings)."""
     agents = list(LAYOUTS[data])
+    labels = [label for agent in agents for label in agent_labels(settings, agent, agents)]
     if len(agents) == 1:
-        labels = list(settings)
-        allowed = f"{shortened(settings, quote=True)} ({field} in config.yaml)"
-    else:
-        labels = [f"{s} agent={agent}" for agent in agents for s in settings]
-        key = settings[0].split("=", 1)[0]
-        values = shortened([s.split("=", 1)[1] for s in settings])
-        allowed = (
-            f"'{key}=X agent=A', X in {values} ({field} in config.yaml), A in "
-            f"{shortened(agents, limit=4)} ({data}'s agents)"
-        )
-    return labels, max(Counter(labels).values()), allowed
+        return labels, f"{shortened(settings, quote=True)} ({field} in config.yaml)"
+    (key,) = figs.parse_setting(settings[0])
+    values = shortened([figs.parse_setting(s)[key] for s in settings])
+    return labels, (
+        f"'{key}=X agent=A', X in {values} ({field} in config.yaml), A in "
+        f"{shortened(agents, limit=4)} ({data}'s agents)"
+    )
 
 
-def _check_rows(
-    cfg: Any, labels: tuple[list[str], int, str], check: RowCheck, epochs: bool
-) -> None:
+def _check_rows(cfg: Any, labels: tuple[list[str], str], check: RowCheck, epochs: bool) -> None:
     """``epochs.csv`` (``epochs``) or ``scores.csv``: the run's methods and setting labels,
     trial (and epoch) ids within the config's ranges, alpha in [0, 1] (empty only for Mean and
     Worst, which learn none), one row per (method, setting, trial[, epoch]). Losses are not
     bounded (the raw NLL is any real number)."""
-    names, repeats, rule = labels
+    names, rule = labels
     table = check.table
     check.labels("method", cfg.methods, "methods in config.yaml")
     check.labels("setting", names, rule=rule)
@@ -731,13 +738,7 @@ def _check_rows(
     if epochs:
         check.integers("epoch", 0, cfg.epochs - 1, f"epochs: {cfg.epochs} in config.yaml")
         key += ("epoch",)
-    if repeats == 1:
-        check.unique(key)
-    else:  # settings that share a label each write their rows under it
-        present, which = np.unique(table["setting"], return_inverse=True)
-        count = Counter(names)
-        shared = np.array([count[str(label)] for label in present], dtype=np.int64)
-        check.unique(key, shared[which.reshape(-1)])
+    check.unique(key)  # settings have distinct labels (MetaWeightedConfig.check_relations)
 
 
 # -- experiments ---------------------------------------------------------------------------------
@@ -851,9 +852,7 @@ class _MetaExperiment(ABC):
             for i, (k, agent, method) in enumerate(units):
                 if i < done:
                     continue
-                labels = self.settings(cfg)
-                if len(agents) > 1:
-                    labels = [f"{s} agent={agent}" for s in labels]
+                labels = agent_labels(self.settings(cfg), agent, list(agents))
                 seed = derive_seed(cfg.seed, k)
 
                 def save_unit(state: dict[str, Any], units: int = i) -> None:
