@@ -432,9 +432,10 @@ def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeyp
 
 def test_a_reader_that_closes_the_pipe_early_gets_no_error_message():
     """`bumarl config ball | head -1`: the pipe closes while bumarl still writes (here before
-    it writes at all: `true` ends while bumarl starts)."""
+    it writes at all: `true` ends while bumarl starts). Unbuffered, so that the write fails in
+    the command, not in the interpreter's flush at exit, which prints nothing."""
     run = subprocess.run(
-        f"{sys.executable} -m bumarl.cli config ball | true",
+        f"{sys.executable} -u -m bumarl.cli config ball | true",
         shell=True,
         capture_output=True,
         text=True,

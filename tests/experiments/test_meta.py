@@ -575,8 +575,10 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
             for h in cfg.horizons:
                 setting = f"H={h} agent={agent}"
                 for trial in range(4):
-                    # adversary_0's final E[alpha] clearly above 0.5, agent_0's barely
+                    # adversary_0's final E[alpha] clearly above 0.5, agent_0's barely;
+                    # IDMO+MO's by another margin than SPMO+MO's, so each claim reads its own
                     above = 0.3 if agent == "adversary_0" else 0.001
+                    above *= 2 / 3 if method == "IDMO+MO" else 1
                     alpha = (
                         0.5 + above + 0.01 * (trial - 1.5) if method.endswith("+MO") else math.nan
                     )
@@ -605,9 +607,9 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert "trial mean 0.800" in alpha.statement and "its starting value" in alpha.statement
     barely = claims["H10_alpha_above_half[agent_0]"]
     assert barely.value == pytest.approx(st.t.sf(0.001 / (sd / 2), 3)) and not barely.holds
-    # IDMO+MO's alphas are the same by construction: its claim is the same test on its rows.
     idmo = claims["H10_idmo_alpha_above_half[adversary_0]"]
-    assert idmo.value == pytest.approx(alpha.value) and idmo.holds
+    assert idmo.value == pytest.approx(st.t.sf(0.2 / (sd / 2), 3)) and idmo.holds
+    assert "trial mean 0.700" in idmo.statement
     assert idmo.statement.startswith("H = 10, agent adversary_0: IDMO+MO's final E[alpha]")
 
 
