@@ -24,6 +24,12 @@ def read_csv_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def files(folder: Path) -> dict[Path, bytes]:
+    """Every file under ``folder`` with its bytes (by its path within ``folder``): equal before
+    and after a command that must change nothing."""
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """One intra-op thread for a module of tiny-tensor tests, whatever an earlier test (a run

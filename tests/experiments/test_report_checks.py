@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from tests.conftest import files as _files
 
 from bumarl.cli import main
 
@@ -46,10 +47,6 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Path]]:
             extra = ["--set", "w_wm=0,1"] if name == "weighted-tag" else []
             assert main(["run", *argv, *extra, "--out", str(folders[name])]) == 0
         yield folders
-
-
-def _files(out: Path) -> dict[Path, bytes]:
-    return {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
 
 
 def _copy(runs: dict[str, Path], name: str, tmp_path: Path) -> Path:
@@ -175,15 +172,6 @@ BALL_DAMAGE: dict[str, Damage] = {
 }
 
 
-@pytest.mark.parametrize("damage", list(BALL_DAMAGE), ids=list(BALL_DAMAGE))
-def test_ball_rows_the_config_cannot_have_written_are_refused(
-    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
-) -> None:
-    out = _copy(runs, "ball", tmp_path)
-    expected = BALL_DAMAGE[damage](out)
-    _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
-
-
 def _scores_h99(out: Path) -> tuple[str, ...]:
     line = _append(out / "scores.csv", "Mean,H=99,0,,1,1,1,1,1,1,1")
     return (
@@ -212,15 +200,6 @@ LONGTERM_DAMAGE: dict[str, Damage] = {
     "test-meta-renamed": _renamed("scores.csv", "test_meta"),
     "epoch-renamed": _renamed("epochs.csv", "epoch"),
 }
-
-
-@pytest.mark.parametrize("damage", list(LONGTERM_DAMAGE), ids=list(LONGTERM_DAMAGE))
-def test_meta_longterm_rows_the_config_cannot_have_written_are_refused(
-    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
-) -> None:
-    out = _copy(runs, "longterm", tmp_path)
-    expected = LONGTERM_DAMAGE[damage](out)
-    _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
 
 
 def _first_line_of(name: str, method: str) -> Callable[[Path], int]:
@@ -253,12 +232,29 @@ WEIGHTED_DAMAGE: dict[str, Damage] = {
 }
 
 
-@pytest.mark.parametrize("damage", list(WEIGHTED_DAMAGE), ids=list(WEIGHTED_DAMAGE))
-def test_meta_weighted_tag_rows_the_config_cannot_have_written_are_refused(
-    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+DAMAGE = [
+    (run, key, damage)
+    for run, table in (
+        ("ball", BALL_DAMAGE),
+        ("longterm", LONGTERM_DAMAGE),
+        ("weighted-tag", WEIGHTED_DAMAGE),
+    )
+    for key, damage in table.items()
+]
+
+
+@pytest.mark.parametrize(
+    ("run", "damage"), [d[::2] for d in DAMAGE], ids=[f"{run}-{key}" for run, key, _ in DAMAGE]
+)
+def test_rows_the_config_cannot_have_written_are_refused(
+    runs: dict[str, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run: str,
+    damage: Damage,
 ) -> None:
-    out = _copy(runs, "weighted-tag", tmp_path)
-    expected = WEIGHTED_DAMAGE[damage](out)
+    out = _copy(runs, run, tmp_path)
+    expected = damage(out)
     _refused(out, capsys, str(out / expected[0].split()[0]), *expected)
 
 

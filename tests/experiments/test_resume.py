@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tests.conftest import files as _files
 
 from bumarl.cli import main
 
@@ -400,10 +401,6 @@ def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_
         with checkpoint.exclusive(tmp_path):
             pass
         assert not (tmp_path / ".lock").exists()
-
-
-def _files(out: Path) -> dict[Path, bytes]:
-    return {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "not-a-checkpoint"])

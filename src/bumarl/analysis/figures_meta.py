@@ -25,6 +25,7 @@ no pyplot), as in :mod:`bumarl.analysis.figures`.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -98,21 +99,23 @@ def final_rows(epochs: Table, last_epochs: int) -> np.ndarray:
     """Mask of the rows of ``epochs`` in each method's and agent's last ``last_epochs`` epochs
     (:func:`final_window`)."""
     mask = np.zeros(len(epochs["epoch"]), dtype=bool)
+    for rows, _, _ in _final_windows(epochs, last_epochs):
+        mask |= rows
+    return mask
+
+
+def _final_windows(epochs: Table, last_epochs: int) -> Iterator[tuple[np.ndarray, int, int]]:
+    """:func:`final_window` of every agent's every method."""
     for settings in settings_by_agent(epochs).values():
         for method in methods(epochs, settings):
-            mask |= final_window(epochs, method, last_epochs, settings)[0]
-    return mask
+            yield final_window(epochs, method, last_epochs, settings)
 
 
 def final_label(epochs: Table, last_epochs: int) -> str:
     """How many epochs :func:`final_rows` averages, for a figure's label: ``"last 5 epochs"``;
     in a partial run, whose methods may have reached different epochs, the range of their
     windows' lengths (``"last 3-5 epochs per method"``)."""
-    counts = set()
-    for settings in settings_by_agent(epochs).values():
-        for method in methods(epochs, settings):
-            _, first, last = final_window(epochs, method, last_epochs, settings)
-            counts.add(last - first + 1)
+    counts = {last - first + 1 for _, first, last in _final_windows(epochs, last_epochs)}
     lo, hi = min(counts, default=last_epochs), max(counts, default=last_epochs)
     if lo == hi:
         return f"last {lo} epoch{'s' if lo > 1 else ''}"
@@ -226,7 +229,7 @@ covers the ends of the curves, and neighbouring shades cannot be told apart in i
 def _setting_colour_bar(fig: Figure, ax: Axes, settings: list[str]) -> None:
     """A colour bar beside ``ax`` from the first setting's value to the last (the settings are
     evenly spaced in colour, as :func:`alpha_curves` draws them, and labelled by value)."""
-    key = settings[0].split()[0].split("=", 1)[0]
+    key = next(iter(parse_setting(settings[0])))
     values = [parse_setting(s)[key] for s in settings]
     bar = fig.colorbar(
         ScalarMappable(norm=Normalize(0.0, len(settings) - 1), cmap=_SHADES), ax=ax, pad=0.02

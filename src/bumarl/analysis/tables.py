@@ -265,8 +265,7 @@ class RowCheck:
     ) -> None:
         """The label column's cells are among ``allowed`` (a long list is shortened in the
         message; ``rule``, where given, says in words what is allowed instead)."""
-        cells = self.table[column]
-        bad = ~np.isin(cells if cells.dtype.kind == "U" else cells.astype(str), list(allowed))
+        bad = ~np.isin(self.table[column], list(allowed))
         if rule is None:
             rule = shortened(allowed, quote=True) + (f" ({why})" if why else "")
         self._fail(bad, column, rule)
@@ -291,13 +290,11 @@ class RowCheck:
         """The cells are numbers in ``[low, high]``; an empty cell (NaN) only in the rows of
         the mask ``empty`` (``empty_why``: which those are)."""
         x = self.table[column]
-        blank = np.isnan(x)
         with np.errstate(invalid="ignore"):
             ok = (x >= low) & (x <= high)
-        if empty is not None:
-            ok |= blank & empty
         allowed = f"numbers from {low:g} to {high:g}" + (f" ({why})" if why else "")
         if empty is not None:
+            ok |= np.isnan(x) & empty
             allowed += f", or an empty cell {empty_why}".rstrip()
         self._fail(~ok, column, allowed)
 

@@ -559,11 +559,7 @@ def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) ->
 
 
 # -- the report's checks of the CSVs -------------------------------------------------------------
-_REQUIRED = {
-    "episodes.csv": EPISODE_COLUMNS[:-1],  # runs of earlier versions lack dropped_steps
-    "interests.csv": INTEREST_COLUMNS,
-}
-"""The columns the report needs in each CSV (SPEC §6)."""
+_AGENT_IDS = f"the ball game's {BallGame.n_agents} agents"
 
 
 def _common_ids(cfg: BallExperimentConfig, check: RowCheck) -> None:
@@ -577,8 +573,7 @@ def _check_episodes(cfg: BallExperimentConfig, check: RowCheck) -> None:
     """``episodes.csv``: ids within the config's ranges, step counts within an episode, one
     row per (condition, trial, episode, agent). Returns and scales are not bounded."""
     _common_ids(cfg, check)
-    agents = f"the ball game's {BallGame.n_agents} agents"
-    check.integers("agent", 0, BallGame.n_agents - 1, agents)
+    check.integers("agent", 0, BallGame.n_agents - 1, _AGENT_IDS)
     steps = f"env.max_steps: {cfg.env.max_steps} in config.yaml"
     check.integers("steps", 0, cfg.env.max_steps, steps)
     if "dropped_steps" in check.table:
@@ -590,9 +585,8 @@ def _check_interests(cfg: BallExperimentConfig, check: RowCheck) -> None:
     """``interests.csv``: ids within the config's ranges, each zeta a correlation, one row per
     (condition, trial, episode, observer, target)."""
     _common_ids(cfg, check)
-    agents = f"the ball game's {BallGame.n_agents} agents"
-    check.integers("observer", 0, BallGame.n_agents - 1, agents)
-    check.integers("target", 0, BallGame.n_agents - 1, agents)
+    check.integers("observer", 0, BallGame.n_agents - 1, _AGENT_IDS)
+    check.integers("target", 0, BallGame.n_agents - 1, _AGENT_IDS)
     check.numbers("zeta", -1.0, 1.0, "a correlation")
     check.unique(("condition", "trial", "episode", "observer", "target"))
 
@@ -664,14 +658,16 @@ class BallExperiment:
         against the run's ``config.yaml`` (:func:`_check_episodes`, :func:`_check_interests`):
         a row this run cannot have written raises ValueError naming its file, line, column and
         what is allowed. A partial run's rows (fewer episodes) pass."""
-        episodes, ep_lines = read_csv_lines(
-            out / "episodes.csv", TEXT_COLUMNS, _REQUIRED["episodes.csv"], EPISODE_COLUMNS
-        )
-        _check_episodes(cfg, RowCheck(out / "episodes.csv", episodes, ep_lines))
-        interests, int_lines = read_csv_lines(
-            out / "interests.csv", TEXT_COLUMNS, _REQUIRED["interests.csv"], INTEREST_COLUMNS
-        )
-        _check_interests(cfg, RowCheck(out / "interests.csv", interests, int_lines))
+        tables = []
+        for name, columns, required, check in (
+            # runs of earlier versions lack dropped_steps
+            ("episodes.csv", EPISODE_COLUMNS, EPISODE_COLUMNS[:-1], _check_episodes),
+            ("interests.csv", INTEREST_COLUMNS, INTEREST_COLUMNS, _check_interests),
+        ):
+            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns)
+            check(cfg, RowCheck(out / name, table, lines))
+            tables.append(table)
+        episodes, interests = tables
         return episodes, interests
 
     def claims(self, cfg: BallExperimentConfig, tables: tuple[Table, ...]) -> list[Claim]:

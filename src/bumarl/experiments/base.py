@@ -262,13 +262,16 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
 
 
 def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
-    """Claims, figures and report from the CSVs in ``out``; returns the report's path."""
-    tables = exp.read_tables(out, cfg)
-    claims = exp.claims(cfg, tables)
-    write_summary(out, exp.name, preset, claims, wall_s)
-    figures = exp.figures(cfg, tables, out)
-    summary = json.loads((out / "summary.json").read_text())
-    return write_report(out, f"bumarl {exp.name} ({preset})", summary, [str(f) for f in figures])
+    """Claims, figures and report from the CSVs in ``out``, all or nothing
+    (:func:`_all_or_nothing`: a failure or a Ctrl-C meanwhile leaves the old ones, or none, so
+    that no summary.json reads as a finished run's beside the marks of an unfinished one);
+    returns the report's path."""
+    with _all_or_nothing(out, REPORT_FILES):
+        tables = exp.read_tables(out, cfg)
+        claims = exp.claims(cfg, tables)
+        summary = write_summary(out, exp.name, preset, claims, wall_s)
+        figures = [str(f) for f in exp.figures(cfg, tables, out)]
+        return write_report(out, f"bumarl {exp.name} ({preset})", summary, figures)
 
 
 def run(
@@ -358,10 +361,7 @@ def _execute(
         wall_s = checkpoint.elapsed()
         checkpoint.stop_clock()
         checkpoint.write_elapsed(out, wall_s)
-    # All or nothing, as `bumarl report`: a Ctrl-C while the report is written must not leave a
-    # summary.json that reads as a finished run's beside the marks of an unfinished one.
-    with _all_or_nothing(out, REPORT_FILES):
-        report_path = finish(out, exp, preset, cfg, wall_s)
+    report_path = finish(out, exp, preset, cfg, wall_s)
     elapsed_file.unlink()
     (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
     (out / INCOMPLETE).unlink(missing_ok=True)
@@ -399,8 +399,7 @@ def report(out: Path) -> Path:
         if path.is_file() and _data_rows(path) == 0:
             raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
     try:
-        with _all_or_nothing(out, REPORT_FILES):
-            return finish(out, exp, preset, cfg, wall_s)
+        return finish(out, exp, preset, cfg, wall_s)
     except FileNotFoundError as e:
         raise RunError(f"{out}: cannot rebuild the report: {e.filename} is missing") from None
     except (KeyError, ValueError) as e:

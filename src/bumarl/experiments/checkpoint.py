@@ -375,7 +375,7 @@ class LockedError(ValueError):
     """Another process runs in the folder."""
 
 
-def _alive(pid: int, started: int | None = None) -> bool:
+def _alive(pid: int, started: int | None) -> bool:
     """Whether the lock's holder runs: process ``pid`` exists and, where both start times are
     known, is the process that started at ``started`` (not a later one given the same id)."""
     try:

@@ -608,15 +608,30 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
-        if "SPMO+MO" not in present:
-            reason = _missing_reason(cfg, "SPMO+MO", of)
-            claims += [
-                _below_not_evaluated(horizon, agent, other, reason) for other in ("IDMO+MO", "Mean")
-            ]
-        else:
-            claims += _spmo_below_claims(cfg, scores, present, horizon, setting, agent)
-        for method in MO_METHODS[::-1]:  # SPMO+MO's claim first, as before IDMO+MO's was added
-            name = f"H{horizon}_{_ALPHA_CLAIM_PREFIX[method]}alpha_above_half{suffix}"
+        for other in ("IDMO+MO", "Mean"):
+            missing = next((m for m in ("SPMO+MO", other) if m not in present), None)
+            if missing is not None:
+                reason = _missing_reason(cfg, missing, of)
+                claims.append(_below_not_evaluated(horizon, agent, other, reason))
+                continue
+            spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
+            rival = figs.per_trial(scores, "test_meta", other, setting)
+            _, p = welch_ttest(spmo, rival, alternative="less")
+            fig = f" ({_figure(cfg, other)})" if horizon == 10 else ""
+            claims.append(
+                Claim(
+                    f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
+                    f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
+                    f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}){fig}",
+                    "one-sided Welch t-test p over trials",
+                    p,
+                    SIGNIFICANCE,
+                    p < SIGNIFICANCE,
+                )
+            )
+        # SPMO+MO's claim first, and under its id from before IDMO+MO's was added
+        for method, prefix in (("SPMO+MO", ""), ("IDMO+MO", "idmo_")):
+            name = f"H{horizon}_{prefix}alpha_above_half{suffix}"
             if method not in present:
                 claims.append(
                     Claim.not_evaluated(
@@ -646,58 +661,12 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
     return claims
 
 
-_ALPHA_CLAIM_PREFIX = {"SPMO+MO": "", "IDMO+MO": "idmo_"}
-"""The final-alpha claim's id: ``H10_alpha_above_half`` for SPMO+MO (its id before IDMO+MO's
-claim was added), ``H10_idmo_alpha_above_half`` for IDMO+MO."""
-
-
-def _spmo_below_claims(
-    cfg: MetaLongtermConfig,
-    scores: Table,
-    present: list[str],
-    horizon: int,
-    setting: str,
-    agent: str,
-) -> list[Claim]:
-    """SPMO+MO's test meta-objective below IDMO+MO's and below Mean's at ``horizon``."""
-    at, of = (f", agent {agent}", f" for agent {agent}") if agent else ("", "")
-    suffix = f"[{agent}]" if agent else ""
-    claims: list[Claim] = []
-    spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
-    for other in ("IDMO+MO", "Mean"):
-        if other not in present:
-            claims.append(
-                _below_not_evaluated(horizon, agent, other, _missing_reason(cfg, other, of))
-            )
-            continue
-        rival = figs.per_trial(scores, "test_meta", other, setting)
-        _, p = welch_ttest(spmo, rival, alternative="less")
-        fig = f" ({_figure(cfg, other)})" if horizon == 10 else ""
-        claims.append(
-            Claim(
-                f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
-                f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
-                f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}){fig}",
-                "one-sided Welch t-test p over trials",
-                p,
-                SIGNIFICANCE,
-                p < SIGNIFICANCE,
-            )
-        )
-    return claims
-
-
 # -- the report's checks of the CSVs -------------------------------------------------------------
 _REQUIRED: dict[str, tuple[str, ...]] = {
     "epochs.csv": tuple(EPOCH_COLUMNS[:-1]),  # delta_meta is not in the contract (SPEC §6)
     "scores.csv": tuple(SCORE_COLUMNS[:7]),
 }
 """The contract's columns of each CSV (SPEC §6), which the report needs."""
-_NEEDED: dict[tuple[str, str], tuple[str, ...]] = {
-    ("meta-weighted", "scores.csv"): tuple(SCORE_COLUMNS[7:]),
-}
-"""Further columns an experiment's claims read: meta-weighted's state the final models' losses
-over the training split and the raw test NLL."""
 
 
 def agent_labels(settings: Sequence[str], agent: str, agents: Sequence[str]) -> list[str]:
@@ -749,6 +718,10 @@ class _MetaExperiment(ABC):
     description: ClassVar[str]
     config_class: ClassVar[type[MetaExperimentConfig]]
     presets: ClassVar[dict[str, dict[str, Any]]]
+    settings_field: ClassVar[str]
+    """The config's list of settings, for messages."""
+    needed: ClassVar[dict[str, tuple[str, ...]]] = {}
+    """Columns beyond the contract's (:data:`_REQUIRED`) that the claims read, per CSV."""
     # tag trains one model set per agent (4) at half lunar's minibatch size: ~8x the work per
     # transition, so its quick budget has a quarter of the transitions (the README's
     # Performance table gives the measured times).
@@ -769,11 +742,10 @@ class _MetaExperiment(ABC):
         the run's ``config.yaml`` (:func:`_check_rows`): a row this run cannot have written
         raises ValueError naming its file, line, column and what is allowed. A partial run's
         rows (fewer epochs, later units missing) pass."""
-        field = "w_wm" if isinstance(cfg, MetaWeightedConfig) else "horizons"
-        labels = _setting_labels(self.settings(cfg), cfg.data, field)
+        labels = _setting_labels(self.settings(cfg), cfg.data, self.settings_field)
         tables = []
         for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
-            required = _REQUIRED[name] + _NEEDED.get((self.name, name), ())
+            required = _REQUIRED[name] + self.needed.get(name, ())
             table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns)
             _check_rows(cfg, labels, RowCheck(out / name, table, lines), name == "epochs.csv")
             tables.append(table)
@@ -886,6 +858,9 @@ class MetaWeightedExperiment(_MetaExperiment):
         "(dissertation §3.5.2, Fig. 3.6-3.9)"
     )
     config_class = MetaWeightedConfig
+    settings_field = "w_wm"
+    # The statements give the final models' losses over the training split and the raw NLL.
+    needed: ClassVar[dict[str, tuple[str, ...]]] = {"scores.csv": tuple(SCORE_COLUMNS[7:])}
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1-3.5.2, Tables 3.3/3.4: 21 w_wm x 10 trials x 200 epochs, full data. t-Adam's
         # step compiled: its eager step is a dozen passes over 420 models' parameters per
@@ -933,6 +908,7 @@ class MetaLongtermExperiment(_MetaExperiment):
         "(dissertation §3.5.3, Fig. 3.10-3.25)"
     )
     config_class = MetaLongtermConfig
+    settings_field = "horizons"
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # §3.5.1 and §3.5.3, Tables 3.3/3.4: H = 1, 10 x 10 trials x 200 epochs, full data.
         # Eager: compiling t-Adam's step gained nothing measurable here (lunar, 2 epochs, 1
