@@ -399,6 +399,11 @@ def test_record_checks_out_before_anything_is_flown(tmp_path, capsys, monkeypatc
             tmp_path / "afile" / "rec.npz",
             f"cannot be written: {tmp_path / 'afile'} is not a folder",
         ),
+        *(  # a folder that passes the access check but takes no entry: refused before flying
+            [(Path("/proc/nosuch/rec.npz"), "cannot be written: /proc/nosuch cannot be created")]
+            if Path("/proc/self").is_dir()
+            else []
+        ),
     ):
         assert main(["record", "lunar", "--out", str(out), "--episodes", "1"]) == 2
         assert message in capsys.readouterr().err

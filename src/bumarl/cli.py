@@ -219,7 +219,7 @@ def _cmd_record(args: argparse.Namespace) -> None:
         raise RunError(
             f"--out {args.out} exists; choose another file or pass --force to overwrite it"
         )
-    problem = write_problem(args.out.parent)
+    problem = write_problem(args.out.parent, create=True)
     if problem is not None:
         raise RunError(f"--out {args.out} cannot be written: {problem}")
     # The cheap test first (pygame not imported); record_lunar checks the driver SDL chose.

@@ -62,11 +62,14 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
         raise
 
 
-def write_problem(folder: str | os.PathLike[str]) -> str | None:
+def write_problem(folder: str | os.PathLike[str], create: bool = False) -> str | None:
     """Why files could not be written into ``folder`` (None: they can, as far as a check
     beforehand can tell): the nearest part of it that exists, where :func:`atomic_open` would
     create the rest, must be a folder that this process may write into. For a check before a
-    long task, whose result would otherwise be lost when it is written."""
+    long task, whose result would otherwise be lost when it is written.
+
+    ``create``: also make ``folder`` now, since some folders pass the access check but take no
+    new entry (``/proc``, even for root), which only the attempt shows."""
     nearest = Path(folder)
     while not nearest.exists() and nearest != nearest.parent:
         nearest = nearest.parent
@@ -74,6 +77,11 @@ def write_problem(folder: str | os.PathLike[str]) -> str | None:
         return f"{nearest} is not a folder"
     if not os.access(nearest, os.W_OK | os.X_OK):
         return f"{nearest} is not writable"
+    if create:
+        try:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            return f"{folder} cannot be created ({e.strerror or e})"
     return None
 
 

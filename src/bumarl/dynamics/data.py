@@ -587,15 +587,9 @@ def _cache_source(cache: Path | None) -> str:
 
 
 def _check_writable(path: Path, cache: Path | None) -> None:
-    """Raise :class:`CacheError` if ``path`` cannot be written (:func:`write_problem`; and its
-    folder is made now, since some folders pass that check but refuse new entries, e.g.
-    ``/proc`` even to root)."""
-    problem = write_problem(path.parent)
-    if problem is None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            problem = f"{path.parent} cannot be created ({e.strerror or e})"
+    """Raise :class:`CacheError` if ``path`` cannot be written (:func:`write_problem`, which
+    makes its folder)."""
+    problem = write_problem(path.parent, create=True)
     if problem is not None:
         raise CacheError(
             f"cannot write data file {path}: {problem}; choose another cache folder "
