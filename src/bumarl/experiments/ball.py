@@ -62,9 +62,10 @@ EPISODE_COLUMNS = [
 INTEREST_COLUMNS = ["condition", "trial", "episode", "observer", "target", "zeta"]
 CSVS = ("episodes.csv", "interests.csv")
 """The run's CSVs: checkpointed as they grow, read back for the report."""
-TEXT_COLUMNS = {"condition": CONDITIONS}
-"""The label column of both CSVs, with its values; every other column holds numbers (what
-``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
+TEXT_COLUMNS: dict[str, tuple[str, ...] | None] = {"condition": None}
+"""The label column of both CSVs; every other column holds numbers (what ``bumarl report``
+checks of a CSV, naming the line and column of a bad cell). Its values are checked against the
+run's config, with the rest of each row (:meth:`BallExperiment.read_tables`)."""
 LEFT, RIGHT = (0, 1), (2, 3)
 OBS_SCALE = (0.5, 1.0, 0.5, 1.0, 1 / 1.5, 1 / 1.5)
 """Factors that scale an observation ``[own_x, own_y, ball_x, ball_y, ball_vx, ball_vy]`` to

@@ -198,9 +198,10 @@ SCORE_COLUMNS = [
 ]
 CSVS = ("epochs.csv", "scores.csv")
 """The run's CSVs: checkpointed as they grow, read back for the report."""
-TEXT_COLUMNS: dict[str, tuple[str, ...] | None] = {"method": tuple(METHODS), "setting": None}
-"""The label columns of both CSVs (a setting's label is free-form); every other column holds
-numbers (what ``bumarl report`` checks of a CSV, naming the line and column of a bad cell)."""
+TEXT_COLUMNS: dict[str, tuple[str, ...] | None] = {"method": None, "setting": None}
+"""The label columns of both CSVs; every other column holds numbers (what ``bumarl report``
+checks of a CSV, naming the line and column of a bad cell). Their values are checked against
+the run's config, with the rest of each row (:meth:`_MetaExperiment.read_tables`)."""
 W_WM_PAPER = tuple(round(0.05 * k, 2) for k in range(21))
 """w_wm = 0, 0.05, ..., 1 (§3.5.2)."""
 
