@@ -304,3 +304,28 @@ def test_a_partial_run_cut_at_a_row_boundary_still_reports(
     (out / ".incomplete").touch()  # what a killed run leaves
     assert main(["report", str(out)]) == 0
     assert "(partial)" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name", list(PARTIAL))
+def test_an_unfinished_runs_last_row_not_yet_written_whole_is_left_out(
+    runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    """Reported while its run is still writing (or stopped mid-write): the rows so far count,
+    the last one, without its line end yet, does not. A finished run's cut row is refused."""
+    out = _copy(runs, name, tmp_path)
+    for csv, keep in PARTIAL[name].items():
+        lines = _lines(out / csv)
+        (out / csv).write_text("".join(lines[:keep]) + lines[keep][: len(lines[keep]) // 2])
+    (out / ".incomplete").touch()
+    assert main(["report", str(out)]) == 0
+    claims = json.loads((out / "summary.json").read_text())["claims"]
+    whole = _copy(runs, name, tmp_path / "whole")
+    for csv, keep in PARTIAL[name].items():
+        (whole / csv).write_text("".join(_lines(whole / csv)[:keep]))
+    (whole / ".incomplete").touch()
+    assert main(["report", str(whole)]) == 0
+    assert json.loads((whole / "summary.json").read_text())["claims"] == claims
+    (out / ".incomplete").unlink()  # finished: every row must be whole
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 2
+    assert "cells, header has" in capsys.readouterr().err

@@ -156,6 +156,7 @@ def read_csv_lines(
     text: Mapping[str, Sequence[str] | None] | None = None,
     required: Sequence[str] = (),
     optional: Sequence[str] | None = None,
+    growing: bool = False,
 ) -> tuple[Table, np.ndarray]:
     """:func:`read_csv`, and each row's line in the file as a text editor counts them (the
     header's is 1 unless blank lines precede it), for messages about a row (:class:`RowCheck`).
@@ -163,11 +164,13 @@ def read_csv_lines(
     ``required``: columns the header must have, checked before any cell (a renamed column is
     named as missing, not blamed on its cells); ``optional``: further columns the file may
     have, where given (the message about a missing column names the others, which may be the
-    missing one renamed).
+    missing one renamed). ``growing``: a file that its writer may still be appending to, or
+    stopped while it wrote (an unfinished run's): a last line without its line end is a row not
+    yet written whole (:class:`CsvAppender` writes every row with its end) and is left out.
     """
     lines: list[int] = []  # each row's line, for the errors
     with open(path, newline="") as f:
-        reader = csv.reader(f)
+        reader = csv.reader(_ended_lines(f) if growing else f)
         try:
             header = next((row for row in reader if row), None)  # after any blank lines
             if header is None:
@@ -221,6 +224,13 @@ def read_csv_lines(
                 f"{path} line {lines[bad]}, column {name!r}: {column[bad][:40]!r} {what}"
             )
     return table, line_numbers
+
+
+def _ended_lines(f: Iterable[str]) -> Iterator[str]:
+    """The lines of ``f`` that end in a line end (only the last line of a file can lack one)."""
+    for line in f:
+        if line.endswith(("\n", "\r")):
+            yield line
 
 
 def _check_header(

@@ -654,18 +654,21 @@ class BallExperiment:
         ):
             run_trials(cfg, out, bar, start=start, on_checkpoint=save, stop=stop)
 
-    def read_tables(self, out: Path, cfg: BallExperimentConfig) -> tuple[Table, Table]:
+    def read_tables(
+        self, out: Path, cfg: BallExperimentConfig, unfinished: bool = False
+    ) -> tuple[Table, Table]:
         """``episodes.csv`` and ``interests.csv`` of the run in ``out``, every row checked
         against the run's ``config.yaml`` (:func:`_check_episodes`, :func:`_check_interests`):
         a row this run cannot have written raises ValueError naming its file, line, column and
-        what is allowed. A partial run's rows (fewer episodes) pass."""
+        what is allowed. A partial run's rows (fewer episodes) pass; ``unfinished``: see
+        :meth:`bumarl.experiments.base.Experiment.read_tables`."""
         tables = []
         for name, columns, required, check in (
             # runs of earlier versions lack dropped_steps
             ("episodes.csv", EPISODE_COLUMNS, EPISODE_COLUMNS[:-1], _check_episodes),
             ("interests.csv", INTEREST_COLUMNS, INTEREST_COLUMNS, _check_interests),
         ):
-            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns)
+            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
             check(cfg, RowCheck(out / name, table, lines))
             tables.append(table)
         episodes, interests = tables

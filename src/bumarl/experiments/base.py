@@ -86,11 +86,12 @@ class Experiment(Protocol):
         """
         ...
 
-    def read_tables(self, out: Path, cfg: Any) -> tuple[Table, ...]:
+    def read_tables(self, out: Path, cfg: Any, unfinished: bool = False) -> tuple[Table, ...]:
         """The CSVs of the run in ``out``, checked against its config ``cfg`` (a cell that is
         not a number, or a row that this config cannot have written, raises ValueError naming
         the file, line, column and what is allowed); read once for both the claims and the
-        figures."""
+        figures. ``unfinished``: the run may still be appending to them, or was stopped while
+        it did, so that a last row not yet written whole is left out."""
         ...
 
     def claims(self, cfg: Any, tables: tuple[Table, ...]) -> list[Claim]:
@@ -261,13 +262,15 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
     return exp, preset, cfg
 
 
-def finish(out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float) -> Path:
+def finish(
+    out: Path, exp: Experiment, preset: str, cfg: Any, wall_s: float, unfinished: bool = False
+) -> Path:
     """Claims, figures and report from the CSVs in ``out``, all or nothing
     (:func:`_all_or_nothing`: a failure or a Ctrl-C meanwhile leaves the old ones, or none, so
     that no summary.json reads as a finished run's beside the marks of an unfinished one);
-    returns the report's path."""
+    returns the report's path. ``unfinished``: see :meth:`Experiment.read_tables`."""
     with _all_or_nothing(out, REPORT_FILES):
-        tables = exp.read_tables(out, cfg)
+        tables = exp.read_tables(out, cfg, unfinished)
         claims = exp.claims(cfg, tables)
         summary = write_summary(out, exp.name, preset, claims, wall_s)
         figures = [str(f) for f in exp.figures(cfg, tables, out)]
@@ -378,7 +381,8 @@ def report(out: Path) -> Path:
     exp, preset, cfg = read_config(out, strict=False)
     _restore_interrupted_report(out)
     wall_s = float("nan")
-    if _is_incomplete(out):
+    unfinished = _is_incomplete(out)
+    if unfinished:
         preset = f"{preset} (partial)"
         try:
             so_far = checkpoint.read_elapsed(out)  # the run's time so far
@@ -399,7 +403,7 @@ def report(out: Path) -> Path:
         if path.is_file() and _data_rows(path) == 0:
             raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
     try:
-        return finish(out, exp, preset, cfg, wall_s)
+        return finish(out, exp, preset, cfg, wall_s, unfinished)
     except FileNotFoundError as e:
         raise RunError(f"{out}: cannot rebuild the report: {e.filename} is missing") from None
     except (KeyError, ValueError) as e:

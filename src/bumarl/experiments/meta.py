@@ -738,16 +738,17 @@ class _MetaExperiment(ABC):
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
 
-    def read_tables(self, out: Path, cfg: Any) -> tuple[Table, Table]:
+    def read_tables(self, out: Path, cfg: Any, unfinished: bool = False) -> tuple[Table, Table]:
         """``epochs.csv`` and ``scores.csv`` of the run in ``out``, every row checked against
         the run's ``config.yaml`` (:func:`_check_rows`): a row this run cannot have written
         raises ValueError naming its file, line, column and what is allowed. A partial run's
-        rows (fewer epochs, later units missing) pass."""
+        rows (fewer epochs, later units missing) pass; ``unfinished``: see
+        :meth:`bumarl.experiments.base.Experiment.read_tables`."""
         labels = _setting_labels(self.settings(cfg), cfg.data, self.settings_field)
         tables = []
         for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
             required = _REQUIRED[name] + self.needed.get(name, ())
-            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns)
+            table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
             _check_rows(cfg, labels, RowCheck(out / name, table, lines), name == "epochs.csv")
             tables.append(table)
         epochs, scores = tables
