@@ -44,8 +44,13 @@ from scipy import stats
 from tests.conftest import read_csv_rows
 
 from bumarl.cli import main as bumarl_main
-from bumarl.experiments.ball import BallExperiment
-from bumarl.experiments.meta import MetaLongtermExperiment, MetaWeightedExperiment
+from bumarl.experiments.ball import EPISODE_COLUMNS, INTEREST_COLUMNS, BallExperiment
+from bumarl.experiments.meta import (
+    EPOCH_COLUMNS,
+    SCORE_COLUMNS,
+    MetaLongtermExperiment,
+    MetaWeightedExperiment,
+)
 
 RTOL = 1e-9
 
@@ -574,16 +579,12 @@ def compare(folder: Path, check_numbers: bool = True) -> list[str]:
 # Hand-made run folders (a minimal config.yaml: bumarl fills in the preset's other fields),
 # summarised by `bumarl report`, then recomputed here.
 
-HEADER_E = "condition,trial,episode,agent,return,steps,utility_return,policy_scale\n"
-HEADER_I = "condition,trial,episode,observer,target,zeta\n"
-EPOCH_COLS = (
-    "method,setting,trial,epoch,alpha_mean,alpha_sample,train_mean,train_worst,val_meta,"
-    "delta_meta\n"
-)
-SCORE_COLS = (
-    "method,setting,trial,alpha,test_mean,test_worst,test_meta,train_mean,train_worst,"
-    "test_nll_mean,test_nll_max\n"
-)
+# The library's column lists (the reference reads the cells by name). episodes.csv's toy rows
+# leave out dropped_steps, as the runs of earlier versions do.
+HEADER_E = ",".join(EPISODE_COLUMNS[:-1]) + "\n"
+HEADER_I = ",".join(INTEREST_COLUMNS) + "\n"
+EPOCH_COLS = ",".join(EPOCH_COLUMNS) + "\n"
+SCORE_COLS = ",".join(SCORE_COLUMNS) + "\n"
 
 
 def bumarl_report(folder: Path) -> None:

@@ -47,11 +47,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from bumarl.dynamics.data import Transitions, dataset, generate_tag, split_by_episode, windows
+from bumarl.dynamics.data import (
+    Transitions,
+    dataset,
+    dataset_path,
+    generate_tag,
+    split_by_episode,
+    windows,
+)
 
 FIELDS = ("obs", "act", "next_obs", "episode", "step")
 TAG_LAYOUT = {"adversary_0": 16, "adversary_1": 16, "adversary_2": 16, "agent_0": 14}
-STEMS = {"tag": "tag-v2", "lunar": "lunar"}
 N_TAG, N_LUNAR = 600, 3000
 
 # ----------------------------------------------------------------------------- reference: tag
@@ -226,7 +232,7 @@ def cache(tmp_path_factory):
 def _generate(name: str, n: int, seed: int, cache: Path) -> dict[str, dict[str, np.ndarray]]:
     """``bumarl data NAME --n N --seed SEED``: the cache file it writes, read with numpy."""
     made = dataset(name, seed=seed, n_transitions=n)
-    path = cache / "data" / f"{STEMS[name]}-seed{seed}-n{n}.npz"
+    path = dataset_path(name, seed=seed, n_transitions=n, cache=cache)
     assert path.is_file(), sorted(p.name for p in (cache / "data").iterdir())
     out: dict[str, dict[str, np.ndarray]] = {}
     with np.load(path, allow_pickle=False) as z:

@@ -56,6 +56,7 @@ from bumarl.dynamics.data import Split, Transitions, dataset, split_by_episode
 from bumarl.dynamics.meta import longterm_objective, weighted_objective
 from bumarl.dynamics.model import GaussianDynamicsModel
 from bumarl.dynamics.trainer import ModelTrainer, TrainerConfig
+from bumarl.experiments.meta import EPOCH_COLUMNS, SCORE_COLUMNS
 from bumarl.rng import derive_seed
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -84,17 +85,10 @@ delta_meta, a difference of two val_meta values, is measured on val_meta's magni
 RTOL_SCORES = 1e-5
 """scores' losses: float64 here against the run's float32 reductions over 175-1,300 samples."""
 
-EPOCH_KEYS = ("alpha_mean", "alpha_sample", "train_mean", "train_worst", "val_meta", "delta_meta")
-SCORE_KEYS = (
-    "alpha",
-    "test_mean",
-    "test_worst",
-    "test_meta",
-    "train_mean",
-    "train_worst",
-    "test_nll_mean",
-    "test_nll_max",
-)
+# The contract's value columns (after method, setting, trial[, epoch]), as the library names
+# them: what is compared, not how it is computed.
+EPOCH_KEYS = tuple(EPOCH_COLUMNS[4:])
+SCORE_KEYS = tuple(SCORE_COLUMNS[3:])
 SHIFTED = ("test_mean", "test_worst", "train_mean", "train_worst")
 """The utopia-shifted score columns; meta-weighted's test_meta (eq. 3.17) is one too."""
 LOG2PI = math.log(2.0 * math.pi)

@@ -69,6 +69,11 @@ def _set_cell(path: Path, line: int, column: str, value: str) -> None:
     path.write_text("".join(lines))
 
 
+def _first_line(path: Path, label: str) -> int:
+    """The line of the first row whose first cell is ``label``."""
+    return 1 + next(i for i, row in enumerate(_lines(path)) if row.startswith(label + ","))
+
+
 def _append(path: Path, row: str) -> int:
     """Append ``row``; returns its line."""
     with open(path, "a") as f:
@@ -138,7 +143,7 @@ def _one_condition(out: Path) -> tuple[str, ...]:
     config = (out / "config.yaml").read_text()
     assert "conditions:\n- interests\n- no-interests\n" in config
     (out / "config.yaml").write_text(config.replace("- no-interests\n", "", 1))
-    line = 1 + next(i for i, row in enumerate(_lines(out / "episodes.csv")) if "no-int" in row)
+    line = _first_line(out / "episodes.csv", "no-interests")
     return (
         f"episodes.csv line {line}, column 'condition': 'no-interests' is not allowed",
         "allowed: 'interests' (conditions in config.yaml)",
@@ -202,12 +207,6 @@ LONGTERM_DAMAGE: dict[str, Damage] = {
 }
 
 
-def _first_line_of(name: str, method: str) -> Callable[[Path], int]:
-    return lambda out: (
-        1 + next(i for i, row in enumerate(_lines(out / name)) if row.startswith(method + ","))
-    )
-
-
 AGENT_RULE = (
     "allowed: 'w_wm=X agent=A', X in 0, 1 (w_wm in config.yaml), A in adversary_0, "
     "adversary_1, adversary_2, agent_0 (tag's agents)"
@@ -262,10 +261,10 @@ def test_mean_and_worst_may_leave_alpha_empty_but_not_the_meta_methods(
     runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = _copy(runs, "longterm", tmp_path)
-    mean = _first_line_of("scores.csv", "Mean")(out)
+    mean = _first_line(out / "scores.csv", "Mean")
     assert _lines(out / "scores.csv")[mean - 1].split(",")[3] == ""  # as the run writes it
     assert main(["report", str(out)]) == 0
-    spmo = _first_line_of("scores.csv", "SPMO+MO")(out)
+    spmo = _first_line(out / "scores.csv", "SPMO+MO")
     _set_cell(out / "scores.csv", spmo, "alpha", "")
     _refused(out, capsys, f"scores.csv line {spmo}, column 'alpha': an empty cell", WEIGHT)
 

@@ -260,7 +260,7 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     out = tmp_path / "run"
     _copy_run(reference, out)
     assert main(["report", str(out)]) == 0
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    before = _files(out)
 
     def broken(self, cfg, tables, out):
         (out / "figures").mkdir(exist_ok=True)
@@ -270,7 +270,7 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     monkeypatch.setattr(BallExperiment, "figures", broken)
     assert main(["report", str(out)]) == 2
     assert "a figure could not be drawn" in capsys.readouterr().err
-    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert _files(out) == before
     # A CSV without rows: said so, before anything is written.
     (out / "interests.csv").write_bytes((reference / "interests.csv").read_bytes().split(b"\n")[0])
     assert main(["report", str(out)]) == 2

@@ -21,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import integrate, stats
 from statsmodels.stats.meta_analysis import combine_effects
+from tests._reference_student_t import t_logpdf
 
 from bumarl.shaping.functional import (
     correlation,
@@ -43,18 +44,6 @@ def t64(x: object) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------
 # References (slow, loop-based, independent of the implementation)
 # --------------------------------------------------------------------------------------------
-
-
-def t_logpdf_hand(x: float, mu: float, sigma: float, nu: float) -> float:
-    """log Student-t density from the textbook formula, plain Python floats."""
-    z = (x - mu) / sigma
-    return (
-        math.lgamma((nu + 1) / 2)
-        - math.lgamma(nu / 2)
-        - 0.5 * math.log(nu * math.pi)
-        - math.log(sigma)
-        - (nu + 1) / 2 * math.log1p(z * z / nu)
-    )
 
 
 def _t_logpdf_factory(mu: float, sigma: float, nu: float):
@@ -214,7 +203,7 @@ def test_nll_hand_value_lgamma_two_outputs_one_masked() -> None:
     sigma = [[1.3, 0.2, 1.0]]
     nu = 4.7
     mask = torch.tensor([[True, True, False]])
-    expected = -sum(t_logpdf_hand(r[0][j], mu[0][j], sigma[0][j], nu) for j in range(2))
+    expected = -sum(t_logpdf(r[0][j], mu[0][j], sigma[0][j], nu) for j in range(2))
     out = student_t_nll(t64(r), t64(mu), t64(sigma), t64([nu]), mask)
     assert out.item() == pytest.approx(expected, rel=1e-13)
 
@@ -359,7 +348,7 @@ def test_kl_reference_is_itself_accurate(kl_grid: dict[str, np.ndarray]) -> None
     for nu, x in itertools.product((2.1, 3.0, 1e4, 1e6), (-40.0, -1.0, 0.0, 0.3, 7.0)):
         lp = _t_logpdf_factory(0.2, 1.7, nu)
         assert lp(x) == pytest.approx(float(stats.t.logpdf(x, nu, 0.2, 1.7)), rel=1e-12)
-        assert lp(x) == pytest.approx(t_logpdf_hand(x, 0.2, 1.7, nu), rel=1e-9)
+        assert lp(x) == pytest.approx(t_logpdf(x, 0.2, 1.7, nu), rel=1e-9)
     g = kl_grid
     worst = 0.0
     for i, j in itertools.product(range(g["ref"].shape[0]), range(0, g["ref"].shape[1], 3)):

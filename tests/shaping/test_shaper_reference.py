@@ -50,6 +50,7 @@ import numpy as np
 import pytest
 import torch
 from scipy import integrate
+from tests._reference_student_t import t_logpdf
 
 N_IN, B, G, N, N_RES = 4, 3, 2, 3, 20
 SELF_INDEX = [0, 1]
@@ -63,18 +64,6 @@ def softplus(x: float) -> float:
 
 def inv_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
-
-
-def t_logpdf(r, mu, sigma, nu, ops=math):
-    """log t(r | mu, sigma, nu); ``ops=torch`` for tensors (autograd)."""
-    z = (r - mu) / sigma
-    return (
-        ops.lgamma((nu + 1) / 2)
-        - ops.lgamma(nu / 2)
-        - 0.5 * ops.log(nu * math.pi)
-        - ops.log(sigma)
-        - (nu + 1) / 2 * ops.log1p(z * z / nu)
-    )
 
 
 def t_kl(mp, sp, nup, mq, sq, nuq) -> float:

@@ -113,13 +113,20 @@ def paired_ttest(
     an infinite entry and nearly identical samples (:func:`_t_test`). Wraps
     ``scipy.stats.ttest_rel``.
     """
+    x, y = paired_present(a, b)
+    if x.size < 2:
+        return math.nan, math.nan
+    return _t_test(stats.ttest_rel, x, y, alternative=alternative)
+
+
+def paired_present(a: ArrayLike, b: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs of ``a`` and ``b`` without a NaN on either side: the sample that
+    :func:`paired_ttest` tests."""
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
         raise ValueError(f"paired samples must have equal shapes, got {x.shape} and {y.shape}")
     keep = ~(np.isnan(x) | np.isnan(y))
-    if int(keep.sum()) < 2:
-        return math.nan, math.nan
-    return _t_test(stats.ttest_rel, x[keep], y[keep], alternative=alternative)
+    return x[keep], y[keep]
 
 
 def one_sample_ttest(

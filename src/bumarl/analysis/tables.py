@@ -170,7 +170,7 @@ def read_csv_lines(
     """
     lines: list[int] = []  # each row's line, for the errors
     with open(path, newline="") as f:
-        reader = csv.reader(_ended_lines(f) if growing else f)
+        reader = csv.reader(_ended_lines(f) if growing and not _ends_a_line(path) else f)
         try:
             header = next((row for row in reader if row), None)  # after any blank lines
             if header is None:
@@ -224,6 +224,15 @@ def read_csv_lines(
                 f"{path} line {lines[bad]}, column {name!r}: {column[bad][:40]!r} {what}"
             )
     return table, line_numbers
+
+
+def _ends_a_line(path: str | os.PathLike[str]) -> bool:
+    """Whether the file is empty or its last byte ends a line (then every row is whole)."""
+    with open(path, "rb") as f:
+        if f.seek(0, os.SEEK_END) == 0:
+            return True
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) in (b"\n", b"\r")
 
 
 def _ended_lines(f: Iterable[str]) -> Iterator[str]:

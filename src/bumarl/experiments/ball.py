@@ -27,7 +27,7 @@ from tqdm import tqdm
 from bumarl.agents.actor_critic import ActorCritic, ActorCriticConfig
 from bumarl.agents.reservoir import draw_weights
 from bumarl.analysis import figures as figs
-from bumarl.analysis.stats import Claim, paired_ttest
+from bumarl.analysis.stats import Claim, paired_present, paired_ttest
 from bumarl.analysis.tables import CsvAppender, RowCheck, Table, per_trial_mean, read_csv_lines
 from bumarl.checks import all_finite
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
@@ -449,10 +449,10 @@ def _per_trial(
 def _paired_means(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """The means of ``a`` and ``b`` over the trials both have: the sample the paired test
     uses (NaN where there is none)."""
-    both = ~(np.isnan(a) | np.isnan(b))
-    if not both.any():
+    x, y = paired_present(a, b)
+    if x.size == 0:
         return np.nan, np.nan
-    return float(a[both].mean()), float(b[both].mean())
+    return float(x.mean()), float(y.mean())
 
 
 _CLAIMS = {

@@ -282,15 +282,21 @@ class MetaWeightedConfig(MetaExperimentConfig):
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
         check_unique(self, prefix, "methods", "w_wm")
-        # The CSVs label a setting w_wm={w:g}: two values that print alike would be pooled.
+        # Two values that the results label alike (w_wm_label) would be pooled.
         labels: dict[str, float] = {}
         for w in self.w_wm:
-            other = labels.setdefault(f"{w:g}", w)
+            other = labels.setdefault(w_wm_label(w), w)
             if other != w:
                 raise ConfigError(
-                    f"{prefix}w_wm values {other!r} and {w!r} are both labelled w_wm={w:g} "
-                    "in the results; use values that differ within 6 significant digits"
+                    f"{prefix}w_wm values {other!r} and {w!r} are both labelled "
+                    f"{w_wm_label(w)} in the results; use values that differ within 6 "
+                    "significant digits"
                 )
+
+
+def w_wm_label(w: float) -> str:
+    """The CSVs' label of the setting ``w_wm = w``."""
+    return f"w_wm={w:g}"
 
 
 @dataclass(frozen=True)
@@ -609,13 +615,13 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
         at = f", agent {agent}" if agent else ""
         suffix = f"[{agent}]" if agent else ""
+        spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
         for other in ("IDMO+MO", "Mean"):
             missing = next((m for m in ("SPMO+MO", other) if m not in present), None)
             if missing is not None:
                 reason = _missing_reason(cfg, missing, of)
                 claims.append(_below_not_evaluated(horizon, agent, other, reason))
                 continue
-            spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
             rival = figs.per_trial(scores, "test_meta", other, setting)
             _, p = welch_ttest(spmo, rival, alternative="less")
             fig = f" ({_figure(cfg, other)})" if horizon == 10 else ""
@@ -630,6 +636,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     p < SIGNIFICANCE,
                 )
             )
+        alpha_fig = f" ({_figure(cfg, 'alpha_H10')})" if horizon == 10 else ""
         # SPMO+MO's claim first, and under its id from before IDMO+MO's was added
         for method, prefix in (("SPMO+MO", ""), ("IDMO+MO", "idmo_")):
             name = f"H{horizon}_{prefix}alpha_above_half{suffix}"
@@ -646,12 +653,11 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
             final, first, last = figs.final_window(epochs, method, cfg.last_epochs, settings)
             alpha = figs.per_trial(epochs, "alpha_mean", method, setting, final)
             _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
-            fig = f" ({_figure(cfg, 'alpha_H10')})" if horizon == 10 else ""
             claims.append(
                 Claim(
                     name,
                     f"H = {horizon}{at}: {method}'s final E[alpha] ({_epochs_phrase(first, last)}; "
-                    f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value{fig}",
+                    f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value{alpha_fig}",
                     f"one-sided one-sample t-test p over {alpha.size} trials of the final E[alpha] "
                     "against 0.5",
                     p,
@@ -879,7 +885,7 @@ class MetaWeightedExperiment(_MetaExperiment):
     }
 
     def settings(self, cfg: MetaWeightedConfig) -> list[str]:
-        return [f"w_wm={w:g}" for w in cfg.w_wm]
+        return [w_wm_label(w) for w in cfg.w_wm]
 
     def objective(
         self, cfg: MetaWeightedConfig, part: Transitions, device: torch.device
