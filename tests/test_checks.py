@@ -2,7 +2,9 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_float_dtype, check_positive_ints
+from bumarl.envs.ball import BallGame
+from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 BAD = (float("nan"), float("inf"), float("-inf"))
 
@@ -79,3 +81,22 @@ def test_a_tensor_that_requires_grad_is_summed_outside_any_graph() -> None:
     with _SumInputs() as mode:
         assert all_finite(x)
     assert mode.requires_grad == [False]
+
+
+def test_positive_ints_and_float_dtypes_are_named_when_wrong() -> None:
+    check_positive_ints(a=1, b=7)
+    for bad in (0, -2, 1.0, True, "3"):
+        with pytest.raises(ValueError, match=rf"^b must be an int >= 1, got {bad!r}$"):
+            check_positive_ints(a=1, b=bad)
+    for dtype in (torch.float32, torch.float64, torch.bfloat16):
+        check_float_dtype(dtype)
+    for bad in (torch.int64, torch.bool, "float32", None):
+        with pytest.raises(ValueError, match=r"dtype must be a floating-point torch\.dtype"):
+            check_float_dtype(bad)
+
+
+def test_the_batched_components_refuse_a_non_float_dtype_and_a_bool_batch_size() -> None:
+    with pytest.raises(ValueError, match="dtype must be a floating-point"):
+        BallGame(1, dtype=torch.int64)
+    with pytest.raises(ValueError, match="batch_size must be an int >= 1, got True"):
+        RewardShaper(3, [0], 2, True, ShaperConfig(), seed=0)  # type: ignore[arg-type]

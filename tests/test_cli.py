@@ -106,6 +106,20 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             ["run", "meta-longterm", "--set", "lunar.min_log_var=-1000"],
             "lunar.min_log_var=-1000.0 is out of range; allowed: >= -87.0 and <= 88.0",
         ),
+        (
+            ["run", "ball", "--set", "shaper.interests.state_dependent=true"],
+            "shaper.interests.state_dependent is not supported by the ball experiment",
+        ),
+        # The section of the data set not chosen would be ignored.
+        (
+            ["run", "meta-longterm", "--data", "tag", "--set", "lunar.lr=0.5", "lunar.meta.lr=1"],
+            "--set lunar.lr, lunar.meta.lr: the lunar section is not used with data=tag; "
+            "set tag.<key>",
+        ),
+        (
+            ["run", "meta-weighted", "--set", "tag.batch_size=3"],
+            "--set tag.batch_size: the tag section is not used with data=lunar",
+        ),
         (["report", "/nonexistent/run"], "/nonexistent/run does not exist"),
         (
             ["run", "ball", "--set", "trials=99999999999999999999999"],

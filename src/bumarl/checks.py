@@ -57,3 +57,17 @@ def check_finite(**tensors: Tensor) -> None:
     for name, t in tensors.items():
         if not all_finite(t):
             raise ValueError(f"{name} contains NaN or inf")
+
+
+def check_positive_ints(**values: object) -> None:
+    """Raise ValueError naming the first argument that is not an int >= 1 (a bool is not)."""
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+def check_float_dtype(dtype: object) -> None:
+    """Raise ValueError unless ``dtype`` is a floating-point torch dtype: with an integer one,
+    states and parameters would be truncated silently."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")

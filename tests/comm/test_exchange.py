@@ -186,6 +186,11 @@ def test_bad_shapes_are_rejected() -> None:
         ex.publish(torch.zeros(N))
     with pytest.raises(ValueError, match="rng must hold 3 generators"):
         RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 2, STREAM))
+    for bad in (N, -1):
+        with pytest.raises(ValueError, match=rf"self_index .* in \[0, {N}\) .*got {bad}"):
+            RewardExchange(3, [0, bad], N, T, CommConfig(), TrialRNG(0, 3, STREAM))
+    with pytest.raises(RuntimeError, match=r"publish\(\) before the first reset\(\)"):
+        make().publish(torch.zeros(3, N))
 
 
 def test_an_unsent_reward_reaches_every_receiver_masked():

@@ -32,6 +32,11 @@ def test_utopia_shift_subtracts_the_detached_minimum() -> None:
     torch.testing.assert_close(nll.grad, torch.ones(2, 3))
 
 
+def test_utopia_shift_keeps_a_row_of_infinite_nlls_infinite() -> None:
+    nll = torch.tensor([[math.inf, math.inf], [2.0, math.inf]])
+    assert utopia_shift(nll).tolist() == [[math.inf, math.inf], [0.0, math.inf]]
+
+
 def test_mean_worst_idmo() -> None:
     assert mean_loss(L).item() == 2.0
     assert worst_loss(L).item() == 5.0

@@ -181,6 +181,43 @@ def test_twins_end_the_epoch_as_copies_of_the_better_twin(
     assert not torch.equal(w[0], w[n_trials])
 
 
+def test_a_twin_whose_meta_objective_overflowed_stops_the_epoch_before_the_meta_step() -> None:
+    model = _twin_model(4, 2)
+    opt = TAdam(model.parameters(), n_batch_dims=1)
+    policy = BetaMetaPolicy(2, hidden=8).double()
+    before = copy.deepcopy(policy.state_dict())
+    values = torch.tensor([1.0, 1.0, math.inf, 2.0], dtype=torch.float64)
+    meta = TwinMetaOptimizer(
+        model, opt, policy, lambda m, r: values, MetaConfig(), generators=_gens(2)
+    )
+    with pytest.raises(ValueError, match="meta-objective of a twin model is not finite"):
+        meta.epoch(lambda a: torch.zeros(4, 1))
+    for name, value in policy.state_dict().items():
+        assert torch.equal(value, before[name]), name
+
+
+def test_a_meta_policy_that_diverges_in_its_step_is_named() -> None:
+    model = _twin_model(4, 2)
+    opt = TAdam(model.parameters(), n_batch_dims=1)
+    policy = BetaMetaPolicy(2, hidden=8).double()
+    values = torch.tensor([1.0, 1.0, 0.0, 2.0], dtype=torch.float64)
+    meta = TwinMetaOptimizer(
+        model, opt, policy, lambda m, r: values, MetaConfig(), generators=_gens(2)
+    )
+    step = meta.meta_optimizer.step
+
+    def overflowing_step() -> None:
+        # What a step under extreme meta.lr / meta.output_scale leaves behind.
+        step()
+        with torch.no_grad():
+            policy.output_layer.bias[1, 0, 0] = math.inf
+
+    meta.meta_optimizer.step = overflowing_step  # type: ignore[method-assign]
+    # Caught at the step, not as the NaN alpha that the next epoch would sample.
+    with pytest.raises(ValueError, match=r"meta-policy diverged.*meta\.lr or meta\.output_scale"):
+        meta.epoch(lambda a: torch.zeros(4, 1))
+
+
 @pytest.mark.parametrize("normalize_dl", [False, True])
 def test_reinforce_step_raises_log_prob_of_a_better_sample(normalize_dl: bool) -> None:
     n_trials = 2

@@ -172,6 +172,21 @@ def test_rollout_nll_rolls_the_mean_open_loop() -> None:
     torch.testing.assert_close(model.rollout_nll(obs_w, act_w), expected)
 
 
+def test_a_rollout_that_overflows_scores_inf_for_its_model_alone() -> None:
+    model = _model(2, hidden=(16,))
+    obs_w, act_w = _windows(2, 5, 10)
+    healthy = model.rollout_nll(obs_w, act_w)[0]
+    with torch.no_grad():
+        for p in model.parameters():
+            p[1].mul_(1e30)  # model 1 diverged: its mean state overflows within the rollout
+    out = model.rollout_nll(obs_w, act_w)
+    assert out[1].tolist() == [math.inf] * 5
+    torch.testing.assert_close(out[0], healthy)
+    # Bad windows are still named where they enter.
+    with pytest.raises(ValueError, match="obs_window contains NaN or inf"):
+        model.rollout_nll(obs_w.clone().index_fill_(2, torch.tensor([3]), math.nan), act_w)
+
+
 def test_configurable_activation_changes_the_function() -> None:
     obs, act, _ = _data(5)
     relu = _model(1, hidden=(8,))

@@ -23,7 +23,7 @@ from pettingzoo.test import parallel_api_test
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.comm.exchange import CommConfig
 from bumarl.envs.ball import ball_v0
-from bumarl.envs.wrappers import RewardShapingWrapper
+from bumarl.envs.wrappers import SHAPER_STREAM, RewardShapingWrapper
 from bumarl.rng import derive_seed
 from bumarl.shaping.predictor import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
@@ -49,7 +49,9 @@ def test_utilities_equal_shapers_driven_by_hand_in_alg1_order():
         a: 1 / np.maximum(abs(raw.observation_space(a).low), raw.observation_space(a).high)
         for a in names
     }
-    shapers = [RewardShaper(8, [i], n, 1, CFG, seed=derive_seed(seed, i)) for i in range(n)]
+    shapers = [
+        RewardShaper(8, [i], n, 1, CFG, seed=derive_seed(seed, SHAPER_STREAM, i)) for i in range(n)
+    ]
     rng = np.random.default_rng(0)
     for episode in range(2):
         env.reset(seed=episode)

@@ -25,7 +25,8 @@ The reference was written from SPEC §1, Alg. 1 and the conventions documented i
   clipped to its space's bounds (``Box``; the environment gets it as given); each entry times
   ``1 / max(|low|, |high|)`` where both bounds are finite and not both 0, else 1 (one-hot
   entries 1); ``input_scale`` replaces the scale;
-* the i-th of ``possible_agents`` has shaper seed ``derive_seed(seed, i)`` and reward entry i;
+* the i-th of ``possible_agents`` has shaper seed ``derive_seed(seed, SHAPER_STREAM, i)`` and
+  reward entry i;
   the exchange draws from ``TrialRNG(seed, 1, COMM_STREAM)`` for ``max_cycles`` steps;
 * each step, every acting agent's utility comes from its shaper at ``x_t`` with the rewards
   ``r~_{t-1}`` received (zeros, all masked, at t = 0); the acting agents' rewards ``r_t`` are
@@ -39,8 +40,8 @@ the shaper is called in its one-call form ``shape(x_t, r~_{t-1}, mask)`` at ever
 
 The comparison was shown to catch these deliberate mistakes in the reference: a wrong stream
 for the exchange, an unsent last reward from a leaving agent, missing input scaling, shifted
-shaper seeds (``derive_seed(seed, i + 1)``), a swapped draw order in the exchange (the uniform
-draws before the normal ones) and a Box action encoded unclipped.
+shaper seeds (``derive_seed(seed, SHAPER_STREAM, i + 1)``), a swapped draw order in the
+exchange (the uniform draws before the normal ones) and a Box action encoded unclipped.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from tests._reference_exchange import RefExchange
 from bumarl.agents.reservoir import ReservoirConfig
 from bumarl.comm.exchange import COMM_STREAM, CommConfig
 from bumarl.envs import RewardShapingWrapper, ball_v0
+from bumarl.envs.wrappers import SHAPER_STREAM
 from bumarl.rng import TrialRNG, derive_seed
 from bumarl.shaping import PredictorConfig
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
@@ -124,7 +126,7 @@ class RefShapingLoop:
                 n_targets=N,
                 batch_size=1,
                 config=config,
-                seed=derive_seed(seed, i),
+                seed=derive_seed(seed, SHAPER_STREAM, i),
                 dtype=dtype,
             )
         self.ex = RefExchange(

@@ -166,6 +166,37 @@ def test_claims_pair_the_conditions_by_trial_id(missing):
     assert {c.id: c.value for c in got}["C3"] != full["C3"]  # the trial was left out
 
 
+def _rows(table, keep):
+    return {c: v[keep] for c, v in table.items()}
+
+
+def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
+    """A run stopped mid-block wrote its last episode for some trials only, and interests.csv
+    lags episodes.csv: the claims are those of the episodes both hold for every trial."""
+    cfg = _cfg()
+    episodes, interests = _fake_tables(left_wins=True)
+    # Episode 9 written for 11 of the 16 (condition, trial) pairs; interests.csv has episode 8
+    # for the first condition's trials only.
+    ep9 = np.flatnonzero(episodes["episode"] == 9)
+    cut_ep = _rows(episodes, episodes["episode"] < 9)
+    partial_ep = {c: np.concatenate([cut_ep[c], episodes[c][ep9[: 11 * 4]]]) for c in episodes}
+    partial_int = _rows(
+        interests,
+        (interests["episode"] < 8)
+        | ((interests["episode"] == 8) & (interests["condition"] == "interests")),
+    )
+    got = ball_claims(cfg, partial_ep, partial_int)
+    want = ball_claims(
+        cfg, _rows(episodes, episodes["episode"] < 8), _rows(interests, interests["episode"] < 8)
+    )
+    assert [(c.id, c.value, c.statement) for c in got] == [
+        (c.id, c.value, c.statement) for c in want
+    ]
+    assert all(c.value is not None and np.isfinite(c.value) for c in got)
+    none = ball_claims(cfg, partial_ep, _rows(interests, interests["episode"] < 0))
+    assert all(c.value is None and "not written a whole episode" in c.statement for c in none)
+
+
 def test_claims_with_one_condition_only():
     episodes, interests = _fake_tables(left_wins=True)
     keep = episodes["condition"] == "interests"

@@ -167,6 +167,12 @@ BALL_DAMAGE: dict[str, Damage] = {
     "steps-21": _cell(
         "episodes.csv", 5, "steps", "21", "'21'", "integers 0 to 20 (env.max_steps: 20 in"
     ),
+    "scale-negative": _cell(
+        "episodes.csv", 7, "policy_scale", "-3", "'-3'", "numbers from 0 to inf (a policy's"
+    ),
+    "scale-empty": _cell(
+        "episodes.csv", 7, "policy_scale", "", "an empty cell", ", or an empty cell where steps"
+    ),
     "episode-repeated": _repeated("episodes.csv", 2, "condition, trial, episode, agent"),
     "interest-repeated": _repeated(
         "interests.csv", 20, "condition, trial, episode, observer, target"

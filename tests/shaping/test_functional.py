@@ -287,6 +287,20 @@ def test_nll_grad_hand_values() -> None:
     assert out.d_nu.item() == pytest.approx(expected, rel=1e-12)
 
 
+def test_nll_and_grad_stay_finite_for_a_finite_reward_whose_z_squared_overflows() -> None:
+    """float32, z = 1e20: z^2 overflows. The float64 values of the same inputs are the
+    reference (there z^2 = 1e40 is finite)."""
+    r, mu, sigma, nu = [[1e20, 0.5]], [[0.0, 0.0]], [[1.0, 1.0]], [5.0]
+    f32 = [torch.tensor(x, dtype=torch.float32) for x in (r, mu, sigma, nu)]
+    out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
+    for name in ("nll", "d_mu", "d_sigma", "d_nu"):
+        torch.testing.assert_close(
+            getattr(out, name).double(), getattr(ref, name), rtol=1e-6, atol=1e-12, msg=name
+        )  # d_mu of the huge entry: float32's 0 against float64's -6e-20
+    torch.testing.assert_close(student_t_nll(*f32).double(), ref.nll, rtol=1e-6, atol=0)
+    assert out.d_sigma[0, 0].item() == pytest.approx(-5.0)  # (1 - w z^2) / sigma -> -nu / sigma
+
+
 # --------------------------------------------------------------------------------------------
 # ii) Student-t KL and exploration bonus
 # --------------------------------------------------------------------------------------------
@@ -1016,6 +1030,22 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ),
         ("tau2 y nan", lambda: random_effects_tau2(sig, put(mu, math.nan)), r"\by must be finite"),
         ("tau2 v inf", lambda: random_effects_tau2(put(sig, math.inf), mu), r"\bv must be finite"),
+        (
+            "kl integer mu",
+            lambda: kl(mu.long(), sig, nu, mu, sig, nu),
+            r"\bmu_p must be a floating-point tensor, got torch.int64",
+        ),
+        ("nll integer nu", lambda: nll(r, mu, sig, nu.int()), r"\bnu must be a floating-point"),
+        (
+            "util no agents",
+            lambda: util(mu[:, :0], sig[:, :0], nu, z[:, :0]),
+            r"\bmu must hold at least one agent's prediction \(N >= 1\)",
+        ),
+        (
+            "corr_update n=inf",
+            lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), mu, math.inf),
+            r"\bn\b.*must be finite and >= 1",
+        ),
     ]
     return cases
 

@@ -75,7 +75,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
-from bumarl.checks import all_finite, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.rng import TrialRNG
@@ -265,15 +265,14 @@ class ActorCritic:
         compile: bool = False,
     ) -> None:
         validate(config)
-        for name, value in (
-            ("obs_dim", obs_dim),
-            ("act_dim", act_dim),
-            ("n_groups", n_groups),
-            ("batch_size", batch_size),
-            ("max_steps", max_steps),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_positive_ints(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            n_groups=n_groups,
+            batch_size=batch_size,
+            max_steps=max_steps,
+        )
+        check_float_dtype(dtype)
         if not (math.isfinite(action_scale) and action_scale > 0):
             raise ValueError(f"action_scale must be positive and finite, got {action_scale!r}")
         if len(rng) != batch_size:

@@ -70,6 +70,12 @@ class RewardExchange:
         validate(config)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
+        bad = [i for i in self_index if isinstance(i, bool) or not 0 <= i < n_agents]
+        if bad:
+            raise ValueError(
+                f"self_index holds each receiver's own reward index, in [0, {n_agents}) for "
+                f"n_agents={n_agents}; got {bad[0]!r}"
+            )
         self.config, self.rng = config, rng
         self.shape = (batch_size, len(self_index), n_agents)
         self.max_steps = max_steps
@@ -79,7 +85,7 @@ class RewardExchange:
         self._last: Tensor | None = None
         self._sent: Tensor | None = None
         self._t = 0
-        self._noise = torch.zeros(0)
+        self._noise = torch.zeros(0)  # drawn per episode by reset()
         self._drop = torch.zeros(0, dtype=torch.bool)
 
     def reset(self) -> None:
@@ -102,6 +108,10 @@ class RewardExchange:
         rewards of unsent entries are ignored (pass any finite value).
         """
         b, _, n = self.shape
+        if self._noise.dim() == 1:
+            raise RuntimeError(
+                "publish() before the first reset(): call reset() at each episode start"
+            )
         if tuple(rewards.shape) != (b, n):
             raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
         if sent is not None:

@@ -98,10 +98,12 @@ def utopia_shift(nll: Tensor) -> Tensor:
     """``l_i = NLL_i - u`` with the utopia point ``u = min_i NLL_i`` over the last dim (eq. 3.6).
 
     ``u`` is detached: it is a reference point of the scalarisation, not an objective, so no
-    gradient flows through the minimising sample's second appearance. ``l >= 0``.
+    gradient flows through the minimising sample's second appearance. ``l >= 0``. A row whose
+    every NLL is ``+inf`` (a diverged model) stays ``+inf``, not ``inf - inf = NaN``.
     """
     _check_losses(nll)
-    return _utopia_shift_kernel(nll)
+    # The input holds no NaN (checked), so a NaN here is inf - inf, the all-inf row.
+    return _utopia_shift_kernel(nll).nan_to_num(nan=math.inf, posinf=math.inf)
 
 
 def _utopia_shift_kernel(nll: Tensor) -> Tensor:

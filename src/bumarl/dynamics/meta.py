@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from bumarl.checks import all_finite
 from bumarl.config import param, validate
 from bumarl.dynamics.losses import (
     longterm_meta_objective,
@@ -324,6 +325,14 @@ class TwinMetaOptimizer:
         with torch.no_grad():
             meta = self.meta_objective(self.model, self.rows).view(self.n_slots, n_trials)
         meta = meta.to(alpha.dtype)
+        if not all_finite(meta):
+            # inf * ln pi would turn every concentration to NaN in the step below.
+            raise ValueError(
+                "the meta-objective of a twin model is not finite: a dynamics model diverged "
+                "(its NLL overflowed, e.g. in the open-loop rollout of eq. 3.18), and the "
+                "meta-gradient of eq. 3.12 is undefined; lower the learning rate (lr) or make "
+                "extreme settings (SPMO's beta, k_dof) moderate"
+            )
         delta = meta[1:] - meta[:1]  # eq. 3.13, [K, E]
         self._policy_step(alpha, self._scaled(delta))
 
@@ -390,6 +399,14 @@ class TwinMetaOptimizer:
         self.meta_optimizer.zero_grad(set_to_none=True)
         j.backward()
         self.meta_optimizer.step()
+        with torch.no_grad():
+            concentrations = torch.stack(self.policy.concentrations())
+        if not all_finite(concentrations):
+            # Caught here, at its cause, not as a NaN alpha at the next epoch's sample.
+            raise ValueError(
+                "the meta-policy diverged: its Beta concentrations are no longer finite after "
+                "the meta step (eq. 3.12); lower meta.lr or meta.output_scale"
+            )
 
     @torch.no_grad()
     def copy_slot_(self, winner_slot: Tensor) -> None:

@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.checks import check_finite
+from bumarl.checks import check_finite, check_positive_ints
 from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
 
 # Standard deviations below this are treated as constant features and left unscaled (the
@@ -66,11 +66,6 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
-
-
-def _positive_int(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
 def _check_shape(name: str, t: Tensor, shape: tuple[int, ...]) -> None:
@@ -112,11 +107,9 @@ class GaussianDynamicsModel(nn.Module):
         learn_log_var_bounds: bool = False,
     ) -> None:
         super().__init__()
-        _positive_int("obs_dim", obs_dim)
-        _positive_int("act_dim", act_dim)
-        _positive_int("n_models", n_models)
+        check_positive_ints(obs_dim=obs_dim, act_dim=act_dim, n_models=n_models)
         for width in hidden:
-            _positive_int("hidden width", width)
+            check_positive_ints(**{"hidden width": width})
         if not min_log_var < max_log_var:
             raise ValueError(
                 f"min_log_var must be < max_log_var, got {min_log_var} and {max_log_var}"
@@ -248,6 +241,11 @@ class GaussianDynamicsModel(nn.Module):
         [E, K, H, act_dim]`` the recorded ``a_0..a_{H-1}`` of K windows; returns ``[E, K]``.
         ``s_bar_0 = s_0``, ``s_bar_{h+1} = E[p_m(. | s_bar_h, a_h)]``, and the result is
         ``-ln p_m(s_H | s_bar_{H-1}, a_{H-1})``; ``H = 1`` gives the one-step :meth:`nll`.
+
+        The windows are checked (shape, dtype, finite); the rolled-out states are the model's
+        own and are not: a window whose rollout overflows (a diverged model's mean state grows
+        to inf) scores ``+inf``, the worst prediction there is, instead of aborting every
+        other model's scores (``inf - inf`` in the state would make it NaN).
         """
         if obs_window.dim() != 4 or act_window.dim() != 4:
             raise ValueError(
@@ -265,10 +263,14 @@ class GaussianDynamicsModel(nn.Module):
                 f"obs_window and act_window disagree on [E, K]: {tuple(obs_window.shape[:2])} "
                 f"vs {tuple(act_window.shape[:2])}"
             )
+        self._check_batch(obs_window[:, :, 0], act_window[:, :, 0])
+        check_finite(obs_window=obs_window, act_window=act_window)
         state = obs_window[:, :, 0]
         for h in range(horizon - 1):
-            state = self.predict_mean(state, act_window[:, :, h])
-        return self.nll(state, act_window[:, :, horizon - 1], obs_window[:, :, horizon])
+            state = state + self._predict_delta(state, act_window[:, :, h], check=False)[0]
+        delta_mean, log_var = self._predict_delta(state, act_window[:, :, horizon - 1], False)
+        nll = gaussian_nll_unchecked(delta_mean, log_var, obs_window[:, :, horizon] - state)
+        return nll.nan_to_num(nan=math.inf, posinf=math.inf)
 
     def log_var_bound_penalty(self) -> Tensor:
         """PETS' ``sum(max_log_var) - sum(min_log_var)`` per model, ``[E]``: the term that keeps

@@ -80,7 +80,7 @@ from gymnasium.spaces import Box
 from pettingzoo import ParallelEnv
 from torch import Tensor
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_float_dtype, check_positive_ints
 from bumarl.config import from_dict, param, to_dict, validate
 from bumarl.fusion import fused
 
@@ -163,8 +163,8 @@ class BallGame:
 
         ``compile`` fuses the physics of a step with ``torch.compile`` (:mod:`bumarl.fusion`).
         """
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        check_positive_ints(batch_size=batch_size)
+        check_float_dtype(dtype)
         validate(config)
         self.batch_size = batch_size
         self.config = config

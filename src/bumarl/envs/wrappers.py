@@ -46,6 +46,11 @@ from bumarl.config import validate
 from bumarl.rng import TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig, ShapingOutput
 
+SHAPER_STREAM = 13
+"""First key of each agent's shaper seed, a stream of its own: ``derive_seed`` ignores
+trailing zero keys, so a bare agent index ``i`` would give agent ``COMM_STREAM`` the seed of
+the exchange's generator (``derive_seed(seed, COMM_STREAM, 0)``)."""
+
 AgentID = Any
 
 
@@ -135,9 +140,9 @@ class RewardShapingWrapper(BaseParallelWrapper):
         config: the shapers' configuration (the same for every agent; each agent's parameters
             are its own).
         comm: noise and drops of the reward exchange.
-        seed: seeds each agent's reservoir (or mlp) draw, ``derive_seed(seed, i)`` for the
-            i-th of ``possible_agents``, and the exchange's noise and drops
-            (``TrialRNG(seed, 1, COMM_STREAM)``).
+        seed: seeds each agent's reservoir (or mlp) draw, ``derive_seed(seed,
+            SHAPER_STREAM, i)`` for the i-th of ``possible_agents``, and the exchange's noise
+            and drops (``TrialRNG(seed, 1, COMM_STREAM)``).
         max_steps: the longest episode; None reads the environment's ``max_cycles`` (MPE's
             and ``ball_v0``'s).
         input_scale: per agent, a factor (scalar or one per input entry) that replaces the
@@ -203,7 +208,13 @@ class RewardShapingWrapper(BaseParallelWrapper):
                 scale = np.broadcast_to(given, (enc.n_inputs,))
             self._scale[agent] = scale
             self.shapers[agent] = RewardShaper(
-                enc.n_inputs, [i], n, 1, self.config, seed=derive_seed(seed, i), dtype=dtype
+                enc.n_inputs,
+                [i],
+                n,
+                1,
+                self.config,
+                seed=derive_seed(seed, SHAPER_STREAM, i),
+                dtype=dtype,
             )
         self.exchange = RewardExchange(
             1, list(range(n)), n, max_steps, self.comm, TrialRNG(seed, 1, COMM_STREAM)

@@ -14,6 +14,7 @@ per-trial seeds (paired: the same ball starts and exploration streams).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,7 +115,8 @@ class BallExperimentConfig:
     checkpoint_every: int = param(25, "episodes between checkpoints (and after the last)", low=1)
 
     def check_relations(self, prefix: str) -> None:
-        """At least one condition, each once; the interests switch belongs to the condition."""
+        """At least one condition, each once; the interests switch belongs to the condition;
+        static interests (the ones logged)."""
         check_not_empty(self, prefix, "conditions")
         if len(set(self.conditions)) != len(self.conditions):
             raise ConfigError(
@@ -125,6 +127,13 @@ class BallExperimentConfig:
             raise ConfigError(
                 f"{prefix}shaper.interests.enabled is set by the condition; choose the "
                 "conditions instead (--set conditions=no-interests)"
+            )
+        if self.shaper.interests.state_dependent:
+            # interests.csv, Fig. 2.8 and C2 record the static matrix: the run would log
+            # interests other than those its utility used.
+            raise ConfigError(
+                f"{prefix}shaper.interests.state_dependent is not supported by the ball "
+                "experiment (§2.5.1 uses static interests, which it logs); allowed: false"
             )
         # The policy's scales are fractions of the env's speed limit, in float32.
         speed = self.env.max_speed
@@ -377,7 +386,8 @@ class BallTrials:
         return {
             "return": ret.numpy(),
             "utility_return": u_ret.numpy(),
-            "policy_scale": (scale_sum / steps.clamp_min(1)[:, None]).numpy(),
+            # An empty cell, not 0, where no step was counted (no scale was seen).
+            "policy_scale": (scale_sum / steps.where(steps > 0, torch.nan)[:, None]).numpy(),
             "steps": steps.numpy(),
             "dropped_steps": dropped.numpy(),
             "zeta": shaper.interests.matrix()[:, diag, diag].numpy(),  # each observer's row
@@ -468,9 +478,37 @@ def _not_evaluated(reason: str, *ids: str) -> list[Claim]:
     return [Claim.not_evaluated(i, _CLAIMS[i][0], reason, _CLAIMS[i][1]) for i in ids]
 
 
+def _episodes_reached(table: Table, keys: tuple[str, ...]) -> int:
+    """How many episodes (``0..n-1``) every combination of ``keys`` in ``table`` holds.
+
+    Rows are written episode by episode, in blocks: a run stopped mid-block has written the
+    last episode for some trials (or agents, pairs) and not for others, and ``interests.csv``
+    follows ``episodes.csv``. A finished run holds every episode for every combination.
+    """
+    if len(table["episode"]) == 0:
+        return 0
+    codes = np.zeros(len(table["episode"]), dtype=np.int64)
+    for key in keys:
+        values, index = np.unique(table[key], return_inverse=True)
+        codes = codes * len(values) + index
+    _, group = np.unique(codes, return_inverse=True)
+    last = np.full(group.max() + 1, -1.0)
+    np.maximum.at(last, group, table["episode"])
+    return int(last.min()) + 1
+
+
 def ball_claims(cfg: BallExperimentConfig, episodes: Table, interests: Table) -> list[Claim]:
-    """Claims C1-C4 of the ball experiment, from the CSVs alone."""
-    n_ep = int(np.nanmax(episodes["episode"])) + 1
+    """Claims C1-C4 of the ball experiment, from the CSVs alone.
+
+    The episodes are those that both CSVs hold for every trial (all of them once the run has
+    finished; a partial run's report leaves out an episode that it had only partly written).
+    """
+    n_ep = min(
+        _episodes_reached(episodes, ("condition", "trial", "agent")),
+        _episodes_reached(interests, ("condition", "trial", "observer", "target")),
+    )
+    if n_ep == 0:
+        return _not_evaluated("the run has not written a whole episode yet", *_CLAIMS)
     n_trials = int(np.nanmax(episodes["trial"])) + 1
     last = np.arange(n_ep - max(1, round(cfg.last_fraction * n_ep)), n_ep)
     final = np.array([n_ep - 1])
@@ -571,12 +609,21 @@ def _common_ids(cfg: BallExperimentConfig, check: RowCheck) -> None:
 
 
 def _check_episodes(cfg: BallExperimentConfig, check: RowCheck) -> None:
-    """``episodes.csv``: ids within the config's ranges, step counts within an episode, one
-    row per (condition, trial, episode, agent). Returns and scales are not bounded."""
+    """``episodes.csv``: ids within the config's ranges, step counts within an episode, a
+    policy scale >= 0 (empty where no step was counted), one row per (condition, trial,
+    episode, agent). Returns are not bounded."""
     _common_ids(cfg, check)
     check.integers("agent", 0, BallGame.n_agents - 1, _AGENT_IDS)
     steps = f"env.max_steps: {cfg.env.max_steps} in config.yaml"
     check.integers("steps", 0, cfg.env.max_steps, steps)
+    check.numbers(
+        "policy_scale",
+        0.0,
+        math.inf,
+        "a policy's scale",
+        empty=check.table["steps"] == 0,
+        empty_why="where steps is 0",
+    )
     if "dropped_steps" in check.table:
         check.integers("dropped_steps", 0, cfg.env.max_steps, steps)
     check.unique(("condition", "trial", "episode", "agent"))

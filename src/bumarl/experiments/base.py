@@ -65,8 +65,10 @@ class Experiment(Protocol):
     """What an experiment module provides to the runner.
 
     Optionally also ``data_presets``: ``{preset: {data set: overrides}}``, merged over a preset
-    when the run chooses that ``data`` (see :func:`resolve_config`), and ``check(cfg)``, which
-    raises a ConfigError for what this machine cannot run (called before a run or resume).
+    when the run chooses that ``data`` (see :func:`resolve_config`); ``unused_sections(cfg)``,
+    ``{section: why}`` for the config sections that ``cfg`` does not use (a ``--set`` into one
+    is refused); and ``check(cfg)``, which raises a ConfigError for what this machine cannot
+    run (called before a run or resume).
     """
 
     @property
@@ -163,7 +165,23 @@ def resolve_config(
     by_data = getattr(exp, "data_presets", {}).get(preset, {})
     if isinstance(user.get("data"), str) and user["data"] in by_data:
         data = merge(data, by_data[user["data"]])
-    return from_dict(exp.config_class, merge(data, user))
+    cfg = from_dict(exp.config_class, merge(data, user))
+    unused = getattr(exp, "unused_sections", None)
+    for section, why in ({} if unused is None else unused(cfg)).items():
+        if section in overridden:
+            # A value the run would silently ignore.
+            keys = ", ".join(f"{section}.{k}" for k in _leaf_keys(overridden[section]))
+            raise RunError(f"--set {keys}: {why}")
+    return cfg
+
+
+def _leaf_keys(node: Mapping[str, Any]) -> list[str]:
+    """The dotted keys of the values in a nested ``--set`` mapping."""
+    return [
+        f"{k}.{leaf}" if isinstance(v, Mapping) else k
+        for k, v in node.items()
+        for leaf in (_leaf_keys(v) if isinstance(v, Mapping) else [k])
+    ]
 
 
 def _check_out(out: Path, force: bool) -> None:

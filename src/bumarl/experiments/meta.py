@@ -142,6 +142,8 @@ METHODS: dict[str, tuple[str, bool]] = {
 }
 """Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
 MO_METHODS = ("IDMO+MO", "SPMO+MO")
+DATA_SETS = ("lunar", "tag")
+"""The data sets of chapter 3; each has a model-learning section of its own in the config."""
 
 FIGURES = {
     "lunar": {
@@ -215,9 +217,7 @@ class MetaExperimentConfig:
     )
     epochs: int = param(200, "training epochs per trial (§3.5.1: 200)", low=1)
     seed: int = param(0, "seed of the models' initialisation, minibatch order and alphas", low=0)
-    data: str = param(
-        "lunar", "data set: lunar (§3.5.1.1) or tag (§3.5.1.2)", choices=("lunar", "tag")
-    )
+    data: str = param("lunar", "data set: lunar (§3.5.1.1) or tag (§3.5.1.2)", choices=DATA_SETS)
     data_seed: int = param(
         0, "seed of the data set and its episode split (one data set for all trials)", low=0
     )
@@ -735,6 +735,16 @@ class _MetaExperiment(ABC):
     data_presets: ClassVar[dict[str, dict[str, dict[str, Any]]]] = {
         "quick": {"tag": {"n_transitions": 2_500}}
     }
+
+    def unused_sections(self, cfg: Any) -> dict[str, str]:
+        """The model-learning section of the data set not chosen (``tag`` on lunar, and back),
+        with why: its values would be ignored (:func:`bumarl.experiments.base.resolve_config`
+        refuses a ``--set`` into it)."""
+        return {
+            other: f"the {other} section is not used with data={cfg.data}; set {cfg.data}.<key>"
+            for other in DATA_SETS
+            if other != cfg.data
+        }
 
     @abstractmethod
     def settings(self, cfg: Any) -> list[str]:

@@ -38,6 +38,10 @@ def _check_shape(name: str, x: Tensor, shape: tuple[int, ...]) -> None:
 
 
 def _check_mu_sigma_nu(mu: Tensor, sigma: Tensor, nu: Tensor, suffix: str = "") -> None:
+    for name, t in (("mu", mu), ("sigma", sigma), ("nu", nu)):
+        # An integer tensor would have its result cast back to integers, silently truncated.
+        if not t.is_floating_point():
+            raise ValueError(f"{name}{suffix} must be a floating-point tensor, got {t.dtype}")
     if mu.dim() != 2:
         raise ValueError(f"mu{suffix} must have shape [B, N], got {list(mu.shape)}")
     _check_shape("sigma" + suffix, sigma, tuple(mu.shape))
@@ -99,6 +103,17 @@ def _check_nll_inputs(
             raise ValueError(f"mask must be a bool tensor (True: received), got {mask.dtype}")
 
 
+def _log1p_z2_over_nu(z: Tensor, z2: Tensor, nu: Tensor) -> Tensor:
+    """``log1p(z^2 / nu)`` for ``z2 = z^2``; where ``z^2`` overflows (``|z|`` beyond ~1.8e19 in
+    float32: a finite but huge reward) ``2 log|z| - log nu``, equal to rounding there, instead
+    of inf. Elsewhere the plain form, so that results do not change by a bit."""
+    huge = torch.isinf(z2)
+    # z itself only where it is huge: the other branch's log|z| at z = 0 would make the
+    # gradient through torch.where 0 * inf = NaN.
+    z_huge = torch.where(huge, z, torch.ones_like(z))
+    return torch.where(huge, 2.0 * torch.log(z_huge.abs()) - torch.log(nu), torch.log1p(z2 / nu))
+
+
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
     """:func:`student_t_nll` without the input checks (for callers that checked once)."""
     if mask is not None:
@@ -106,9 +121,8 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
         r = torch.where(mask.bool(), r, mu.detach())
     z = (r - mu) / sigma
     nu_ = nu.unsqueeze(-1)
-    nll = (
-        -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * torch.log1p(z.square() / nu_)
-    )
+    log1p = _log1p_z2_over_nu(z, z.square(), nu_)
+    nll = -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
     return nll.sum(-1)
@@ -166,13 +180,15 @@ def _nll_grad_kernel(
     z = (r - mu) / sigma
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
-    log1p = torch.log1p(z2 / nu_)
+    log1p = _log1p_z2_over_nu(z, z2, nu_)
     nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
     w = (nu_ + 1) / (nu_ + z2)
+    # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN.
+    w_z2 = torch.where(torch.isinf(z2), nu_ + 1, w * z2)
     inv_sigma = observed / sigma
     d_mu = -w * z * inv_sigma
-    d_sigma = (1 - w * z2) * inv_sigma
-    d_nu = (-_t_log_normaliser_grad(nu_) + 0.5 * log1p - 0.5 * w * z2 / nu_) * observed
+    d_sigma = (1 - w_z2) * inv_sigma
+    d_nu = (-_t_log_normaliser_grad(nu_) + 0.5 * log1p - 0.5 * w_z2 / nu_) * observed
     return StudentTNLLGrad(nll.sum(-1), d_mu, d_sigma, d_nu.sum(-1))
 
 
@@ -383,8 +399,8 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
         _check_shape("n", n_t, (b,))
     elif n_t.dim() != 0:
         raise ValueError(f"n must be an int or have shape [B], got {list(n_t.shape)}")
-    if not bool((n_t >= 1).all()):
-        raise ValueError("n (the window count min(t, t_max)) must be >= 1")
+    if not bool(((n_t >= 1) & torch.isfinite(n_t)).all()):
+        raise ValueError("n (the window count min(t, t_max)) must be finite and >= 1")
     return _correlation_update_kernel(m, C, x, n_t)
 
 
@@ -486,6 +502,8 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
         The utility without bonus ``[B]``; it lies between ``min(y)`` and ``max(y)``.
     """
     _check_mu_sigma_nu(mu, sigma, nu)
+    if mu.shape[1] == 0:
+        raise ValueError("mu must hold at least one agent's prediction (N >= 1), got N = 0")
     _check_shape("zeta", zeta, tuple(mu.shape))
     _check_finite("zeta", zeta)
     if bool((zeta.abs() > 1).any()):

@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
-from bumarl.checks import all_finite, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import param, to_dict, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
@@ -120,6 +120,8 @@ class RewardShaper:
         compile: bool = False,
     ) -> None:
         validate(config)
+        check_positive_ints(n_inputs=n_inputs, n_targets=n_targets, batch_size=batch_size)
+        check_float_dtype(dtype)
         self.config = config
         self.batch_size, self.n_groups, self.n_targets = batch_size, len(self_index), n_targets
         kw = {"dtype": dtype, "device": device}
