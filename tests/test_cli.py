@@ -110,6 +110,10 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             ["run", "ball", "--set", "shaper.interests.state_dependent=true"],
             "shaper.interests.state_dependent is not supported by the ball experiment",
         ),
+        (
+            ["run", "ball", "--set", "learner.min_scale=2", "learner.max_scale=1"],
+            "learner.min_scale=2.0 must be <= learner.max_scale=1.0",
+        ),
         # The section of the data set not chosen would be ignored.
         (
             ["run", "meta-longterm", "--data", "tag", "--set", "lunar.lr=0.5", "lunar.meta.lr=1"],
@@ -121,6 +125,10 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             "--set tag.batch_size: the tag section is not used with data=lunar",
         ),
         (["report", "/nonexistent/run"], "/nonexistent/run does not exist"),
+        (
+            ["run", "ball", "--set", f"shaper.interests.t_max={2**63}"],
+            f"shaper.interests.t_max={2**63} is beyond a 64-bit integer",
+        ),
         (
             ["run", "ball", "--set", "trials=99999999999999999999999"],
             "trials=99999999999999999999999 is out of range; allowed: >= 1 and <= 100000",
@@ -199,6 +207,21 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["run", "resume", "report", "data", "record"])
+def test_a_path_the_system_refuses_to_look_up_exits_2(tmp_path, capsys, command):
+    long = tmp_path / ("x" * 300)  # a name longer than the file system allows
+    argv = {
+        "run": ["run", "ball", "--out", str(long)],
+        "resume": ["run", "--resume", str(long)],
+        "report": ["report", str(long)],
+        "data": ["data", "lunar", "--n", "100", "--cache", str(long / "cache")],
+        "record": ["record", "lunar", "--out", str(long / "f.npz")],
+    }[command]
+    assert main(argv) == 2
+    assert "File name too long" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_non_empty_out_is_refused_without_force(tmp_path, capsys):
@@ -424,6 +447,15 @@ def test_record_checks_out_before_anything_is_flown(tmp_path, capsys, monkeypatc
     assert flown == [] and earlier.read_text() == "an earlier recording"
     assert main(["record", "lunar", "--out", str(earlier), "--episodes", "1", "--force"]) == 0
     assert flown == [earlier]
+
+
+def test_record_without_a_display_leaves_no_folder_behind(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "new" / "sub" / "rec.npz"
+    assert main(["record", "lunar", "--out", str(out)]) == 2
+    assert "needs a display" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_record_refuses_a_display_that_shows_no_window(tmp_path, capsys, monkeypatch):

@@ -220,7 +220,10 @@ def test_reals_beyond_float32_are_refused(value):
 def test_reals_within_float32_and_zero_pass():
     for value in (0.0, 3.4e38, -1.2e-38, 1e-30, 12.5):
         assert from_dict(Unbounded, {"x": value}).x == value
-    assert from_dict(Outer, {"sizes": [10**30]}).sizes == (10**30,)  # integers are not reals
+    # Integers are not reals: no float32 limits, but int64's.
+    assert from_dict(Outer, {"sizes": [2**63 - 1]}).sizes == (2**63 - 1,)
+    with pytest.raises(ConfigError, match=r"sizes=\(9223372036854775808,\) is beyond a 64-bit"):
+        from_dict(Outer, {"sizes": [2**63]})
 
 
 def test_list_items_typed_with_spaces_are_stripped():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 import time
 import warnings
@@ -219,14 +220,15 @@ def _cmd_record(args: argparse.Namespace) -> None:
         raise RunError(
             f"--out {args.out} exists; choose another file or pass --force to overwrite it"
         )
-    problem = write_problem(args.out.parent, create=True)
-    if problem is not None:
-        raise RunError(f"--out {args.out} cannot be written: {problem}")
     # The cheap test first (pygame not imported); record_lunar checks the driver SDL chose.
+    # Before the folder check, which creates the folder: a refusal leaves nothing behind.
     if sys.platform == "linux" and not (
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     ):
         raise RunError("bumarl record needs a display to fly the lander (no DISPLAY is set)")
+    problem = write_problem(args.out.parent, create=True)
+    if problem is not None:
+        raise RunError(f"--out {args.out} cannot be written: {problem}")
     try:
         data = record_lunar(args.out, args.episodes, args.seed)
     except NoDisplayError as e:
@@ -258,8 +260,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _dispatch(args)
 
 
+PATH_OPTIONS = {"out": "--out", "resume": "--resume", "dir": "DIR", "cache": "--cache"}
+"""The arguments that name a path, as the user wrote them."""
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """Raise RunError for a path the system refuses to look up at all (a name longer than the
+    file system allows, a loop of links), before anything is written; a path that does not
+    exist yet passes."""
+    for attr, option in PATH_OPTIONS.items():
+        path = getattr(args, attr, None)
+        if path is None:
+            continue
+        try:
+            Path(path).exists()
+            Path(path).parent.exists()
+        except OSError as e:
+            raise RunError(f"{option} {path}: {e.strerror}") from None
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     try:
+        _check_paths(args)
         if args.command == "list":
             _cmd_list()
         elif args.command == "version":
@@ -279,7 +301,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 2
     except StopRequested as e:
         where = args.resume or args.out
-        print(f"bumarl: {e}; checkpoint saved. Continue with: bumarl run --resume {where}")
+        print(
+            f"bumarl: {e}; checkpoint saved. Continue with: bumarl run --resume "
+            f"{shlex.quote(str(where))}"
+        )
         return 130
     except KeyboardInterrupt:
         # A second Ctrl-C (or SIGTERM) stops at once, between checkpoints.
@@ -340,10 +365,16 @@ def _out_of_memory(e: BaseException) -> BaseException | None:
 
 def _checkpoint_hint(args: argparse.Namespace) -> str:
     out = getattr(args, "resume", None) or getattr(args, "out", None)
-    if out is None or not (Path(out) / "checkpoint.pt").is_file():
+    try:
+        if out is None or not (Path(out) / "checkpoint.pt").is_file():
+            return ""
+    except OSError:  # the error being reported may be the path's own
         return ""
     path = Path(out) / "checkpoint.pt"
-    return f"\nthe last checkpoint is intact: {path} (continue: bumarl run --resume {out})"
+    return (
+        f"\nthe last checkpoint is intact: {path} (continue: bumarl run --resume "
+        f"{shlex.quote(str(out))})"
+    )
 
 
 if __name__ == "__main__":

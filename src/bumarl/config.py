@@ -201,6 +201,13 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         bad_high = high is not None and (v >= high if meta["high_open"] else v > high)
         if bad_low or bad_high:
             raise ConfigError(f"{key}={value!r} is out of range; allowed: {_allowed(meta)}")
+        # Every integer setting ends up in a torch or NumPy int64, where a larger one fails
+        # with a traceback from deep inside the run.
+        if isinstance(v, int) and not -(2**63) <= v < 2**63:
+            raise ConfigError(
+                f"{key}={value!r} is beyond a 64-bit integer, in which the runs count; "
+                f"allowed: {_allowed(meta, unbounded='any integer')}"
+            )
         if isinstance(v, float) and math.isfinite(v) and v != 0.0:
             if not FLOAT32_TINY <= abs(v) <= FLOAT32_MAX:
                 raise ConfigError(

@@ -611,9 +611,12 @@ def _cell(c) -> str:
 def _toy_ball(
     tmp: Path, n_trials=4, n_eps=10, conds=("interests", "no-interests"), seed=0, skip=()
 ):
-    """skip: (condition, trial) pairs left out of both CSVs."""
+    """skip: (condition, trial) pairs left out of both CSVs (the folder is then marked as an
+    unfinished run's: a finished run's report refuses CSVs with rows missing)."""
     rng = np.random.default_rng(seed)
     tmp.mkdir(parents=True, exist_ok=True)
+    if skip:
+        (tmp / ".incomplete").touch()
     (tmp / "config.yaml").write_text(
         f"experiment: ball\npreset: quick\ntrials: {n_trials}\nepisodes: {n_eps}\n"
         f"last_fraction: 0.25\nconditions: [{', '.join(conds)}]\n"
@@ -669,6 +672,10 @@ def _toy_meta(
         methods, settings = ["SPMO+MO", "IDMO+MO", "Mean", "Worst"], ["H=1", "H=10"]
         extra = "horizons: [1, 10]\n"
     data = "tag" if agents != (None,) else "lunar"
+    if data == "tag" and len(agents) < 4:
+        # Some of tag's four agents only: what an unfinished run holds (a finished run's
+        # report refuses CSVs with rows missing).
+        (tmp / ".incomplete").touch()
     (tmp / "config.yaml").write_text(
         f"experiment: {kind}\npreset: quick\ndata: {data}\ntrials: {n_trials}\n"
         f"epochs: {n_epochs}\nlast_epochs: {last_epochs}\nmethods: [{', '.join(methods)}]\n" + extra

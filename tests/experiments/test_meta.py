@@ -510,6 +510,19 @@ def test_weighted_trends_over_three_settings_cannot_hold(tmp_path: Path) -> None
 
 
 @pytest.mark.filterwarnings("error")
+def test_weighted_trends_over_one_setting_are_not_evaluated(tmp_path: Path) -> None:
+    cfg = MetaWeightedConfig(trials=1, epochs=1, w_wm=(0.5,), last_epochs=1)
+    rows_e = [[m, "w_wm=0.5", 0, 0, 0.5, 0.5, 1, 2, 3, 0] for m in MO_METHODS]
+    rows_s = [[m, "w_wm=0.5", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in MO_METHODS]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
+    claims = weighted_claims(cfg, epochs, scores)
+    assert len(claims) == 6
+    for c in claims:
+        assert c.value is None and not c.holds, c.id
+        assert "a trend needs at least 2 w_wm settings with values, and there is 1" in c.statement
+
+
 def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     """A partial run's report: a setting without rows yet is left out of the trends and their
     counts, and each method is taken at the last epochs it has reached, which the claims
@@ -531,12 +544,13 @@ def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     claims = {c.id: c for c in weighted_claims(cfg, epochs_table, scores)}
     alpha = claims["alpha_rises_with_w_wm[IDMO+MO]"]
     assert "from 0.400 at w_wm=0 to 0.500 at w_wm=0.5" in alpha.statement
-    assert alpha.statistic.endswith("over 2 settings")
+    rule = "(holds if rho > 0.8 and its one-sided p < 0.05)"
+    assert alpha.statistic.endswith(f"over 2 settings {rule}")
     assert claims["mean_loss_rises_with_w_wm[IDMO+MO]"].statistic.endswith("over 2 settings")
     assert "its last 2 epochs, 1-2" in alpha.statement
     spmo = claims["alpha_rises_with_w_wm[SPMO+MO]"]
     assert spmo.value == pytest.approx(1.0) and "its last 1 epoch, 0-0" in spmo.statement
-    assert spmo.statistic.endswith("over 3 settings")
+    assert spmo.statistic.endswith(f"over 3 settings {rule}")
 
 
 def test_a_partial_tag_run_takes_each_agent_at_its_own_epochs(tmp_path: Path) -> None:
@@ -631,6 +645,14 @@ def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Pat
     assert all(c.value is None and not c.holds for c in claims)
     assert all("not evaluated: the run has no SPMO+MO" in c.statement for c in claims[:3])
     assert "not evaluated: the run has no IDMO+MO" in claims[3].statement
+    # A partial run in SPMO+MO: its epochs so far, no scores yet; IDMO+MO not begun.
+    partial = MetaLongtermConfig(trials=1, epochs=2, horizons=(10,))
+    rows_p = [*rows_e, ["SPMO+MO", "H=10", 0, 0, 0.5, 0.5, 1, 2, 3, 0]]
+    epochs_p = _write(tmp_path / "epochs_p.csv", EPOCH_COLUMNS, rows_p)
+    claims = {c.id: c.statement for c in longterm_claims(partial, epochs_p, scores)}
+    assert "the run has not finished SPMO+MO yet" in claims["H10_alpha_above_half"]
+    assert "the run has not finished SPMO+MO yet" in claims["H10_spmo_below_mean"]
+    assert "the run has not reached IDMO+MO yet" in claims["H10_idmo_alpha_above_half"]
     weighted = MetaWeightedConfig(trials=1, epochs=2, w_wm=(0.0,), methods=("Mean", "Worst"))
     rows_w = [[m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
     epochs_w = _write(tmp_path / "epochs_w.csv", EPOCH_COLUMNS, rows_w)
@@ -733,3 +755,31 @@ def test_run_method_trains_on_train_selects_on_val_and_scores_on_test(
     assert seen["trained"] == [len(split.train)]
     assert seen["scored"] == [len(split.test), len(split.train)]
     assert len({len(split.train), len(split.val), len(split.test)}) == 3  # the checks can tell
+
+
+@pytest.mark.parametrize(
+    ("diverged", "what"), [("val", "validation meta-objective"), ("test", "test score")]
+)
+def test_a_model_whose_score_overflowed_fails_the_method_before_its_row_is_written(
+    diverged: str, what: str
+) -> None:
+    """The results contract holds no infinities: a +inf score (a diverged rollout) stops the
+    method with a message naming the model, and its row is not written."""
+    overrides = ["epochs=1", "trials=2", "n_transitions=1500"]
+    cfg = resolve_config(get_experiment("meta-longterm"), "quick", overrides=overrides)
+    split = meta.load_agents(cfg)["lander"]
+
+    def make_objective(part, device):
+        objective = longterm_objective(meta._windows(part, 1, device), 1)
+        if part is not getattr(split, diverged):
+            return objective
+        return lambda model, rows: objective(model, rows).index_fill(0, torch.tensor([1]), math.inf)
+
+    rows: list[list] = []
+
+    class Rows:
+        extend = rows.extend
+
+    with pytest.raises(ValueError, match=rf"^Mean, H=1, trial 1: the {what} is not finite"):
+        meta.run_method(cfg, "Mean", split, ["H=1"], make_objective, 0, Rows())  # type: ignore[arg-type]
+    assert len(rows) == (0 if diverged == "val" else 2)

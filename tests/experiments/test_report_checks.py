@@ -10,6 +10,7 @@ runs and partial runs (rows cut at a row boundary) still report.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import warnings
 from collections.abc import Callable, Iterator
@@ -311,6 +312,36 @@ def test_a_partial_run_cut_at_a_row_boundary_still_reports(
     assert "(partial)" in (out / "report.md").read_text()
 
 
+@pytest.mark.parametrize(
+    ("name", "csv", "rows"),
+    [
+        ("ball", "episodes.csv", "conditions x trials x episodes x 4 agents"),
+        ("ball", "interests.csv", "conditions x trials x episodes x 16 (observer, target) pairs"),
+        ("longterm", "epochs.csv", "methods x settings x trials x epochs"),
+        ("weighted-tag", "scores.csv", "methods x settings x trials"),
+    ],
+)
+def test_a_finished_run_with_rows_missing_is_refused(
+    runs: dict[str, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    name: str,
+    csv: str,
+    rows: str,
+) -> None:
+    """Without the mark of an unfinished run, every row must be there: a report of the rest
+    would read as the finished run's."""
+    out = _copy(runs, name, tmp_path)
+    lines = _lines(out / csv)
+    (out / csv).write_text("".join(lines[:-3]))  # three rows cut at a row boundary
+    before = _files(out)
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{csv} holds {len(lines) - 4} rows, but the finished run" in err
+    assert f"wrote {len(lines) - 1} ({rows}): rows are missing" in err
+    assert _files(out) == before
+
+
 @pytest.mark.parametrize("name", list(PARTIAL))
 def test_an_unfinished_runs_last_row_not_yet_written_whole_is_left_out(
     runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
@@ -334,3 +365,45 @@ def test_an_unfinished_runs_last_row_not_yet_written_whole_is_left_out(
     capsys.readouterr()
     assert main(["report", str(out)]) == 2
     assert "cells, header has" in capsys.readouterr().err
+
+
+def test_a_report_waits_for_the_one_being_written_and_the_runs_own_holds_the_folder(
+    runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``bumarl report`` during a run's own report stage moved that report's files aside (the
+    run then failed) or wrote a partial report over it: both hold the folder in turn."""
+    import fcntl
+    import threading
+
+    from bumarl.experiments import base, checkpoint
+
+    out = _copy(runs, "ball", tmp_path)
+    started, done = threading.Event(), threading.Event()
+    restore = base._restore_interrupted_report
+    monkeypatch.setattr(
+        base, "_restore_interrupted_report", lambda out: (started.set(), restore(out))
+    )
+    with checkpoint.one_at_a_time(out):
+        worker = threading.Thread(target=lambda: (base.report(out), done.set()))
+        worker.start()
+        assert not started.wait(0.5)  # blocked while another report is being written
+    worker.join(30)
+    assert done.is_set() and (out / "summary.json").is_file()
+
+    held: list[bool] = []
+
+    def finish(out: Path, *args: object, **kwargs: object) -> Path:
+        fd = os.open(out, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            held.append(False)
+        except BlockingIOError:
+            held.append(True)
+        finally:
+            os.close(fd)
+        return out / "report.md"
+
+    monkeypatch.setattr(base, "finish", finish)
+    fresh = tmp_path / "fresh"
+    assert main(["run", "ball", *BALL, "--out", str(fresh)]) == 0
+    assert held == [True] and not (fresh / ".incomplete").exists()

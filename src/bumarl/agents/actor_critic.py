@@ -114,7 +114,11 @@ class ActorCriticConfig:
     )
 
     def check_relations(self, prefix: str) -> None:
-        """The initial scale must lie within the scale's bounds."""
+        """The scale's bounds are in order, and the initial scale lies within them."""
+        if not self.min_scale <= self.max_scale:
+            raise ConfigError(
+                f"{prefix}min_scale={self.min_scale} must be <= {prefix}max_scale={self.max_scale}"
+            )
         if not self.min_scale <= self.init_scale <= self.max_scale:
             raise ConfigError(
                 f"{prefix}init_scale={self.init_scale} must lie in [{prefix}min_scale, "

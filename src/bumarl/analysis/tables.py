@@ -19,6 +19,7 @@ import csv
 import math
 import numbers
 import os
+import re
 import secrets
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -60,6 +61,26 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+_TEMPORARY = re.compile(r"^\..+\.(\d+)(\.[0-9a-f]{8})?\.tmp$")
+"""The name of :func:`atomic_open`'s temporary file (and of a lock's), with its writer's pid."""
+
+
+def remove_stale_temporaries(folder: str | os.PathLike[str]) -> None:
+    """Remove the temporary files in ``folder`` that a process killed while writing
+    (:func:`atomic_open`; SIGKILL leaves no chance to clean up) left behind. A file whose
+    writer's pid is alive (a writer now, or another process given that pid) is kept."""
+    for path in Path(folder).glob(".*.tmp"):
+        match = _TEMPORARY.match(path.name)
+        if match is None or not path.is_file():
+            continue
+        try:
+            os.kill(int(match.group(1)), 0)
+        except ProcessLookupError:
+            path.unlink(missing_ok=True)
+        except (PermissionError, OverflowError):  # alive (someone else's), or no pid at all
+            pass
 
 
 def write_problem(folder: str | os.PathLike[str], create: bool = False) -> str | None:
@@ -285,6 +306,16 @@ class RowCheck:
             raise ValueError(
                 f"{self.path} line {self.lines[row]}, column {column!r}: {value} is not "
                 f"allowed; allowed: {allowed}"
+            )
+
+    def complete(self, expected: int, why: str) -> None:
+        """A finished run's table holds all its ``expected`` rows (``why``: the product of the
+        config that gives them). With every row's ids checked in range and no row repeated,
+        the count is what tells a table with rows missing."""
+        if len(self.lines) != expected:
+            raise ValueError(
+                f"{self.path} holds {len(self.lines)} rows, but the finished run of its "
+                f"config.yaml wrote {expected} ({why}): rows are missing"
             )
 
     def labels(

@@ -716,7 +716,18 @@ class BallExperiment:
             ("interests.csv", INTEREST_COLUMNS, INTEREST_COLUMNS, _check_interests),
         ):
             table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
-            check(cfg, RowCheck(out / name, table, lines))
+            rows = RowCheck(out / name, table, lines)
+            check(cfg, rows)
+            if not unfinished:
+                per_episode, what = (
+                    (BallGame.n_agents, "agents")
+                    if name == "episodes.csv"
+                    else (BallGame.n_agents**2, "(observer, target) pairs")
+                )
+                rows.complete(
+                    len(cfg.conditions) * cfg.trials * cfg.episodes * per_episode,
+                    f"conditions x trials x episodes x {per_episode} {what}",
+                )
             tables.append(table)
         episodes, interests = tables
         return episodes, interests

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shlex
 import shutil
 import tempfile
 import warnings
@@ -30,7 +31,7 @@ from typing import Any, Protocol
 
 from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
-from bumarl.analysis.tables import Table, atomic_open, write_problem
+from bumarl.analysis.tables import Table, atomic_open, remove_stale_temporaries, write_problem
 from bumarl.config import (
     ConfigError,
     dump_yaml,
@@ -190,8 +191,15 @@ def _check_out(out: Path, force: bool) -> None:
         raise RunError(f"--out {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
         if not force:
+            unfinished = (out / INCOMPLETE).exists()
             raise RunError(
                 f"--out {out} is not empty; choose another folder or pass --force to overwrite"
+                + (
+                    f" (it holds an unfinished run: `bumarl run --resume {shlex.quote(str(out))}`"
+                    " continues it, --force throws it away)"
+                    if unfinished
+                    else ""
+                )
             )
         if not _holds_a_run(out):
             raise RunError(
@@ -225,6 +233,7 @@ def _prepare_out(out: Path, force: bool) -> None:
             (out / name).unlink(missing_ok=True)
         for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
             shutil.rmtree(folder, ignore_errors=True)
+        remove_stale_temporaries(out)
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -347,7 +356,9 @@ def resume(out: Path, *, progress: bool = True) -> Path:
         except checkpoint.CheckpointError as e:
             raise RunError(str(e)) from None
         _check_machine(exp, cfg)
-        _restore_interrupted_report(out)
+        with checkpoint.one_at_a_time(out):  # not a `bumarl report` writing meanwhile
+            _restore_interrupted_report(out)
+        remove_stale_temporaries(out)  # a checkpoint's, say, from a session killed mid-write
         return _execute(exp, preset, cfg, out, progress, resume=True, before=before)
 
 
@@ -382,10 +393,13 @@ def _execute(
         wall_s = checkpoint.elapsed()
         checkpoint.stop_clock()
         checkpoint.write_elapsed(out, wall_s)
-    report_path = finish(out, exp, preset, cfg, wall_s)
-    elapsed_file.unlink()
-    (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
-    (out / INCOMPLETE).unlink(missing_ok=True)
+    # Held until the folder no longer reads as unfinished: a `bumarl report` meanwhile would
+    # move this report's files aside, or write a partial one over it.
+    with checkpoint.one_at_a_time(out):
+        report_path = finish(out, exp, preset, cfg, wall_s)
+        elapsed_file.unlink()
+        (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
+        (out / INCOMPLETE).unlink(missing_ok=True)
     return report_path
 
 
@@ -394,9 +408,17 @@ def report(out: Path) -> Path:
 
     A run that has not finished (killed, stopped, or still running) is reported as it stands,
     as preset ``"<preset> (partial)"``; it can still be resumed. Summary, figures and report
-    are replaced all together or, if they cannot be rebuilt, not at all.
+    are replaced all together or, if they cannot be rebuilt, not at all. A run writing its own
+    report at its end is waited for (its folder is then reported as finished).
     """
     exp, preset, cfg = read_config(out, strict=False)
+    with checkpoint.one_at_a_time(out):
+        return _report(out, exp, preset, cfg)
+
+
+def _report(out: Path, exp: Experiment, preset: str, cfg: Any) -> Path:
+    """:func:`report`, while no other process writes the folder's report."""
+    # Any backup left is a killed report's: a live one would hold the folder.
     _restore_interrupted_report(out)
     wall_s = float("nan")
     unfinished = _is_incomplete(out)
@@ -418,7 +440,7 @@ def report(out: Path) -> Path:
             pass
     for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):
         path = out / name
-        if path.is_file() and _data_rows(path) == 0:
+        if path.is_file() and _data_rows(path, whole_only=unfinished) == 0:
             raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
     try:
         return finish(out, exp, preset, cfg, wall_s, unfinished)
@@ -436,10 +458,12 @@ def _first_line(text: str, limit: int = 300) -> str:
     return line if len(line) <= limit else line[: limit - 4] + " ..."
 
 
-def _data_rows(path: Path) -> int:
-    """Lines after the header of a CSV."""
+def _data_rows(path: Path, whole_only: bool = False) -> int:
+    """Lines after the header of a CSV; ``whole_only``: only those with their line end (an
+    unfinished run's last row may not have it yet, and is left out of its report)."""
     with open(path, "rb") as f:
-        return max(0, sum(1 for line in f if line.strip()) - 1)
+        lines = sum(1 for line in f if line.strip() and (line.endswith(b"\n") or not whole_only))
+    return max(0, lines - 1)
 
 
 _BACKUP_PREFIX = ".report-"

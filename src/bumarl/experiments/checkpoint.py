@@ -277,7 +277,7 @@ def exclusive(out: Path) -> Iterator[None]:
     if not _take(path):
         # Judging a lock stale and removing it is one step for one process at a time (else a
         # second process, having judged the same stale lock, removes the first one's new lock).
-        with _one_at_a_time(out):
+        with one_at_a_time(out):
             pid, started = _holder(path)
             if pid is not None and _alive(pid, started):
                 raise LockedError(
@@ -294,10 +294,12 @@ def exclusive(out: Path) -> Iterator[None]:
 
 
 @contextmanager
-def _one_at_a_time(folder: Path) -> Iterator[None]:
+def one_at_a_time(folder: Path) -> Iterator[None]:
     """An exclusive ``flock`` on ``folder`` itself for the block (nothing is left behind; the
-    kernel releases it if the process dies). Where ``fcntl`` is missing or the file system
-    refuses the flock (some network file systems), the block runs as is, as it did before."""
+    kernel releases it if the process dies): judging a stale lock, and writing a run's report
+    (the run's own at its end, and ``bumarl report``'s), one process at a time. Where
+    ``fcntl`` is missing or the file system refuses the flock (some network file systems), the
+    block runs as is, as it did before."""
     try:
         import fcntl
     except ImportError:  # not POSIX

@@ -362,6 +362,24 @@ def per_setting(objectives: Sequence[MetaObjective], n_trials: int) -> MetaObjec
 
 
 # -- running -------------------------------------------------------------------------------------
+def _check_finite_scores(
+    method: str, settings: Sequence[str], n_trials: int, **scores: np.ndarray
+) -> None:
+    """Raise ValueError naming the model whose score is not finite, before its row is written:
+    the results contract holds no infinities, and a diverged model (whose open-loop rollout
+    of eq. 3.18 overflowed, say, which scores +inf) fails the run loudly instead."""
+    for what, values in scores.items():
+        bad = np.flatnonzero(~np.isfinite(values.reshape(len(values), -1)).all(axis=1))
+        if bad.size:
+            e = int(bad[0])
+            raise ValueError(
+                f"{method}, {settings[e // n_trials]}, trial {e % n_trials}: the {what} is not "
+                "finite: its dynamics model diverged (e.g. its open-loop rollout overflowed); "
+                "lower the learning rate (lr) or make extreme settings (SPMO's beta, k_dof) "
+                "moderate"
+            )
+
+
 def _epoch_rows(
     method: str, settings: Sequence[str], n_trials: int, epoch: int, log: EpochLog
 ) -> list[list[Any]]:
@@ -369,6 +387,7 @@ def _epoch_rows(
         getattr(log, c).cpu().numpy()
         for c in ("alpha_mean", "alpha_sample", "train_mean", "train_worst", "val_meta")
     ]
+    _check_finite_scores(method, settings, n_trials, **{"validation meta-objective": cols[-1]})
     delta = log.delta_meta.cpu().numpy()
     return [
         [method, settings[e // n_trials], e % n_trials, epoch, *(c[e] for c in cols), delta[e]]
@@ -449,6 +468,12 @@ def run_method(
     test = trainer.evaluate(nll_statistics(split.test.tensors(device))).cpu().numpy()
     train = trainer.evaluate(nll_statistics(split.train.tensors(device))).cpu().numpy()
     test_meta = trainer.evaluate(make_objective(split.test, device)).cpu().numpy()
+    _check_finite_scores(
+        method,
+        settings,
+        cfg.trials,
+        **{"test NLL statistics": test, "training NLL statistics": train, "test score": test_meta},
+    )
     return [
         [
             method,
@@ -495,11 +520,21 @@ def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) ->
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
 
 
-def _missing_reason(cfg: MetaWeightedConfig | MetaLongtermConfig, method: str, of: str) -> str:
+def _too_few_settings(n: int) -> str:
+    """Why a trend over ``n < 2`` w_wm settings is not evaluated."""
+    if n == 0:
+        return "no setting has reached its final epochs yet"
+    return "a trend needs at least 2 w_wm settings with values, and there is 1"
+
+
+def _missing_reason(
+    cfg: MetaWeightedConfig | MetaLongtermConfig, method: str, of: str, started: bool = False
+) -> str:
     """Why a claim on ``method`` (``of``: for which agent) is not evaluated: the run's methods
-    leave it out, or a partial run has not reached it yet."""
+    leave it out, or a partial run has not reached it yet, or (``started``: it has epochs but
+    no scores yet) not finished it."""
     if method in cfg.methods:
-        return f"the run has not reached {method}{of} yet"
+        return f"the run has not {'finished' if started else 'reached'} {method}{of} yet"
     return f"the run has no {method}{of}"
 
 
@@ -536,13 +571,10 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
             w, alpha = _trend(epochs, "alpha_mean", method, settings, final)
             # A partial run's settings without rows yet are NaN: left out, as by spearman.
             w, alpha = w[np.isfinite(alpha)], alpha[np.isfinite(alpha)]
-            if len(w) == 0:
+            if len(w) < 2:
                 claims.append(
                     _weighted_not_evaluated(
-                        "alpha_rises_with_w_wm",
-                        key,
-                        f"{method}{at}",
-                        "no setting has reached its final epochs yet",
+                        "alpha_rises_with_w_wm", key, f"{method}{at}", _too_few_settings(len(w))
                     )
                 )
             else:
@@ -556,7 +588,8 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                         f"w_wm ({_figure(cfg, 'alpha')}): from {alpha[lo]:.3f} at "
                         f"w_wm={w[lo]:g} to {alpha[hi]:.3f} at w_wm={w[hi]:g}; one-sided "
                         f"Spearman p = {p:.3g}, which must also be < {SIGNIFICANCE:g}",
-                        f"Spearman rho(w_wm, final alpha) over {len(w)} settings",
+                        f"Spearman rho(w_wm, final alpha) over {len(w)} settings (holds if "
+                        f"rho > {threshold:g} and its one-sided p < {SIGNIFICANCE:g})",
                         rho,
                         threshold,
                         rho > threshold and p < SIGNIFICANCE,
@@ -571,9 +604,13 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                 _, whole = _trend(scores, f"train_{column}", method, settings, None)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
                 _, test_raw = _trend(scores, f"test_nll_{raw}", method, settings, None)
-                rho, p = spearman(w, train, alternative=side)
                 n_settings = int(np.isfinite(train).sum())
                 name = f"{column}_loss_{word}_with_w_wm"
+                if n_settings < 2:
+                    reason = _too_few_settings(n_settings)
+                    claims.append(_weighted_not_evaluated(name, key, f"{method}{at}", reason))
+                    continue
+                rho, p = spearman(w, train, alternative=side)
                 claims.append(
                     Claim(
                         f"{name}{key}",
@@ -619,7 +656,8 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         for other in ("IDMO+MO", "Mean"):
             missing = next((m for m in ("SPMO+MO", other) if m not in present), None)
             if missing is not None:
-                reason = _missing_reason(cfg, missing, of)
+                started = missing in figs.methods(epochs, settings)
+                reason = _missing_reason(cfg, missing, of, started)
                 claims.append(_below_not_evaluated(horizon, agent, other, reason))
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
@@ -645,7 +683,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     Claim.not_evaluated(
                         name,
                         f"H = {horizon}{at}: {method}'s final E[alpha] exceeds 0.5",
-                        _missing_reason(cfg, method, of),
+                        _missing_reason(cfg, method, of, method in figs.methods(epochs, settings)),
                         SIGNIFICANCE,
                     )
                 )
@@ -765,7 +803,17 @@ class _MetaExperiment(ABC):
         for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
             required = _REQUIRED[name] + self.needed.get(name, ())
             table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
-            _check_rows(cfg, labels, RowCheck(out / name, table, lines), name == "epochs.csv")
+            rows = RowCheck(out / name, table, lines)
+            _check_rows(cfg, labels, rows, name == "epochs.csv")
+            if not unfinished:
+                per_epoch = name == "epochs.csv"
+                rows.complete(
+                    len(cfg.methods)
+                    * len(labels[0])
+                    * cfg.trials
+                    * (cfg.epochs if per_epoch else 1),
+                    "methods x settings x trials" + (" x epochs" if per_epoch else ""),
+                )
             tables.append(table)
         epochs, scores = tables
         return epochs, scores
