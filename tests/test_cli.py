@@ -211,7 +211,9 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
 
 @pytest.mark.parametrize("command", ["run", "resume", "report", "data", "record"])
 def test_a_path_the_system_refuses_to_look_up_exits_2(tmp_path, capsys, command):
-    long = tmp_path / ("x" * 300)  # a name longer than the file system allows
+    # A name longer than the file system allows, under a folder not there yet (a look-up
+    # reports that first).
+    long = tmp_path / "new" / ("x" * 300)
     argv = {
         "run": ["run", "ball", "--out", str(long)],
         "resume": ["run", "--resume", str(long)],

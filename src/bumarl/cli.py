@@ -265,18 +265,36 @@ PATH_OPTIONS = {"out": "--out", "resume": "--resume", "dir": "DIR", "cache": "--
 
 
 def _check_paths(args: argparse.Namespace) -> None:
-    """Raise RunError for a path the system refuses to look up at all (a name longer than the
-    file system allows, a loop of links), before anything is written; a path that does not
-    exist yet passes."""
+    """Raise RunError for a path with a part longer than its file system allows, before
+    anything is written (also where the folders above it do not exist yet, which a look-up
+    would report first); a path that does not exist yet passes."""
     for attr, option in PATH_OPTIONS.items():
         path = getattr(args, attr, None)
         if path is None:
             continue
+        longest = max((len(os.fsencode(part)) for part in Path(path).parts), default=0)
+        limit = _name_max(Path(path))
+        if longest > limit:
+            raise RunError(
+                f"{option} {path}: File name too long (a part of {longest} bytes; the file "
+                f"system allows {limit})"
+            )
+
+
+def _name_max(path: Path) -> int:
+    """The longest name (bytes) the file system of ``path``'s nearest existing folder takes."""
+    folder = Path(path.anchor or ".")
+    for part in path.parts[len(Path(path.anchor).parts) :]:
         try:
-            Path(path).exists()
-            Path(path).parent.exists()
-        except OSError as e:
-            raise RunError(f"{option} {path}: {e.strerror}") from None
+            if not (folder / part).is_dir():
+                break
+        except OSError:  # the part itself is too long to look up
+            break
+        folder = folder / part
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255  # the common limit, where the system does not say
 
 
 def _dispatch(args: argparse.Namespace) -> int:

@@ -206,7 +206,8 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         if isinstance(v, int) and not -(2**63) <= v < 2**63:
             raise ConfigError(
                 f"{key}={value!r} is beyond a 64-bit integer, in which the runs count; "
-                f"allowed: {_allowed(meta, unbounded='any integer')}"
+                "allowed: integers from -2**63 to 2**63 - 1"
+                + (f", and {_allowed(meta)}" if meta.get("low") is not None else "")
             )
         if isinstance(v, float) and math.isfinite(v) and v != 0.0:
             if not FLOAT32_TINY <= abs(v) <= FLOAT32_MAX:

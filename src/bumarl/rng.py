@@ -14,17 +14,17 @@ import torch
 
 
 def derive_seed(seed: int, *keys: int) -> int:
-    """A seed in ``[0, 2^63)`` derived from ``seed`` and integer ``keys`` (stable across
-    platforms).
+    """A seed in ``[0, 2^63 + 2^31]`` derived from ``seed`` and integer ``keys`` (stable across
+    platforms; ``torch.Generator.manual_seed`` takes up to ``2^64 - 1``).
 
     Two 32-bit words ``a, b`` of NumPy's ``SeedSequence([seed, *keys])`` give
     ``a * 2^31 + b`` rounded to float64 (53 significant bits), as every earlier version
     computed it (a NumPy matrix product promoted to float64): kept, so that the runs reported
     keep their seeds. Beware of ``SeedSequence``: it ignores trailing zero keys, so
-    ``derive_seed(s, k) == derive_seed(s, k, 0)``; each use of randomness therefore takes a
-    stream number of its own as its first key (e.g. ``TrialRNG(s, n, stream)`` derives
-    ``derive_seed(s, stream, b)`` for trial ``b``), never a bare index that another use could
-    follow with a 0.
+    ``derive_seed(s, k) == derive_seed(s, k, 0)``. ``TrialRNG(s, n, stream)`` derives
+    ``derive_seed(s, stream, b)`` for trial ``b = 0, 1, ...``, so no other use of the same
+    ``s`` may take ``stream`` as its only key; each use takes a stream number of its own
+    (or a seed of its own, as each batch of the chapter-3 experiments does).
     """
     a, b = np.random.SeedSequence([seed, *keys]).generate_state(2, dtype=np.uint32)
     return int(float(a) * 2.0**31 + float(b))

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,6 @@ from bumarl.analysis.tables import (
     per_trial_mean,
     read_csv,
     read_csv_lines,
-    remove_stale_temporaries,
     shortened,
     write_csv,
 )
@@ -275,20 +272,3 @@ def test_shortened_keeps_the_ends_of_a_long_list() -> None:
     assert shortened([0, 0.05, 0.1]) == "0, 0.05, 0.1"
     assert shortened(range(21)) == "0, 1, 2, 3, ..., 20"
     assert shortened(["a", "b", "c", "d"], 3, quote=True) == "'a', ..., 'd'"
-
-
-def test_stale_temporaries_of_dead_writers_are_removed_and_live_ones_kept(tmp_path: Path) -> None:
-    child = subprocess.Popen(["true"])
-    child.wait()  # a pid that has ended
-    dead, alive = child.pid, os.getpid()
-    names = [
-        f".checkpoint.pt.{dead}.a4177625.tmp",  # atomic_open's, killed
-        f".lock.{dead}.tmp",  # a lock's, killed
-        f".summary.json.{alive}.0123abcd.tmp",  # being written now
-        "notes.tmp",  # not ours
-        f"checkpoint.pt.{dead}.a4177625.tmp",  # not hidden: not ours
-    ]
-    for name in names:
-        (tmp_path / name).write_text("x")
-    remove_stale_temporaries(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])

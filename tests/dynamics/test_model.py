@@ -182,9 +182,6 @@ def test_a_rollout_that_overflows_scores_inf_for_its_model_alone() -> None:
     out = model.rollout_nll(obs_w, act_w)
     assert out[1].tolist() == [math.inf] * 5
     torch.testing.assert_close(out[0], healthy)
-    # Bad windows are still named where they enter.
-    with pytest.raises(ValueError, match="obs_window contains NaN or inf"):
-        model.rollout_nll(obs_w.clone().index_fill_(2, torch.tensor([3]), math.nan), act_w)
 
 
 def test_configurable_activation_changes_the_function() -> None:
@@ -215,6 +212,16 @@ def test_bad_inputs() -> None:
         model.rollout_nll(torch.zeros(2, 3, 2, OBS), torch.zeros(2, 4, 1, ACT))
     with pytest.raises(ValueError, match="obs_window must be"):
         model.rollout_nll(obs, act)
+    # The windows are checked where they enter (the rolled-out states are the model's own).
+    windows = [torch.zeros(2, 3, 4, OBS, dtype=torch.float64), torch.zeros(2, 3, 3, ACT)]
+    with pytest.raises(ValueError, match="act_window must have the model's dtype"):
+        model.rollout_nll(*windows)
+    windows[1] = windows[1].double()
+    with pytest.raises(ValueError, match=r"obs_window must be \[E=2, K, H\+1, obs_dim=4\]"):
+        model.rollout_nll(windows[0][:1], windows[1][:1])
+    windows[0][0, 1, 2, 0] = math.nan  # an intermediate state of one window
+    with pytest.raises(ValueError, match="obs_window contains NaN or inf"):
+        model.rollout_nll(*windows)
     with pytest.raises(ValueError, match="states must be"):
         model.set_normalizer(torch.zeros(3, 5, OBS), torch.zeros(3, 5, ACT), torch.zeros(3, 5, OBS))
     with pytest.raises(ValueError, match="actions must have shape"):

@@ -193,6 +193,12 @@ def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
         (c.id, c.value, c.statement) for c in want
     ]
     assert all(c.value is not None and np.isfinite(c.value) for c in got)
+    # episodes.csv alone partial (interests.csv whole to episode 8).
+    got = ball_claims(cfg, partial_ep, _rows(interests, interests["episode"] < 9))
+    want = ball_claims(cfg, cut_ep, _rows(interests, interests["episode"] < 9))
+    assert [(c.id, c.value, c.statement) for c in got] == [
+        (c.id, c.value, c.statement) for c in want
+    ]
     none = ball_claims(cfg, partial_ep, _rows(interests, interests["episode"] < 0))
     assert all(c.value is None and "not written a whole episode" in c.statement for c in none)
 

@@ -523,6 +523,7 @@ def test_weighted_trends_over_one_setting_are_not_evaluated(tmp_path: Path) -> N
         assert "a trend needs at least 2 w_wm settings with values, and there is 1" in c.statement
 
 
+@pytest.mark.filterwarnings("error")
 def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
     """A partial run's report: a setting without rows yet is left out of the trends and their
     counts, and each method is taken at the last epochs it has reached, which the claims

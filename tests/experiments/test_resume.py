@@ -589,3 +589,24 @@ def test_runs_started_together_never_hold_a_folder_at_once(tmp_path, stale):
             w.join(timeout=30)
         assert all(w.exitcode == 0 for w in workers)
     assert most.value == 1
+
+
+def test_stale_temporaries_of_dead_writers_are_removed_and_live_ones_kept(tmp_path):
+    from bumarl.experiments.checkpoint import remove_stale_temporaries
+
+    child = subprocess.Popen(["true"])
+    child.wait()  # a pid that has ended
+    dead, alive = child.pid, os.getpid()
+    names = [
+        f".checkpoint.pt.{dead}.a4177625.tmp",  # atomic_open's, killed
+        f".lock.{dead}.tmp",  # a lock's, killed
+        f".summary.json.{alive}.0123abcd.tmp",  # being written now
+        f".summary.json.{alive}.12345678.tmp",  # a token of digits is not the pid
+        "notes.tmp",  # not ours
+        f"checkpoint.pt.{dead}.a4177625.tmp",  # not hidden: not ours
+        f".x.{dead}.tmp",  # neither name
+    ]
+    for name in names:
+        (tmp_path / name).write_text("x")
+    remove_stale_temporaries(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])

@@ -35,6 +35,11 @@ Table = dict[str, np.ndarray]
 _CSV_FORMAT: dict[str, Any] = {"lineterminator": "\n"}
 
 
+TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$")
+"""The name of :func:`atomic_open`'s temporary file: ``.NAME.PID.HEX8.tmp``, with its writer's
+pid (:func:`bumarl.experiments.checkpoint.remove_stale_temporaries` reads it)."""
+
+
 @contextmanager
 def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path`` that replaces ``path`` only once fully written.
@@ -61,26 +66,6 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
     except BaseException:
         os.unlink(tmp)
         raise
-
-
-_TEMPORARY = re.compile(r"^\..+\.(\d+)(\.[0-9a-f]{8})?\.tmp$")
-"""The name of :func:`atomic_open`'s temporary file (and of a lock's), with its writer's pid."""
-
-
-def remove_stale_temporaries(folder: str | os.PathLike[str]) -> None:
-    """Remove the temporary files in ``folder`` that a process killed while writing
-    (:func:`atomic_open`; SIGKILL leaves no chance to clean up) left behind. A file whose
-    writer's pid is alive (a writer now, or another process given that pid) is kept."""
-    for path in Path(folder).glob(".*.tmp"):
-        match = _TEMPORARY.match(path.name)
-        if match is None or not path.is_file():
-            continue
-        try:
-            os.kill(int(match.group(1)), 0)
-        except ProcessLookupError:
-            path.unlink(missing_ok=True)
-        except (PermissionError, OverflowError):  # alive (someone else's), or no pid at all
-            pass
 
 
 def write_problem(folder: str | os.PathLike[str], create: bool = False) -> str | None:

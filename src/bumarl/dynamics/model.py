@@ -214,7 +214,8 @@ class GaussianDynamicsModel(nn.Module):
         return obs + delta_mean, log_var
 
     def predict_mean(self, obs: Tensor, act: Tensor) -> Tensor:
-        """``E[p_m(. | s, a)]``, ``[E, n, obs_dim]``: the step of an open-loop mean rollout."""
+        """``E[p_m(. | s, a)]``, ``[E, n, obs_dim]``, checked: one step of an open-loop mean
+        rollout (:meth:`rollout_nll` takes its steps unchecked)."""
         return self(obs, act)[0]
 
     def nll(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
@@ -244,8 +245,9 @@ class GaussianDynamicsModel(nn.Module):
 
         The windows are checked (shape, dtype, finite); the rolled-out states are the model's
         own and are not: a window whose rollout overflows (a diverged model's mean state grows
-        to inf) scores ``+inf``, the worst prediction there is, instead of aborting every
-        other model's scores (``inf - inf`` in the state would make it NaN).
+        to inf) scores ``+inf``, the worst prediction there is (not the NaN that ``inf - inf``
+        in the state would give), so that the caller can name the model that diverged
+        instead of failing on a state it never passed.
         """
         if obs_window.dim() != 4 or act_window.dim() != 4:
             raise ValueError(
@@ -263,13 +265,22 @@ class GaussianDynamicsModel(nn.Module):
                 f"obs_window and act_window disagree on [E, K]: {tuple(obs_window.shape[:2])} "
                 f"vs {tuple(act_window.shape[:2])}"
             )
-        self._check_batch(obs_window[:, :, 0], act_window[:, :, 0])
+        dims = (obs_window.shape[0], obs_window.shape[-1], act_window.shape[-1])
+        if dims != (self.n_models, self.obs_dim, self.act_dim):
+            raise ValueError(
+                f"obs_window must be [E={self.n_models}, K, H+1, obs_dim={self.obs_dim}] and "
+                f"act_window [E, K, H, act_dim={self.act_dim}], got {tuple(obs_window.shape)} "
+                f"and {tuple(act_window.shape)}"
+            )
+        dtype = self.input_mean.dtype
+        for name, t in (("obs_window", obs_window), ("act_window", act_window)):
+            if t.dtype != dtype:
+                raise ValueError(f"{name} must have the model's dtype {dtype}, got {t.dtype}")
         check_finite(obs_window=obs_window, act_window=act_window)
         state = obs_window[:, :, 0]
         for h in range(horizon - 1):
             state = state + self._predict_delta(state, act_window[:, :, h], check=False)[0]
-        delta_mean, log_var = self._predict_delta(state, act_window[:, :, horizon - 1], False)
-        nll = gaussian_nll_unchecked(delta_mean, log_var, obs_window[:, :, horizon] - state)
+        nll = self.nll_unchecked(state, act_window[:, :, horizon - 1], obs_window[:, :, horizon])
         return nll.nan_to_num(nan=math.inf, posinf=math.inf)
 
     def log_var_bound_penalty(self) -> Tensor:

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 from bumarl.analysis.report import write_report, write_summary
 from bumarl.analysis.stats import Claim
-from bumarl.analysis.tables import Table, atomic_open, remove_stale_temporaries, write_problem
+from bumarl.analysis.tables import Table, atomic_open, write_problem
 from bumarl.config import (
     ConfigError,
     dump_yaml,
@@ -229,11 +229,13 @@ def _prepare_out(out: Path, force: bool) -> None:
     """An empty ``out`` for the run, after :func:`_check_out` (``force``: the old run's files
     are removed)."""
     if out.is_dir() and any(out.iterdir()):
-        for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
-            (out / name).unlink(missing_ok=True)
-        for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
-            shutil.rmtree(folder, ignore_errors=True)
-        remove_stale_temporaries(out)
+        # Not while a `bumarl report` writes (its backup and temporaries are live).
+        with checkpoint.one_at_a_time(out):
+            for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
+                (out / name).unlink(missing_ok=True)
+            for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
+                shutil.rmtree(folder, ignore_errors=True)
+            checkpoint.remove_stale_temporaries(out)
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -356,9 +358,9 @@ def resume(out: Path, *, progress: bool = True) -> Path:
         except checkpoint.CheckpointError as e:
             raise RunError(str(e)) from None
         _check_machine(exp, cfg)
-        with checkpoint.one_at_a_time(out):  # not a `bumarl report` writing meanwhile
+        with checkpoint.one_at_a_time(out):  # not while a `bumarl report` writes
             _restore_interrupted_report(out)
-        remove_stale_temporaries(out)  # a checkpoint's, say, from a session killed mid-write
+            checkpoint.remove_stale_temporaries(out)  # of a session killed mid-write
         return _execute(exp, preset, cfg, out, progress, resume=True, before=before)
 
 

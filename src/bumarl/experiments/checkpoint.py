@@ -18,6 +18,7 @@ import hashlib
 import io
 import math
 import os
+import re
 import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -28,7 +29,7 @@ from typing import Any
 
 import torch
 
-from bumarl.analysis.tables import atomic_open
+from bumarl.analysis.tables import TEMPORARY, atomic_open
 
 CHECKPOINT = "checkpoint.pt"
 ELAPSED = ".elapsed_s"
@@ -337,6 +338,20 @@ def _take(path: Path) -> bool:
     finally:
         tmp.unlink(missing_ok=True)
     return True
+
+
+def remove_stale_temporaries(folder: Path) -> None:
+    """Remove the temporary files in ``folder`` that a process killed while writing left
+    behind (SIGKILL leaves no chance to clean up): :func:`~bumarl.analysis.tables.atomic_open`'s
+    (a checkpoint's, say) and the lock's of :func:`_take`. A file whose writer's pid is alive
+    (a writer now, or another process given that pid) is kept."""
+    lock = re.compile(rf"^{re.escape(LOCK)}\.(?P<pid>\d+)\.tmp$")
+    for path in folder.glob(".*.tmp"):
+        match = TEMPORARY.match(path.name) or lock.match(path.name)
+        if match is None or not path.is_file() or int(match["pid"]) >= 2**31:  # no pid
+            continue
+        if not _alive(int(match["pid"]), None):
+            path.unlink(missing_ok=True)
 
 
 def _write_new(path: Path, exclusive: bool) -> None:
