@@ -1,4 +1,5 @@
-"""Validity checks of tensors for the input checks that run on every step."""
+"""Validity checks: of tensors, for the input checks that run on every step, and of the
+sizes and dtypes the batched components are built with."""
 
 from __future__ import annotations
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
 import sys
 import time
 import warnings
@@ -319,10 +318,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 2
     except StopRequested as e:
         where = args.resume or args.out
-        print(
-            f"bumarl: {e}; checkpoint saved. Continue with: bumarl run --resume "
-            f"{shlex.quote(str(where))}"
-        )
+        from bumarl.experiments.base import resume_command
+
+        print(f"bumarl: {e}; checkpoint saved. Continue with: {resume_command(where)}")
         return 130
     except KeyboardInterrupt:
         # A second Ctrl-C (or SIGTERM) stops at once, between checkpoints.
@@ -388,11 +386,10 @@ def _checkpoint_hint(args: argparse.Namespace) -> str:
             return ""
     except OSError:  # the error being reported may be the path's own
         return ""
+    from bumarl.experiments.base import resume_command
+
     path = Path(out) / "checkpoint.pt"
-    return (
-        f"\nthe last checkpoint is intact: {path} (continue: bumarl run --resume "
-        f"{shlex.quote(str(out))})"
-    )
+    return f"\nthe last checkpoint is intact: {path} (continue: {resume_command(out)})"
 
 
 if __name__ == "__main__":

@@ -181,15 +181,21 @@ def test_twins_end_the_epoch_as_copies_of_the_better_twin(
     assert not torch.equal(w[0], w[n_trials])
 
 
-def test_a_twin_whose_meta_objective_overflowed_stops_the_epoch_before_the_meta_step() -> None:
+def _constant_twins(values: list[float]) -> tuple[TwinMetaOptimizer, BetaMetaPolicy]:
+    """Two trials' twins (4 rows) whose meta-objective is the fixed per-row ``values``."""
     model = _twin_model(4, 2)
     opt = TAdam(model.parameters(), n_batch_dims=1)
     policy = BetaMetaPolicy(2, hidden=8).double()
-    before = copy.deepcopy(policy.state_dict())
-    values = torch.tensor([1.0, 1.0, math.inf, 2.0], dtype=torch.float64)
+    meta_values = torch.tensor(values, dtype=torch.float64)
     meta = TwinMetaOptimizer(
-        model, opt, policy, lambda m, r: values, MetaConfig(), generators=_gens(2)
+        model, opt, policy, lambda m, r: meta_values, MetaConfig(), generators=_gens(2)
     )
+    return meta, policy
+
+
+def test_a_twin_whose_meta_objective_overflowed_stops_the_epoch_before_the_meta_step() -> None:
+    meta, policy = _constant_twins([1.0, 1.0, math.inf, 2.0])
+    before = copy.deepcopy(policy.state_dict())
     with pytest.raises(ValueError, match="meta-objective of a twin model is not finite"):
         meta.epoch(lambda a: torch.zeros(4, 1))
     for name, value in policy.state_dict().items():
@@ -197,13 +203,7 @@ def test_a_twin_whose_meta_objective_overflowed_stops_the_epoch_before_the_meta_
 
 
 def test_a_meta_policy_that_diverges_in_its_step_is_named() -> None:
-    model = _twin_model(4, 2)
-    opt = TAdam(model.parameters(), n_batch_dims=1)
-    policy = BetaMetaPolicy(2, hidden=8).double()
-    values = torch.tensor([1.0, 1.0, 0.0, 2.0], dtype=torch.float64)
-    meta = TwinMetaOptimizer(
-        model, opt, policy, lambda m, r: values, MetaConfig(), generators=_gens(2)
-    )
+    meta, policy = _constant_twins([1.0, 1.0, 0.0, 2.0])
     step = meta.meta_optimizer.step
 
     def overflowing_step() -> None:

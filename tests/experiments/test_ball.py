@@ -132,12 +132,17 @@ def test_claims_follow_the_data():
     assert claims["C2"].value == 1.0 and claims["C3"].holds  # interests and scales unchanged
 
 
+def _rows(table, keep):
+    """The rows of ``table`` that the mask ``keep`` marks."""
+    return {c: v[keep] for c, v in table.items()}
+
+
 def _without(table, drop):
     """``table`` without the rows of the (condition, trial) pairs in ``drop``."""
     keep = np.ones(len(table["trial"]), dtype=bool)
     for cond, trial in drop:
         keep &= ~((table["condition"] == cond) & (table["trial"] == trial))
-    return {c: v[keep] for c, v in table.items()}
+    return _rows(table, keep)
 
 
 @pytest.mark.parametrize(
@@ -164,10 +169,6 @@ def test_claims_pair_the_conditions_by_trial_id(missing):
         assert np.isfinite(g.value), g.id
     full = {c.id: c.value for c in ball_claims(cfg, episodes, interests)}
     assert {c.id: c.value for c in got}["C3"] != full["C3"]  # the trial was left out
-
-
-def _rows(table, keep):
-    return {c: v[keep] for c, v in table.items()}
 
 
 def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
@@ -206,14 +207,14 @@ def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
 def test_claims_with_one_condition_only():
     episodes, interests = _fake_tables(left_wins=True)
     keep = episodes["condition"] == "interests"
-    episodes = {k: v[keep] for k, v in episodes.items()}
+    episodes = _rows(episodes, keep)
     claims = ball_claims(_cfg(), episodes, interests)
     assert [c.id for c in claims] == ["C1", "C2", "C3", "C4"]
     # C3 and C4 compare the two conditions: listed as not evaluated, never as holding.
     for c in claims[2:]:
         assert c.value is None and not c.holds and "not evaluated" in c.statement
     full = _fake_tables(left_wins=True)[0]
-    ablation = {k: v[full["condition"] == "no-interests"] for k, v in full.items()}
+    ablation = _rows(full, full["condition"] == "no-interests")
     ablation_claims = ball_claims(_cfg(), ablation, interests)
     assert [c.id for c in ablation_claims] == ["C1", "C2", "C3", "C4"]
     assert not any(c.holds for c in ablation_claims)

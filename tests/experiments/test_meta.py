@@ -745,12 +745,8 @@ def test_run_method_trains_on_train_selects_on_val_and_scores_on_test(
 
     monkeypatch.setattr(meta, "ModelTrainer", trainer)
     monkeypatch.setattr(meta, "nll_statistics", statistics)
-    rows: list[list] = []
-
-    class Rows:  # the epochs.csv appender's one method that run_method uses
-        extend = rows.extend
-
-    meta.run_method(cfg, "SPMO+MO", split, ["H=1"], make_objective, 0, Rows())  # type: ignore[arg-type]
+    rows: list[list] = []  # a list has the epochs.csv appender's one method run_method uses
+    meta.run_method(cfg, "SPMO+MO", split, ["H=1"], make_objective, 0, rows)  # type: ignore[arg-type]
     assert len(rows) == 1  # one model, one epoch
     assert seen["objective"] == [id(split.val), id(split.test)]
     assert seen["trained"] == [len(split.train)]
@@ -777,10 +773,6 @@ def test_a_model_whose_score_overflowed_fails_the_method_before_its_row_is_writt
         return lambda model, rows: objective(model, rows).index_fill(0, torch.tensor([1]), math.inf)
 
     rows: list[list] = []
-
-    class Rows:
-        extend = rows.extend
-
     with pytest.raises(ValueError, match=rf"^Mean, H=1, trial 1: the {what} is not finite"):
-        meta.run_method(cfg, "Mean", split, ["H=1"], make_objective, 0, Rows())  # type: ignore[arg-type]
+        meta.run_method(cfg, "Mean", split, ["H=1"], make_objective, 0, rows)  # type: ignore[arg-type]
     assert len(rows) == (0 if diverged == "val" else 2)

@@ -140,6 +140,21 @@ def _renamed(name: str, column: str) -> Callable[[Path], tuple[str, ...]]:
     return damage
 
 
+def _rows_missing(name: str, why: str) -> Callable[[Path], tuple[str, ...]]:
+    """A finished run's CSV cut by three rows at a row boundary: without the mark of an
+    unfinished run, a report of the rest would read as the finished run's."""
+
+    def damage(out: Path) -> tuple[str, ...]:
+        lines = _lines(out / name)
+        (out / name).write_text("".join(lines[:-3]))
+        return (
+            f"{name} holds {len(lines) - 4} rows, but the finished run of its config.yaml wrote "
+            f"{len(lines) - 1} ({why}): rows are missing",
+        )
+
+    return damage
+
+
 def _one_condition(out: Path) -> tuple[str, ...]:
     config = (out / "config.yaml").read_text()
     assert "conditions:\n- interests\n- no-interests\n" in config
@@ -181,6 +196,10 @@ BALL_DAMAGE: dict[str, Damage] = {
     "return-renamed": _renamed("episodes.csv", "return"),
     "zeta-renamed": _renamed("interests.csv", "zeta"),
     "condition-not-in-config": _one_condition,
+    "episodes-missing": _rows_missing("episodes.csv", "conditions x trials x episodes x 4 agents"),
+    "interests-missing": _rows_missing(
+        "interests.csv", "conditions x trials x episodes x 16 (observer, target) pairs"
+    ),
 }
 
 
@@ -211,6 +230,7 @@ LONGTERM_DAMAGE: dict[str, Damage] = {
     "score-repeated": _repeated("scores.csv", 4, "method, setting, trial"),
     "test-meta-renamed": _renamed("scores.csv", "test_meta"),
     "epoch-renamed": _renamed("epochs.csv", "epoch"),
+    "epochs-missing": _rows_missing("epochs.csv", "methods x settings x trials x epochs"),
 }
 
 
@@ -235,6 +255,7 @@ WEIGHTED_DAMAGE: dict[str, Damage] = {
         "allowed: 'IDMO+MO', 'SPMO+MO' (methods in config.yaml)",
     ),
     "nll-renamed": _renamed("scores.csv", "test_nll_max"),  # the weighted claims read it
+    "scores-missing": _rows_missing("scores.csv", "methods x settings x trials"),
 }
 
 
@@ -310,36 +331,6 @@ def test_a_partial_run_cut_at_a_row_boundary_still_reports(
     (out / ".incomplete").touch()  # what a killed run leaves
     assert main(["report", str(out)]) == 0
     assert "(partial)" in (out / "report.md").read_text()
-
-
-@pytest.mark.parametrize(
-    ("name", "csv", "rows"),
-    [
-        ("ball", "episodes.csv", "conditions x trials x episodes x 4 agents"),
-        ("ball", "interests.csv", "conditions x trials x episodes x 16 (observer, target) pairs"),
-        ("longterm", "epochs.csv", "methods x settings x trials x epochs"),
-        ("weighted-tag", "scores.csv", "methods x settings x trials"),
-    ],
-)
-def test_a_finished_run_with_rows_missing_is_refused(
-    runs: dict[str, Path],
-    tmp_path: Path,
-    capsys: pytest.CaptureFixture[str],
-    name: str,
-    csv: str,
-    rows: str,
-) -> None:
-    """Without the mark of an unfinished run, every row must be there: a report of the rest
-    would read as the finished run's."""
-    out = _copy(runs, name, tmp_path)
-    lines = _lines(out / csv)
-    (out / csv).write_text("".join(lines[:-3]))  # three rows cut at a row boundary
-    before = _files(out)
-    assert main(["report", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert f"{csv} holds {len(lines) - 4} rows, but the finished run" in err
-    assert f"wrote {len(lines) - 1} ({rows}): rows are missing" in err
-    assert _files(out) == before
 
 
 @pytest.mark.parametrize("name", list(PARTIAL))

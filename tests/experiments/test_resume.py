@@ -272,11 +272,11 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     assert "a figure could not be drawn" in capsys.readouterr().err
     assert _files(out) == before
     # A CSV without rows: said so, before anything is written.
-    (out / "interests.csv").write_bytes((reference / "interests.csv").read_bytes().split(b"\n")[0])
+    header = (reference / "interests.csv").read_bytes().split(b"\n")[0]
+    (out / "interests.csv").write_bytes(header)
     assert main(["report", str(out)]) == 2
     assert "interests.csv holds no rows yet" in capsys.readouterr().err
     # An unfinished run's only row not written whole yet: no rows either.
-    header = (reference / "interests.csv").read_bytes().split(b"\n")[0]
     (out / "interests.csv").write_bytes(header + b"\ninterests,0,0,0")
     (out / ".incomplete").touch()
     assert main(["report", str(out)]) == 2

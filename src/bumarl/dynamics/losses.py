@@ -35,6 +35,12 @@ from bumarl.checks import check_finite
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
+DIVERGENCE_REMEDY = (
+    "lower the learning rate (lr), or make extreme settings (SPMO's beta, k_dof, the "
+    "log-variance bounds) moderate"
+)
+"""What the messages of a diverged dynamics model advise (trainer, twins, experiments)."""
+
 
 def _reject_nan_or_minus_inf(**tensors: Tensor) -> None:
     """Raise ValueError naming the first argument with a NaN or a ``-inf`` (module docstring)."""
@@ -107,6 +113,8 @@ def utopia_shift(nll: Tensor) -> Tensor:
 
 
 def _utopia_shift_kernel(nll: Tensor) -> Tensor:
+    """:func:`utopia_shift` without its checks and its all-inf rule (the training loop's: an
+    all-inf row gives NaN, which its check of the epoch's statistics reports)."""
     return nll - nll.detach().amin(dim=-1, keepdim=True)
 
 

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from bumarl.checks import all_finite
 from bumarl.config import param, validate
 from bumarl.dynamics.losses import (
+    DIVERGENCE_REMEDY,
     longterm_meta_objective,
     mean_loss,
     utopia_shift,
@@ -330,8 +331,7 @@ class TwinMetaOptimizer:
             raise ValueError(
                 "the meta-objective of a twin model is not finite: a dynamics model diverged "
                 "(its NLL overflowed, e.g. in the open-loop rollout of eq. 3.18), and the "
-                "meta-gradient of eq. 3.12 is undefined; lower the learning rate (lr) or make "
-                "extreme settings (SPMO's beta, k_dof) moderate"
+                f"meta-gradient of eq. 3.12 is undefined; {DIVERGENCE_REMEDY}"
             )
         delta = meta[1:] - meta[:1]  # eq. 3.13, [K, E]
         self._policy_step(alpha, self._scaled(delta))

@@ -31,7 +31,7 @@ from torch import Tensor
 
 from bumarl.checks import all_finite
 from bumarl.config import ConfigError, param, validate
-from bumarl.dynamics.losses import check_alpha, training_loss
+from bumarl.dynamics.losses import DIVERGENCE_REMEDY, check_alpha, training_loss
 from bumarl.dynamics.meta import (
     BetaMetaPolicy,
     MetaConfig,
@@ -282,8 +282,7 @@ class ModelTrainer:
         if not all_finite(stats):
             raise ValueError(
                 "the training loss is not finite: a dynamics model has diverged (its NLL "
-                "overflowed or became NaN); lower the learning rate (lr), or make extreme "
-                "settings (SPMO's beta, k_dof, the log-variance bounds) moderate"
+                f"overflowed or became NaN); {DIVERGENCE_REMEDY}"
             )
         return stats / n_batches
 

@@ -41,6 +41,7 @@ from gymnasium.spaces import Box, Discrete, Space
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
+from bumarl.checks import check_positive_ints
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import validate
 from bumarl.rng import TrialRNG, derive_seed
@@ -176,8 +177,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
                     "max_steps is needed: the environment has no max_cycles attribute "
                     "(pass the longest episode's number of steps)"
                 )
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+        check_positive_ints(max_steps=max_steps)
         self.max_steps = max_steps
         self._names = list(env.possible_agents)
         self._index = {agent: i for i, agent in enumerate(self._names)}  # its reward's entry

@@ -710,20 +710,23 @@ class BallExperiment:
         what is allowed. A partial run's rows (fewer episodes) pass; ``unfinished``: see
         :meth:`bumarl.experiments.base.Experiment.read_tables`."""
         tables = []
-        for name, columns, required, check in (
+        n = BallGame.n_agents
+        for name, columns, required, check, per_episode, what in (
             # runs of earlier versions lack dropped_steps
-            ("episodes.csv", EPISODE_COLUMNS, EPISODE_COLUMNS[:-1], _check_episodes),
-            ("interests.csv", INTEREST_COLUMNS, INTEREST_COLUMNS, _check_interests),
+            ("episodes.csv", EPISODE_COLUMNS, EPISODE_COLUMNS[:-1], _check_episodes, n, "agents"),
+            (
+                "interests.csv",
+                INTEREST_COLUMNS,
+                INTEREST_COLUMNS,
+                _check_interests,
+                n * n,
+                "(observer, target) pairs",
+            ),
         ):
             table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
             rows = RowCheck(out / name, table, lines)
             check(cfg, rows)
             if not unfinished:
-                per_episode, what = (
-                    (BallGame.n_agents, "agents")
-                    if name == "episodes.csv"
-                    else (BallGame.n_agents**2, "(observer, target) pairs")
-                )
                 rows.complete(
                     len(cfg.conditions) * cfg.trials * cfg.episodes * per_episode,
                     f"conditions x trials x episodes x {per_episode} {what}",

@@ -171,18 +171,15 @@ def resolve_config(
     for section, why in ({} if unused is None else unused(cfg)).items():
         if section in overridden:
             # A value the run would silently ignore.
-            keys = ", ".join(f"{section}.{k}" for k in _leaf_keys(overridden[section]))
-            raise RunError(f"--set {keys}: {why}")
+            keys = [pair.split("=", 1)[0].strip() for pair in overrides]
+            named = ", ".join(k for k in keys if k.split(".")[0] == section)
+            raise RunError(f"--set {named}: {why}")
     return cfg
 
 
-def _leaf_keys(node: Mapping[str, Any]) -> list[str]:
-    """The dotted keys of the values in a nested ``--set`` mapping."""
-    return [
-        f"{k}.{leaf}" if isinstance(v, Mapping) else k
-        for k, v in node.items()
-        for leaf in (_leaf_keys(v) if isinstance(v, Mapping) else [k])
-    ]
+def resume_command(out: str | os.PathLike[str]) -> str:
+    """The command that continues the run in ``out``, quoted for a shell."""
+    return f"bumarl run --resume {shlex.quote(str(out))}"
 
 
 def _check_out(out: Path, force: bool) -> None:
@@ -191,13 +188,12 @@ def _check_out(out: Path, force: bool) -> None:
         raise RunError(f"--out {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
         if not force:
-            unfinished = (out / INCOMPLETE).exists()
             raise RunError(
                 f"--out {out} is not empty; choose another folder or pass --force to overwrite"
                 + (
-                    f" (it holds an unfinished run: `bumarl run --resume {shlex.quote(str(out))}`"
-                    " continues it, --force throws it away)"
-                    if unfinished
+                    f" (it holds an unfinished run: `{resume_command(out)}` continues it, "
+                    "--force throws it away)"
+                    if _is_incomplete(out)
                     else ""
                 )
             )
@@ -462,9 +458,12 @@ def _first_line(text: str, limit: int = 300) -> str:
 
 def _data_rows(path: Path, whole_only: bool = False) -> int:
     """Lines after the header of a CSV; ``whole_only``: only those with their line end (an
-    unfinished run's last row may not have it yet, and is left out of its report)."""
+    unfinished run's last row may not have it yet, and is left out of its report, as
+    :func:`~bumarl.analysis.tables.read_csv_lines` leaves it out). Read as bytes: a file that
+    is not text is the CSV reader's to name."""
+    ended = (b"\n", b"\r")
     with open(path, "rb") as f:
-        lines = sum(1 for line in f if line.strip() and (line.endswith(b"\n") or not whole_only))
+        lines = sum(1 for line in f if line.strip() and (line.endswith(ended) or not whole_only))
     return max(0, lines - 1)
 
 

@@ -115,6 +115,7 @@ from bumarl.dynamics.data import (
     split_by_episode,
     windows,
 )
+from bumarl.dynamics.losses import DIVERGENCE_REMEDY
 from bumarl.dynamics.meta import (
     MetaObjective,
     longterm_objective,
@@ -375,8 +376,7 @@ def _check_finite_scores(
             raise ValueError(
                 f"{method}, {settings[e // n_trials]}, trial {e % n_trials}: the {what} is not "
                 "finite: its dynamics model diverged (e.g. its open-loop rollout overflowed); "
-                "lower the learning rate (lr) or make extreme settings (SPMO's beta, k_dof) "
-                "moderate"
+                f"{DIVERGENCE_REMEDY}"
             )
 
 
@@ -647,6 +647,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
     claims: list[Claim] = []
     for agent, settings in figs.settings_by_agent(scores).items():
         present = figs.methods(scores, settings)
+        begun = figs.methods(epochs, settings)  # with epochs, perhaps no scores yet
         of = f" for agent {agent}" if agent else ""
         horizon = max(int(figs.parse_setting(s)["H"]) for s in settings)
         (setting,) = (s for s in settings if int(figs.parse_setting(s)["H"]) == horizon)
@@ -656,8 +657,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         for other in ("IDMO+MO", "Mean"):
             missing = next((m for m in ("SPMO+MO", other) if m not in present), None)
             if missing is not None:
-                started = missing in figs.methods(epochs, settings)
-                reason = _missing_reason(cfg, missing, of, started)
+                reason = _missing_reason(cfg, missing, of, missing in begun)
                 claims.append(_below_not_evaluated(horizon, agent, other, reason))
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
@@ -683,7 +683,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                     Claim.not_evaluated(
                         name,
                         f"H = {horizon}{at}: {method}'s final E[alpha] exceeds 0.5",
-                        _missing_reason(cfg, method, of, method in figs.methods(epochs, settings)),
+                        _missing_reason(cfg, method, of, method in begun),
                         SIGNIFICANCE,
                     )
                 )
@@ -803,10 +803,9 @@ class _MetaExperiment(ABC):
         for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
             required = _REQUIRED[name] + self.needed.get(name, ())
             table, lines = read_csv_lines(out / name, TEXT_COLUMNS, required, columns, unfinished)
-            rows = RowCheck(out / name, table, lines)
-            _check_rows(cfg, labels, rows, name == "epochs.csv")
+            rows, per_epoch = RowCheck(out / name, table, lines), name == "epochs.csv"
+            _check_rows(cfg, labels, rows, per_epoch)
             if not unfinished:
-                per_epoch = name == "epochs.csv"
                 rows.complete(
                     len(cfg.methods)
                     * len(labels[0])

@@ -103,11 +103,11 @@ def _check_nll_inputs(
             raise ValueError(f"mask must be a bool tensor (True: received), got {mask.dtype}")
 
 
-def _log1p_z2_over_nu(z: Tensor, z2: Tensor, nu: Tensor) -> Tensor:
-    """``log1p(z^2 / nu)`` for ``z2 = z^2``; where ``z^2`` overflows (``|z|`` beyond ~1.8e19 in
-    float32: a finite but huge reward) ``2 log|z| - log nu``, equal to rounding there, instead
-    of inf. Elsewhere the plain form, so that results do not change by a bit."""
-    huge = torch.isinf(z2)
+def _log1p_z2_over_nu(z: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -> Tensor:
+    """``log1p(z^2 / nu)`` for ``z2 = z^2``; where ``z^2`` overflows (``huge = isinf(z2)``:
+    ``|z|`` beyond ~1.8e19 in float32, a finite but huge reward) ``2 log|z| - log nu``, equal
+    to rounding there, instead of inf. Elsewhere the plain form, so that results do not change
+    by a bit."""
     # z itself only where it is huge: the other branch's log|z| at z = 0 would make the
     # gradient through torch.where 0 * inf = NaN.
     z_huge = torch.where(huge, z, torch.ones_like(z))
@@ -121,7 +121,8 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
         r = torch.where(mask.bool(), r, mu.detach())
     z = (r - mu) / sigma
     nu_ = nu.unsqueeze(-1)
-    log1p = _log1p_z2_over_nu(z, z.square(), nu_)
+    z2 = z.square()
+    log1p = _log1p_z2_over_nu(z, z2, nu_, torch.isinf(z2))
     nll = -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
@@ -180,11 +181,12 @@ def _nll_grad_kernel(
     z = (r - mu) / sigma
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
-    log1p = _log1p_z2_over_nu(z, z2, nu_)
+    huge = torch.isinf(z2)
+    log1p = _log1p_z2_over_nu(z, z2, nu_, huge)
     nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
     w = (nu_ + 1) / (nu_ + z2)
     # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN.
-    w_z2 = torch.where(torch.isinf(z2), nu_ + 1, w * z2)
+    w_z2 = torch.where(huge, nu_ + 1, w * z2)
     inv_sigma = observed / sigma
     d_mu = -w * z * inv_sigma
     d_sigma = (1 - w_z2) * inv_sigma
