@@ -317,9 +317,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"bumarl: error: {e}", file=sys.stderr)
         return 2
     except StopRequested as e:
-        where = args.resume or args.out
         from bumarl.experiments.base import resume_command
 
+        where = _run_folder(args)
+        assert where is not None  # only a run stops, and it runs in a folder
         print(f"bumarl: {e}; checkpoint saved. Continue with: {resume_command(where)}")
         return 130
     except KeyboardInterrupt:
@@ -379,8 +380,13 @@ def _out_of_memory(e: BaseException) -> BaseException | None:
     return None
 
 
+def _run_folder(args: argparse.Namespace) -> Path | None:
+    """The run folder a command works in (resumed, or written), if it has one."""
+    return getattr(args, "resume", None) or getattr(args, "out", None)
+
+
 def _checkpoint_hint(args: argparse.Namespace) -> str:
-    out = getattr(args, "resume", None) or getattr(args, "out", None)
+    out = _run_folder(args)
     try:
         if out is None or not (Path(out) / "checkpoint.pt").is_file():
             return ""

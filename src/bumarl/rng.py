@@ -12,6 +12,32 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+# The stream numbers of every use of randomness, in one table so that no two share one (see
+# derive_seed on why a shared number collides). Values are those the reported runs used.
+SHAPER_SEED_STREAM, LEARNER_SEED_STREAM = 1, 2
+"""Ball experiment: ``derive_seed(cfg.seed, stream)`` seeds the shapers' and learners' weights."""
+ENV_STREAM, EXPLORATION_STREAM, COMM_STREAM = 10, 11, 12
+"""Per-trial streams (:class:`TrialRNG`) of the ball's start height, the learners' exploration
+noise, and the reward exchange's noise and drops (ball experiment and shaping wrapper)."""
+WRAPPER_SHAPER_STREAM = 13
+"""Shaping wrapper: ``derive_seed(seed, stream, i)`` seeds agent ``i``'s shaper."""
+MODEL_INIT_STREAM, POLICY_INIT_STREAM, ORDER_STREAM, ALPHA_STREAM = 30, 31, 32, 33
+"""Chapter-3 trainer: per-trial streams of the models' and meta-policies' initial weights, the
+minibatch order and the alpha samples."""
+_STREAMS = (
+    SHAPER_SEED_STREAM,
+    LEARNER_SEED_STREAM,
+    ENV_STREAM,
+    EXPLORATION_STREAM,
+    COMM_STREAM,
+    WRAPPER_SHAPER_STREAM,
+    MODEL_INIT_STREAM,
+    POLICY_INIT_STREAM,
+    ORDER_STREAM,
+    ALPHA_STREAM,
+)
+assert len(set(_STREAMS)) == len(_STREAMS), "two uses of randomness share a stream number"
+
 
 def derive_seed(seed: int, *keys: int) -> int:
     """A seed in ``[0, 2^63 + 2^31]`` derived from ``seed`` and integer ``keys`` (stable across

@@ -181,14 +181,17 @@ def test_twins_end_the_epoch_as_copies_of_the_better_twin(
     assert not torch.equal(w[0], w[n_trials])
 
 
-def _constant_twins(values: list[float]) -> tuple[TwinMetaOptimizer, BetaMetaPolicy]:
-    """Two trials' twins (4 rows) whose meta-objective is the fixed per-row ``values``."""
+def _constant_twins(
+    values: list[float], cfg: MetaConfig | None = None
+) -> tuple[TwinMetaOptimizer, BetaMetaPolicy]:
+    """Two trials' twins (4 rows, slot-major) whose meta-objective is the fixed per-row
+    ``values``."""
     model = _twin_model(4, 2)
     opt = TAdam(model.parameters(), n_batch_dims=1)
     policy = BetaMetaPolicy(2, hidden=8).double()
     meta_values = torch.tensor(values, dtype=torch.float64)
     meta = TwinMetaOptimizer(
-        model, opt, policy, lambda m, r: meta_values, MetaConfig(), generators=_gens(2)
+        model, opt, policy, lambda m, r: meta_values, cfg or MetaConfig(), generators=_gens(2)
     )
     return meta, policy
 
@@ -220,20 +223,13 @@ def test_a_meta_policy_that_diverges_in_its_step_is_named() -> None:
 
 @pytest.mark.parametrize("normalize_dl", [False, True])
 def test_reinforce_step_raises_log_prob_of_a_better_sample(normalize_dl: bool) -> None:
-    n_trials = 2
-    model = _twin_model(2 * n_trials, n_trials)
-    opt = TAdam(model.parameters(), n_batch_dims=1)
-    # Trial 0: the sample twin is better (dL = -1); trial 1: worse (dL = +1).
-    values = torch.tensor([[1.0, 1.0], [0.0, 2.0]], dtype=torch.float64)
-    policy = BetaMetaPolicy(n_trials, hidden=8).double()
     # Adam (k_dof = inf): t-Adam's first step is ~1e-8 of Adam's (optim/tadam.py), too small to
     # see in ln pi, and has the same sign.
     cfg = MetaConfig(lr=1e-3, k_dof=math.inf, normalize_dl=normalize_dl)
-    meta = TwinMetaOptimizer(
-        model, opt, policy, lambda m, r: values.reshape(-1), cfg, generators=_gens(n_trials)
-    )
+    # Trial 0: the sample twin is better (dL = -1); trial 1: worse (dL = +1).
+    meta, policy = _constant_twins([1.0, 1.0, 0.0, 2.0], cfg)
     before = copy.deepcopy(policy)
-    result = meta.epoch(lambda a: torch.zeros(2 * n_trials, 1))
+    result = meta.epoch(lambda a: torch.zeros(4, 1))
     torch.testing.assert_close(result.delta_meta, torch.tensor([-1.0, 1.0], dtype=torch.float64))
     change = policy.log_prob(result.alpha_sample) - before.log_prob(result.alpha_sample)
     assert change[0].item() > 0 > change[1].item()

@@ -171,6 +171,10 @@ def test_claims_pair_the_conditions_by_trial_id(missing):
     assert {c.id: c.value for c in got}["C3"] != full["C3"]  # the trial was left out
 
 
+def _stated(claims):
+    return [(c.id, c.value, c.statement) for c in claims]
+
+
 def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
     """A run stopped mid-block wrote its last episode for some trials only, and interests.csv
     lags episodes.csv: the claims are those of the episodes both hold for every trial."""
@@ -190,16 +194,12 @@ def test_a_partial_runs_claims_use_the_episodes_written_for_every_trial():
     want = ball_claims(
         cfg, _rows(episodes, episodes["episode"] < 8), _rows(interests, interests["episode"] < 8)
     )
-    assert [(c.id, c.value, c.statement) for c in got] == [
-        (c.id, c.value, c.statement) for c in want
-    ]
+    assert _stated(got) == _stated(want)
     assert all(c.value is not None and np.isfinite(c.value) for c in got)
     # episodes.csv alone partial (interests.csv whole to episode 8).
     got = ball_claims(cfg, partial_ep, _rows(interests, interests["episode"] < 9))
     want = ball_claims(cfg, cut_ep, _rows(interests, interests["episode"] < 9))
-    assert [(c.id, c.value, c.statement) for c in got] == [
-        (c.id, c.value, c.statement) for c in want
-    ]
+    assert _stated(got) == _stated(want)
     none = ball_claims(cfg, partial_ep, _rows(interests, interests["episode"] < 0))
     assert all(c.value is None and "not written a whole episode" in c.statement for c in none)
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from scipy import stats as st
+from tests.conftest import files as _files
 
 from bumarl.analysis.tables import read_csv, write_csv
 from bumarl.cli import main
@@ -205,10 +206,10 @@ def test_a_checkpoint_of_an_earlier_version_is_refused_and_nothing_changes(
     assert saved["state"]["log_var_bounds"] == "fixed"
     del saved["state"]["log_var_bounds"]
     torch.save(saved, path)  # as earlier versions wrote it: without a digest
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "written by another version of bumarl" in capsys.readouterr().err
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert _files(out) == before
 
 
 def test_cli_errors_name_the_field(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -300,12 +301,7 @@ def test_alpha_curves_name_many_settings_by_a_colour_bar(
     from bumarl.analysis import figures_meta
 
     weights = np.linspace(0.0, 1.0, n_settings)
-    rows = [
-        [m, f"w_wm={w:g}", 0, e, 0.5, 0.5, 1, 2, 3, 0]
-        for m in meta.MO_METHODS
-        for w in weights
-        for e in (0, 1)
-    ]
+    rows = [_epoch_row(m, f"w_wm={w:g}", e) for m in MO_METHODS for w in weights for e in (0, 1)]
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows)
     drawn = []
     save = figures_meta._save
@@ -330,7 +326,7 @@ def test_the_final_epochs_label_names_each_methods_window_in_a_partial_run(tmp_p
 
     def table(last_spmo: int) -> dict:
         rows = [
-            [m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0]
+            _epoch_row(m, "w_wm=0", e)
             for m, last in (("IDMO+MO", 9), ("SPMO+MO", last_spmo))
             for e in range(last + 1)
         ]
@@ -425,6 +421,11 @@ def test_nll_statistics_match_the_meta_objective() -> None:
         torch.testing.assert_close(stats[:, col], weighted_objective(data, w)(model, rows))
 
 
+def _epoch_row(method: str, setting: str, epoch: int = 0) -> list:
+    """An ``epochs.csv`` row of trial 0 with fixed values (alpha 0.5)."""
+    return [method, setting, 0, epoch, 0.5, 0.5, 1, 2, 3, 0]
+
+
 def _write(path: Path, columns: list[str], rows: list[list[object]]) -> dict:
     write_csv(path, columns, rows)
     return read_csv(path)
@@ -512,7 +513,7 @@ def test_weighted_trends_over_three_settings_cannot_hold(tmp_path: Path) -> None
 @pytest.mark.filterwarnings("error")
 def test_weighted_trends_over_one_setting_are_not_evaluated(tmp_path: Path) -> None:
     cfg = MetaWeightedConfig(trials=1, epochs=1, w_wm=(0.5,), last_epochs=1)
-    rows_e = [[m, "w_wm=0.5", 0, 0, 0.5, 0.5, 1, 2, 3, 0] for m in MO_METHODS]
+    rows_e = [_epoch_row(m, "w_wm=0.5") for m in MO_METHODS]
     rows_s = [[m, "w_wm=0.5", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in MO_METHODS]
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
@@ -631,7 +632,7 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
 def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Path) -> None:
     """Every run states its claims: one without the methods a claim compares lists it with no
     value and ``holds`` False (the results contract needs at least one claim)."""
-    rows_e = [[m, "H=10", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
+    rows_e = [_epoch_row(m, "H=10", e) for m in ("Mean", "Worst") for e in (0, 1)]
     rows_s = [[m, "H=10", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in ("Mean", "Worst")]
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
@@ -648,14 +649,14 @@ def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Pat
     assert "not evaluated: the run has no IDMO+MO" in claims[3].statement
     # A partial run in SPMO+MO: its epochs so far, no scores yet; IDMO+MO not begun.
     partial = MetaLongtermConfig(trials=1, epochs=2, horizons=(10,))
-    rows_p = [*rows_e, ["SPMO+MO", "H=10", 0, 0, 0.5, 0.5, 1, 2, 3, 0]]
+    rows_p = [*rows_e, _epoch_row("SPMO+MO", "H=10")]
     epochs_p = _write(tmp_path / "epochs_p.csv", EPOCH_COLUMNS, rows_p)
     claims = {c.id: c.statement for c in longterm_claims(partial, epochs_p, scores)}
     assert "the run has not finished SPMO+MO yet" in claims["H10_alpha_above_half"]
     assert "the run has not finished SPMO+MO yet" in claims["H10_spmo_below_mean"]
     assert "the run has not reached IDMO+MO yet" in claims["H10_idmo_alpha_above_half"]
     weighted = MetaWeightedConfig(trials=1, epochs=2, w_wm=(0.0,), methods=("Mean", "Worst"))
-    rows_w = [[m, "w_wm=0", 0, e, 0.5, 0.5, 1, 2, 3, 0] for m in ("Mean", "Worst") for e in (0, 1)]
+    rows_w = [_epoch_row(m, "w_wm=0", e) for m in ("Mean", "Worst") for e in (0, 1)]
     epochs_w = _write(tmp_path / "epochs_w.csv", EPOCH_COLUMNS, rows_w)
     claims = weighted_claims(weighted, epochs_w, scores)
     assert len(claims) == 6 and not any(c.holds for c in claims)

@@ -20,6 +20,7 @@ import pytest
 from tests.conftest import files as _files
 
 from bumarl.cli import main
+from bumarl.experiments.base import INCOMPLETE
 
 BALL = [
     "--trials", "2", "--episodes", "3", "--no-progress",
@@ -82,9 +83,9 @@ def _append(path: Path, row: str) -> int:
     return len(_lines(path))
 
 
-def _refused(out: Path, capsys: pytest.CaptureFixture[str], *expected: str) -> str:
+def _refused(out: Path, capsys: pytest.CaptureFixture[str], *expected: str) -> None:
     """``bumarl report out`` exits 2 with one line holding every ``expected`` text, and the
-    folder (summary, report, figures, CSVs) is byte for byte as before; returns the line."""
+    folder (summary, report, figures, CSVs) is byte for byte as before."""
     before = _files(out)
     capsys.readouterr()
     with warnings.catch_warnings():
@@ -96,32 +97,30 @@ def _refused(out: Path, capsys: pytest.CaptureFixture[str], *expected: str) -> s
     for text in expected:
         assert text in err, (text, err)
     assert _files(out) == before
-    return err
 
 
 Damage = Callable[[Path], tuple[str, ...]]
 """Damages the run folder; returns the texts the error must hold."""
 
 
-def _ball_appended_episode(out: Path) -> tuple[str, ...]:
-    line = _append(out / "episodes.csv", "interests,0,9999,0,1,100,0,2,0")
-    return (
-        f"episodes.csv line {line}, column 'episode': '9999' is not allowed",
-        "allowed: integers 0 to 2 (episodes: 3 in config.yaml)",
-    )
-
-
-def _cell(
-    name: str, line: int, column: str, value: str, shown: str, allowed: str
-) -> Callable[[Path], tuple[str, ...]]:
+def _cell(name: str, line: int, column: str, value: str, allowed: str) -> Damage:
     def damage(out: Path) -> tuple[str, ...]:
         _set_cell(out / name, line, column, value)
+        shown = f"'{value}'" if value else "an empty cell"
         return (f"{name} line {line}, column '{column}': {shown} is not allowed", allowed)
 
     return damage
 
 
-def _repeated(name: str, line: int, key: str) -> Callable[[Path], tuple[str, ...]]:
+def _appended(name: str, row: str, column: str, value: str, allowed: str) -> Damage:
+    def damage(out: Path) -> tuple[str, ...]:
+        line = _append(out / name, row)
+        return (f"{name} line {line}, column '{column}': '{value}' is not allowed", allowed)
+
+    return damage
+
+
+def _repeated(name: str, line: int, key: str) -> Damage:
     def damage(out: Path) -> tuple[str, ...]:
         last = _append(out / name, _lines(out / name)[line - 1].rstrip("\n"))
         return (f"{name} line {last}, columns ({key}): (", f") repeats line {line}; allowed: one")
@@ -129,7 +128,7 @@ def _repeated(name: str, line: int, key: str) -> Callable[[Path], tuple[str, ...
     return damage
 
 
-def _renamed(name: str, column: str) -> Callable[[Path], tuple[str, ...]]:
+def _renamed(name: str, column: str) -> Damage:
     def damage(out: Path) -> tuple[str, ...]:
         _set_cell(out / name, 1, column, column + "_x")
         return (
@@ -140,7 +139,7 @@ def _renamed(name: str, column: str) -> Callable[[Path], tuple[str, ...]]:
     return damage
 
 
-def _rows_missing(name: str, why: str) -> Callable[[Path], tuple[str, ...]]:
+def _rows_missing(name: str, why: str) -> Damage:
     """A finished run's CSV cut by three rows at a row boundary: without the mark of an
     unfinished run, a report of the rest would read as the finished run's."""
 
@@ -170,25 +169,27 @@ TRIALS = "allowed: integers 0 to 1 (trials: 2 in config.yaml)"
 AGENTS = "allowed: integers 0 to 3 (the ball game's 4 agents)"
 ZETA = "allowed: numbers from -1 to 1 (a correlation)"
 BALL_DAMAGE: dict[str, Damage] = {
-    "episode-9999": _ball_appended_episode,
-    "agent-9": _cell("episodes.csv", 3, "agent", "9", "'9'", AGENTS),
-    "trial-7": _cell("episodes.csv", 4, "trial", "7", "'7'", TRIALS),
-    "trial-minus-1": _cell("episodes.csv", 2, "trial", "-1", "'-1'", TRIALS),
-    "trial-half": _cell("interests.csv", 5, "trial", "0.5", "'0.5'", TRIALS),
-    "trial-empty": _cell("episodes.csv", 6, "trial", "", "an empty cell", TRIALS),
-    "observer-4": _cell("interests.csv", 7, "observer", "4", "'4'", AGENTS),
-    "target-minus-1": _cell("interests.csv", 8, "target", "-1", "'-1'", AGENTS),
-    "zeta-1.5": _cell("interests.csv", 9, "zeta", "1.5", "'1.5'", ZETA),
-    "zeta-empty": _cell("interests.csv", 10, "zeta", "", "an empty cell", ZETA),
-    "steps-21": _cell(
-        "episodes.csv", 5, "steps", "21", "'21'", "integers 0 to 20 (env.max_steps: 20 in"
+    "episode-9999": _appended(
+        "episodes.csv",
+        "interests,0,9999,0,1,100,0,2,0",
+        "episode",
+        "9999",
+        "allowed: integers 0 to 2 (episodes: 3 in config.yaml)",
     ),
+    "agent-9": _cell("episodes.csv", 3, "agent", "9", AGENTS),
+    "trial-7": _cell("episodes.csv", 4, "trial", "7", TRIALS),
+    "trial-minus-1": _cell("episodes.csv", 2, "trial", "-1", TRIALS),
+    "trial-half": _cell("interests.csv", 5, "trial", "0.5", TRIALS),
+    "trial-empty": _cell("episodes.csv", 6, "trial", "", TRIALS),
+    "observer-4": _cell("interests.csv", 7, "observer", "4", AGENTS),
+    "target-minus-1": _cell("interests.csv", 8, "target", "-1", AGENTS),
+    "zeta-1.5": _cell("interests.csv", 9, "zeta", "1.5", ZETA),
+    "zeta-empty": _cell("interests.csv", 10, "zeta", "", ZETA),
+    "steps-21": _cell("episodes.csv", 5, "steps", "21", "integers 0 to 20 (env.max_steps: 20 in"),
     "scale-negative": _cell(
-        "episodes.csv", 7, "policy_scale", "-3", "'-3'", "numbers from 0 to inf (a policy's"
+        "episodes.csv", 7, "policy_scale", "-3", "numbers from 0 to inf (a policy's"
     ),
-    "scale-empty": _cell(
-        "episodes.csv", 7, "policy_scale", "", "an empty cell", ", or an empty cell where steps"
-    ),
+    "scale-empty": _cell("episodes.csv", 7, "policy_scale", "", ", or an empty cell where steps"),
     "episode-repeated": _repeated("episodes.csv", 2, "condition, trial, episode, agent"),
     "interest-repeated": _repeated(
         "interests.csv", 20, "condition, trial, episode, observer, target"
@@ -203,29 +204,27 @@ BALL_DAMAGE: dict[str, Damage] = {
 }
 
 
-def _scores_h99(out: Path) -> tuple[str, ...]:
-    line = _append(out / "scores.csv", "Mean,H=99,0,,1,1,1,1,1,1,1")
-    return (
-        f"scores.csv line {line}, column 'setting': 'H=99' is not allowed",
-        "allowed: 'H=1', 'H=10' (horizons in config.yaml)",
-    )
-
-
 WEIGHT = "allowed: numbers from 0 to 1 (a weight), or an empty cell for Mean and Worst"
 LONGTERM_DAMAGE: dict[str, Damage] = {
-    "setting-H99": _scores_h99,
+    "setting-H99": _appended(
+        "scores.csv",
+        "Mean,H=99,0,,1,1,1,1,1,1,1",
+        "setting",
+        "H=99",
+        "allowed: 'H=1', 'H=10' (horizons in config.yaml)",
+    ),
     "setting-bogus": _cell(
-        "scores.csv", 3, "setting", "bogus", "'bogus'", "allowed: 'H=1', 'H=10' (horizons in"
+        "scores.csv", 3, "setting", "bogus", "allowed: 'H=1', 'H=10' (horizons in"
     ),
-    "trial-2": _cell("epochs.csv", 3, "trial", "2", "'2'", TRIALS),
-    "trial-half": _cell("scores.csv", 2, "trial", "0.5", "'0.5'", TRIALS),
+    "trial-2": _cell("epochs.csv", 3, "trial", "2", TRIALS),
+    "trial-half": _cell("scores.csv", 2, "trial", "0.5", TRIALS),
     "epoch-2": _cell(
-        "epochs.csv", 4, "epoch", "2", "'2'", "allowed: integers 0 to 1 (epochs: 2 in config"
+        "epochs.csv", 4, "epoch", "2", "allowed: integers 0 to 1 (epochs: 2 in config"
     ),
-    "epoch-minus-1": _cell("epochs.csv", 4, "epoch", "-1", "'-1'", "integers 0 to 1"),
-    "alpha-1.5": _cell("epochs.csv", 2, "alpha_mean", "1.5", "'1.5'", WEIGHT),
-    "alpha-sample-empty": _cell("epochs.csv", 2, "alpha_sample", "", "an empty cell", WEIGHT),
-    "alpha-minus": _cell("scores.csv", 2, "alpha", "-0.1", "'-0.1'", WEIGHT),
+    "epoch-minus-1": _cell("epochs.csv", 4, "epoch", "-1", "integers 0 to 1"),
+    "alpha-1.5": _cell("epochs.csv", 2, "alpha_mean", "1.5", WEIGHT),
+    "alpha-sample-empty": _cell("epochs.csv", 2, "alpha_sample", "", WEIGHT),
+    "alpha-minus": _cell("scores.csv", 2, "alpha", "-0.1", WEIGHT),
     "epoch-repeated": _repeated("epochs.csv", 3, "method, setting, trial, epoch"),
     "score-repeated": _repeated("scores.csv", 4, "method, setting, trial"),
     "test-meta-renamed": _renamed("scores.csv", "test_meta"),
@@ -239,20 +238,11 @@ AGENT_RULE = (
     "adversary_1, adversary_2, agent_0 (tag's agents)"
 )
 WEIGHTED_DAMAGE: dict[str, Damage] = {
-    "unknown-agent": _cell(
-        "epochs.csv", 3, "setting", "w_wm=0 agent=zz", "'w_wm=0 agent=zz'", AGENT_RULE
-    ),
-    "no-agent": _cell("scores.csv", 2, "setting", "w_wm=0", "'w_wm=0'", AGENT_RULE),
-    "w_wm-not-in-config": _cell(
-        "scores.csv", 3, "setting", "w_wm=0.5 agent=agent_0", "'w_wm=0.5 agent=agent_0'", AGENT_RULE
-    ),
+    "unknown-agent": _cell("epochs.csv", 3, "setting", "w_wm=0 agent=zz", AGENT_RULE),
+    "no-agent": _cell("scores.csv", 2, "setting", "w_wm=0", AGENT_RULE),
+    "w_wm-not-in-config": _cell("scores.csv", 3, "setting", "w_wm=0.5 agent=agent_0", AGENT_RULE),
     "method-not-in-config": _cell(
-        "epochs.csv",
-        2,
-        "method",
-        "Mean",
-        "'Mean'",
-        "allowed: 'IDMO+MO', 'SPMO+MO' (methods in config.yaml)",
+        "epochs.csv", 2, "method", "Mean", "allowed: 'IDMO+MO', 'SPMO+MO' (methods in config.yaml)"
     ),
     "nll-renamed": _renamed("scores.csv", "test_nll_max"),  # the weighted claims read it
     "scores-missing": _rows_missing("scores.csv", "methods x settings x trials"),
@@ -320,20 +310,6 @@ PARTIAL = {
 
 
 @pytest.mark.parametrize("name", list(PARTIAL))
-def test_a_partial_run_cut_at_a_row_boundary_still_reports(
-    runs: dict[str, Path], tmp_path: Path, name: str
-) -> None:
-    out = _copy(runs, name, tmp_path)
-    for csv, keep in PARTIAL[name].items():
-        lines = _lines(out / csv)
-        assert keep < len(lines)
-        (out / csv).write_text("".join(lines[:keep]))
-    (out / ".incomplete").touch()  # what a killed run leaves
-    assert main(["report", str(out)]) == 0
-    assert "(partial)" in (out / "report.md").read_text()
-
-
-@pytest.mark.parametrize("name", list(PARTIAL))
 def test_an_unfinished_runs_last_row_not_yet_written_whole_is_left_out(
     runs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
 ) -> None:
@@ -343,16 +319,17 @@ def test_an_unfinished_runs_last_row_not_yet_written_whole_is_left_out(
     for csv, keep in PARTIAL[name].items():
         lines = _lines(out / csv)
         (out / csv).write_text("".join(lines[:keep]) + lines[keep][: len(lines[keep]) // 2])
-    (out / ".incomplete").touch()
+    (out / INCOMPLETE).touch()
     assert main(["report", str(out)]) == 0
     claims = json.loads((out / "summary.json").read_text())["claims"]
     whole = _copy(runs, name, tmp_path / "whole")
     for csv, keep in PARTIAL[name].items():
         (whole / csv).write_text("".join(_lines(whole / csv)[:keep]))
-    (whole / ".incomplete").touch()
+    (whole / INCOMPLETE).touch()  # what a killed run leaves: a partial run, cut at a row boundary
     assert main(["report", str(whole)]) == 0
+    assert "(partial)" in (whole / "report.md").read_text()
     assert json.loads((whole / "summary.json").read_text())["claims"] == claims
-    (out / ".incomplete").unlink()  # finished: every row must be whole
+    (out / INCOMPLETE).unlink()  # finished: every row must be whole
     capsys.readouterr()
     assert main(["report", str(out)]) == 2
     assert "cells, header has" in capsys.readouterr().err
@@ -397,4 +374,4 @@ def test_a_report_waits_for_the_one_being_written_and_the_runs_own_holds_the_fol
     monkeypatch.setattr(base, "finish", finish)
     fresh = tmp_path / "fresh"
     assert main(["run", "ball", *BALL, "--out", str(fresh)]) == 0
-    assert held == [True] and not (fresh / ".incomplete").exists()
+    assert held == [True] and not (fresh / INCOMPLETE).exists()

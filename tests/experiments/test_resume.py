@@ -13,6 +13,7 @@ import torch
 from tests.conftest import files as _files
 
 from bumarl.cli import main
+from bumarl.experiments.base import INCOMPLETE
 
 TINY = [
     "--trials",
@@ -164,13 +165,13 @@ def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(re
     """What SIGKILL leaves before the first checkpoint: the marker, some rows, no checkpoint."""
     out = tmp_path / "run"
     _copy_run(reference, out, rows=5)
-    (out / ".incomplete").touch()
+    (out / INCOMPLETE).touch()
     assert main(["report", str(out)]) == 0
     assert "(partial)" in (out / "report.md").read_text()
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
     for name in CSVS:
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    assert not (out / ".incomplete").exists()
+    assert not (out / INCOMPLETE).exists()
     assert "(partial)" not in (out / "report.md").read_text()
 
 
@@ -209,19 +210,19 @@ def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary
         assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
     assert "interrupted" in capsys.readouterr().err
     assert not (out / "summary.json").exists() and not (out / "report.md").exists()
-    assert (out / ".incomplete").is_file() and (out / "checkpoint.pt").is_file()
+    assert (out / INCOMPLETE).is_file() and (out / "checkpoint.pt").is_file()
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
-    assert (out / "summary.json").is_file() and not (out / ".incomplete").exists()
+    assert (out / "summary.json").is_file() and not (out / INCOMPLETE).exists()
 
 
 def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     _stopped_run(out, monkeypatch)
     (out / "interests.csv").write_bytes((out / "interests.csv").read_bytes()[:100])
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "the CSVs do not belong to this checkpoint" in capsys.readouterr().err
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert _files(out) == before
 
 
 def test_a_resume_under_an_edited_config_is_refused(tmp_path, monkeypatch, capsys):
@@ -278,7 +279,7 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     assert "interests.csv holds no rows yet" in capsys.readouterr().err
     # An unfinished run's only row not written whole yet: no rows either.
     (out / "interests.csv").write_bytes(header + b"\ninterests,0,0,0")
-    (out / ".incomplete").touch()
+    (out / INCOMPLETE).touch()
     assert main(["report", str(out)]) == 2
     assert "interests.csv holds no rows yet" in capsys.readouterr().err
 
@@ -315,7 +316,7 @@ def test_the_report_of_an_unfinished_run_gives_its_time_so_far(reference, tmp_pa
 
     out = tmp_path / "run"
     _copy_run(reference, out, rows=5)
-    (out / ".incomplete").touch()
+    (out / INCOMPLETE).touch()
     (out / ".elapsed_s").write_text("12.5")
     assert main(["report", str(out)]) == 0
     (out / ".elapsed_s").write_text("99.0")  # the run went on, then stopped again

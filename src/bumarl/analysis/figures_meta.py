@@ -25,7 +25,7 @@ no pyplot), as in :mod:`bumarl.analysis.figures`.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,13 @@ _DPI = 150
 def parse_setting(label: str) -> dict[str, str]:
     """``"w_wm=0.25 agent=agent_0"`` -> ``{"w_wm": "0.25", "agent": "agent_0"}``."""
     return dict(token.split("=", 1) for token in label.split())
+
+
+def setting_values(settings: Sequence[str]) -> tuple[str, list[str]]:
+    """The key of settings like ``"w_wm=0.25"`` (the first token of the first) and each
+    setting's value of it."""
+    key = next(iter(parse_setting(settings[0])))
+    return key, [parse_setting(s)[key] for s in settings]
 
 
 def methods(table: Table, settings: list[str] | None = None) -> list[str]:
@@ -229,8 +236,7 @@ covers the ends of the curves, and neighbouring shades cannot be told apart in i
 def _setting_colour_bar(fig: Figure, ax: Axes, settings: list[str]) -> None:
     """A colour bar beside ``ax`` from the first setting's value to the last (the settings are
     evenly spaced in colour, as :func:`alpha_curves` draws them, and labelled by value)."""
-    key = next(iter(parse_setting(settings[0])))
-    values = [parse_setting(s)[key] for s in settings]
+    key, values = setting_values(settings)
     bar = fig.colorbar(
         ScalarMappable(norm=Normalize(0.0, len(settings) - 1), cmap=_SHADES), ax=ax, pad=0.02
     )

@@ -36,8 +36,13 @@ _CSV_FORMAT: dict[str, Any] = {"lineterminator": "\n"}
 
 
 TEMPORARY = re.compile(r"^\..+\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$")
-"""The name of :func:`atomic_open`'s temporary file: ``.NAME.PID.HEX8.tmp``, with its writer's
-pid (:func:`bumarl.experiments.checkpoint.remove_stale_temporaries` reads it)."""
+"""The name of :func:`atomic_open`'s temporary file (:func:`_temporary_name`), with its
+writer's pid (:func:`bumarl.experiments.checkpoint.remove_stale_temporaries` reads it)."""
+
+
+def _temporary_name(target: Path) -> Path:
+    """``.NAME.PID.HEX8.tmp`` beside ``target`` (:data:`TEMPORARY`)."""
+    return target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
 
 
 @contextmanager
@@ -53,7 +58,7 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    tmp = _temporary_name(target)
     # os.open with mode 0o666 lets the umask decide the permissions, as for a plain open();
     # tempfile.mkstemp would leave every output readable by its owner only (0o600).
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -312,6 +317,10 @@ class RowCheck:
         if rule is None:
             rule = shortened(allowed, quote=True) + (f" ({why})" if why else "")
         self._fail(bad, column, rule)
+
+    def ids(self, column: str, count: int, field: str) -> None:
+        """The cells are ids ``0 .. count - 1`` of the config's ``field`` (``count`` in it)."""
+        self.integers(column, 0, count - 1, f"{field}: {count} in config.yaml")
 
     def integers(self, column: str, low: int, high: int, why: str = "") -> None:
         """The cells are integers from ``low`` to ``high`` (no empty cell)."""

@@ -27,11 +27,9 @@ from torch import Tensor
 
 from bumarl.checks import all_finite, check_input
 from bumarl.config import param, validate
-from bumarl.rng import TrialRNG
+from bumarl.rng import COMM_STREAM, TrialRNG
 
-COMM_STREAM = 12
-"""The stream number of the exchange's noise and drops (:class:`bumarl.rng.TrialRNG`) in the
-ball experiment and the shaping wrapper."""
+__all__ = ["COMM_STREAM", "CommConfig", "RewardExchange"]
 
 
 @dataclass(frozen=True)
@@ -85,8 +83,9 @@ class RewardExchange:
         self._last: Tensor | None = None
         self._sent: Tensor | None = None
         self._t = 0
-        self._noise = torch.zeros(0)  # drawn per episode by reset()
-        self._drop = torch.zeros(0, dtype=torch.bool)
+        # [B, T, G, N], drawn per episode by reset(); None before the first.
+        self._noise: Tensor | None = None
+        self._drop: Tensor | None = None
 
     def reset(self) -> None:
         """Episode start: forget the last rewards and draw this episode's noise and drops."""
@@ -108,7 +107,7 @@ class RewardExchange:
         rewards of unsent entries are ignored (pass any finite value).
         """
         b, _, n = self.shape
-        if self._noise.dim() == 1:
+        if self._noise is None:
             raise RuntimeError(
                 "publish() before the first reset(): call reset() at each episode start"
             )
@@ -135,6 +134,7 @@ class RewardExchange:
             zeros = torch.zeros(self.shape)
             return zeros, torch.zeros(self.shape, dtype=torch.bool)
         k = self._t - 1
+        assert self._noise is not None and self._drop is not None  # publish() needs reset()
         r = self._last.unsqueeze(1) + self._noise[:, k].to(self._last.dtype)
         received = ~self._drop[:, k]
         if self._sent is not None:

@@ -108,14 +108,15 @@ def utopia_shift(nll: Tensor) -> Tensor:
     every NLL is ``+inf`` (a diverged model) stays ``+inf``, not ``inf - inf = NaN``.
     """
     _check_losses(nll)
-    # The input holds no NaN (checked), so a NaN here is inf - inf, the all-inf row.
-    return _utopia_shift_kernel(nll).nan_to_num(nan=math.inf, posinf=math.inf)
+    return _utopia_shift_kernel(nll)
 
 
 def _utopia_shift_kernel(nll: Tensor) -> Tensor:
-    """:func:`utopia_shift` without its checks and its all-inf rule (the training loop's: an
-    all-inf row gives NaN, which its check of the epoch's statistics reports)."""
-    return nll - nll.detach().amin(dim=-1, keepdim=True)
+    """:func:`utopia_shift` without its checks."""
+    # A utopia point capped at the largest finite number: an all-inf row stays inf
+    # (inf - max), not inf - inf = NaN; a finite one is unchanged.
+    utopia = nll.detach().amin(dim=-1, keepdim=True).clamp_max(torch.finfo(nll.dtype).max)
+    return nll - utopia
 
 
 def mean_loss(l: Tensor) -> Tensor:  # noqa: E741

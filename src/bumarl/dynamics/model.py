@@ -187,11 +187,15 @@ class GaussianDynamicsModel(nn.Module):
                 f"got {tuple(obs.shape)}"
             )
         _check_shape("act", act, (*obs.shape[:-1], self.act_dim))
+        self._check_dtype(obs=obs, act=act)
+        check_finite(obs=obs, act=act)
+
+    def _check_dtype(self, **tensors: Tensor) -> None:
+        """Raise ValueError naming the first of ``tensors`` not of the model's dtype."""
         dtype = self.input_mean.dtype
-        for name, t in (("obs", obs), ("act", act)):
+        for name, t in tensors.items():
             if t.dtype != dtype:
                 raise ValueError(f"{name} must have the model's dtype {dtype}, got {t.dtype}")
-        check_finite(obs=obs, act=act)
 
     def _predict_delta(self, obs: Tensor, act: Tensor, check: bool = True) -> tuple[Tensor, Tensor]:
         """Mean and log-variance of ``s' - s`` in original units, both ``[E, n, obs_dim]``."""
@@ -214,8 +218,7 @@ class GaussianDynamicsModel(nn.Module):
         return obs + delta_mean, log_var
 
     def predict_mean(self, obs: Tensor, act: Tensor) -> Tensor:
-        """``E[p_m(. | s, a)]``, ``[E, n, obs_dim]``, checked: one step of an open-loop mean
-        rollout (:meth:`rollout_nll` takes its steps unchecked)."""
+        """``E[p_m(. | s, a)]``, ``[E, n, obs_dim]``: one step of an open-loop mean rollout."""
         return self(obs, act)[0]
 
     def nll(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
@@ -272,10 +275,7 @@ class GaussianDynamicsModel(nn.Module):
                 f"act_window [E, K, H, act_dim={self.act_dim}], got {tuple(obs_window.shape)} "
                 f"and {tuple(act_window.shape)}"
             )
-        dtype = self.input_mean.dtype
-        for name, t in (("obs_window", obs_window), ("act_window", act_window)):
-            if t.dtype != dtype:
-                raise ValueError(f"{name} must have the model's dtype {dtype}, got {t.dtype}")
+        self._check_dtype(obs_window=obs_window, act_window=act_window)
         check_finite(obs_window=obs_window, act_window=act_window)
         state = obs_window[:, :, 0]
         for h in range(horizon - 1):

@@ -41,11 +41,10 @@ from bumarl.dynamics.meta import (
 )
 from bumarl.dynamics.model import BatchedLinear, GaussianDynamicsModel
 from bumarl.optim.tadam import TAdam
-from bumarl.rng import TrialRNG
+from bumarl.rng import ALPHA_STREAM, MODEL_INIT_STREAM, ORDER_STREAM, POLICY_INIT_STREAM, TrialRNG
 
-# TrialRNG streams of this module: one purpose each, so that changing one use of randomness
+# TrialRNG streams (bumarl.rng): one purpose each, so that changing one use of randomness
 # (e.g. n_alpha_samples) leaves the others' draws unchanged.
-_STREAM_MODEL_INIT, _STREAM_POLICY_INIT, _STREAM_ORDER, _STREAM_ALPHA = 30, 31, 32, 33
 
 
 TRAINING_FORMAT = {"log_var_bounds": "fixed"}
@@ -208,7 +207,7 @@ class ModelTrainer:
             min_log_var=config.min_log_var,
             max_log_var=config.max_log_var,
         ).to(dtype=dtype, device=device)
-        init_rng = rng(_STREAM_MODEL_INIT)
+        init_rng = rng(MODEL_INIT_STREAM)
         for layer in self.model.modules():
             if isinstance(layer, BatchedLinear):
                 # nn.Linear's bound, as in BatchedLinear, drawn per trial.
@@ -223,7 +222,7 @@ class ModelTrainer:
             n_batch_dims=1,
             fused=compile,
         )
-        self._order_rng = rng(_STREAM_ORDER)
+        self._order_rng = rng(ORDER_STREAM)
         self.epochs_done = 0
         self.meta: TwinMetaOptimizer | None = None
         if config.meta_optimize:
@@ -232,7 +231,7 @@ class ModelTrainer:
                 config.meta.hidden,
                 config.meta.init_concentration,
                 config.meta.output_scale,
-                generators=rng(_STREAM_POLICY_INIT).generators,
+                generators=rng(POLICY_INIT_STREAM).generators,
             ).to(dtype=dtype, device=device)
             self.meta = TwinMetaOptimizer(
                 self.model,
@@ -240,7 +239,7 @@ class ModelTrainer:
                 policy,
                 meta_objective,
                 config.meta,
-                generators=rng(_STREAM_ALPHA).generators,
+                generators=rng(ALPHA_STREAM).generators,
             )
 
     def train_epoch(self, alpha_rows: Tensor) -> Tensor:

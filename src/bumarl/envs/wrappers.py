@@ -44,13 +44,12 @@ from pettingzoo.utils import BaseParallelWrapper
 from bumarl.checks import check_positive_ints
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import validate
-from bumarl.rng import TrialRNG, derive_seed
+from bumarl.rng import WRAPPER_SHAPER_STREAM, TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig, ShapingOutput
 
-SHAPER_STREAM = 13
-"""First key of each agent's shaper seed, a stream of its own: ``derive_seed`` ignores
-trailing zero keys, so a bare agent index ``i`` would give agent ``COMM_STREAM`` the seed of
-the exchange's generator (``derive_seed(seed, COMM_STREAM, 0)``)."""
+SHAPER_STREAM = WRAPPER_SHAPER_STREAM
+"""First key of each agent's shaper seed, a stream of its own (:mod:`bumarl.rng`): a bare
+agent index ``i`` would give agent ``COMM_STREAM`` the seed of the exchange's generator."""
 
 AgentID = Any
 

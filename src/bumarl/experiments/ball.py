@@ -31,7 +31,7 @@ from bumarl.analysis import figures as figs
 from bumarl.analysis.stats import Claim, paired_present, paired_ttest
 from bumarl.analysis.tables import CsvAppender, RowCheck, Table, per_trial_mean, read_csv_lines
 from bumarl.checks import all_finite
-from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
+from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.config import (
     FLOAT32_MAX,
     FLOAT32_TINY,
@@ -45,7 +45,15 @@ from bumarl.config import (
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.errors import StopRequested
 from bumarl.experiments import checkpoint
-from bumarl.rng import TrialRNG, derive_seed
+from bumarl.rng import (
+    COMM_STREAM,
+    ENV_STREAM,
+    EXPLORATION_STREAM,
+    LEARNER_SEED_STREAM,
+    SHAPER_SEED_STREAM,
+    TrialRNG,
+    derive_seed,
+)
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 CONDITIONS = ("interests", "no-interests")
@@ -146,12 +154,9 @@ class BallExperimentConfig:
             )
 
 
-SHAPER_SEED_STREAM, LEARNER_SEED_STREAM = 1, 2
-"""``derive_seed(cfg.seed, stream)`` seeds the shapers' and the learners' weights."""
-ENV_STREAM, EXPLORATION_STREAM = 10, 11
-"""Per-trial random streams (:class:`bumarl.rng.TrialRNG`, keyed by trial id alone, so the
-conditions are paired) of the ball's start height and the learners' exploration noise; the
-exchange's noise and drops draw from :data:`bumarl.comm.exchange.COMM_STREAM`."""
+# The streams (bumarl.rng): SHAPER_SEED_STREAM and LEARNER_SEED_STREAM seed the weights;
+# ENV_STREAM, EXPLORATION_STREAM and COMM_STREAM are per trial id alone, so that the
+# conditions are paired.
 
 
 def shaper_inputs(cfg: BallExperimentConfig) -> int:
@@ -604,8 +609,8 @@ _AGENT_IDS = f"the ball game's {BallGame.n_agents} agents"
 def _common_ids(cfg: BallExperimentConfig, check: RowCheck) -> None:
     """What both CSVs share: the run's conditions, trial and episode ids."""
     check.labels("condition", cfg.conditions, "conditions in config.yaml")
-    check.integers("trial", 0, cfg.trials - 1, f"trials: {cfg.trials} in config.yaml")
-    check.integers("episode", 0, cfg.episodes - 1, f"episodes: {cfg.episodes} in config.yaml")
+    check.ids("trial", cfg.trials, "trials")
+    check.ids("episode", cfg.episodes, "episodes")
 
 
 def _check_episodes(cfg: BallExperimentConfig, check: RowCheck) -> None:

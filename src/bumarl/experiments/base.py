@@ -154,7 +154,7 @@ def resolve_config(
             )
     given = {k: v for k, v in shortcuts.items() if v is not None}
     overridden = parse_overrides(overrides)
-    for key in given.keys() & overridden.keys():
+    for key in (k for k in given if k in overridden):  # the first, in the options' order
         raise RunError(
             f"{key} is set twice, by --{key} {given[key]} and by --set {key}="
             f"{overridden[key]}; give it once"
@@ -438,7 +438,7 @@ def _report(out: Path, exp: Experiment, preset: str, cfg: Any) -> Path:
             pass
     for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):
         path = out / name
-        if path.is_file() and _data_rows(path, whole_only=unfinished) == 0:
+        if path.is_file() and not _has_rows(path, whole_only=unfinished):
             raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
     try:
         return finish(out, exp, preset, cfg, wall_s, unfinished)
@@ -456,15 +456,15 @@ def _first_line(text: str, limit: int = 300) -> str:
     return line if len(line) <= limit else line[: limit - 4] + " ..."
 
 
-def _data_rows(path: Path, whole_only: bool = False) -> int:
-    """Lines after the header of a CSV; ``whole_only``: only those with their line end (an
+def _has_rows(path: Path, whole_only: bool = False) -> bool:
+    """Whether a CSV has a line after its header; ``whole_only``: one with its line end (an
     unfinished run's last row may not have it yet, and is left out of its report, as
-    :func:`~bumarl.analysis.tables.read_csv_lines` leaves it out). Read as bytes: a file that
-    is not text is the CSV reader's to name."""
+    :func:`~bumarl.analysis.tables.read_csv_lines` leaves it out). Read as bytes, and only as
+    far as the first row: a file that is not text is the CSV reader's to name."""
     ended = (b"\n", b"\r")
     with open(path, "rb") as f:
-        lines = sum(1 for line in f if line.strip() and (line.endswith(ended) or not whole_only))
-    return max(0, lines - 1)
+        lines = (line for line in f if line.strip() and (line.endswith(ended) or not whole_only))
+        return next(lines, None) is not None and next(lines, None) is not None
 
 
 _BACKUP_PREFIX = ".report-"

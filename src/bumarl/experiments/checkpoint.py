@@ -317,13 +317,23 @@ def one_at_a_time(folder: Path) -> Iterator[None]:
         os.close(fd)  # releases the flock
 
 
+_LOCK_TEMPORARY = re.compile(rf"^{re.escape(LOCK)}\.(?P<pid>\d+)\.tmp$")
+"""The name of the file that :func:`_take` writes the lock's contents to first
+(:func:`_lock_temporary`), with its writer's pid."""
+
+
+def _lock_temporary(path: Path) -> Path:
+    """``.lock.PID.tmp`` beside the lock ``path`` (:data:`_LOCK_TEMPORARY`)."""
+    return path.with_name(f"{path.name}.{os.getpid()}.tmp")
+
+
 def _take(path: Path) -> bool:
     """Create the lock file with this process's id; False if it exists.
 
     The id is written to a file of this process's own first and then linked to ``path``
     (atomic; it fails if ``path`` exists), so no process ever reads a lock before its id is in
     it: an empty lock, read as stale, let two runs started together both take the folder."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp = _lock_temporary(path)
     try:
         _write_new(tmp, exclusive=False)
         try:
@@ -345,9 +355,8 @@ def remove_stale_temporaries(folder: Path) -> None:
     behind (SIGKILL leaves no chance to clean up): :func:`~bumarl.analysis.tables.atomic_open`'s
     (a checkpoint's, say) and the lock's of :func:`_take`. A file whose writer's pid is alive
     (a writer now, or another process given that pid) is kept."""
-    lock = re.compile(rf"^{re.escape(LOCK)}\.(?P<pid>\d+)\.tmp$")
     for path in folder.glob(".*.tmp"):
-        match = TEMPORARY.match(path.name) or lock.match(path.name)
+        match = TEMPORARY.match(path.name) or _LOCK_TEMPORARY.match(path.name)
         if match is None or not path.is_file() or int(match["pid"]) >= 2**31:  # no pid
             continue
         if not _alive(int(match["pid"]), None):

@@ -727,10 +727,9 @@ def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[lis
     labels = [label for agent in agents for label in agent_labels(settings, agent, agents)]
     if len(agents) == 1:
         return labels, f"{shortened(settings, quote=True)} ({field} in config.yaml)"
-    (key,) = figs.parse_setting(settings[0])
-    values = shortened([figs.parse_setting(s)[key] for s in settings])
+    key, values = figs.setting_values(settings)
     return labels, (
-        f"'{key}=X agent=A', X in {values} ({field} in config.yaml), A in "
+        f"'{key}=X agent=A', X in {shortened(values)} ({field} in config.yaml), A in "
         f"{shortened(agents, limit=4)} ({data}'s agents)"
     )
 
@@ -744,13 +743,13 @@ def _check_rows(cfg: Any, labels: tuple[list[str], str], check: RowCheck, epochs
     table = check.table
     check.labels("method", cfg.methods, "methods in config.yaml")
     check.labels("setting", names, rule=rule)
-    check.integers("trial", 0, cfg.trials - 1, f"trials: {cfg.trials} in config.yaml")
+    check.ids("trial", cfg.trials, "trials")
     no_alpha = ~np.isin(table["method"], MO_METHODS)
     for column in ("alpha_mean", "alpha_sample") if epochs else ("alpha",):
         check.numbers(column, 0.0, 1.0, "a weight", no_alpha, "for Mean and Worst")
     key: tuple[str, ...] = ("method", "setting", "trial")
     if epochs:
-        check.integers("epoch", 0, cfg.epochs - 1, f"epochs: {cfg.epochs} in config.yaml")
+        check.ids("epoch", cfg.epochs, "epochs")
         key += ("epoch",)
     check.unique(key)  # settings have distinct labels (MetaWeightedConfig.check_relations)
 

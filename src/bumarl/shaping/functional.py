@@ -103,15 +103,12 @@ def _check_nll_inputs(
             raise ValueError(f"mask must be a bool tensor (True: received), got {mask.dtype}")
 
 
-def _log1p_z2_over_nu(z: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -> Tensor:
+def _log1p_z2_over_nu(z_abs: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -> Tensor:
     """``log1p(z^2 / nu)`` for ``z2 = z^2``; where ``z^2`` overflows (``huge = isinf(z2)``:
     ``|z|`` beyond ~1.8e19 in float32, a finite but huge reward) ``2 log|z| - log nu``, equal
     to rounding there, instead of inf. Elsewhere the plain form, so that results do not change
-    by a bit."""
-    # z itself only where it is huge: the other branch's log|z| at z = 0 would make the
-    # gradient through torch.where 0 * inf = NaN.
-    z_huge = torch.where(huge, z, torch.ones_like(z))
-    return torch.where(huge, 2.0 * torch.log(z_huge.abs()) - torch.log(nu), torch.log1p(z2 / nu))
+    by a bit. ``z_abs`` is ``|z|`` where ``huge`` (any positive value elsewhere)."""
+    return torch.where(huge, 2.0 * torch.log(z_abs) - torch.log(nu), torch.log1p(z2 / nu))
 
 
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
@@ -122,7 +119,10 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
     z = (r - mu) / sigma
     nu_ = nu.unsqueeze(-1)
     z2 = z.square()
-    log1p = _log1p_z2_over_nu(z, z2, nu_, torch.isinf(z2))
+    huge = torch.isinf(z2)
+    # |z| only where it is huge: the other branch's log|z| at z = 0 would make the gradient
+    # through torch.where 0 * inf = NaN (this NLL is differentiated by autograd).
+    log1p = _log1p_z2_over_nu(torch.where(huge, z, 1.0).abs(), z2, nu_, huge)
     nll = -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
@@ -182,7 +182,7 @@ def _nll_grad_kernel(
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
     huge = torch.isinf(z2)
-    log1p = _log1p_z2_over_nu(z, z2, nu_, huge)
+    log1p = _log1p_z2_over_nu(z.abs(), z2, nu_, huge)  # a closed form: no autograd here
     nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
     w = (nu_ + 1) / (nu_ + z2)
     # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN.
