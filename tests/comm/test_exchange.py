@@ -177,6 +177,47 @@ def test_non_finite_reward_names_trial_and_agent(bad: float) -> None:
         ex.publish(r)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_messages_are_of_the_exchange_dtype_from_the_first_step(dtype: torch.dtype) -> None:
+    """The zeros of t = 0 too; rewards of another type are converted, and the noise is the
+    same float32 draw whatever the type (so a run's draws do not depend on it)."""
+    rng = TrialRNG(0, 3, STREAM)
+    ex = RewardExchange(3, SELF, N, T, CommConfig(noise=0.5), rng, dtype=dtype)
+    ref = make(noise=0.5)
+    ex.reset()
+    ref.reset()
+    r0, _ = ex.receive()
+    assert r0.dtype == dtype and not bool(r0.any())
+    published = torch.linspace(-1, 1, 3 * N, dtype=torch.float64).view(3, N)
+    ex.publish(published)
+    ref.publish(torch.zeros(3, N))  # the reference's messages are its noise alone
+    r1, _ = ex.receive()
+    noise, _ = ref.receive()
+    assert r1.dtype == dtype
+    expected = published.to(dtype).unsqueeze(1) + noise.to(dtype)
+    assert torch.equal(r1, expected)
+
+
+def test_rewards_that_overflow_the_exchange_dtype_are_refused() -> None:
+    ex = RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM))
+    ex.reset()
+    r = torch.zeros(3, N, dtype=torch.float64)
+    r[1, 2] = 1e300
+    with pytest.raises(
+        ValueError, match=r"overflow the exchange's torch.float32: trial 1, agent 2"
+    ):
+        ex.publish(r)
+
+
+def test_rewards_on_another_device_and_integer_dtypes_are_refused() -> None:
+    ex = RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), device="meta")
+    ex.reset()
+    with pytest.raises(ValueError, match=r"exchange's device meta, got cpu"):
+        ex.publish(torch.zeros(3, N))
+    with pytest.raises(ValueError, match="dtype must be a floating-point"):
+        RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), dtype=torch.int64)
+
+
 def test_bad_shapes_are_rejected() -> None:
     ex = make()
     ex.reset()

@@ -16,6 +16,11 @@ Call order. :meth:`RewardExchange.receive` returns the rewards last published, s
 receives before it publishes (Alg. 1 prints line 8, publish, before lines 9-13; received after
 it, the delay would vanish). A dropped or unsent entry still carries a value behind its mask
 (``r + eps``, or ``eps`` where nothing was sent); only the mask says whether to use it.
+
+The messages are of the exchange's ``dtype`` and on its ``device``, the zeros of ``t = 0``
+included: rewards published in another floating-point type are converted (the noise is drawn
+in float32 whatever the type, so that a run's draws do not depend on it), and rewards on
+another device are refused.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input
 from bumarl.config import param, validate
 from bumarl.rng import COMM_STREAM, TrialRNG
 
@@ -54,6 +59,7 @@ class RewardExchange:
         self_index: for each receiver, the index of its own reward among the N.
         n_agents: N, the number of rewards published per step.
         max_steps: the longest episode, to draw an episode's noise in one go.
+        dtype, device: of the messages (see the module docstring).
     """
 
     def __init__(
@@ -64,8 +70,11 @@ class RewardExchange:
         max_steps: int,
         config: CommConfig,
         rng: TrialRNG,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
     ) -> None:
         validate(config)
+        check_float_dtype(dtype)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
         bad = [i for i in self_index if isinstance(i, bool) or not 0 <= i < n_agents]
@@ -77,7 +86,8 @@ class RewardExchange:
         self.config, self.rng = config, rng
         self.shape = (batch_size, len(self_index), n_agents)
         self.max_steps = max_steps
-        own = torch.zeros(len(self_index), n_agents, dtype=torch.bool)
+        self.dtype, self.device = dtype, torch.device(device)
+        own = torch.zeros(len(self_index), n_agents, dtype=torch.bool, device=self.device)
         own[torch.arange(len(self_index)), torch.as_tensor(self_index)] = True
         self._own = own
         self._last: Tensor | None = None
@@ -94,8 +104,9 @@ class RewardExchange:
         steps = (self.max_steps, g, n)
         # [B, T, G, N] per trial; drawn even when unused so that the streams do not depend on
         # the config (changing the noise level does not change which messages are dropped).
-        self._noise = self.rng.normal(steps) * self.config.noise
-        self._drop = self.rng.uniform(steps) < self.config.drop_prob
+        noise = self.rng.normal(steps) * self.config.noise
+        self._noise = noise.to(dtype=self.dtype, device=self.device)
+        self._drop = (self.rng.uniform(steps) < self.config.drop_prob).to(self.device)
         self._noise = torch.where(self._own, 0.0, self._noise)
         self._drop = self._drop & ~self._own
 
@@ -113,29 +124,42 @@ class RewardExchange:
             )
         if tuple(rewards.shape) != (b, n):
             raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
+        if rewards.device != self.device:
+            raise ValueError(
+                f"rewards must be on the exchange's device {self.device}, got {rewards.device}"
+            )
         if sent is not None:
             check_input("sent", sent, (b, n), boolean=True)
             rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
-        if not all_finite(rewards):
-            bad = (~torch.isfinite(rewards)).nonzero()[0].tolist()
-            raise ValueError(
-                f"rewards must be finite: trial {bad[0]}, agent {bad[1]} published "
-                f"{rewards[bad[0], bad[1]].item()} at step {self._t}"
-            )
+        self._check_finite(rewards, "must be finite")
+        if rewards.dtype != self.dtype:
+            published, rewards = rewards, rewards.to(self.dtype)
+            self._check_finite(rewards, f"overflow the exchange's {self.dtype}", published)
         if self._t >= self.max_steps:
             raise ValueError(f"publish called more than max_steps={self.max_steps} times")
         self._last = rewards.clone()
         self._sent = None if sent is None else sent.clone()
         self._t += 1
 
+    def _check_finite(self, rewards: Tensor, what: str, published: Tensor | None = None) -> None:
+        """Raise ValueError naming the first non-finite entry of ``rewards [B, N]`` and the
+        value published there (``published``, before a conversion; None: ``rewards``)."""
+        if all_finite(rewards):
+            return
+        bad = (~torch.isfinite(rewards)).nonzero()[0].tolist()
+        value = (rewards if published is None else published)[bad[0], bad[1]].item()
+        raise ValueError(
+            f"rewards {what}: trial {bad[0]}, agent {bad[1]} published {value} at step {self._t}"
+        )
+
     def receive(self) -> tuple[Tensor, Tensor]:
         """``(r~_{t-1} [B, G, N], mask [B, G, N])`` (Alg. 1 lines 9-13)."""
         if self._last is None:
-            zeros = torch.zeros(self.shape)
-            return zeros, torch.zeros(self.shape, dtype=torch.bool)
+            zeros = torch.zeros(self.shape, dtype=self.dtype, device=self.device)
+            return zeros, torch.zeros(self.shape, dtype=torch.bool, device=self.device)
         k = self._t - 1
         assert self._noise is not None and self._drop is not None  # publish() needs reset()
-        r = self._last.unsqueeze(1) + self._noise[:, k].to(self._last.dtype)
+        r = self._last.unsqueeze(1) + self._noise[:, k]
         received = ~self._drop[:, k]
         if self._sent is not None:
             received = received & self._sent.unsqueeze(1)

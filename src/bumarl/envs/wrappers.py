@@ -215,8 +215,15 @@ class RewardShapingWrapper(BaseParallelWrapper):
                 seed=derive_seed(seed, SHAPER_STREAM, i),
                 dtype=dtype,
             )
+        # float64 messages, as the rewards are published (reward_row in step)
         self.exchange = RewardExchange(
-            1, list(range(n)), n, max_steps, self.comm, TrialRNG(seed, 1, COMM_STREAM)
+            1,
+            list(range(n)),
+            n,
+            max_steps,
+            self.comm,
+            TrialRNG(seed, 1, COMM_STREAM),
+            dtype=torch.float64,
         )
         self._dtype = dtype
         self._obs: dict[AgentID, Any] = {}
