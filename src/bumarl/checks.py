@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -65,6 +66,18 @@ def check_positive_ints(**values: object) -> None:
     for name, value in values.items():
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+def check_seed(name: str, value: object) -> int:
+    """``value`` as a seed: an integer in ``[0, 2^64)`` (what ``torch.Generator.manual_seed``
+    and NumPy's ``SeedSequence`` take), NumPy integers included; ValueError naming ``name``
+    otherwise (a bool, a float such as 1.5, which ``int()`` would truncate, a negative or too
+    large number)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an int in [0, 2**64), got {value!r}")
+    if not 0 <= int(value) < 2**64:
+        raise ValueError(f"{name} must be an int in [0, 2**64), got {value}")
+    return int(value)
 
 
 def check_float_dtype(dtype: object) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from scipy import stats
@@ -211,11 +212,42 @@ def test_rewards_that_overflow_the_exchange_dtype_are_refused() -> None:
 
 def test_rewards_on_another_device_and_integer_dtypes_are_refused() -> None:
     ex = RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), device="meta")
-    ex.reset()
-    with pytest.raises(ValueError, match=r"exchange's device meta, got cpu"):
+    with pytest.raises(ValueError, match=r"rewards must be on the exchange's device meta, got cpu"):
         ex.publish(torch.zeros(3, N))
+    sent = torch.ones(3, N, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"sent must be on the exchange's device meta, got cpu"):
+        ex.publish(torch.zeros(3, N, device="meta"), sent)
+    with pytest.raises(ValueError, match=r"rewards must be a torch\.Tensor, got ndarray"):
+        make().publish(np.zeros((3, N)))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="dtype must be a floating-point"):
         RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), dtype=torch.int64)
+
+
+def test_noise_that_overflows_the_dtype_is_refused_at_reset() -> None:
+    """float16 holds up to 65504; a noise of 1e6 would arrive as inf, unmasked."""
+    ex = RewardExchange(
+        3, SELF, N, T, CommConfig(noise=1e6), TrialRNG(0, 3, STREAM), dtype=torch.float16
+    )
+    with pytest.raises(ValueError, match=r"comm.noise=1000000.0 overflows .* torch.float16"):
+        ex.reset()
+    with pytest.raises(RuntimeError, match=r"publish\(\) before the first reset\(\)"):
+        ex.publish(torch.zeros(3, N, dtype=torch.float16))  # the failed reset set nothing
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"max_steps": 0}, "max_steps must be an int >= 1, got 0"),
+        ({"max_steps": 1.5}, "max_steps must be an int >= 1, got 1.5"),
+        ({"n_agents": 0}, "n_agents must be an int >= 1"),
+        ({"self_index": []}, "self_index must name at least one receiver"),
+        ({"self_index": [1.0]}, r"self_index .* got 1.0"),
+    ],
+)
+def test_sizes_and_receivers_are_checked(kwargs: dict, match: str) -> None:
+    args = {"batch_size": 3, "self_index": SELF, "n_agents": N, "max_steps": T, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        RewardExchange(**args, config=CommConfig(), rng=TrialRNG(0, 3, STREAM))
 
 
 def test_bad_shapes_are_rejected() -> None:

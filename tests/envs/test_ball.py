@@ -243,6 +243,40 @@ def test_other_bad_inputs_are_rejected() -> None:
         env.step({f"agent_{i}": [0.0, 0.0] for i in range(3)})
     with pytest.raises(ValueError, match=r"actions\['agent_0'\].*\(2,\)"):
         env.step({f"agent_{i}": [0.0, 0.0, 0.0] for i in range(4)})
+    with pytest.raises(ValueError, match=r"actions\['agent_2'\] is not finite: \[nan, 0.0\]"):
+        env.step({f"agent_{i}": [float("nan") if i == 2 else 0.0, 0.0] for i in range(4)})
+
+
+@pytest.mark.parametrize("seed", [1.5, True, -1, 2**64, "1"])
+def test_seeds_that_are_not_ints_in_the_generators_range_are_refused(seed: object) -> None:
+    """``int()`` would have truncated 1.5 to the episode of seed 1, and read True as 1."""
+    with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*64\)"):
+        ball_v0().reset(seed=seed)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"seeds\[1\] must be an int in \[0, 2\*\*64\)"):
+        BallGame(2).reset(seeds=[0, seed])  # type: ignore[list-item]
+
+
+def test_stop_takes_a_bool_mask_of_the_batch() -> None:
+    """A [1] mask had broadcast to stop every game; an int mask corrupted ``done``."""
+    game = BallGame(4)
+    game.reset(seeds=[0, 1, 2, 3])
+    for bad in (torch.tensor([True]), torch.tensor([1, 0, 0, 0]), [True, False, False, False]):
+        with pytest.raises(ValueError, match=r"games must be a"):
+            game.stop(bad)  # type: ignore[arg-type]
+    assert not bool(game.done.any())
+    game.stop(torch.tensor([False, True, False, False]))
+    assert game.done.tolist() == [False, True, False, False]
+
+
+def test_max_cycles_names_the_episode_length_and_render_warns() -> None:
+    """PettingZoo's (MPE's) keyword, as its max_cycles_test builds environments."""
+    assert parallel_env(max_cycles=4).config.max_steps == 4
+    with pytest.raises(ValueError, match="max_steps or max_cycles"):
+        parallel_env(max_cycles=4, max_steps=4)
+    env = ball_v0()
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="does not render"):
+        assert env.render() is None
 
 
 def test_facade_truncates_and_removes_agents() -> None:

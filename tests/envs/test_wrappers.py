@@ -184,6 +184,38 @@ def test_an_agent_that_left_is_no_longer_shaped_and_its_reward_arrives_masked():
     assert not env.agents
 
 
+class BothStay(TwoAgents):
+    """TwoAgents in which ``b`` stays for all 6 steps (and may skip one: actions are ignored)."""
+
+    def step(self, actions: dict[str, Any]) -> Any:
+        obs, rewards, term, trunc, infos = super().step(actions)
+        term = dict.fromkeys(term, self.t == 6)
+        self.agents = [] if self.t == 6 else ["a", "b"]
+        return obs, rewards, term, trunc, infos
+
+
+def test_an_agent_that_skipped_a_step_learns_nothing_at_its_next():
+    """Its predictor's last input is then x_{t-2}: r~_{t-1} must not be learned there."""
+    env = RewardShapingWrapper(BothStay(), CFG, seed=0)
+    masks: dict[str, list[torch.Tensor]] = {"a": [], "b": []}
+    for agent, shaper in env.shapers.items():
+        shape = shaper.shape
+
+        def spy(x, r_prev, mask, *, _shape=shape, _agent=agent, **kw):
+            masks[_agent].append(mask.clone())
+            return _shape(x, r_prev, mask, **kw)
+
+        shaper.shape = spy  # type: ignore[method-assign]
+    env.reset(seed=0)
+    for actions in ({"a": 0, "b": 0}, {"a": 0}, {"a": 0, "b": 0}, {"a": 0, "b": 0}):
+        env.step(actions)
+    a, b = masks["a"], masks["b"]
+    assert len(a) == 4 and len(b) == 3
+    assert bool(a[1].any()) and bool(a[2].any())  # a learns the others' rewards throughout
+    assert not bool(b[1].any())  # b's step after the skip learns nothing
+    assert bool(b[2][0, 0, 0])  # and the one after learns again (a's reward, sent)
+
+
 @pytest.mark.parametrize(
     ("obs_space", "act_space", "match"),
     [
@@ -248,6 +280,15 @@ def test_bad_arguments_and_actions_are_refused():
         RewardShapingWrapper(TwoAgents(), CFG, input_scale={"a": np.ones(3)})
     with pytest.raises(ValueError, match=r"noise=-1.0 is out of range"):
         RewardShapingWrapper(TwoAgents(), CFG, comm=CommConfig(noise=-1.0))
+    for seed in (-1, 1.5, True, 2**64):
+        with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*64\)"):
+            RewardShapingWrapper(TwoAgents(), CFG, seed=seed)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="config must be a ShaperConfig or None, got dict"):
+        RewardShapingWrapper(TwoAgents(), {"lr": 1})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="comm must be a CommConfig or None, got float"):
+        RewardShapingWrapper(TwoAgents(), CFG, comm=0.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="env must be a PettingZoo ParallelEnv, got object"):
+        RewardShapingWrapper(object())  # type: ignore[arg-type]
     env = RewardShapingWrapper(TwoAgents(), CFG)
     with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
         env.step({"a": 0, "b": 0})
@@ -272,6 +313,14 @@ def test_a_non_finite_box_action_is_refused_before_the_env_steps(bad):
         env.step({**actions, "agent_1": np.full_like(actions["agent_1"], bad)})
     assert env.unwrapped.steps == before
     env.step(actions)  # the episode goes on
+
+
+def test_wrappers_built_alike_without_a_seed_are_independent_and_one_seed_reproduces():
+    a, b = RewardShapingWrapper(TwoAgents(), CFG), RewardShapingWrapper(TwoAgents(), CFG)
+    assert a.seed != b.seed
+    c = RewardShapingWrapper(TwoAgents(), CFG, seed=a.seed)
+    w_a, w_c = (w.shapers["a"].predictor.reservoir.w_rec for w in (a, c))
+    assert torch.equal(w_a, w_c)
 
 
 def test_input_scale_replaces_the_scale_from_the_spaces():

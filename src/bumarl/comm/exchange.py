@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite, check_float_dtype, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import param, validate
 from bumarl.rng import COMM_STREAM, TrialRNG
 
@@ -75,9 +75,16 @@ class RewardExchange:
     ) -> None:
         validate(config)
         check_float_dtype(dtype)
+        check_positive_ints(batch_size=batch_size, n_agents=n_agents, max_steps=max_steps)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
-        bad = [i for i in self_index if isinstance(i, bool) or not 0 <= i < n_agents]
+        if not self_index:
+            raise ValueError("self_index must name at least one receiver, got an empty list")
+        bad = [
+            i
+            for i in self_index
+            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n_agents
+        ]
         if bad:
             raise ValueError(
                 f"self_index holds each receiver's own reward index, in [0, {n_agents}) for "
@@ -99,16 +106,20 @@ class RewardExchange:
 
     def reset(self) -> None:
         """Episode start: forget the last rewards and draw this episode's noise and drops."""
-        self._last, self._sent, self._t = None, None, 0
         _, g, n = self.shape
         steps = (self.max_steps, g, n)
         # [B, T, G, N] per trial; drawn even when unused so that the streams do not depend on
         # the config (changing the noise level does not change which messages are dropped).
-        noise = self.rng.normal(steps) * self.config.noise
-        self._noise = noise.to(dtype=self.dtype, device=self.device)
-        self._drop = (self.rng.uniform(steps) < self.config.drop_prob).to(self.device)
-        self._noise = torch.where(self._own, 0.0, self._noise)
-        self._drop = self._drop & ~self._own
+        noise = (self.rng.normal(steps) * self.config.noise).to(self.device, self.dtype)
+        drop = (self.rng.uniform(steps) < self.config.drop_prob).to(self.device)
+        if not all_finite(noise):
+            raise ValueError(
+                f"comm.noise={self.config.noise} overflows the exchange's {self.dtype}: lower "
+                "it, or exchange the rewards in a wider floating-point type"
+            )
+        self._noise = torch.where(self._own, 0.0, noise)
+        self._drop = drop & ~self._own
+        self._last, self._sent, self._t = None, None, 0
 
     def publish(self, rewards: Tensor, sent: Tensor | None = None) -> None:
         """Rewards of step t ``[B, N]``, as every agent publishes its own (Alg. 1 line 8).
@@ -118,18 +129,19 @@ class RewardExchange:
         rewards of unsent entries are ignored (pass any finite value).
         """
         b, _, n = self.shape
+        if not isinstance(rewards, Tensor):
+            raise ValueError(f"rewards must be a torch.Tensor, got {type(rewards).__name__}")
+        if tuple(rewards.shape) != (b, n):
+            raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
+        self._check_device("rewards", rewards)
+        if sent is not None:
+            check_input("sent", sent, (b, n), boolean=True)
+            self._check_device("sent", sent)
         if self._noise is None:
             raise RuntimeError(
                 "publish() before the first reset(): call reset() at each episode start"
             )
-        if tuple(rewards.shape) != (b, n):
-            raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
-        if rewards.device != self.device:
-            raise ValueError(
-                f"rewards must be on the exchange's device {self.device}, got {rewards.device}"
-            )
         if sent is not None:
-            check_input("sent", sent, (b, n), boolean=True)
             rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
         self._check_finite(rewards, "must be finite")
         if rewards.dtype != self.dtype:
@@ -140,6 +152,12 @@ class RewardExchange:
         self._last = rewards.clone()
         self._sent = None if sent is None else sent.clone()
         self._t += 1
+
+    def _check_device(self, name: str, x: Tensor) -> None:
+        if x.device != self.device:
+            raise ValueError(
+                f"{name} must be on the exchange's device {self.device}, got {x.device}"
+            )
 
     def _check_finite(self, rewards: Tensor, what: str, published: Tensor | None = None) -> None:
         """Raise ValueError naming the first non-finite entry of ``rewards [B, N]`` and the

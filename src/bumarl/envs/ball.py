@@ -74,13 +74,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
 from gymnasium.spaces import Box
 from pettingzoo import ParallelEnv
 from torch import Tensor
 
-from bumarl.checks import all_finite, check_float_dtype, check_positive_ints
+from bumarl.checks import (
+    all_finite,
+    check_float_dtype,
+    check_input,
+    check_positive_ints,
+    check_seed,
+)
 from bumarl.config import from_dict, param, to_dict, validate
 from bumarl.fusion import fused
 
@@ -211,7 +218,10 @@ class BallGame:
         if seeds is not None:
             if len(seeds) != self.batch_size:
                 raise ValueError(f"seeds must hold {self.batch_size} seeds, got {len(seeds)}")
-            self._generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+            self._generators = [
+                torch.Generator().manual_seed(check_seed(f"seeds[{j}]", s))
+                for j, s in enumerate(seeds)
+            ]
         elif generators is not None:
             if len(generators) != self.batch_size:
                 raise ValueError(
@@ -245,6 +255,11 @@ class BallGame:
 
     def stop(self, games: Tensor) -> None:
         """End the episodes of ``games [B]`` (bool) now; they stay frozen until :meth:`reset`."""
+        check_input("games", games, (self.batch_size,), boolean=True)
+        if games.device != self.device:
+            raise ValueError(
+                f"games must be on the game's device {self.device}, got {games.device}"
+            )
         self.stopped = self.stopped | games
         self.done = self.done | games
 
@@ -382,7 +397,12 @@ class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):
     def __init__(
         self, config: BallConfig | None = None, render_mode: str | None = None, **params: Any
     ) -> None:
-        """Build the game; ``render_mode`` must be ``None`` (the game does not render)."""
+        """Build the game; ``render_mode`` must be ``None`` (the game does not render).
+        ``max_cycles``, PettingZoo's (MPE's) name for the episode length, sets ``max_steps``."""
+        if "max_cycles" in params:
+            if "max_steps" in params:
+                raise ValueError("pass max_steps or max_cycles (the same setting), not both")
+            params["max_steps"] = params.pop("max_cycles")
         if render_mode is not None:
             raise ValueError(f"ball_v0 has no render modes, got render_mode={render_mode!r}")
         self.render_mode = render_mode
@@ -430,7 +450,7 @@ class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         """Start an episode; ``seed`` reseeds the game, ``options`` are accepted and unused."""
-        obs = self.game.reset(seeds=None if seed is None else [seed])
+        obs = self.game.reset(seeds=None if seed is None else [check_seed("seed", seed)])
         self.agents = self.possible_agents[:]
         return self._obs_dict(obs), {name: {} for name in self.agents}
 
@@ -450,6 +470,8 @@ class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):
                 raise ValueError(
                     f"actions[{name!r}] must have shape ({BallGame.act_dim},), got {act.shape}"
                 )
+            if not np.isfinite(act).all():
+                raise ValueError(f"actions[{name!r}] is not finite: {act.tolist()}")
             rows.append(act)
         obs, rewards, _ = self.game.step(torch.from_numpy(np.stack(rows))[None])
         terminated = bool(self.game.terminated[0])
@@ -466,6 +488,11 @@ class ball_v0(ParallelEnv[str, np.ndarray, np.ndarray]):
         if terminated or truncated:
             self.agents = []
         return out
+
+    def render(self) -> None:
+        """The game does not render: warns, as PettingZoo's environments do without a render
+        mode, and returns None."""
+        gymnasium.logger.warn("ball_v0 does not render (it has no render modes)")
 
     def _obs_dict(self, obs: Tensor) -> dict[str, np.ndarray]:
         """Per-agent float32 copies of the observations of the single game."""

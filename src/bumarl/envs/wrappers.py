@@ -41,7 +41,7 @@ from gymnasium.spaces import Box, Discrete, Space
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
-from bumarl.checks import check_positive_ints
+from bumarl.checks import check_positive_ints, check_seed
 from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
 from bumarl.config import validate
 from bumarl.rng import WRAPPER_SHAPER_STREAM, TrialRNG, derive_seed
@@ -142,7 +142,10 @@ class RewardShapingWrapper(BaseParallelWrapper):
         comm: noise and drops of the reward exchange.
         seed: seeds each agent's reservoir (or mlp) draw, ``derive_seed(seed,
             SHAPER_STREAM, i)`` for the i-th of ``possible_agents``, and the exchange's noise
-            and drops (``TrialRNG(seed, 1, COMM_STREAM)``).
+            and drops (``TrialRNG(seed, 1, COMM_STREAM)``); an int in ``[0, 2^64)``. None (the
+            default) draws one from the operating system's entropy, kept as ``self.seed``, so
+            that wrappers built alike are independent unless given a seed. ``reset(seed=...)``
+            seeds only the environment: independent runs take different wrapper seeds.
         max_steps: the longest episode; None reads the environment's ``max_cycles`` (MPE's
             and ``ball_v0``'s).
         input_scale: per agent, a factor (scalar or one per input entry) that replaces the
@@ -159,11 +162,23 @@ class RewardShapingWrapper(BaseParallelWrapper):
         env: ParallelEnv[Any, Any, Any],
         config: ShaperConfig | None = None,
         comm: CommConfig | None = None,
-        seed: int = 0,
+        seed: int | None = None,
         max_steps: int | None = None,
         input_scale: dict[AgentID, float | np.ndarray] | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
+        # Checked before the base class reads the environment, so that a wrong argument is
+        # named rather than failing inside it.
+        if not isinstance(env, ParallelEnv):
+            raise ValueError(f"env must be a PettingZoo ParallelEnv, got {type(env).__name__}")
+        for name, value, kind in (("config", config, ShaperConfig), ("comm", comm, CommConfig)):
+            if value is not None and not isinstance(value, kind):
+                raise ValueError(
+                    f"{name} must be a {kind.__name__} or None, got {type(value).__name__}"
+                )
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1, dtype=np.uint64)[0])
+        self.seed = check_seed("seed", seed)
         super().__init__(env)
         self.config = config if config is not None else ShaperConfig()
         self.comm = comm if comm is not None else CommConfig()
@@ -212,7 +227,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
                 n,
                 1,
                 self.config,
-                seed=derive_seed(seed, SHAPER_STREAM, i),
+                seed=derive_seed(self.seed, SHAPER_STREAM, i),
                 dtype=dtype,
             )
         # float64 messages, as the rewards are published (reward_row in step)
@@ -222,12 +237,15 @@ class RewardShapingWrapper(BaseParallelWrapper):
             n,
             max_steps,
             self.comm,
-            TrialRNG(seed, 1, COMM_STREAM),
+            TrialRNG(self.seed, 1, COMM_STREAM),
             dtype=torch.float64,
         )
         self._dtype = dtype
         self._obs: dict[AgentID, Any] = {}
         self._t = -1  # steps of the current episode; -1 before the first reset
+        # The agents shaped at the previous step: one that was not (it sent no action) holds
+        # the features of an older input, at which it must not learn r~_{t-1}.
+        self._shaped: set[AgentID] = set()
 
     def _row(self, agent: AgentID, obs: Any, action: Any) -> torch.Tensor:
         """The input ``x_t [1, 1, n_inputs]`` of ``agent``'s shaper."""
@@ -246,7 +264,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
         for shaper in self.shapers.values():
             shaper.reset()
         self.exchange.reset()
-        self._obs, self._t = dict(obs), 0
+        self._obs, self._t, self._shaped = dict(obs), 0, set()
         return obs, infos
 
     def step(
@@ -298,8 +316,11 @@ class RewardShapingWrapper(BaseParallelWrapper):
         infos = {agent: dict(info) for agent, info in infos.items()}
         for agent, x in rows.items():
             i = self._index[agent]
+            # An agent that skipped the previous step learns nothing now: its predictor's last
+            # input is older than x_{t-1} (its first step of an episode learns nothing anyway).
+            learns = mask[:, i : i + 1] & (agent in self._shaped)
             out: ShapingOutput = self.shapers[agent].shape(
-                x, r_prev[:, i : i + 1].to(self._dtype), mask[:, i : i + 1]
+                x, r_prev[:, i : i + 1].to(self._dtype), learns
             )  # lines 14-17 and 19
             utilities[agent] = float(out.utility[0, 0])
             if agent in infos:
@@ -308,7 +329,7 @@ class RewardShapingWrapper(BaseParallelWrapper):
                     bonus=float(out.bonus[0, 0]),
                     interests=out.zeta[0, 0].numpy().copy(),
                 )
-        self._obs = dict(obs)
+        self._obs, self._shaped = dict(obs), set(rows)
         self._t += 1
         # An agent whose reward the environment reports but that did not act gets its reward.
         shaped = {agent: utilities.get(agent, float(r)) for agent, r in rewards.items()}
