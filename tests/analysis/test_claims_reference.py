@@ -14,11 +14,12 @@ their figures (:func:`no_figures`), which would take nearly all of the time and 
 The definitions are taken from the README's claim tables, SPEC §4-§6 and the documented
 conventions (the docstrings and config field descriptions of ``bumarl.experiments.ball``,
 ``bumarl.experiments.meta`` and ``bumarl.analysis.stats``: one-sided tests, NaN for fewer than
-two values, an infinity or scipy's precision-loss warning, Spearman's permutation p exact up to
-9 settings and Monte Carlo beyond, the last ``max(1, round(last_fraction x episodes reached))``
-episodes), not from the bodies of the claim functions. The permutation p-value is recomputed by
-enumerating all pairings in integer arithmetic on doubled ranks, and ``rho > 0.8`` is decided
-exactly, so ties and a rho of exactly 0.8 are counted as the definitions say.
+two values, an infinity, or a spread of the tested quantity that is rounding error, Spearman's
+permutation p exact up to 9 settings and Monte Carlo beyond, every agent of the data set, the
+last ``max(1, round(last_fraction x episodes reached))`` episodes), not from the bodies of the
+claim functions. The permutation p-value is recomputed by enumerating all pairings in integer
+arithmetic on doubled ranks, and ``rho > 0.8`` is decided exactly, so ties and a rho of exactly
+0.8 are counted as the definitions say.
 
 Mistakes put into bumarl one at a time that the comparison was shown to catch: paired tests
 that pair the trials of two conditions by position instead of by trial id (only
@@ -78,8 +79,10 @@ def _finite_or_nan(x):
 
 
 def ttest(kind: str, *args, **kw) -> float:
-    """One-sided p of a scipy t-test; NaN per the stats module's rules (fewer than 2,
-    an infinity, scipy's precision-loss warning)."""
+    """One-sided p of a scipy t-test; NaN per the stats module's rules: fewer than 2, an
+    infinity, or a spread that is rounding error (a standard deviation of at most 10 float64
+    epsilons of the largest magnitude it comes from) where the test takes its standard error
+    from: the differences of a paired test, both samples of Welch's, the one sample."""
     arrs = [np.asarray(a, float) for a in args if not np.isscalar(a)]
     if kind == "rel":
         a, b = arrs
@@ -94,19 +97,26 @@ def ttest(kind: str, *args, **kw) -> float:
             return math.nan
     if any(np.isinf(x).any() for x in samples):
         return math.nan
+
+    def rounding(x, of):
+        return np.std(x) <= 10 * np.finfo(float).eps * max(np.abs(v).max() for v in of)
+
+    if kind == "rel":
+        degenerate = rounding(samples[0] - samples[1], samples)
+    else:
+        degenerate = all(rounding(x, [x]) for x in samples)
+    if degenerate:
+        return math.nan
     with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)
-        try:
-            if kind == "rel":
-                r = stats.ttest_rel(*samples, **kw)
-            elif kind == "welch":
-                r = stats.ttest_ind(*samples, equal_var=False, **kw)
-            elif kind == "1samp":
-                r = stats.ttest_1samp(samples[0], args[1], **kw)
-            else:
-                raise ValueError(kind)
-        except RuntimeWarning:
-            return math.nan
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if kind == "rel":
+            r = stats.ttest_rel(*samples, **kw)
+        elif kind == "welch":
+            r = stats.ttest_ind(*samples, equal_var=False, **kw)
+        elif kind == "1samp":
+            r = stats.ttest_1samp(samples[0], args[1], **kw)
+        else:
+            raise ValueError(kind)
     return _finite_or_nan(r.pvalue)
 
 
@@ -328,9 +338,13 @@ def _suffix(method: str | None, agent: str | None) -> str:
     return f"[{', '.join(parts)}]" if parts else ""
 
 
-def _agents(epochs: list[dict[str, str]]) -> list[str | None]:
-    found = {_split_setting(r["setting"])[1] for r in epochs}
-    return sorted(found, key=lambda a: (a is None, a or ""))
+TAG_AGENTS = ("adversary_0", "adversary_1", "adversary_2", "agent_0")
+"""simple_tag's agents (§3.5.1.2): one data set and one set of claims each."""
+
+
+def _agents(cfg: dict) -> list[str | None]:
+    """Whose claims a run states: every agent of its data set, also one without rows yet."""
+    return list(TAG_AGENTS) if cfg["data"] == "tag" else [None]
 
 
 LOSS_TRENDS = (
@@ -346,7 +360,7 @@ def weighted_claims(folder: Path) -> dict[str, dict]:
     epochs = read_csv_rows(folder / "epochs.csv")
     scores = read_csv_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
     res: dict[str, dict] = {}
-    for agent in _agents(epochs):
+    for agent in _agents(cfg):
         for method in ("IDMO+MO", "SPMO+MO"):
             rows = [
                 r
@@ -418,7 +432,7 @@ def longterm_claims(folder: Path) -> dict[str, dict]:
     epochs = read_csv_rows(folder / "epochs.csv")
     scores = read_csv_rows(folder / "scores.csv") if (folder / "scores.csv").exists() else []
     res: dict[str, dict] = {}
-    for agent in _agents(epochs):
+    for agent in _agents(cfg):
         sfx = _suffix(None, agent)
 
         def test_meta(method, agent=agent):

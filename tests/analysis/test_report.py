@@ -62,6 +62,20 @@ def test_report_lists_claims_and_links_figures_relatively(tmp_path: Path) -> Non
     assert text.rstrip().endswith("Smoothed over 10 episodes.")
 
 
+def test_a_value_that_rounds_to_its_threshold_shows_the_digits_that_tell_them_apart(
+    tmp_path: Path,
+) -> None:
+    claims = [
+        Claim("near", "a p just below 0.05", "p", 0.0499996, 0.05, True),
+        Claim("at", "a p at 0.05", "p", 0.05, 0.05, False),
+        Claim("far", "a p well above", "p", 0.123456, 0.05, False),
+    ]
+    summary = write_summary(tmp_path, "ball", "quick", claims, wall_s=1.0)
+    text = write_report(tmp_path, "t", summary, []).read_text()
+    assert "| p | 0.0499996 | 0.05 | yes |" in text
+    assert "| p | 0.05 | 0.05 | **no** |" in text and "| p | 0.1235 | 0.05 | **no** |" in text
+
+
 CHECKER = Path(__file__).resolve().parents[3] / "shared" / "check_results.py"
 
 

@@ -220,3 +220,24 @@ def test_t_tests_of_samples_identical_to_rounding_are_nan_without_a_warning() ->
     assert all(math.isnan(v) for v in one_sample_ttest(alpha, 0.5, alternative="greater"))
     assert all(math.isnan(v) for v in paired_ttest([2.0, 2.0, 2.0], [1.0, 1.0, 1.0]))
     assert all(math.isnan(v) for v in welch_ttest([1.0, 1.0, 1.0], [1.0 + 1e-15, 1.0, 1.0]))
+
+
+@pytest.mark.filterwarnings("error")
+def test_whether_a_t_test_is_defined_does_not_depend_on_where_the_samples_sit() -> None:
+    """scipy's precision warning fired for a constant non-zero sample but not for a constant
+    zero one, so shifting both samples by 1 decided between a p and none, and a constant zero
+    sample gave a one-sample p of 0 (a claim holding on no spread at all)."""
+    a, b = np.array([0.0, 0.0, 0.0, 0.0]), np.array([1.0, 3.0, 1.0, 2.0, 5.0])
+    ref = st.ttest_ind(a, b, equal_var=False, alternative="less")
+    for shift in (0.0, 1.0, 1e6):
+        # One constant side: Welch's standard error comes from the other.
+        t, p = welch_ttest(a + shift, b + shift, "less")
+        assert (t, p) == pytest.approx((ref.statistic, ref.pvalue), rel=1e-6)
+        for x in (a + shift, np.full(4, 0.99)):  # constant: no spread to test against
+            assert all(math.isnan(v) for v in one_sample_ttest(x, shift - 0.5, "greater"))
+        # Paired: a constant difference is degenerate wherever the pairs sit.
+        assert all(math.isnan(v) for v in paired_ttest(b + shift, b + shift - 1.0, "greater"))
+    # A real spread at a large offset is not rounding error.
+    t, p = one_sample_ttest(1e6 + np.array([0.1, 0.2, 0.3]), 1e6, "greater")
+    ref1 = st.ttest_1samp(1e6 + np.array([0.1, 0.2, 0.3]), 1e6, alternative="greater")
+    assert (t, p) == pytest.approx((ref1.statistic, ref1.pvalue))

@@ -120,6 +120,16 @@ def test_read_with_the_label_columns_known_names_a_bad_cell(tmp_path: Path) -> N
     assert read_csv(path, labels)["zeta"].tolist() == [np.inf, -np.inf]  # as written
 
 
+@pytest.mark.parametrize("cell", ["1_0", " 2.5", "2.5 ", "0x10", "1e"])
+def test_cells_that_float_reads_but_nothing_writes_are_not_numbers(tmp_path: Path, cell) -> None:
+    """float() reads '1_0' as 10 and ' 2.5 ' as 2.5: a damaged cell read as a value."""
+    path = tmp_path / "t.csv"
+    path.write_text(f"condition,episode\ninterests,0\ninterests,{cell}\n")
+    with pytest.raises(ValueError, match=rf"line 3, column 'episode': '{cell}' is not a number$"):
+        read_csv(path, {"condition": None})
+    assert read_csv(path)["episode"].tolist() == ["0", cell]  # unchecked: text, as it is
+
+
 def test_read_of_a_binary_file_says_so_in_a_line(tmp_path: Path) -> None:
     path = tmp_path / "t.csv"
     path.write_bytes(bytes(range(128, 256)) * 20)

@@ -556,14 +556,18 @@ def test_weighted_claims_of_a_partial_run(tmp_path: Path) -> None:
 
 
 def test_a_partial_tag_run_takes_each_agent_at_its_own_epochs(tmp_path: Path) -> None:
-    """The units run agent by agent: in a partial report agent a1 may lag a0 (and lack a
-    method); each is taken at the last epochs it has reached."""
-    cfg = MetaWeightedConfig(trials=1, epochs=5, w_wm=(0.0, 0.25, 0.5, 0.75, 1.0), last_epochs=2)
+    """The units run agent by agent: in a partial report adversary_1 may lag adversary_0 (and
+    lack a method); each is taken at the last epochs it has reached, and the agents not begun
+    have their claims stated as not evaluated."""
+    cfg = MetaWeightedConfig(
+        data="tag", trials=1, epochs=5, w_wm=(0.0, 0.25, 0.5, 0.75, 1.0), last_epochs=2
+    )
+    a0, a1 = "adversary_0", "adversary_1"
     epoch_rows = []
     for agent, method, epochs in (
-        ("a0", "IDMO+MO", range(5)),
-        ("a0", "SPMO+MO", range(5)),
-        ("a1", "IDMO+MO", range(3)),  # stopped after its third epoch; no SPMO+MO yet
+        (a0, "IDMO+MO", range(5)),
+        (a0, "SPMO+MO", range(5)),
+        (a1, "IDMO+MO", range(3)),  # stopped after its third epoch; no SPMO+MO yet
     ):
         for w in cfg.w_wm:
             for epoch in epochs:
@@ -573,16 +577,23 @@ def test_a_partial_tag_run_takes_each_agent_at_its_own_epochs(tmp_path: Path) ->
     epochs_table = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, [])
     claims = {c.id: c for c in weighted_claims(cfg, epochs_table, scores)}
-    assert "its last 2 epochs, 3-4" in claims["alpha_rises_with_w_wm[IDMO+MO, a0]"].statement
-    lagging = claims["alpha_rises_with_w_wm[IDMO+MO, a1]"]
+    assert "its last 2 epochs, 3-4" in claims[f"alpha_rises_with_w_wm[IDMO+MO, {a0}]"].statement
+    lagging = claims[f"alpha_rises_with_w_wm[IDMO+MO, {a1}]"]
     assert "its last 2 epochs, 1-2" in lagging.statement and lagging.holds
-    assert claims["mean_loss_rises_with_w_wm[IDMO+MO, a1]"].holds  # p = 1/120
-    missing = claims["alpha_rises_with_w_wm[SPMO+MO, a1]"]
-    assert "not evaluated: the run has not reached SPMO+MO for agent a1 yet" in missing.statement
+    assert claims[f"mean_loss_rises_with_w_wm[IDMO+MO, {a1}]"].holds  # p = 1/120
+    missing = claims[f"alpha_rises_with_w_wm[SPMO+MO, {a1}]"]
+    assert f"not evaluated: the run has not reached SPMO+MO for agent {a1} yet" in (
+        missing.statement
+    )
+    assert len(claims) == 4 * 2 * 3  # every agent's, method's and trend's
+    for agent in ("adversary_2", "agent_0"):
+        for method in ("IDMO+MO", "SPMO+MO"):
+            claim = claims[f"worst_loss_falls_with_w_wm[{method}, {agent}]"]
+            assert f"not reached {method} for agent {agent} yet" in claim.statement
 
 
 def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
-    cfg = MetaLongtermConfig(trials=4, epochs=2, last_epochs=1)
+    cfg = MetaLongtermConfig(data="tag", trials=4, epochs=2, last_epochs=1)
     agents = ("adversary_0", "agent_0")
     meta = {"SPMO+MO": 1.0, "IDMO+MO": 2.0, "Mean": 1.05, "Worst": 1.5}
     epoch_rows, score_rows = [], []
@@ -606,11 +617,13 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
     claims = {c.id: c for c in longterm_claims(cfg, epochs, scores)}
+    # Every agent of tag's (adversary_1 and _2 have no rows: their claims are not evaluated)
     assert sorted(claims) == sorted(
         f"H10_{k}[{a}]"
         for k in ("spmo_below_idmo", "spmo_below_mean", "alpha_above_half", "idmo_alpha_above_half")
-        for a in agents
+        for a in ("adversary_0", "adversary_1", "adversary_2", "agent_0")
     )
+    assert claims["H10_spmo_below_mean[adversary_2]"].statistic == "not evaluated"
     below_idmo = claims["H10_spmo_below_idmo[agent_0]"]
     assert below_idmo.holds and below_idmo.value < 1e-4  # 1.15 vs 2.15, equal spread
     below_mean = claims["H10_spmo_below_mean[agent_0]"]
@@ -627,6 +640,38 @@ def test_longterm_claims_from_hand_made_csvs(tmp_path: Path) -> None:
     assert idmo.value == pytest.approx(st.t.sf(0.2 / (sd / 2), 3)) and idmo.holds
     assert "trial mean 0.700" in idmo.statement
     assert idmo.statement.startswith("H = 10, agent adversary_0: IDMO+MO's final E[alpha]")
+
+
+def test_longterm_statements_show_the_sample_that_was_tested(tmp_path: Path) -> None:
+    """An empty cell (NaN) is dropped by the tests; the statement's means and count must
+    describe the same trials (they printed nan next to a p that held)."""
+    cfg = MetaLongtermConfig(trials=4, epochs=1, horizons=(10,), methods=("SPMO+MO", "IDMO+MO"))
+    epoch_rows, score_rows = [], []
+    for method, level in (("SPMO+MO", 1.0), ("IDMO+MO", 2.0)):
+        for trial in range(4):
+            alpha = math.nan if (method, trial) == ("SPMO+MO", 0) else 0.8 + 0.01 * trial
+            epoch_rows.append([method, "H=10", trial, 0, alpha, alpha, 1, 2, 3, 0])
+            meta = math.nan if (method, trial) == ("SPMO+MO", 1) else level + 0.1 * trial
+            score_rows.append([method, "H=10", trial, alpha, 1, 2, meta, 1, 2, 0, 1])
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, epoch_rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, score_rows)
+    claims = {c.id: c for c in longterm_claims(cfg, epochs, scores)}
+    below = claims["H10_spmo_below_idmo"]
+    assert f"3.18, {(1.0 + 1.2 + 1.3) / 3:.4g}) is below IDMO+MO's (2.15)" in below.statement
+    alpha = claims["H10_alpha_above_half"]
+    assert "trial mean 0.820" in alpha.statement and "over 3 trials" in alpha.statistic
+
+
+def test_a_loss_trend_counts_an_infinite_setting_as_spearman_ranks_it(tmp_path: Path) -> None:
+    cfg = MetaWeightedConfig(trials=1, epochs=1, w_wm=(0.0, 0.5, 1.0), methods=("IDMO+MO",))
+    rows = [
+        ["IDMO+MO", f"w_wm={w:g}", 0, 0, 0.5, 0.5, loss, 1.0, 0, 0]
+        for w, loss in zip(cfg.w_wm, (1.0, 2.0, math.inf), strict=True)
+    ]
+    epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows)
+    scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, [])
+    claims = {c.id: c for c in weighted_claims(cfg, epochs, scores)}
+    assert "over 3 settings" in claims["mean_loss_rises_with_w_wm[IDMO+MO]"].statistic
 
 
 def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Path) -> None:

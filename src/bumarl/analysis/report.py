@@ -82,6 +82,17 @@ def _cell(x: Any) -> str:
     return str(x).replace("|", "\\|").replace("\n", " ")
 
 
+def _value_cell(claim: dict[str, Any]) -> str:
+    """The claim's value as :func:`_cell` shows it, with more digits where 4 would show a
+    value that differs from its threshold as the threshold (p = 0.0499996 as 0.05, beside a
+    "yes" that then reads as a contradiction)."""
+    value, threshold = claim["value"], claim["threshold"]
+    if not isinstance(value, float) or not isinstance(threshold, float) or value == threshold:
+        return _cell(value)
+    digits = next(d for d in range(4, 18) if f"{value:.{d}g}" != f"{threshold:.{d}g}")
+    return f"{value:.{digits}g}"
+
+
 def _wall_time(seconds: float | None) -> str:
     if seconds is None or not math.isfinite(seconds):
         return "not recorded"
@@ -137,7 +148,10 @@ def write_report(
         "|---|---|---|---:|---:|:---:|",
     ]
     columns = ("id", "statement", "statistic", "value", "threshold", "holds")
-    lines += ["| " + " | ".join(_cell(c[k]) for k in columns) + " |" for c in claims]
+    lines += [
+        "| " + " | ".join(_value_cell(c) if k == "value" else _cell(c[k]) for k in columns) + " |"
+        for c in claims
+    ]
     if figures:
         lines += ["", "## Figures", ""]
         for fig in figures:

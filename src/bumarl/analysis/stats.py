@@ -53,18 +53,28 @@ def _present(x: ArrayLike) -> NDArray[np.float64]:
     return a[~np.isnan(a)]
 
 
-def _t_test(test: Any, *args: Any, **kwargs: Any) -> tuple[float, float]:
+def _nearly_constant(x: NDArray[np.float64], scale: NDArray[np.float64] | None = None) -> bool:
+    """Whether the spread of ``x`` is rounding error: its standard deviation at most 10
+    float64 epsilons of the largest magnitude of ``scale`` (``x`` itself if None) that it was
+    computed from. A constant sample is, wherever it sits (0 included)."""
+    magnitude = np.max(np.abs(x if scale is None else scale))
+    return bool(np.std(x) <= 10 * np.finfo(np.float64).eps * magnitude)
+
+
+def _t_test(test: Any, degenerate: bool, *args: Any, **kwargs: Any) -> tuple[float, float]:
     """``(t, p)`` of a scipy t-test of samples without NaN; ``(nan, nan)`` where a sample holds
-    an infinity (module docstring) or scipy finds the samples nearly identical (its
-    precision-loss warning: their spread is rounding error, so t would be noise divided by
-    noise, and a claim must not hold on it)."""
-    if any(isinstance(v, np.ndarray) and np.isinf(v).any() for v in args):
+    an infinity (module docstring) or where ``degenerate``: the spread that the test's standard
+    error comes from is rounding error (:func:`_nearly_constant`), so t would be a difference
+    divided by noise, and a claim must not hold on it. The caller decides that on the quantity
+    its test uses (both samples of a two-sample test, the differences of a paired one), not
+    scipy's per-sample precision warning, which fires for a constant non-zero sample but not
+    for a constant zero one: the outcome would depend on where the data sit."""
+    if degenerate or any(isinstance(v, np.ndarray) and np.isinf(v).any() for v in args):
         return math.nan, math.nan
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", RuntimeWarning)
+    with warnings.catch_warnings():
+        # Its precision warning is decided above, on the test's own quantity.
+        warnings.simplefilter("ignore", RuntimeWarning)
         res = test(*args, **kwargs)
-    if any("Precision loss" in str(w.message) for w in caught):
-        return math.nan, math.nan
     return float(res.statistic), float(res.pvalue)
 
 
@@ -101,7 +111,9 @@ def _ttest_ind(
     x, y = _present(a), _present(b)
     if min(x.size, y.size) < 2:
         return math.nan, math.nan
-    return _t_test(stats.ttest_ind, x, y, equal_var=equal_var, alternative=alternative)
+    # One constant side is fine: the other supplies the standard error.
+    degenerate = _nearly_constant(x) and _nearly_constant(y)
+    return _t_test(stats.ttest_ind, degenerate, x, y, equal_var=equal_var, alternative=alternative)
 
 
 def paired_ttest(
@@ -116,7 +128,8 @@ def paired_ttest(
     x, y = paired_present(a, b)
     if x.size < 2:
         return math.nan, math.nan
-    return _t_test(stats.ttest_rel, x, y, alternative=alternative)
+    degenerate = _nearly_constant(x - y, np.concatenate([x, y]))
+    return _t_test(stats.ttest_rel, degenerate, x, y, alternative=alternative)
 
 
 def paired_present(a: ArrayLike, b: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +153,7 @@ def one_sample_ttest(
     a = _present(x)
     if a.size < 2:
         return math.nan, math.nan
-    return _t_test(stats.ttest_1samp, a, popmean, alternative=alternative)
+    return _t_test(stats.ttest_1samp, _nearly_constant(a), a, popmean, alternative=alternative)
 
 
 SPEARMAN_EXACT_MAX_N = 9
@@ -195,8 +208,11 @@ def spearman(
 
     Pairs with a NaN on either side are dropped (e.g. a trend of a metric over w_wm, Fig.
     3.7); fewer than 2 pairs or a constant side give ``(nan, nan)``. The p-value is a
-    permutation test's: the share of pairings of the ranks (average ranks for ties) whose rho
-    is at least as extreme (``scipy.stats.permutation_test``). Up to
+    permutation test's over the pairings of the ranks (average ranks for ties),
+    ``scipy.stats.permutation_test``: one-sided, the share of pairings whose rho is at least as
+    large ("greater") or as small ("less"); two-sided, twice the smaller of those two (scipy's
+    convention, at most 1), which is not the share with ``|rho|`` at least as large where ties
+    make the pairings' distribution asymmetric (the claims are all one-sided). Up to
     :data:`SPEARMAN_EXACT_MAX_N` pairs it enumerates all ``n!`` pairings and is exact; scipy's
     t-approximation, which ``spearmanr`` uses, is far off for so few points (5 monotone points:
     1e-24 instead of 2/120) and slightly anti-conservative still at 10 (0.049 against an exact

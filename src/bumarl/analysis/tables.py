@@ -136,12 +136,22 @@ def write_csv(
     return Path(path)
 
 
+_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|(?i:inf|infinity|nan))")
+"""A number cell: decimal or scientific notation, an infinity or NaN in any case (what
+:func:`format_cell` writes, NaN as an empty cell, and what a person would type). Python's
+``float()`` also reads digit groups (``1_0`` is 10) and surrounding whitespace: neither is ever
+written, so such a cell is damage and reads as text."""
+
+
+def _is_number(cell: str) -> bool:
+    return _NUMBER.fullmatch(cell) is not None
+
+
 def _column(cells: list[str]) -> np.ndarray:
     """A float column (NaN for empty cells) if every non-empty cell is a number, else strings."""
-    try:
+    if all(c == "" or _is_number(c) for c in cells):
         return np.array([float(c) if c != "" else math.nan for c in cells], dtype=np.float64)
-    except ValueError:
-        return np.array(cells, dtype=str)
+    return np.array(cells, dtype=str)
 
 
 def read_csv(
@@ -393,14 +403,6 @@ def shortened(values: Sequence[object], limit: int = 6, quote: bool = False) -> 
     if len(shown) > limit:
         shown = [*shown[: limit - 2], "...", shown[-1]]
     return ", ".join(shown)
-
-
-def _is_number(cell: str) -> bool:
-    try:
-        float(cell)
-    except ValueError:
-        return False
-    return True
 
 
 class CsvAppender:

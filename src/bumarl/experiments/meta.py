@@ -294,6 +294,11 @@ class MetaWeightedConfig(MetaExperimentConfig):
                     "significant digits"
                 )
 
+    @property
+    def setting_labels(self) -> list[str]:
+        """The CSVs' labels of the settings, in the order of the batch."""
+        return [w_wm_label(w) for w in self.w_wm]
+
 
 def w_wm_label(w: float) -> str:
     """The CSVs' label of the setting ``w_wm = w``."""
@@ -310,6 +315,11 @@ class MetaLongtermConfig(MetaExperimentConfig):
     def check_relations(self, prefix: str) -> None:
         super().check_relations(prefix)
         check_unique(self, prefix, "methods", "horizons")
+
+    @property
+    def setting_labels(self) -> list[str]:
+        """The CSVs' labels of the settings, in the order of the batch."""
+        return [f"H={h}" for h in self.horizons]
 
 
 # -- data ----------------------------------------------------------------------------------------
@@ -500,8 +510,15 @@ def _trend(
     A setting without rows yet (a partial run's report) gets NaN, which the claims skip."""
     w = np.array([float(figs.parse_setting(s)["w_wm"]) for s in settings])
     per_setting = [figs.per_trial(table, column, method, s, mask) for s in settings]
-    means = np.array([x.mean() if x.size else np.nan for x in per_setting])
+    means = np.array([_trial_mean(x)[0] for x in per_setting])
     return w, means
+
+
+def _trial_mean(x: np.ndarray) -> tuple[float, int]:
+    """The mean of the trials' values that are not NaN (empty cells, trials not reached) and
+    their number: the sample that the statistics test (:mod:`bumarl.analysis.stats`)."""
+    present = x[~np.isnan(x)]
+    return (float(present.mean()) if present.size else math.nan), int(present.size)
 
 
 SIGNIFICANCE = 0.05
@@ -518,6 +535,18 @@ rho for the alpha trend (0.8), the one-sided p for the loss trends."""
 def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) -> Claim:
     what, threshold = _WEIGHTED_CLAIMS[name]
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
+
+
+def _settings_by_agent(cfg: MetaWeightedConfig | MetaLongtermConfig) -> dict[str, list[str]]:
+    """Per agent of the config's data set (``""`` on single-agent data), the setting labels
+    the run writes: the claims of every agent are stated, also of one that a partial run has
+    not reached yet."""
+    agents = list(LAYOUTS[cfg.data])
+    keys = [""] if len(agents) == 1 else agents
+    return {
+        key: agent_labels(cfg.setting_labels, agent, agents)
+        for key, agent in zip(keys, agents, strict=True)
+    }
 
 
 def _too_few_settings(n: int) -> str:
@@ -553,7 +582,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     hold: with fewer than 4 settings no trend can reach p < 0.05.
     """
     claims = []
-    for agent, settings in figs.settings_by_agent(epochs).items():
+    for agent, settings in _settings_by_agent(cfg).items():
         present = figs.methods(epochs, settings)
         at = f", agent {agent}" if agent else ""
         of = f" for agent {agent}" if agent else ""
@@ -604,7 +633,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                 _, whole = _trend(scores, f"train_{column}", method, settings, None)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
                 _, test_raw = _trend(scores, f"test_nll_{raw}", method, settings, None)
-                n_settings = int(np.isfinite(train).sum())
+                n_settings = int((~np.isnan(train)).sum())  # an inf ranks, as in spearman
                 name = f"{column}_loss_{word}_with_w_wm"
                 if n_settings < 2:
                     reason = _too_few_settings(n_settings)
@@ -645,7 +674,7 @@ def _below_not_evaluated(horizon: int, agent: str, other: str, reason: str) -> C
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
     claims: list[Claim] = []
-    for agent, settings in figs.settings_by_agent(scores).items():
+    for agent, settings in _settings_by_agent(cfg).items():
         present = figs.methods(scores, settings)
         begun = figs.methods(epochs, settings)  # with epochs, perhaps no scores yet
         of = f" for agent {agent}" if agent else ""
@@ -662,12 +691,13 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
                 continue
             rival = figs.per_trial(scores, "test_meta", other, setting)
             _, p = welch_ttest(spmo, rival, alternative="less")
+            (spmo_mean, _), (rival_mean, _) = _trial_mean(spmo), _trial_mean(rival)
             fig = f" ({_figure(cfg, other)})" if horizon == 10 else ""
             claims.append(
                 Claim(
                     f"H{horizon}_spmo_below_{other.split('+')[0].lower()}{suffix}",
                     f"H = {horizon}{at}: SPMO+MO's test meta-objective (eq. 3.18, "
-                    f"{spmo.mean():.4g}) is below {other}'s ({rival.mean():.4g}){fig}",
+                    f"{spmo_mean:.4g}) is below {other}'s ({rival_mean:.4g}){fig}",
                     "one-sided Welch t-test p over trials",
                     p,
                     SIGNIFICANCE,
@@ -691,12 +721,13 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
             final, first, last = figs.final_window(epochs, method, cfg.last_epochs, settings)
             alpha = figs.per_trial(epochs, "alpha_mean", method, setting, final)
             _, p = one_sample_ttest(alpha, 0.5, alternative="greater")
+            alpha_mean, n_trials = _trial_mean(alpha)
             claims.append(
                 Claim(
                     name,
                     f"H = {horizon}{at}: {method}'s final E[alpha] ({_epochs_phrase(first, last)}; "
-                    f"trial mean {alpha.mean():.3f}) exceeds 0.5, its starting value{alpha_fig}",
-                    f"one-sided one-sample t-test p over {alpha.size} trials of the final E[alpha] "
+                    f"trial mean {alpha_mean:.3f}) exceeds 0.5, its starting value{alpha_fig}",
+                    f"one-sided one-sample t-test p over {n_trials} trials of the final E[alpha] "
                     "against 0.5",
                     p,
                     SIGNIFICANCE,
@@ -941,7 +972,7 @@ class MetaWeightedExperiment(_MetaExperiment):
     }
 
     def settings(self, cfg: MetaWeightedConfig) -> list[str]:
-        return [w_wm_label(w) for w in cfg.w_wm]
+        return cfg.setting_labels
 
     def objective(
         self, cfg: MetaWeightedConfig, part: Transitions, device: torch.device
@@ -984,7 +1015,7 @@ class MetaLongtermExperiment(_MetaExperiment):
     }
 
     def settings(self, cfg: MetaLongtermConfig) -> list[str]:
-        return [f"H={h}" for h in cfg.horizons]
+        return cfg.setting_labels
 
     def objective(
         self, cfg: MetaLongtermConfig, part: Transitions, device: torch.device
