@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+import zipfile
 from dataclasses import fields
 from pathlib import Path
 
@@ -377,7 +379,33 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     nan[3, 1] = np.nan
     unchained = good["lander/next_obs"].copy()
     unchained[1, 2] += 0.5  # row 1 of the first episode no longer leads to row 2
+    entries = {}
+    for key, value in good.items():
+        buffer = io.BytesIO()
+        np.save(buffer, value)
+        entries[f"{key}.npy"] = buffer.getvalue()
+    bytes_entry = tmp_path / "bytes.npz"  # np.load gives an entry that is no .npy as bytes
+    with zipfile.ZipFile(bytes_entry, "w") as z:
+        for name, data in entries.items():
+            z.writestr(name, b"garbage" if name == "lander/obs.npy" else data)
+    huge = tmp_path / "huge.npz"  # a header that declares 2.6 TB
+    with zipfile.ZipFile(huge, "w") as z:
+        for name, data in entries.items():
+            z.writestr(name, data.replace(b"(7, 8)", b"(90000000000, 8)"))
+    flagged = {}
+    for case, offset, value in (("encrypted", 8, b"\x01\x00"), ("method", 10, b"c\x00")):
+        # the first entry's general-purpose flags (encrypted) or compression method (99),
+        # in the central directory, where zipfile reads them
+        raw = bytearray(full.read_bytes())
+        i = raw.find(b"PK\x01\x02") + offset
+        raw[i : i + 2] = value
+        flagged[case] = tmp_path / f"{case}.npz"
+        flagged[case].write_bytes(bytes(raw))
     return {
+        "bytes entry": (bytes_entry, "'lander/obs' is not a .npy array"),
+        "huge header": (huge, "declares an array too large to read"),
+        "encrypted": (flagged["encrypted"], "cannot read data file"),
+        "compression method": (flagged["method"], "cannot read data file"),
         "missing": (tmp_path / "absent.npz", "does not exist"),
         "folder": (tmp_path, "is not a file"),
         "npy": (npy, "is not a readable .npz archive"),
@@ -445,6 +473,10 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         "dtype",
         "next_obs",
         "unchained",
+        "bytes entry",
+        "huge header",
+        "encrypted",
+        "compression method",
     ],
 )
 def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) -> None:
@@ -453,6 +485,32 @@ def test_load_names_the_file_and_what_was_expected(tmp_path: Path, case: str) ->
         load(path)
     assert str(path) in str(err.value) and message in str(err.value)
     assert isinstance(err.value, ValueError)
+
+
+def test_a_file_that_may_not_be_read_is_named_as_such_not_as_damaged(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """zipfile.is_zipfile reads a file it may not open as no zip; the message then said the
+    file was damaged and to rebuild it. (Opening is refused by a stand-in: root reads any
+    file whatever its mode.)"""
+    path = _write(tmp_path / "locked.npz", **_arrays(_toy([4, 3], obs_dim=8)))
+
+    def refuse(file: object, *args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied", str(file))
+
+    monkeypatch.setattr(D, "open", refuse, raising=False)
+    with pytest.raises(DataFileError, match=r"cannot open data file .*locked\.npz: Permission"):
+        load(path)
+
+
+@pytest.mark.parametrize("n", [0, -5, 1.5, True])
+def test_a_size_below_one_transition_is_refused_before_anything_is_made(tmp_path, n) -> None:
+    with pytest.raises(ValueError, match=rf"n_transitions must be an int >= 1, got {n!r}"):
+        dataset("lunar", n_transitions=n, cache=tmp_path / "cache")
+    for generate in (generate_lunar, generate_tag):
+        with pytest.raises(ValueError, match="n_transitions must be an int >= 1"):
+            generate(n)
+    assert not (tmp_path / "cache").exists()
 
 
 def test_rows_that_are_not_consecutive_steps_need_not_chain(tmp_path: Path) -> None:
@@ -585,3 +643,35 @@ def test_left_key_pushes_the_lander_left() -> None:
         < idle
         < vx_after(keys_to_action(False, False, True))
     )
+
+
+@pytest.mark.parametrize("stop", ["ctrl-c", "escape"])
+def test_a_flight_stopped_early_keeps_what_was_flown(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, stop: str
+) -> None:
+    """Ctrl-C in the terminal had lost the whole session: nothing reached the file."""
+    import pygame
+
+    from bumarl.dynamics import recorder
+
+    make = gym.make
+    monkeypatch.setattr(recorder, "open_display", lambda: None)
+    monkeypatch.setattr(recorder.gym, "make", lambda name, render_mode=None: make(name))
+    polls = [0]
+
+    def events() -> list:
+        polls[0] += 1
+        if polls[0] <= 30:
+            return []
+        if stop == "ctrl-c":
+            raise KeyboardInterrupt
+        return [pygame.event.Event(pygame.KEYDOWN, key=pygame.K_ESCAPE)]
+
+    monkeypatch.setattr(recorder.pygame.event, "get", events)
+    keys = dict.fromkeys((pygame.K_UP, pygame.K_LEFT, pygame.K_RIGHT), False)
+    monkeypatch.setattr(recorder.pygame.key, "get_pressed", lambda: keys)
+    out = tmp_path / "flight.npz"
+    data = recorder.record_lunar(out, episodes=5, seed=0)
+    assert len(data) == 30 and out.is_file()  # the unfinished episode's 30 steps
+    saved = load(out)["lander"]
+    np.testing.assert_array_equal(saved.obs[1:], saved.next_obs[:-1])  # the rows stay paired

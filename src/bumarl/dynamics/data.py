@@ -35,6 +35,7 @@ from mpe2 import simple_tag_v3
 from torch import Tensor
 
 from bumarl.analysis.tables import atomic_open, write_problem
+from bumarl.checks import check_positive_ints
 
 LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
@@ -197,6 +198,7 @@ def generate_lunar(n_transitions: int = LUNAR_N, seed: int = 0) -> Transitions:
     actions 2-dim. Deterministic given ``seed``: the environment is seeded on its first reset
     and the operator's randomness comes from ``numpy.random.default_rng(seed)``.
     """
+    check_positive_ints(n_transitions=n_transitions)
     env = gym.make("LunarLanderContinuous-v3")
     rng = np.random.default_rng(seed)
     episodes: list[Episode] = []
@@ -305,6 +307,7 @@ def generate_tag(n_transitions: int = TAG_N, seed: int = 0) -> dict[str, Transit
     reset). The environment is ``simple_tag_v3`` with its defaults otherwise
     (``dynamic_rescaling``, no curriculum); N = 30,000 is read as per agent.
     """
+    check_positive_ints(n_transitions=n_transitions)
     env = simple_tag_v3.parallel_env(max_cycles=TAG_MAX_CYCLES, continuous_actions=False)
     names = list(env.possible_agents)
     predators = [a for a in names if a.startswith("adversary")]
@@ -398,21 +401,47 @@ def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dic
         raise DataFileError(
             f"data file {path} " + ("is not a file" if path.exists() else "does not exist")
         )
-    if not zipfile.is_zipfile(path):  # np.load would read a .npy or a pickle as something else
+    try:
+        # Opened first: is_zipfile reads an unreadable file (no permission) as not a zip.
+        with open(path, "rb") as f:
+            is_zip = zipfile.is_zipfile(f)
+    except OSError as e:
+        raise DataFileError(f"cannot open data file {path}: {e.strerror or e}") from None
+    if not is_zip:  # np.load would read a .npy or a pickle as something else
         raise DataFileError(
             f"data file {path} is not a readable .npz archive (truncated, or not a zip file); "
             f"expected {_EXPECTED}"
         )
-    grouped: dict[str, dict[str, np.ndarray]] = {}
     try:
         with np.load(path, allow_pickle=False) as npz:
-            for key in npz.files:
-                name, _, field = key.rpartition("/")
-                grouped.setdefault(name, {})[field] = npz[key]
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            entries = {key: npz[key] for key in npz.files}
+    except MemoryError:
+        # What a damaged .npy header that declares a huge shape leads to.
+        raise DataFileError(
+            f"data file {path} declares an array too large to read (a damaged header?); "
+            f"expected {_EXPECTED}"
+        ) from None
+    except (
+        OSError,
+        ValueError,
+        EOFError,
+        zipfile.BadZipFile,
+        zlib.error,
+        # zipfile's words for a damaged entry's flags: "encrypted", an unknown compression
+        RuntimeError,
+        NotImplementedError,
+    ) as e:
         raise DataFileError(
             f"cannot read data file {path} ({type(e).__name__}: {e}); expected {_EXPECTED}"
         ) from None
+    grouped: dict[str, dict[str, np.ndarray]] = {}
+    for key, array in entries.items():
+        if not isinstance(array, np.ndarray):  # np.load gives an entry that is no .npy as bytes
+            raise DataFileError(
+                f"data file {path}: '{key}' is not a .npy array; expected {_EXPECTED}"
+            )
+        name, _, field = key.rpartition("/")
+        grouped.setdefault(name, {})[field] = array
     if not grouped:
         raise DataFileError(f"data file {path} holds no arrays; expected {_EXPECTED}")
     for name, arrays in grouped.items():
@@ -527,6 +556,8 @@ def _generator(
     if name not in _GENERATORS:
         raise ValueError(f"unknown dataset {name!r}; allowed: {', '.join(sorted(_GENERATORS))}")
     generate, default_n = _GENERATORS[name]
+    if n_transitions is not None:
+        check_positive_ints(n_transitions=n_transitions)
     return generate, default_n if n_transitions is None else n_transitions
 
 

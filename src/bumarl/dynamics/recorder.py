@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -71,40 +72,53 @@ def open_display() -> None:
         raise
 
 
-def record_lunar(out_path: Path, episodes: int, seed: int) -> Transitions:
-    """Fly ``episodes`` episodes with the keyboard and save them to ``out_path``.
-
-    The environment is seeded with ``seed`` on its first reset. Stopping early keeps what
-    was flown so far, the unfinished episode included (its rows are valid transitions).
-    Returns the recorded transitions. Raises :class:`NoDisplayError` first if there is no
-    display (:func:`open_display`).
-    """
-    open_display()
-    env = gym.make("LunarLanderContinuous-v3", render_mode="human")
-    recorded: list[Episode] = []
-    stop = False
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed if k == 0 else None)  # opens the window (pygame.init)
-        states, acts = [obs], []
-        done = False
-        while not (done or stop):
+def _fly_episode(env: Any, seed: int | None) -> tuple[list[np.ndarray], list[np.ndarray], bool]:
+    """One episode flown with the keyboard: its states, its actions, and whether the person
+    asked to stop (Escape, closing the window, Ctrl-C), which ends it where it is."""
+    states: list[np.ndarray] = []
+    acts: list[np.ndarray] = []
+    try:
+        obs, _ = env.reset(seed=seed)  # opens the window (pygame.init)
+        states.append(obs)
+        while True:
             for event in pygame.event.get():
                 if event.type == pygame.QUIT or (
                     event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE
                 ):
-                    stop = True
+                    return states, acts, True
             keys = pygame.key.get_pressed()
             action = keys_to_action(keys[pygame.K_UP], keys[pygame.K_LEFT], keys[pygame.K_RIGHT])
             obs, _, terminated, truncated, _ = env.step(action)  # renders at the env's 50 FPS
             states.append(obs)
             acts.append(action)
-            done = terminated or truncated
-        if acts:
-            s = np.asarray(states, dtype=np.float32)
-            recorded.append((s[:-1], np.asarray(acts), s[1:]))
-        if stop:
-            break
-    env.close()
+            if terminated or truncated:
+                return states, acts, False
+    except KeyboardInterrupt:
+        # Between the two appends, states is one ahead: the rows stay paired.
+        return states[: len(acts) + 1], acts, True
+
+
+def record_lunar(out_path: Path, episodes: int, seed: int) -> Transitions:
+    """Fly ``episodes`` episodes with the keyboard and save them to ``out_path``.
+
+    The environment is seeded with ``seed`` on its first reset. Stopping early (Escape,
+    closing the window, or Ctrl-C in the terminal) keeps what was flown so far, the unfinished
+    episode included (its rows are valid transitions). Returns the recorded transitions.
+    Raises :class:`NoDisplayError` first if there is no display (:func:`open_display`).
+    """
+    open_display()
+    env = gym.make("LunarLanderContinuous-v3", render_mode="human")
+    recorded: list[Episode] = []
+    try:
+        for k in range(episodes):
+            states, acts, stopped = _fly_episode(env, seed if k == 0 else None)
+            if acts:
+                s = np.asarray(states, dtype=np.float32)
+                recorded.append((s[:-1], np.asarray(acts), s[1:]))
+            if stopped:
+                break
+    finally:
+        env.close()
     if not recorded:
         raise RuntimeError("nothing was recorded")
     data = Transitions.from_episodes(recorded)
