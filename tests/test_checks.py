@@ -4,6 +4,7 @@ from torch.overrides import TorchFunctionMode
 
 from bumarl.checks import all_finite, check_float_dtype, check_positive_ints
 from bumarl.envs.ball import BallGame
+from bumarl.shaping.predictor import PredictorConfig, RewardPredictor
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
 
 BAD = (float("nan"), float("inf"), float("-inf"))
@@ -93,6 +94,20 @@ def test_positive_ints_and_float_dtypes_are_named_when_wrong() -> None:
     for bad in (torch.int64, torch.bool, "float32", None):
         with pytest.raises(ValueError, match=r"dtype must be a floating-point torch\.dtype"):
             check_float_dtype(bad)
+    check_float_dtype(torch.float32, "why")
+    for narrow in (torch.float16, torch.bfloat16):
+        with pytest.raises(ValueError, match=rf"float32 or torch.float64 \(why\), got {narrow}"):
+            check_float_dtype(narrow, "why")
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_the_shaper_and_predictor_refuse_half_precision(dtype: torch.dtype) -> None:
+    """float16 failed at the first step as a "diverged" predictor (the KL's outer quadrature
+    node squared overflows it); bfloat16 learned nothing (its SGD steps rounded away)."""
+    with pytest.raises(ValueError, match="KL's quadrature overflows"):
+        RewardShaper(3, [0], 2, 1, ShaperConfig(), seed=0, dtype=dtype)
+    with pytest.raises(ValueError, match="SGD steps round away"):
+        RewardPredictor(3, 2, 1, 1, PredictorConfig(), seed=0, dtype=dtype)
 
 
 def test_the_batched_components_refuse_a_non_float_dtype_and_a_bool_batch_size() -> None:

@@ -80,8 +80,13 @@ def check_seed(name: str, value: object) -> int:
     return int(value)
 
 
-def check_float_dtype(dtype: object) -> None:
+def check_float_dtype(dtype: object, why_not_narrower: str | None = None) -> None:
     """Raise ValueError unless ``dtype`` is a floating-point torch dtype: with an integer one,
-    states and parameters would be truncated silently."""
+    states and parameters would be truncated silently. ``why_not_narrower``: also refuse the
+    types narrower than float32 (float16, bfloat16, float8), saying why."""
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise ValueError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")
+    if why_not_narrower is not None and torch.finfo(dtype).bits < 32:
+        raise ValueError(
+            f"dtype must be torch.float32 or torch.float64 ({why_not_narrower}), got {dtype}"
+        )

@@ -247,9 +247,12 @@ def test_interests_find_the_teams_on_a_reduced_budget(tmp_path):
     assert claims["C2"].holds, claims["C2"].value
 
 
-def _poison(trials: BallTrials, at_step: int, what: str, persist: bool = False) -> None:
-    """Make the environment return NaN for trial 1, agent 2 at one step (``persist``: at
-    every step from then on, as a game whose state went NaN and that then stays frozen)."""
+def _poison(
+    trials: BallTrials, at_step: int, what: str, persist: bool = False, row: int = 1
+) -> None:
+    """Make the environment return NaN for batch row ``row``, agent 2 at one step
+    (``persist``: at every step from then on, as a game whose state went NaN and that then
+    stays frozen)."""
     real_step, count = trials.env.step, [0]
 
     def step(actions):
@@ -257,10 +260,10 @@ def _poison(trials: BallTrials, at_step: int, what: str, persist: bool = False) 
         if count[0] == at_step or (persist and count[0] > at_step):
             if what == "reward":
                 reward = reward.clone()
-                reward[1, 2] = float("nan")
+                reward[row, 2] = float("nan")
             else:
                 obs = obs.clone()
-                obs[1, 2, 0] = float("inf")
+                obs[row, 2, 0] = float("inf")
         count[0] += 1
         return obs, reward, done
 
@@ -272,9 +275,24 @@ def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
     trials = BallTrials(_cfg(), ("interests",))
     _poison(trials, at_step=4, what=what)
     with pytest.raises(
-        ValueError, match=f"non-finite {what} for trial 1, agent 2 at episode 0, step 4"
+        ValueError,
+        match=f"non-finite {what} for condition 'interests', trial 1, agent 2 at episode 0, step 4",
     ):
         trials.episode()
+
+
+def test_a_non_finite_output_names_the_condition_and_trial_not_the_batch_row():
+    """Row 4 of a two-condition batch of 3 trials is no-interests' trial 1 (it read trial 4)."""
+    trials = BallTrials(_cfg(trials=3))
+    assert trials.row_condition[4] == "no-interests" and trials.row_trial[4] == 1
+    _poison(trials, at_step=2, what="reward", row=4)
+    with pytest.raises(ValueError, match="for condition 'no-interests', trial 1, agent 2"):
+        trials.episode()
+
+
+def test_a_condition_named_twice_is_refused():
+    with pytest.raises(ValueError, match=r"each once, got \['interests', 'interests'\]"):
+        BallTrials(_cfg(), ("interests", "interests"))
 
 
 def test_a_diverged_learner_stops_naming_its_learning_rates():

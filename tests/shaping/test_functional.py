@@ -501,6 +501,20 @@ def test_kl_float32_far_apart_equals_float64(case: tuple[float, ...]) -> None:
     assert kl32.item() == pytest.approx(kl64.item(), rel=1e-5)
 
 
+@pytest.mark.parametrize("nu_p", [10.0, 30.0, 100.0, 300.0, 999.0])
+def test_kl_float32_of_near_identical_large_nu_is_within_its_documented_error(nu_p) -> None:
+    """The float32 normalisers' lgamma values (~1e3 near nu = 1000) cancelled to ~1e-4 in the
+    KL's difference of two normalisers; the docstring promises ~7e-6 at most."""
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    nu_q = nu_p * (1 + torch.rand(n, generator=g, dtype=torch.float64) * 1e-3)
+    mu, sigma = torch.zeros(n, 1, dtype=torch.float64), torch.ones(n, 1, dtype=torch.float64)
+    nu_p_ = torch.full((n,), nu_p, dtype=torch.float64)
+    kl64 = student_t_kl(mu, sigma, nu_p_, mu, sigma, nu_q)
+    kl32 = student_t_kl(*(x.float() for x in (mu, sigma, nu_p_, mu, sigma, nu_q)))
+    assert (kl32.double() - kl64).abs().max().item() < 7e-6
+
+
 @pytest.mark.parametrize("nu", [2.1, 2.5, 3.0, 7.0, 100.0, 1e4, 1e6])
 def test_kl_of_identical_distributions_is_zero(nu: float) -> None:
     mu = t64([[-1e3, -1.0, 0.0, 0.5, 1e3]])
@@ -674,6 +688,12 @@ def test_correlation_hand_values_single_step() -> None:
     torch.testing.assert_close(c, t64([[[1.5, -1.0], [-1.0, 2.0]]]))
     zeta = correlation(c)
     assert zeta[0, 0, 1].item() == pytest.approx(-1 / math.sqrt(3.0), rel=1e-14)
+
+
+def test_correlation_of_float32_variances_whose_product_overflows() -> None:
+    """var_i var_j overflowed float32 beyond ~1.8e19: the ratio read 0, not 0.5."""
+    C = torch.tensor([[[1e20, 0.5e20], [0.5e20, 1e20]]], dtype=torch.float32)
+    torch.testing.assert_close(correlation(C)[0, 0, 1], torch.tensor(0.5))
 
 
 def test_correlation_of_given_covariances() -> None:

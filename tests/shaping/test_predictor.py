@@ -242,6 +242,35 @@ def test_update_returns_the_nll_of_the_previous_pair(backbone: str) -> None:
         state_prev = p.reservoir.state.clone() if p.reservoir is not None else None
 
 
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_a_second_update_without_a_prediction_starts_from_the_stepped_parameters(
+    backbone: str,
+) -> None:
+    """Two updates on x_{t-1} in a row: the second scores r~ under eta after the first (the
+    reservoir's output kept for x_{t-1} had missed the first step: a stale gradient)."""
+    p = make(backbone)
+    (x0, _, _), (x1, r, mask) = stream(5, 2)
+    p.predict(x0)
+    state0 = p.reservoir.state.clone() if p.reservoir is not None else None
+    p.predict(x1)
+    p.update(r, mask)
+    if state0 is not None:
+        state1 = p.reservoir.state.clone()
+        p.reservoir.load_state_dict({"h": state0.transpose(0, 1).clone()})
+        at_x0 = readout_prediction(p, p.head)
+        p.reservoir.load_state_dict({"h": state1.transpose(0, 1).clone()})
+    else:
+        at_x0 = copy.deepcopy(p).predict(x0)[0]
+    ref = student_t_nll(
+        r.reshape(-1, N),
+        at_x0.mu.reshape(-1, N),
+        at_x0.sigma.reshape(-1, N),
+        at_x0.nu.reshape(-1),
+        mask.reshape(-1, N),
+    ).reshape(B, G)
+    torch.testing.assert_close(p.update(r, mask), ref, rtol=0, atol=1e-12)
+
+
 # -- masking ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_nothing_observed_changes_nothing(backbone: str) -> None:

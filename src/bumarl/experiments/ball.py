@@ -184,16 +184,21 @@ def check_reservoir_draws(cfg: BallExperimentConfig) -> None:
 
 
 def check_env_output(
-    obs: Tensor, reward: Tensor, policy: str, where: str, active: Tensor
+    obs: Tensor,
+    reward: Tensor,
+    policy: str,
+    where: str,
+    active: Tensor,
+    row_names: Sequence[str] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Guard against NaN/inf from an environment: ``(obs, reward, bad [B])``.
 
     Only the ``active [B]`` trials are checked: a trial whose episode has ended (a dropped step
-    among them: its game stays frozen, NaN and all) is not stepped again, as when it runs
-    alone. ``policy="stop"`` raises a ValueError naming the trial, agent and ``where`` (episode
-    and step); ``"drop"`` zeroes the non-finite entries and returns the trials whose episode
-    the caller must end at this step (neither that step nor a later one of the episode is
-    learned).
+    among them: its game stays frozen, NaN and all) is not stepped again, as when it runs alone.
+    ``policy="stop"`` raises a ValueError naming the row (``row_names[b]``, e.g. its condition
+    and trial; None: ``trial b``), agent and ``where`` (episode and step); ``"drop"`` zeroes the
+    non-finite entries and returns the trials whose episode the caller must end at this step
+    (neither that step nor a later one of the episode is learned).
     """
     live = active[:, None]
     finite_obs, finite_rew = torch.isfinite(obs), torch.isfinite(reward)
@@ -201,10 +206,11 @@ def check_env_output(
     bad_rew = ~finite_rew & live  # [B, G]
     bad = (bad_obs | bad_rew).any(-1)
     if policy == "stop" and bool(bad.any()):
-        trial, agent = (bad_obs | bad_rew).nonzero()[0].tolist()
-        what = "observation" if bool(bad_obs[trial, agent]) else "reward"
+        row, agent = (bad_obs | bad_rew).nonzero()[0].tolist()
+        what = "observation" if bool(bad_obs[row, agent]) else "reward"
+        name = f"trial {row}" if row_names is None else row_names[row]
         raise ValueError(
-            f"the environment returned a non-finite {what} for trial {trial}, agent {agent} at "
+            f"the environment returned a non-finite {what} for {name}, agent {agent} at "
             f"{where} (set nonfinite=drop to skip such steps)"
         )
     if bool(finite_obs.all()) and bool(finite_rew.all()):
@@ -264,14 +270,20 @@ class BallTrials:
     ) -> None:
         validate(cfg)  # also a config built directly, as the components do
         bad = [c for c in conditions if c not in CONDITIONS]
-        if bad or not conditions:
-            raise ValueError(f"conditions must be some of {CONDITIONS}, got {list(conditions)}")
+        if bad or not conditions or len(set(conditions)) != len(conditions):
+            raise ValueError(
+                f"conditions must be some of {CONDITIONS}, each once, got {list(conditions)}"
+            )
         self.cfg, self.conditions = cfg, tuple(conditions)
         t, n = cfg.trials, BallGame.n_agents
         b = t * len(self.conditions)
         self.batch_size = b
         self.row_condition = [c for c in self.conditions for _ in range(t)]
         self.row_trial = [first_trial + k for _ in self.conditions for k in range(t)]
+        self.row_names = [
+            f"condition {c!r}, trial {k}"
+            for c, k in zip(self.row_condition, self.row_trial, strict=True)
+        ]
         enabled = torch.tensor([c == "interests" for c in self.row_condition])
 
         def streams(stream: int) -> TrialRNG:
@@ -367,6 +379,7 @@ class BallTrials:
                 self.cfg.nonfinite,
                 f"episode {self.episodes_done}, step {t}",
                 active,
+                self.row_names,
             )
             dropped += bad
             if bool(bad.any()):

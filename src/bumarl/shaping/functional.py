@@ -59,13 +59,17 @@ def _t_log_normaliser(nu: Tensor) -> Tensor:
 
     For large nu the difference of two large lgamma values cancels, so the asymptotic series
     ``lgamma(x + 1/2) - lgamma(x) = 0.5 log x - 1/(8x) + 1/(192 x^3) + O(x^-5)`` (x = nu/2) is
-    used above nu = 1000, where its truncation error is below 1e-17.
+    used above nu = 1000, where its truncation error is below 1e-17. Computed in float64
+    whatever ``nu``'s type (the values are one per row, ``[B]``): in float32 the two lgamma
+    values, ~1e3 near nu = 1000, cancel to an absolute error of ~1e-4, which the KL of
+    eq. 2.4 (a difference of two normalisers) carried for every nu_p != nu_q beyond ~30.
     """
-    x = nu / 2
+    nu64 = nu.double()
+    x = nu64 / 2
     exact = torch.lgamma(x + 0.5) - torch.lgamma(x)
     series = 0.5 * torch.log(x) - 1 / (8 * x) + 1 / (192 * x**3)
-    diff = torch.where(nu > 1000, series, exact)
-    return diff - 0.5 * torch.log(nu * math.pi)
+    diff = torch.where(nu64 > 1000, series, exact)
+    return (diff - 0.5 * torch.log(nu64 * math.pi)).to(nu.dtype)
 
 
 def student_t_nll(
@@ -130,11 +134,13 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
 
 
 def _t_log_normaliser_grad(nu: Tensor) -> Tensor:
-    """d/d nu of :func:`_t_log_normaliser`, with the same switch to the series above 1000."""
-    x = nu / 2
+    """d/d nu of :func:`_t_log_normaliser`, with the same switch to the series above 1000,
+    and in float64 for the same reason (a difference of two digamma values)."""
+    nu64 = nu.double()
+    x = nu64 / 2
     exact = 0.5 * (torch.digamma(x + 0.5) - torch.digamma(x))
     series = 0.5 * (0.5 / x + 1 / (8 * x**2) - 1 / (64 * x**4))
-    return torch.where(nu > 1000, series, exact) - 0.5 / nu
+    return (torch.where(nu64 > 1000, series, exact) - 0.5 / nu64).to(nu.dtype)
 
 
 class StudentTNLLGrad(NamedTuple):
@@ -440,7 +446,9 @@ def _correlation_kernel(C: Tensor, eps: float = 1e-12) -> Tensor:
     """:func:`correlation` without the input checks."""
     var = torch.diagonal(C, dim1=-2, dim2=-1).clamp_min(0.0)
     ok = var > eps
-    denom = torch.sqrt(var.unsqueeze(-1) * var.unsqueeze(-2))
+    # sqrt(var_i) sqrt(var_j): the product var_i var_j overflows float32 beyond ~1.8e19.
+    sd = torch.sqrt(var)
+    denom = sd.unsqueeze(-1) * sd.unsqueeze(-2)
     valid = ok.unsqueeze(-1) & ok.unsqueeze(-2)
     zeta = torch.where(valid, C / torch.where(valid, denom, torch.ones_like(denom)), 0.0)
     zeta = zeta.clamp(-1.0, 1.0)

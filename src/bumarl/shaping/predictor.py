@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
-from bumarl.checks import all_finite, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
@@ -297,6 +297,7 @@ class RewardPredictor:
         interests: bool = False,
     ) -> None:
         validate(config)  # with the initial values inside the links' ranges
+        check_float_dtype(dtype, "in half precision its SGD steps round away")
         self.config = config
         self.n_inputs = n_inputs
         self.n_targets, self.n_groups, self.batch_size = n_targets, n_groups, batch_size
@@ -595,8 +596,14 @@ class RewardPredictor:
                 grad_y = torch.cat([grad_y, self._interest_grad(self._y_prev, target, learns)], -1)
             self._apply_pending()  # an update without a prediction in between
             self._record_step(grad_y, active)
-            # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
+            # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g;
+            # and at x_{t-1} (phi_u there, or a row whose g is 0), where an update before the
+            # next prediction takes its gradient.
             self._y = torch.addcmul(self._y, self._dot_prev[:, None], grad_y, value=-lr)
+            rows = self._phi_prev.squeeze(1)
+            self._y_prev = torch.addcmul(
+                self._y_prev, torch.linalg.vecdot(rows, rows)[:, None], grad_y, value=-lr
+            )
             return nll.reshape(shape[:2])
         assert self._x_prev is not None
         with torch.enable_grad():

@@ -121,7 +121,11 @@ class RewardShaper:
     ) -> None:
         validate(config)
         check_positive_ints(n_inputs=n_inputs, n_targets=n_targets, batch_size=batch_size)
-        check_float_dtype(dtype)
+        check_float_dtype(
+            dtype,
+            "in half precision the KL's quadrature overflows and the predictor's SGD steps "
+            "round away",
+        )
         self.config = config
         self.batch_size, self.n_groups, self.n_targets = batch_size, len(self_index), n_targets
         kw = {"dtype": dtype, "device": device}
