@@ -64,6 +64,42 @@ def test_bad_values_name_the_key_and_what_is_allowed(data, message):
         from_dict(Outer, data)
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("sizes=3,,4", r"sizes: an empty item in the list '3,,4'"),
+        ("sizes=3,4,", r"sizes: an empty item in the list '3,4,'"),
+        ("inner.n=1_0", r"inner\.n: expected an integer, got '1_0'"),
+        ("inner.n=\u0663", r"inner\.n: expected an integer"),  # an Arabic-Indic 3
+        ("inner.lr=1_0.5", r"inner\.lr: expected a number, got '1_0\.5'"),
+    ],
+)
+def test_typos_that_int_and_float_would_take_are_refused(override, message):
+    """int() and float() read digit groups and other scripts' digits; an empty list item was
+    dropped silently."""
+    with pytest.raises(ConfigError, match=message):
+        from_dict(Outer, parse_overrides([override]))
+
+
+def test_yaml_spellings_of_infinity_and_nan_are_numbers():
+    """config.yaml writes .inf; a --set of it was refused as "expected a number"."""
+    for typed, value in ((".inf", float("inf")), ("-.INF", float("-inf")), (" 2.5 ", 2.5)):
+        assert (
+            from_dict(Outer, parse_overrides([f"inner.lr={typed}"]), check_values=False).inner.lr
+            == value
+        )
+
+
+def test_a_yaml_error_is_one_line_naming_the_file_and_line():
+    with pytest.raises(ConfigError) as err:
+        load_yaml("a: 1\nb: !!python/tuple [1]\n", "run/config.yaml")
+    message = str(err.value)
+    assert message.startswith("run/config.yaml is not valid YAML (line 2, column 4): ")
+    assert "\n" not in message
+    with pytest.raises(ConfigError, match=r"^run/config\.yaml does not hold a mapping$"):
+        load_yaml("- 1\n", "run/config.yaml")
+
+
 def test_yaml_round_trip():
     cfg = from_dict(Outer, {"sizes": [5], "inner": {"lr": 0.25}})
     assert from_dict(Outer, load_yaml(dump_yaml(cfg))) == cfg

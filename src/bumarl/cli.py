@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TextIO
 
@@ -256,7 +258,29 @@ def main(argv: Sequence[str] | None = None) -> int:
                 shown(message, category, filename, lineno, file, line)
 
         warnings.showwarning = show
-        return _dispatch(args)
+        with _sigterm_as_interrupt():
+            return _dispatch(args)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the command as Ctrl-C does (its message, exit 130, nothing half-written),
+    also outside a run's loop (start-up, data generation, a report), where its default action
+    would kill the process silently. A run's loop takes both signals over while it runs
+    (:func:`bumarl.experiments.checkpoint.stop_on_interrupt`)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread: signals are the main thread's
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 PATH_OPTIONS = {"out": "--out", "resume": "--resume", "dir": "DIR", "cache": "--cache"}
@@ -321,7 +345,10 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         where = _run_folder(args)
         assert where is not None  # only a run stops, and it runs in a folder
-        print(f"bumarl: {e}; checkpoint saved. Continue with: {resume_command(where)}")
+        print(
+            f"bumarl: {e}; checkpoint saved. Continue with: {resume_command(where)}",
+            file=sys.stderr,
+        )
         return 130
     except KeyboardInterrupt:
         # A second Ctrl-C (or SIGTERM) stops at once, between checkpoints.

@@ -23,12 +23,22 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
 import yaml
+
+NUMBER = re.compile(
+    r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|(?i:\.?inf|infinity|\.?nan))"
+)
+"""A number as typed or written: decimal or scientific ASCII notation, or an infinity or NaN in
+any case, also in YAML's spelling (``.inf``, ``-.inf``, ``.nan``, as ``config.yaml`` writes them).
+Python's ``float()`` also takes digit groups (``1_0``) and non-ASCII digits: typos, refused."""
+INTEGER = re.compile(r"[+-]?[0-9]+")
+"""An integer as typed: ASCII digits (``int()`` also takes ``1_000`` and other scripts' digits)."""
 
 T = TypeVar("T")
 
@@ -140,8 +150,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if origin is tuple:
         args = typing.get_args(tp)
         if isinstance(value, str):
-            # "a, b" is what one types: strings are stripped as numbers are by int()/float().
-            value = [v.strip() for v in value.strip("()[] ").split(",") if v.strip()]
+            # "a, b" is what one types: each item is stripped, as numbers are.
+            inner = value.strip().strip("()[]").strip()
+            value = [v.strip() for v in inner.split(",")] if inner else []
+            if "" in value:
+                raise ConfigError(f"{key}: an empty item in the list {inner!r}")
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         elem = args[0] if args else Any
@@ -161,19 +174,18 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return value
         if isinstance(value, float) and value.is_integer():
             return int(value)
-        if isinstance(value, str):
-            try:
-                return int(value)
-            except ValueError:
-                pass
+        if isinstance(value, str) and INTEGER.fullmatch(value.strip()):
+            return int(value)
         raise ConfigError(f"{key}: expected an integer, got {value!r}")
     if tp is float:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
-        try:
+        if isinstance(value, int | float):
             return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+        if isinstance(value, str) and NUMBER.fullmatch(value.strip()):
+            # YAML's spellings of the non-finite values, as config.yaml writes them
+            return float(value.strip().lower().replace(".inf", "inf").replace(".nan", "nan"))
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
@@ -356,12 +368,16 @@ def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
 
-def load_yaml(text: str) -> dict[str, Any]:
-    """Parse YAML text written by :func:`dump_yaml` back to nested plain data."""
+def load_yaml(text: str, source: str = "config.yaml") -> dict[str, Any]:
+    """Parse YAML text written by :func:`dump_yaml` back to nested plain data; errors name
+    ``source`` (the file's path) in one line."""
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise ConfigError(f"config.yaml is not valid YAML: {e}") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"{source} is not valid YAML{where}: {problem}") from None
     if not isinstance(data, dict):
-        raise ConfigError("config.yaml does not hold a mapping")
+        raise ConfigError(f"{source} does not hold a mapping")
     return data

@@ -175,8 +175,9 @@ def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(re
     assert "(partial)" not in (out / "report.md").read_text()
 
 
-def _stopped_run(out: Path, monkeypatch) -> None:
-    """A run stopped (as by Ctrl-C) at its first checkpoint."""
+def _stopped_run(out: Path, monkeypatch, capsys=None) -> None:
+    """A run stopped (as by Ctrl-C) at its first checkpoint; with ``capsys``, its stop message
+    is checked to be on stderr and then read away."""
     from contextlib import contextmanager
 
     from bumarl.experiments import checkpoint
@@ -189,6 +190,8 @@ def _stopped_run(out: Path, monkeypatch) -> None:
         m.setattr(checkpoint, "stop_on_interrupt", stop_at_once)
         assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
     assert (out / "checkpoint.pt").is_file()
+    if capsys is not None:
+        assert "checkpoint saved. Continue with: bumarl run --resume" in capsys.readouterr().err
 
 
 def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary(
@@ -217,7 +220,7 @@ def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary
 
 def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     (out / "interests.csv").write_bytes((out / "interests.csv").read_bytes()[:100])
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -227,7 +230,7 @@ def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
 
 def test_a_resume_under_an_edited_config_is_refused(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     config = (out / "config.yaml").read_text()
     (out / "config.yaml").write_text(config.replace("trials: 2", "trials: 3"))
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -272,11 +275,20 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     assert main(["report", str(out)]) == 2
     assert "a figure could not be drawn" in capsys.readouterr().err
     assert _files(out) == before
-    # A CSV without rows: said so, before anything is written.
+    # A finished run's CSV without rows: said so (emptied or damaged), before anything is
+    # written.
     header = (reference / "interests.csv").read_bytes().split(b"\n")[0]
     (out / "interests.csv").write_bytes(header)
     assert main(["report", str(out)]) == 2
-    assert "interests.csv holds no rows yet" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "interests.csv of this finished run holds no rows: it has been emptied or damaged" in err
+    # A CSV that is not a file: damaged, exit 2 (it was an "error writing results", exit 1).
+    (out / "interests.csv").unlink()
+    (out / "interests.csv").mkdir()
+    assert main(["report", str(out)]) == 2
+    assert "interests.csv is not a file: the run's CSV is damaged" in capsys.readouterr().err
+    (out / "interests.csv").rmdir()
+    (out / "interests.csv").write_bytes(header)
     # An unfinished run's only row not written whole yet: no rows either.
     (out / "interests.csv").write_bytes(header + b"\ninterests,0,0,0")
     (out / INCOMPLETE).touch()
@@ -360,7 +372,7 @@ def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, cap
     from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     (out / ".lock").write_text(str(os.getpid()))  # a live process holds it
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "in use by another bumarl process" in capsys.readouterr().err
@@ -415,7 +427,7 @@ def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
     tmp_path, monkeypatch, capsys, damage
 ):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     path = out / "checkpoint.pt"
     if damage == "not-a-checkpoint":
         torch.save([1, 2, 3], path)
@@ -439,7 +451,7 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
     from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     path = out / "checkpoint.pt"
     if where == "payload":
         outer = torch.load(path, weights_only=False)
@@ -465,7 +477,7 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
 
 def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     torch.save({"state": {}, "csv_sizes": {}}, out / "checkpoint.pt")
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -476,7 +488,7 @@ def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(tmp_path, monk
 
 def test_a_damaged_elapsed_time_is_named_by_report_and_resume(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(out, monkeypatch, capsys)
     assert main(["report", str(out)]) == 0
     (out / ".elapsed_s").write_text("abc\n")
     before = _files(out)
@@ -611,3 +623,83 @@ def test_stale_temporaries_of_dead_writers_are_removed_and_live_ones_kept(tmp_pa
         (tmp_path / name).write_text("x")
     remove_stale_temporaries(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])
+
+
+def test_a_run_that_finished_in_the_folder_meanwhile_is_not_wiped(
+    reference, tmp_path, monkeypatch, capsys
+):
+    """The folder is checked before the lock is taken; the machine check between the two can
+    take minutes (a data set generated). A run that finished there meanwhile was deleted
+    without --force."""
+    from bumarl.experiments import base
+
+    out = tmp_path / "run"
+    check = base._check_machine
+
+    def another_run_finishes_meanwhile(exp, cfg):
+        check(exp, cfg)
+        if not out.exists():  # the empty folder that passed the first check
+            _copy_run(reference, out)
+
+    monkeypatch.setattr(base, "_check_machine", another_run_finishes_meanwhile)
+    assert main(["run", "ball", *TINY, "--out", str(out)]) == 2
+    assert f"--out {out} is not empty" in capsys.readouterr().err
+    for name in (*CSVS, "config.yaml"):  # the other run's files, as it left them
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert not (out / INCOMPLETE).exists()
+
+
+def test_a_resume_of_a_run_that_another_resume_finished_meanwhile_is_refused(
+    reference, tmp_path, monkeypatch, capsys
+):
+    """Without the check under the lock, the second resume found no checkpoint, emptied the
+    CSVs and ran the whole experiment again."""
+    from bumarl.experiments import base
+
+    out = tmp_path / "run"
+    _stopped_run(out, monkeypatch, capsys)
+    locked = base._locked
+
+    def finished_meanwhile(folder):
+        for name in (INCOMPLETE, "checkpoint.pt"):
+            (folder / name).unlink(missing_ok=True)
+        return locked(folder)
+
+    monkeypatch.setattr(base, "_locked", finished_meanwhile)
+    csvs = {name: (out / name).read_bytes() for name in CSVS}
+    assert main(["run", "--resume", str(out), "--no-progress"]) == 2
+    assert "holds no unfinished run" in capsys.readouterr().err
+    assert {name: (out / name).read_bytes() for name in CSVS} == csvs  # not emptied, not rerun
+
+
+def test_sigterm_outside_the_run_loop_ends_the_command_as_ctrl_c_does(
+    reference, tmp_path, monkeypatch, capsys
+):
+    """SIGTERM while a report is written (or at start-up, or while data are generated) killed
+    the process silently (exit 143) instead of exit 130 with its message."""
+    from bumarl.experiments.ball import BallExperiment
+
+    out = tmp_path / "run"
+    _copy_run(reference, out)
+    assert main(["report", str(out)]) == 0
+    before = _files(out)
+
+    def terminated(self, cfg, tables, out):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(BallExperiment, "figures", terminated)
+    assert main(["report", str(out)]) == 130
+    assert "bumarl: interrupted" in capsys.readouterr().err
+    assert _files(out) == before  # the report's files put back
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the command's handler undone
+
+
+def test_the_first_ctrl_c_says_the_run_stops_at_its_next_checkpoint(capsys):
+    from bumarl.experiments import checkpoint
+
+    with checkpoint.stop_on_interrupt() as requested:
+        signal.raise_signal(signal.SIGINT)
+        assert requested[0]
+    assert "stopping at the end of this episode (chapter 2) or epoch (chapter 3)" in (
+        capsys.readouterr().err
+    )

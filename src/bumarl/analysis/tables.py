@@ -29,6 +29,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from bumarl.config import NUMBER
+
 Table = dict[str, np.ndarray]
 """Columns by name: float arrays (NaN = empty cell) or string arrays."""
 
@@ -136,15 +138,11 @@ def write_csv(
     return Path(path)
 
 
-_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|(?i:inf|infinity|nan))")
-"""A number cell: decimal or scientific notation, an infinity or NaN in any case (what
-:func:`format_cell` writes, NaN as an empty cell, and what a person would type). Python's
-``float()`` also reads digit groups (``1_0`` is 10) and surrounding whitespace: neither is ever
-written, so such a cell is damage and reads as text."""
-
-
 def _is_number(cell: str) -> bool:
-    return _NUMBER.fullmatch(cell) is not None
+    """Whether a cell is a number as :func:`format_cell` writes it or a person types it
+    (:data:`bumarl.config.NUMBER`): ``float()`` also reads digit groups (``1_0`` is 10) and
+    surrounding whitespace, which are never written, so such a cell is damage, read as text."""
+    return NUMBER.fullmatch(cell) is not None
 
 
 def _column(cells: list[str]) -> np.ndarray:

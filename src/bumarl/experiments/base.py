@@ -182,11 +182,18 @@ def resume_command(out: str | os.PathLike[str]) -> str:
     return f"bumarl run --resume {shlex.quote(str(out))}"
 
 
-def _check_out(out: Path, force: bool) -> None:
-    """Raise RunError if ``out`` cannot take a new run (changes nothing)."""
+def _check_out(out: Path, force: bool, locked: bool = False) -> None:
+    """Raise RunError if ``out`` cannot take a new run (changes nothing); ``locked``: this
+    process holds the folder's lock (its file does not count)."""
     if out.exists() and not out.is_dir():
         raise RunError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
+    entries = []
+    if out.is_dir():
+        try:
+            entries = [e for e in out.iterdir() if not (locked and e.name == checkpoint.LOCK)]
+        except OSError as e:  # no permission to list it
+            raise RunError(f"--out {out} cannot be read: {e.strerror or e}") from None
+    if entries:
         if not force:
             raise RunError(
                 f"--out {out} is not empty; choose another folder or pass --force to overwrite"
@@ -258,7 +265,7 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
     if not path.is_file():
         raise RunError(f"{out} holds no config.yaml: it is not a bumarl run folder")
     try:
-        data = load_yaml(path.read_text())
+        data = load_yaml(path.read_text(), str(path))
     except UnicodeDecodeError:
         raise ConfigError(f"{path} is not UTF-8 text: it is not a bumarl run's config") from None
     if "experiment" not in data:
@@ -313,6 +320,9 @@ def run(
     except OSError as e:  # what _check_out cannot see (e.g. /proc, /sys)
         raise RunError(f"--out {out} cannot be created: {e.strerror or e}") from None
     with _locked(out):  # before anything of an old run is removed
+        # Again, now that no other run can write here: one may have, since the check above
+        # (the machine check can take minutes generating data).
+        _check_out(out, force, locked=True)
         _prepare_out(out, force)
         (out / INCOMPLETE).touch()
         write_config(out, exp, preset, cfg)
@@ -340,12 +350,9 @@ def resume(out: Path, *, progress: bool = True) -> Path:
     A refused resume (a finished run, CSVs that do not match the checkpoint) changes nothing.
     """
     exp, preset, cfg = read_config(out)
-    if not _is_incomplete(out):
-        raise RunError(
-            f"{out} holds no unfinished run (neither a checkpoint nor the {INCOMPLETE} marker "
-            "of a run that has not ended); nothing to resume"
-        )
+    _check_unfinished(out)
     with _locked(out):
+        _check_unfinished(out)  # again: another resume may have finished it meanwhile
         try:
             # The checkpoint first: a refused one must not have sent the user to rebuild data
             # (the machine check may generate or point at a data set) for nothing.
@@ -358,6 +365,14 @@ def resume(out: Path, *, progress: bool = True) -> Path:
             _restore_interrupted_report(out)
             checkpoint.remove_stale_temporaries(out)  # of a session killed mid-write
         return _execute(exp, preset, cfg, out, progress, resume=True, before=before)
+
+
+def _check_unfinished(out: Path) -> None:
+    if not _is_incomplete(out):
+        raise RunError(
+            f"{out} holds no unfinished run (neither a checkpoint nor the {INCOMPLETE} marker "
+            "of a run that has not ended); nothing to resume"
+        )
 
 
 def _check_machine(exp: Experiment, cfg: Any) -> None:
@@ -438,8 +453,15 @@ def _report(out: Path, exp: Experiment, preset: str, cfg: Any) -> Path:
             pass
     for name in (n for n in CONTRACT_FILES if n.endswith(".csv")):
         path = out / name
+        if path.exists() and not path.is_file():
+            raise RunError(f"{path} is not a file: the run's CSV is damaged")
         if path.is_file() and not _has_rows(path, whole_only=unfinished):
-            raise RunError(f"{out}: {name} holds no rows yet, so there is nothing to report")
+            raise RunError(
+                f"{out}: {name} holds no rows yet, so there is nothing to report"
+                if unfinished
+                else f"{out}: {name} of this finished run holds no rows: it has been emptied "
+                "or damaged"
+            )
     try:
         return finish(out, exp, preset, cfg, wall_s, unfinished)
     except FileNotFoundError as e:
@@ -462,9 +484,12 @@ def _has_rows(path: Path, whole_only: bool = False) -> bool:
     :func:`~bumarl.analysis.tables.read_csv_lines` leaves it out). Read as bytes, and only as
     far as the first row: a file that is not text is the CSV reader's to name."""
     ended = (b"\n", b"\r")
-    with open(path, "rb") as f:
-        lines = (line for line in f if line.strip() and (line.endswith(ended) or not whole_only))
-        return next(lines, None) is not None and next(lines, None) is not None
+    try:
+        with open(path, "rb") as f:
+            rows = (r for r in f if r.strip() and (r.endswith(ended) or not whole_only))
+            return next(rows, None) is not None and next(rows, None) is not None
+    except OSError as e:
+        raise RunError(f"{path} cannot be read: {e.strerror or e}") from None
 
 
 _BACKUP_PREFIX = ".report-"

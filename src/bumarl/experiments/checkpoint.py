@@ -20,6 +20,7 @@ import math
 import os
 import re
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -245,7 +246,8 @@ def stop_on_interrupt() -> Iterator[list[bool]]:
     """Turn SIGINT/SIGTERM into a request that the run loop honours at its next boundary.
 
     Yields a one-element list whose value becomes True when a stop was requested; a second
-    Ctrl-C interrupts at once.
+    Ctrl-C interrupts at once. The first says so on stderr: a paper preset's episode or epoch
+    takes minutes, in which a silent first Ctrl-C reads as ignored.
     """
     requested = [False]
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -254,6 +256,13 @@ def stop_on_interrupt() -> Iterator[list[bool]]:
         if requested[0]:
             raise KeyboardInterrupt
         requested[0] = True
+        print(
+            "bumarl: stopping at the end of this episode (chapter 2) or epoch (chapter 3), "
+            "once its checkpoint is saved; Ctrl-C again stops at once, losing the work since "
+            "the last checkpoint",
+            file=sys.stderr,
+            flush=True,
+        )
 
     for s in previous:
         signal.signal(s, handler)
