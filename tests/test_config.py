@@ -1,5 +1,6 @@
 """The config system: defaults, coercion from strings, ranges, unknown keys, YAML round trip."""
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -68,7 +69,7 @@ def test_bad_values_name_the_key_and_what_is_allowed(data, message):
     ("override", "message"),
     [
         ("sizes=3,,4", r"sizes: an empty item in the list '3,,4'"),
-        ("sizes=3,4,", r"sizes: an empty item in the list '3,4,'"),
+        ("sizes=3,,", r"sizes: an empty item in the list '3,,'"),
         ("inner.n=1_0", r"inner\.n: expected an integer, got '1_0'"),
         ("inner.n=\u0663", r"inner\.n: expected an integer"),  # an Arabic-Indic 3
         ("inner.lr=1_0.5", r"inner\.lr: expected a number, got '1_0\.5'"),
@@ -81,8 +82,16 @@ def test_typos_that_int_and_float_would_take_are_refused(override, message):
         from_dict(Outer, parse_overrides([override]))
 
 
+def test_a_trailing_comma_makes_a_one_item_list_and_a_huge_integer_is_named():
+    assert from_dict(Outer, parse_overrides(["sizes=3,"])).sizes == (3,)
+    with pytest.raises(ConfigError, match=r"inner\.lr: 1{400} is beyond a float64"):
+        from_dict(Outer, {"inner": {"lr": int("1" * 400)}})
+
+
 def test_yaml_spellings_of_infinity_and_nan_are_numbers():
     """config.yaml writes .inf; a --set of it was refused as "expected a number"."""
+    lr = from_dict(Outer, parse_overrides(["inner.lr=.NaN"]), check_values=False).inner.lr
+    assert math.isnan(lr)
     for typed, value in ((".inf", float("inf")), ("-.INF", float("-inf")), (" 2.5 ", 2.5)):
         assert (
             from_dict(Outer, parse_overrides([f"inner.lr={typed}"]), check_values=False).inner.lr

@@ -40,6 +40,14 @@ Python's ``float()`` also takes digit groups (``1_0``) and non-ASCII digits: typ
 INTEGER = re.compile(r"[+-]?[0-9]+")
 """An integer as typed: ASCII digits (``int()`` also takes ``1_000`` and other scripts' digits)."""
 
+
+def parse_number(text: str) -> float | None:
+    """``text`` as a float if it is a :data:`NUMBER` (YAML's spellings included), else None."""
+    if NUMBER.fullmatch(text) is None:
+        return None
+    return float(text.lower().replace(".inf", "inf").replace(".nan", "nan"))
+
+
 T = TypeVar("T")
 
 
@@ -153,6 +161,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             # "a, b" is what one types: each item is stripped, as numbers are.
             inner = value.strip().strip("()[]").strip()
             value = [v.strip() for v in inner.split(",")] if inner else []
+            if value and value[-1] == "":
+                value.pop()  # "1," is a one-item list, as Python writes a one-item tuple
             if "" in value:
                 raise ConfigError(f"{key}: an empty item in the list {inner!r}")
         if not isinstance(value, list | tuple):
@@ -181,11 +191,14 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
         if isinstance(value, int | float):
-            return float(value)
-        if isinstance(value, str) and NUMBER.fullmatch(value.strip()):
-            # YAML's spellings of the non-finite values, as config.yaml writes them
-            return float(value.strip().lower().replace(".inf", "inf").replace(".nan", "nan"))
-        raise ConfigError(f"{key}: expected a number, got {value!r}")
+            try:
+                return float(value)
+            except OverflowError:  # an integer beyond float64
+                raise ConfigError(f"{key}: {value} is beyond a float64") from None
+        number = parse_number(value.strip()) if isinstance(value, str) else None
+        if number is None:
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")

@@ -388,10 +388,10 @@ def _broken_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
     with zipfile.ZipFile(bytes_entry, "w") as z:
         for name, data in entries.items():
             z.writestr(name, b"garbage" if name == "lander/obs.npy" else data)
-    huge = tmp_path / "huge.npz"  # a header that declares 2.6 TB
+    huge = tmp_path / "huge.npz"  # a header that declares 3.2 PB: no allocation can succeed
     with zipfile.ZipFile(huge, "w") as z:
         for name, data in entries.items():
-            z.writestr(name, data.replace(b"(7, 8)", b"(90000000000, 8)"))
+            z.writestr(name, data.replace(b"(7, 8)", b"(100000000000000, 8)"))
     flagged = {}
     for case, offset, value in (("encrypted", 8, b"\x01\x00"), ("method", 10, b"c\x00")):
         # the first entry's general-purpose flags (encrypted) or compression method (99),
@@ -672,6 +672,6 @@ def test_a_flight_stopped_early_keeps_what_was_flown(
     monkeypatch.setattr(recorder.pygame.key, "get_pressed", lambda: keys)
     out = tmp_path / "flight.npz"
     data = recorder.record_lunar(out, episodes=5, seed=0)
-    assert len(data) == 30 and out.is_file()  # the unfinished episode's 30 steps
-    saved = load(out)["lander"]
-    np.testing.assert_array_equal(saved.obs[1:], saved.next_obs[:-1])  # the rows stay paired
+    # The unfinished episode's 30 steps, saved (a stop takes no further step). A Ctrl-C between
+    # a step's two appends (the trim in _fly_episode) cannot be placed by a stand-in.
+    assert len(data) == 30 and len(load(out)["lander"]) == 30

@@ -317,9 +317,9 @@ def test_a_non_finite_box_action_is_refused_before_the_env_steps(bad):
 
 def test_wrappers_built_alike_without_a_seed_are_independent_and_one_seed_reproduces():
     a, b = RewardShapingWrapper(TwoAgents(), CFG), RewardShapingWrapper(TwoAgents(), CFG)
-    assert a.seed != b.seed
     c = RewardShapingWrapper(TwoAgents(), CFG, seed=a.seed)
-    w_a, w_c = (w.shapers["a"].predictor.reservoir.w_rec for w in (a, c))
+    w_a, w_b, w_c = (w.shapers["a"].predictor.reservoir.w_rec for w in (a, b, c))
+    assert a.seed != b.seed and not torch.equal(w_a, w_b)
     assert torch.equal(w_a, w_c)
 
 

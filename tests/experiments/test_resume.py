@@ -666,10 +666,10 @@ def test_a_resume_of_a_run_that_another_resume_finished_meanwhile_is_refused(
         return locked(folder)
 
     monkeypatch.setattr(base, "_locked", finished_meanwhile)
-    csvs = {name: (out / name).read_bytes() for name in CSVS}
+    before = {k: v for k, v in _files(out).items() if k.name not in (INCOMPLETE, "checkpoint.pt")}
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "holds no unfinished run" in capsys.readouterr().err
-    assert {name: (out / name).read_bytes() for name in CSVS} == csvs  # not emptied, not rerun
+    assert _files(out) == before  # not emptied, not rerun, nothing written
 
 
 def test_sigterm_outside_the_run_loop_ends_the_command_as_ctrl_c_does(
@@ -694,12 +694,14 @@ def test_sigterm_outside_the_run_loop_ends_the_command_as_ctrl_c_does(
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the command's handler undone
 
 
-def test_the_first_ctrl_c_says_the_run_stops_at_its_next_checkpoint(capsys):
+def test_the_first_ctrl_c_says_the_run_stops_at_its_next_checkpoint(capfd):
+    """Written to the file descriptor (a print in the handler can collide with the progress
+    bar's writes to stderr)."""
     from bumarl.experiments import checkpoint
 
     with checkpoint.stop_on_interrupt() as requested:
         signal.raise_signal(signal.SIGINT)
         assert requested[0]
     assert "stopping at the end of this episode (chapter 2) or epoch (chapter 3)" in (
-        capsys.readouterr().err
+        capfd.readouterr().err
     )

@@ -696,6 +696,15 @@ def test_correlation_of_float32_variances_whose_product_overflows() -> None:
     torch.testing.assert_close(correlation(C)[0, 0, 1], torch.tensor(0.5))
 
 
+def test_identical_float32_series_correlate_at_exactly_one() -> None:
+    """Teammates' identical predictions: cov = var_i = var_j = v, and v / sqrt(v v) is 1 bit
+    for bit (sqrt(v) sqrt(v) rounds away from v for about half the v)."""
+    v = torch.rand(1000, generator=torch.Generator().manual_seed(0)) * 10 + 1e-3
+    for sign in (1.0, -1.0):  # a teammate, an opponent
+        C = torch.stack([torch.stack([v, sign * v], -1), torch.stack([sign * v, v], -1)], -2)
+        assert bool((correlation(C)[:, 0, 1] == sign).all())
+
+
 def test_correlation_of_given_covariances() -> None:
     c = t64(
         [

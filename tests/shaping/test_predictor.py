@@ -242,33 +242,55 @@ def test_update_returns_the_nll_of_the_previous_pair(backbone: str) -> None:
         state_prev = p.reservoir.state.clone() if p.reservoir is not None else None
 
 
-@pytest.mark.parametrize("backbone", BACKBONES)
-def test_a_second_update_without_a_prediction_starts_from_the_stepped_parameters(
-    backbone: str,
-) -> None:
-    """Two updates on x_{t-1} in a row: the second scores r~ under eta after the first (the
-    reservoir's output kept for x_{t-1} had missed the first step: a stale gradient)."""
-    p = make(backbone)
-    (x0, _, _), (x1, r, mask) = stream(5, 2)
-    p.predict(x0)
-    state0 = p.reservoir.state.clone() if p.reservoir is not None else None
-    p.predict(x1)
-    p.update(r, mask)
-    if state0 is not None:
-        state1 = p.reservoir.state.clone()
-        p.reservoir.load_state_dict({"h": state0.transpose(0, 1).clone()})
-        at_x0 = readout_prediction(p, p.head)
-        p.reservoir.load_state_dict({"h": state1.transpose(0, 1).clone()})
+def _nll_at(p: RewardPredictor, x_state: torch.Tensor | None, x: torch.Tensor, r, mask):
+    """The NLL of ``r`` at input ``x`` (reservoir state ``x_state``) under eta as it stands."""
+    if x_state is not None:
+        assert p.reservoir is not None
+        now = p.reservoir.state.clone()
+        p.reservoir.load_state_dict({"h": x_state.transpose(0, 1).clone()})
+        at_x = readout_prediction(p, p.head)
+        p.reservoir.load_state_dict({"h": now.transpose(0, 1).clone()})
     else:
-        at_x0 = copy.deepcopy(p).predict(x0)[0]
-    ref = student_t_nll(
+        at_x = copy.deepcopy(p).predict(x)[0]
+    return student_t_nll(
         r.reshape(-1, N),
-        at_x0.mu.reshape(-1, N),
-        at_x0.sigma.reshape(-1, N),
-        at_x0.nu.reshape(-1),
+        at_x.mu.reshape(-1, N),
+        at_x.sigma.reshape(-1, N),
+        at_x.nu.reshape(-1),
         mask.reshape(-1, N),
     ).reshape(B, G)
-    torch.testing.assert_close(p.update(r, mask), ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("backbone", "fused"), [("reservoir", False), ("mlp", False), ("reservoir", True)]
+)
+def test_a_second_update_without_a_prediction_starts_from_the_stepped_parameters(
+    backbone: str, fused: bool
+) -> None:
+    """Two updates on x_{t-1} in a row: the second scores r~ under eta after the first (the
+    reservoir's output kept for x_{t-1} had missed the first step: a stale gradient), also
+    when the first is the compiled one-call step."""
+    p = make(backbone, compile=fused)
+    (x0, r0, m0), (x1, r, mask), (x2, _, _) = stream(5, 3)
+    p.predict(x0)
+    p.update(r0, m0)  # the episode's first step learns nothing
+    if fused:
+        p.predict(x1)
+        p.update(r0, m0)  # a recorded step, which the one-call step applies
+        state = p.reservoir.state.clone()
+        stepped = p.learn_step(x2, r, mask, None, _no_tail, ())
+        assert stepped is not None  # the compiled path ran
+    else:
+        state = p.reservoir.state.clone() if p.reservoir is not None else None
+        p.predict(x1)
+        p.update(r, mask)
+    at, ref = (x1, state) if fused else (x0, state)
+    expected = _nll_at(p, ref, at, r, mask)
+    torch.testing.assert_close(p.update(r, mask), expected, rtol=0, atol=1e-12)
+
+
+def _no_tail(out: torch.Tensor, out_old: torch.Tensor) -> torch.Tensor:
+    return out
 
 
 # -- masking ------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ def mean_ci(
     return np.asarray(mean), np.asarray(mean - half), np.asarray(mean + half)
 
 
-def _present(x: ArrayLike) -> NDArray[np.float64]:
+def present(x: ArrayLike) -> NDArray[np.float64]:
     """The entries of ``x`` that are not NaN, flattened."""
     a = np.asarray(x, dtype=np.float64).ravel()
     return a[~np.isnan(a)]
@@ -57,6 +57,8 @@ def _nearly_constant(x: NDArray[np.float64], scale: NDArray[np.float64] | None =
     """Whether the spread of ``x`` is rounding error: its standard deviation at most 10
     float64 epsilons of the largest magnitude of ``scale`` (``x`` itself if None) that it was
     computed from. A constant sample is, wherever it sits (0 included)."""
+    if not np.isfinite(x).all():
+        return False  # an infinity: _t_test's own rule (np.std of it would warn)
     magnitude = np.max(np.abs(x if scale is None else scale))
     return bool(np.std(x) <= 10 * np.finfo(np.float64).eps * magnitude)
 
@@ -108,7 +110,7 @@ def _ttest_ind(
 ) -> tuple[float, float]:
     """``scipy.stats.ttest_ind`` of the entries that are not NaN; ``(nan, nan)`` if a side has
     fewer than 2 (no variance to test against, e.g. in a partial run's report)."""
-    x, y = _present(a), _present(b)
+    x, y = present(a), present(b)
     if min(x.size, y.size) < 2:
         return math.nan, math.nan
     # One constant side is fine: the other supplies the standard error.
@@ -150,7 +152,7 @@ def one_sample_ttest(
     NaN entries are dropped; fewer than 2 give ``(nan, nan)``, as do an infinite entry and
     nearly identical samples (:func:`_t_test`). Wraps ``scipy.stats.ttest_1samp``.
     """
-    a = _present(x)
+    a = present(x)
     if a.size < 2:
         return math.nan, math.nan
     return _t_test(stats.ttest_1samp, _nearly_constant(a), a, popmean, alternative=alternative)

@@ -29,7 +29,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from bumarl.config import NUMBER
+from bumarl.config import parse_number
 
 Table = dict[str, np.ndarray]
 """Columns by name: float arrays (NaN = empty cell) or string arrays."""
@@ -140,16 +140,19 @@ def write_csv(
 
 def _is_number(cell: str) -> bool:
     """Whether a cell is a number as :func:`format_cell` writes it or a person types it
-    (:data:`bumarl.config.NUMBER`): ``float()`` also reads digit groups (``1_0`` is 10) and
-    surrounding whitespace, which are never written, so such a cell is damage, read as text."""
-    return NUMBER.fullmatch(cell) is not None
+    (:func:`bumarl.config.parse_number`): ``float()`` also reads digit groups (``1_0`` is 10)
+    and surrounding whitespace, which are never written, so such a cell is damage, read as
+    text."""
+    return parse_number(cell) is not None
 
 
 def _column(cells: list[str]) -> np.ndarray:
-    """A float column (NaN for empty cells) if every non-empty cell is a number, else strings."""
-    if all(c == "" or _is_number(c) for c in cells):
-        return np.array([float(c) if c != "" else math.nan for c in cells], dtype=np.float64)
-    return np.array(cells, dtype=str)
+    """A float column (NaN for empty cells) if every non-empty cell is a number
+    (:func:`_is_number`), else strings."""
+    values = [math.nan if c == "" else parse_number(c) for c in cells]
+    if any(v is None for v in values):
+        return np.array(cells, dtype=str)
+    return np.array(values, dtype=np.float64)
 
 
 def read_csv(

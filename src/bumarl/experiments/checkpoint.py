@@ -20,7 +20,6 @@ import math
 import os
 import re
 import signal
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -256,12 +255,13 @@ def stop_on_interrupt() -> Iterator[list[bool]]:
         if requested[0]:
             raise KeyboardInterrupt
         requested[0] = True
-        print(
-            "bumarl: stopping at the end of this episode (chapter 2) or epoch (chapter 3), "
-            "once its checkpoint is saved; Ctrl-C again stops at once, losing the work since "
-            "the last checkpoint",
-            file=sys.stderr,
-            flush=True,
+        # os.write, not print: a handler that prints while the main thread writes to stderr
+        # (the progress bar) raises "reentrant call" in the run loop.
+        os.write(
+            2,
+            b"bumarl: stopping at the end of this episode (chapter 2) or epoch (chapter 3), "
+            b"once its checkpoint is saved; a second Ctrl-C (or SIGTERM) stops at once, losing "
+            b"the work since the last checkpoint\n",
         )
 
     for s in previous:

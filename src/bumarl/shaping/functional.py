@@ -446,9 +446,12 @@ def _correlation_kernel(C: Tensor, eps: float = 1e-12) -> Tensor:
     """:func:`correlation` without the input checks."""
     var = torch.diagonal(C, dim1=-2, dim2=-1).clamp_min(0.0)
     ok = var > eps
-    # sqrt(var_i) sqrt(var_j): the product var_i var_j overflows float32 beyond ~1.8e19.
-    sd = torch.sqrt(var)
-    denom = sd.unsqueeze(-1) * sd.unsqueeze(-2)
+    # The product var_i var_j in float64: in float32 it overflows beyond ~1.8e19, and
+    # sqrt(var_i) sqrt(var_j) would round sqrt(v)^2 away from v, so that identical series (an
+    # agent and its teammate) no longer correlate at exactly 1; a float32 v's square is exact
+    # in float64.
+    wide = var.double()
+    denom = torch.sqrt(wide.unsqueeze(-1) * wide.unsqueeze(-2)).to(var.dtype)
     valid = ok.unsqueeze(-1) & ok.unsqueeze(-2)
     zeta = torch.where(valid, C / torch.where(valid, denom, torch.ones_like(denom)), 0.0)
     zeta = zeta.clamp(-1.0, 1.0)

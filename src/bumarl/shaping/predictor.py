@@ -370,6 +370,10 @@ class RewardPredictor:
         # from the recorded step's only on rows of trials that were inactive at that update.
         self._grad_old: Tensor | None = None
         self._pending = False
+        # Whether _y_prev misses the recorded step (an update since the last prediction): the
+        # next update applies it first (kept apart from _pending, which reading the readout
+        # clears; and computed only then, not in every update).
+        self._y_prev_behind = False
         self._dot_prev: Tensor | None = None  # phi_t . phi_{t-1}, for the update of step t
 
     # -- forward -------------------------------------------------------------------------------
@@ -436,7 +440,7 @@ class RewardPredictor:
         phi = self._next_features(x)
         phi_prev = None if self._phi is None else self._phi[:, 0]
         # The output at x_{t-1} under the current eta, as the last update left it.
-        self._y_prev = self._y
+        self._y_prev, self._y_prev_behind = self._y, False
         dot_u: Tensor | None  # phi_t . phi_u, phi_u the features of the latest update
         if self._pending:
             assert self._last_step is not None
@@ -591,19 +595,21 @@ class RewardPredictor:
             # here and applied to the readout by the next readout (readout_step).
             assert self._y_prev is not None and self._phi_prev is not None
             assert self._y is not None and self._dot_prev is not None
+            if self._y_prev_behind:
+                # A second update before the next prediction: the output at x_{t-1} is that
+                # of eta before the step just recorded, phi_{t-1} eta_new = phi_{t-1} eta -
+                # lr (phi_{t-1} . phi_u) g, and this update's gradient starts from it.
+                assert self._last_step is not None
+                phi_u, grad_u = self._last_step
+                dot = torch.linalg.vecdot(self._phi_prev.squeeze(1), phi_u)
+                self._y_prev = torch.addcmul(self._y_prev, dot[:, None], grad_u, value=-lr)
             nll, grad_y = self._nll_grad(self._y_prev, r_prev.to(self.dtype), mask)
             if self.interests:
                 grad_y = torch.cat([grad_y, self._interest_grad(self._y_prev, target, learns)], -1)
             self._apply_pending()  # an update without a prediction in between
             self._record_step(grad_y, active)
-            # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g;
-            # and at x_{t-1} (phi_u there, or a row whose g is 0), where an update before the
-            # next prediction takes its gradient.
+            # Keep the output at x_t current: phi_t eta_new = phi_t eta - lr (phi_t . phi_u) g.
             self._y = torch.addcmul(self._y, self._dot_prev[:, None], grad_y, value=-lr)
-            rows = self._phi_prev.squeeze(1)
-            self._y_prev = torch.addcmul(
-                self._y_prev, torch.linalg.vecdot(rows, rows)[:, None], grad_y, value=-lr
-            )
             return nll.reshape(shape[:2])
         assert self._x_prev is not None
         with torch.enable_grad():
@@ -649,7 +655,7 @@ class RewardPredictor:
             phi_u.index_copy_(0, rows, self._last_step[0].index_select(0, rows))
             grad_old.index_copy_(0, rows, self._grad_old.index_select(0, rows))
         self._last_step, self._grad_old = (phi_u, grad_y), grad_old
-        self._pending = True
+        self._pending = self._y_prev_behind = True
 
     def learn_step(
         self,
@@ -725,6 +731,7 @@ class RewardPredictor:
             "last_step": _copy(self._last_step),
             "grad_old": self._grad_old,
             "pending": self._pending,
+            "y_prev_behind": self._y_prev_behind,
             "dot_prev": self._dot_prev,
             "reservoir": self.reservoir.state_dict() if self.reservoir is not None else None,
             "x": self._x,
@@ -758,6 +765,7 @@ class RewardPredictor:
         # Absent from checkpoints of earlier versions, which applied every step at once and
         # computed phi_t . phi_{t-1} in the update.
         self._pending, self._dot_prev = state.get("pending", False), state.get("dot_prev")
+        self._y_prev_behind = state.get("y_prev_behind", False)  # as earlier versions left it
         if self.reservoir is not None:
             self.reservoir.load_state_dict(state["reservoir"])
         self._x, self._x_prev = state["x"], state["x_prev"]
@@ -774,4 +782,4 @@ class RewardPredictor:
         if self.reservoir is not None:
             self.reservoir.reset()
         self._x = self._x_prev = self._phi = self._phi_prev = self._y = self._y_prev = None
-        self._dot_prev = None
+        self._dot_prev, self._y_prev_behind = None, False
