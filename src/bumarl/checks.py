@@ -31,8 +31,11 @@ def all_finite(x: Tensor) -> bool:
     return math.isfinite(float(x.sum())) or bool(torch.isfinite(x).all())
 
 
-def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = False) -> Tensor:
-    """Validate a per-step input: a tensor of ``shape``, bool if ``boolean``, else finite.
+def check_input(
+    name: str, x: object, shape: Sequence[int], *, boolean: bool = False, finite: bool = True
+) -> Tensor:
+    """Validate a per-step input: a tensor of ``shape``, bool if ``boolean``, else finite
+    (unless not ``finite``: the caller names a non-finite entry itself).
 
     Raises ``ValueError`` naming the argument, so that a wrong call fails at its source rather
     than as a broadcasting error (or a silent broadcast) deep inside an update.
@@ -48,9 +51,16 @@ def check_input(name: str, x: object, shape: Sequence[int], *, boolean: bool = F
         return x
     if tuple(x.shape) != tuple(shape):
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
-    if not all_finite(x):
+    if finite and not all_finite(x):
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return x
+
+
+def check_device(name: str, x: Tensor, device: torch.device, owner: str) -> None:
+    """Raise ValueError unless ``x`` is on ``device``, that of its ``owner`` (e.g. "the
+    exchange's"), which computes on it."""
+    if x.device != device:
+        raise ValueError(f"{name} must be on {owner} device {device}, got {x.device}")
 
 
 def check_finite(**tensors: Tensor) -> None:

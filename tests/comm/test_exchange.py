@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from scipy import stats
+from tests._reference_exchange import RefExchange
 
 from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.rng import TrialRNG
@@ -29,9 +30,13 @@ def make(
     seed: int = 0,
     trial_offset: int = 0,
     max_steps: int = T,
+    **kwargs: object,
 ) -> RewardExchange:
+    """``kwargs``: the exchange's ``dtype`` and ``device``."""
     rng = TrialRNG(seed, batch_size, STREAM, trial_offset=trial_offset)
-    return RewardExchange(batch_size, SELF, N, max_steps, CommConfig(noise, drop_prob), rng)
+    return RewardExchange(
+        batch_size, SELF, N, max_steps, CommConfig(noise, drop_prob), rng, **kwargs
+    )
 
 
 def own_mask(batch_size: int) -> torch.Tensor:
@@ -182,25 +187,23 @@ def test_non_finite_reward_names_trial_and_agent(bad: float) -> None:
 def test_messages_are_of_the_exchange_dtype_from_the_first_step(dtype: torch.dtype) -> None:
     """The zeros of t = 0 too; rewards of another type are converted, and the noise is the
     same float32 draw whatever the type (so a run's draws do not depend on it)."""
-    rng = TrialRNG(0, 3, STREAM)
-    ex = RewardExchange(3, SELF, N, T, CommConfig(noise=0.5), rng, dtype=dtype)
-    ref = make(noise=0.5)
+    ex = make(noise=0.5, dtype=dtype)
+    ref = RefExchange(3, SELF, N, T, 0.5, 0.0, TrialRNG(0, 3, STREAM))
     ex.reset()
     ref.reset()
     r0, _ = ex.receive()
     assert r0.dtype == dtype and not bool(r0.any())
     published = torch.linspace(-1, 1, 3 * N, dtype=torch.float64).view(3, N)
     ex.publish(published)
-    ref.publish(torch.zeros(3, N))  # the reference's messages are its noise alone
+    ref.publish(torch.zeros(3, N), torch.ones(3, N, dtype=torch.bool))  # its noise alone
     r1, _ = ex.receive()
     noise, _ = ref.receive()
     assert r1.dtype == dtype
-    expected = published.to(dtype).unsqueeze(1) + noise.to(dtype)
-    assert torch.equal(r1, expected)
+    assert torch.equal(r1, published.to(dtype).unsqueeze(1) + noise.to(dtype))
 
 
 def test_rewards_that_overflow_the_exchange_dtype_are_refused() -> None:
-    ex = RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM))
+    ex = make()
     ex.reset()
     r = torch.zeros(3, N, dtype=torch.float64)
     r[1, 2] = 1e300
@@ -211,7 +214,7 @@ def test_rewards_that_overflow_the_exchange_dtype_are_refused() -> None:
 
 
 def test_rewards_on_another_device_and_integer_dtypes_are_refused() -> None:
-    ex = RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), device="meta")
+    ex = make(device="meta")
     with pytest.raises(ValueError, match=r"rewards must be on the exchange's device meta, got cpu"):
         ex.publish(torch.zeros(3, N))
     sent = torch.ones(3, N, dtype=torch.bool)
@@ -220,14 +223,12 @@ def test_rewards_on_another_device_and_integer_dtypes_are_refused() -> None:
     with pytest.raises(ValueError, match=r"rewards must be a torch\.Tensor, got ndarray"):
         make().publish(np.zeros((3, N)))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="dtype must be a floating-point"):
-        RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 3, STREAM), dtype=torch.int64)
+        make(dtype=torch.int64)
 
 
 def test_noise_that_overflows_the_dtype_is_refused_at_reset() -> None:
     """float16 holds up to 65504; a noise of 1e6 would arrive as inf, unmasked."""
-    ex = RewardExchange(
-        3, SELF, N, T, CommConfig(noise=1e6), TrialRNG(0, 3, STREAM), dtype=torch.float16
-    )
+    ex = make(noise=1e6, dtype=torch.float16)
     with pytest.raises(ValueError, match=r"comm.noise=1000000.0 overflows .* torch.float16"):
         ex.reset()
     with pytest.raises(RuntimeError, match=r"publish\(\) before the first reset\(\)"):
@@ -242,6 +243,8 @@ def test_noise_that_overflows_the_dtype_is_refused_at_reset() -> None:
         ({"n_agents": 0}, "n_agents must be an int >= 1"),
         ({"self_index": []}, "self_index must name at least one receiver"),
         ({"self_index": [1.0]}, r"self_index .* got 1.0"),
+        ({"self_index": [0, N]}, rf"self_index .* in \[0, {N}\) .*got {N}"),
+        ({"self_index": [0, -1]}, rf"self_index .* in \[0, {N}\) .*got -1"),
     ],
 )
 def test_sizes_and_receivers_are_checked(kwargs: dict, match: str) -> None:
@@ -259,9 +262,6 @@ def test_bad_shapes_are_rejected() -> None:
         ex.publish(torch.zeros(N))
     with pytest.raises(ValueError, match="rng must hold 3 generators"):
         RewardExchange(3, SELF, N, T, CommConfig(), TrialRNG(0, 2, STREAM))
-    for bad in (N, -1):
-        with pytest.raises(ValueError, match=rf"self_index .* in \[0, {N}\) .*got {bad}"):
-            RewardExchange(3, [0, bad], N, T, CommConfig(), TrialRNG(0, 3, STREAM))
     with pytest.raises(RuntimeError, match=r"publish\(\) before the first reset\(\)"):
         make().publish(torch.zeros(3, N))
 

@@ -8,6 +8,7 @@ from bumarl.agents.reservoir import draw_weights
 from bumarl.analysis.tables import read_csv
 from bumarl.config import from_dict
 from bumarl.experiments.ball import (
+    CONDITIONS,
     EPISODE_COLUMNS,
     INTEREST_COLUMNS,
     BallExperiment,
@@ -270,24 +271,24 @@ def _poison(
     trials.env.step = step
 
 
-@pytest.mark.parametrize("what", ["reward", "observation"])
-def test_non_finite_environment_output_stops_naming_trial_agent_and_step(what):
-    trials = BallTrials(_cfg(), ("interests",))
-    _poison(trials, at_step=4, what=what)
+@pytest.mark.parametrize(
+    ("what", "conditions", "trials", "row", "named"),
+    [
+        ("reward", ("interests",), 2, 1, "condition 'interests', trial 1"),
+        ("observation", ("interests",), 2, 1, "condition 'interests', trial 1"),
+        # row 4 of two conditions of 3 trials is no-interests' trial 1 (it read "trial 4")
+        ("reward", CONDITIONS, 3, 4, "condition 'no-interests', trial 1"),
+    ],
+)
+def test_non_finite_environment_output_stops_naming_condition_trial_agent_and_step(
+    what, conditions, trials, row, named
+):
+    batch = BallTrials(_cfg(trials=trials), conditions)
+    _poison(batch, at_step=4, what=what, row=row)
     with pytest.raises(
-        ValueError,
-        match=f"non-finite {what} for condition 'interests', trial 1, agent 2 at episode 0, step 4",
+        ValueError, match=f"non-finite {what} for {named}, agent 2 at episode 0, step 4"
     ):
-        trials.episode()
-
-
-def test_a_non_finite_output_names_the_condition_and_trial_not_the_batch_row():
-    """Row 4 of a two-condition batch of 3 trials is no-interests' trial 1 (it read trial 4)."""
-    trials = BallTrials(_cfg(trials=3))
-    assert trials.row_condition[4] == "no-interests" and trials.row_trial[4] == 1
-    _poison(trials, at_step=2, what="reward", row=4)
-    with pytest.raises(ValueError, match="for condition 'no-interests', trial 1, agent 2"):
-        trials.episode()
+        batch.episode()
 
 
 def test_a_condition_named_twice_is_refused():

@@ -27,10 +27,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
+from bumarl.checks import (
+    all_finite,
+    check_device,
+    check_float_dtype,
+    check_input,
+    check_positive_ints,
+)
 from bumarl.config import param, validate
 from bumarl.rng import COMM_STREAM, TrialRNG
 
@@ -78,12 +85,12 @@ class RewardExchange:
         check_positive_ints(batch_size=batch_size, n_agents=n_agents, max_steps=max_steps)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
-        if not self_index:
+        if len(self_index) == 0:
             raise ValueError("self_index must name at least one receiver, got an empty list")
         bad = [
             i
             for i in self_index
-            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < n_agents
+            if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < n_agents
         ]
         if bad:
             raise ValueError(
@@ -129,14 +136,11 @@ class RewardExchange:
         rewards of unsent entries are ignored (pass any finite value).
         """
         b, _, n = self.shape
-        if not isinstance(rewards, Tensor):
-            raise ValueError(f"rewards must be a torch.Tensor, got {type(rewards).__name__}")
-        if tuple(rewards.shape) != (b, n):
-            raise ValueError(f"rewards must have shape {[b, n]}, got {list(rewards.shape)}")
-        self._check_device("rewards", rewards)
+        check_input("rewards", rewards, (b, n), finite=False)  # named below, entry by entry
+        check_device("rewards", rewards, self.device, "the exchange's")
         if sent is not None:
             check_input("sent", sent, (b, n), boolean=True)
-            self._check_device("sent", sent)
+            check_device("sent", sent, self.device, "the exchange's")
         if self._noise is None:
             raise RuntimeError(
                 "publish() before the first reset(): call reset() at each episode start"
@@ -152,12 +156,6 @@ class RewardExchange:
         self._last = rewards.clone()
         self._sent = None if sent is None else sent.clone()
         self._t += 1
-
-    def _check_device(self, name: str, x: Tensor) -> None:
-        if x.device != self.device:
-            raise ValueError(
-                f"{name} must be on the exchange's device {self.device}, got {x.device}"
-            )
 
     def _check_finite(self, rewards: Tensor, what: str, published: Tensor | None = None) -> None:
         """Raise ValueError naming the first non-finite entry of ``rewards [B, N]`` and the

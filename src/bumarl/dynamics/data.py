@@ -427,9 +427,9 @@ def load(path: Path, *, layout: dict[str, tuple[int, int]] | None = None) -> dic
         EOFError,
         zipfile.BadZipFile,
         zlib.error,
-        # zipfile's words for a damaged entry's flags: "encrypted", an unknown compression
+        # zipfile's words for a damaged entry's flags: "encrypted", and an unknown compression
+        # (NotImplementedError, a RuntimeError)
         RuntimeError,
-        NotImplementedError,
     ) as e:
         raise DataFileError(
             f"cannot read data file {path} ({type(e).__name__}: {e}); expected {_EXPECTED}"

@@ -83,6 +83,7 @@ from torch import Tensor
 
 from bumarl.checks import (
     all_finite,
+    check_device,
     check_float_dtype,
     check_input,
     check_positive_ints,
@@ -256,10 +257,7 @@ class BallGame:
     def stop(self, games: Tensor) -> None:
         """End the episodes of ``games [B]`` (bool) now; they stay frozen until :meth:`reset`."""
         check_input("games", games, (self.batch_size,), boolean=True)
-        if games.device != self.device:
-            raise ValueError(
-                f"games must be on the game's device {self.device}, got {games.device}"
-            )
+        check_device("games", games, self.device, "the game's")
         self.stopped = self.stopped | games
         self.done = self.done | games
 

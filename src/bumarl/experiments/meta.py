@@ -91,6 +91,7 @@ from bumarl.analysis.stats import (
     Alternative,
     Claim,
     one_sample_ttest,
+    present,
     spearman,
     spearman_rho,
     welch_ttest,
@@ -516,9 +517,9 @@ def _trend(
 
 def _trial_mean(x: np.ndarray) -> tuple[float, int]:
     """The mean of the trials' values that are not NaN (empty cells, trials not reached) and
-    their number: the sample that the statistics test (:mod:`bumarl.analysis.stats`)."""
-    present = x[~np.isnan(x)]
-    return (float(present.mean()) if present.size else math.nan), int(present.size)
+    their number: the sample that the statistics test (:func:`~bumarl.analysis.stats.present`)."""
+    values = present(x)
+    return (float(values.mean()) if values.size else math.nan), int(values.size)
 
 
 SIGNIFICANCE = 0.05
@@ -537,15 +538,14 @@ def _weighted_not_evaluated(name: str, key: str, method_at: str, reason: str) ->
     return Claim.not_evaluated(f"{name}{key}", f"{method_at}: {what}", reason, threshold)
 
 
-def _settings_by_agent(cfg: MetaWeightedConfig | MetaLongtermConfig) -> dict[str, list[str]]:
-    """Per agent of the config's data set (``""`` on single-agent data), the setting labels
-    the run writes: the claims of every agent are stated, also of one that a partial run has
-    not reached yet."""
-    agents = list(LAYOUTS[cfg.data])
+def _settings_by_agent(settings: Sequence[str], data: str) -> dict[str, list[str]]:
+    """Per agent of data set ``data`` (``""`` on single-agent data), the labels of
+    ``settings`` that the run writes (:func:`agent_labels`): the claims of every agent are
+    stated, also of one that a partial run has not reached yet."""
+    agents = list(LAYOUTS[data])
     keys = [""] if len(agents) == 1 else agents
     return {
-        key: agent_labels(cfg.setting_labels, agent, agents)
-        for key, agent in zip(keys, agents, strict=True)
+        key: agent_labels(settings, agent, agents) for key, agent in zip(keys, agents, strict=True)
     }
 
 
@@ -582,7 +582,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     hold: with fewer than 4 settings no trend can reach p < 0.05.
     """
     claims = []
-    for agent, settings in _settings_by_agent(cfg).items():
+    for agent, settings in _settings_by_agent(cfg.setting_labels, cfg.data).items():
         present = figs.methods(epochs, settings)
         at = f", agent {agent}" if agent else ""
         of = f" for agent {agent}" if agent else ""
@@ -674,7 +674,7 @@ def _below_not_evaluated(horizon: int, agent: str, other: str, reason: str) -> C
 def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> list[Claim]:
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
     claims: list[Claim] = []
-    for agent, settings in _settings_by_agent(cfg).items():
+    for agent, settings in _settings_by_agent(cfg.setting_labels, cfg.data).items():
         present = figs.methods(scores, settings)
         begun = figs.methods(epochs, settings)  # with epochs, perhaps no scores yet
         of = f" for agent {agent}" if agent else ""
@@ -755,7 +755,7 @@ def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[lis
     """The setting labels the run writes (:func:`agent_labels` for every agent of the data
     set) and what is allowed, for a message (``field``: the config's list of settings)."""
     agents = list(LAYOUTS[data])
-    labels = [label for agent in agents for label in agent_labels(settings, agent, agents)]
+    labels = [label for group in _settings_by_agent(settings, data).values() for label in group]
     if len(agents) == 1:
         return labels, f"{shortened(settings, quote=True)} ({field} in config.yaml)"
     key, values = figs.setting_values(settings)
