@@ -221,21 +221,7 @@ def test_update_returns_the_nll_of_the_previous_pair(backbone: str) -> None:
             nll = p.update(r, mask)
             torch.testing.assert_close(nll, torch.zeros(B, G, dtype=F64), rtol=0, atol=0)
         else:
-            if p.reservoir is not None:
-                assert state_prev is not None
-                state_now = p.reservoir.state.clone()
-                p.reservoir.load_state_dict({"h": state_prev.transpose(0, 1).clone()})
-                at_prev = readout_prediction(p, p.head)
-                p.reservoir.load_state_dict({"h": state_now.transpose(0, 1).clone()})
-            else:
-                at_prev = copy.deepcopy(p).predict(x_prev)[0]
-            ref = student_t_nll(
-                r.reshape(-1, N),
-                at_prev.mu.reshape(-1, N),
-                at_prev.sigma.reshape(-1, N),
-                at_prev.nu.reshape(-1),
-                mask.reshape(-1, N),
-            ).reshape(B, G)
+            ref = _nll_at(p, state_prev, x_prev, r, mask)
             nll = p.update(r, mask)
             torch.testing.assert_close(nll, ref, rtol=0, atol=1e-12)
         x_prev = x
