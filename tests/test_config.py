@@ -107,6 +107,11 @@ def test_a_yaml_error_is_one_line_naming_the_file_and_line():
     assert "\n" not in message
     with pytest.raises(ConfigError, match=r"^run/config\.yaml does not hold a mapping$"):
         load_yaml("- 1\n", "run/config.yaml")
+    # PyYAML keeps the last of a key given twice: a hand edit read silently
+    with pytest.raises(
+        ConfigError, match=r"\(line 3, column 3\): the key 'trials' is given twice$"
+    ):
+        load_yaml("a:\n  trials: 2\n  trials: 3\n", "run/config.yaml")
 
 
 def test_yaml_round_trip():
