@@ -58,6 +58,7 @@ def test_strings_from_the_command_line_are_coerced():
             r"unknown key 'inner\.lrr' in Inner \(did you mean 'inner\.lr'\?\)",
         ),
         ({"inner": {"lr": "nan"}}, r"inner\.lr=nan: NaN is not allowed; allowed: > 0\.0"),
+        ({"inner": {"lr": int("1" * 400)}}, r"inner\.lr: 1{400} is beyond a float64"),
     ],
 )
 def test_bad_values_name_the_key_and_what_is_allowed(data, message):
@@ -82,21 +83,19 @@ def test_typos_that_int_and_float_would_take_are_refused(override, message):
         from_dict(Outer, parse_overrides([override]))
 
 
-def test_a_trailing_comma_makes_a_one_item_list_and_a_huge_integer_is_named():
+def test_a_trailing_comma_makes_a_one_item_list():
     assert from_dict(Outer, parse_overrides(["sizes=3,"])).sizes == (3,)
-    with pytest.raises(ConfigError, match=r"inner\.lr: 1{400} is beyond a float64"):
-        from_dict(Outer, {"inner": {"lr": int("1" * 400)}})
 
 
 def test_yaml_spellings_of_infinity_and_nan_are_numbers():
     """config.yaml writes .inf; a --set of it was refused as "expected a number"."""
-    lr = from_dict(Outer, parse_overrides(["inner.lr=.NaN"]), check_values=False).inner.lr
-    assert math.isnan(lr)
+
+    def lr(typed: str) -> float:
+        return from_dict(Outer, parse_overrides([f"inner.lr={typed}"]), check_values=False).inner.lr
+
+    assert math.isnan(lr(".NaN"))
     for typed, value in ((".inf", float("inf")), ("-.INF", float("-inf")), (" 2.5 ", 2.5)):
-        assert (
-            from_dict(Outer, parse_overrides([f"inner.lr={typed}"]), check_values=False).inner.lr
-            == value
-        )
+        assert lr(typed) == value
 
 
 def test_a_yaml_error_is_one_line_naming_the_file_and_line():

@@ -32,10 +32,17 @@ def all_finite(x: Tensor) -> bool:
 
 
 def check_input(
-    name: str, x: object, shape: Sequence[int], *, boolean: bool = False, finite: bool = True
+    name: str,
+    x: object,
+    shape: Sequence[int],
+    *,
+    boolean: bool = False,
+    finite: bool = True,
+    device: tuple[torch.device, str] | None = None,
 ) -> Tensor:
     """Validate a per-step input: a tensor of ``shape``, bool if ``boolean``, else finite
-    (unless not ``finite``: the caller names a non-finite entry itself).
+    (unless not ``finite``: the caller names a non-finite entry itself), on ``device``'s device
+    where given (the device and its owner's name, :func:`check_device`).
 
     Raises ``ValueError`` naming the argument, so that a wrong call fails at its source rather
     than as a broadcasting error (or a silent broadcast) deep inside an update.
@@ -48,9 +55,12 @@ def check_input(
                 f"{name} must be a bool tensor of shape {list(shape)}, got {x.dtype} of shape "
                 f"{list(x.shape)}"
             )
-        return x
-    if tuple(x.shape) != tuple(shape):
+    elif tuple(x.shape) != tuple(shape):
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+    if device is not None:
+        check_device(name, x, *device)
+    if boolean:
+        return x
     if finite and not all_finite(x):
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return x

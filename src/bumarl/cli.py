@@ -177,10 +177,10 @@ def _cmd_report(args: argparse.Namespace) -> None:
 
 
 def _cmd_data(args: argparse.Namespace) -> None:
-    from bumarl.dynamics.data import DataFileError, dataset
+    from bumarl.dynamics.data import LAYOUTS, DataFileError, dataset
 
-    if args.name not in ("lunar", "tag"):
-        raise RunError(f"unknown data set {args.name!r}; allowed: lunar, tag")
+    if args.name not in LAYOUTS:
+        raise RunError(f"unknown data set {args.name!r}; allowed: {', '.join(LAYOUTS)}")
     if args.seed < 0:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
     if args.n is not None and not 2 <= args.n <= MAX_TRANSITIONS:
@@ -414,14 +414,17 @@ def _run_folder(args: argparse.Namespace) -> Path | None:
 
 def _checkpoint_hint(args: argparse.Namespace) -> str:
     out = _run_folder(args)
+    if out is None:
+        return ""
+    from bumarl.experiments.base import resume_command
+    from bumarl.experiments.checkpoint import CHECKPOINT
+
+    path = Path(out) / CHECKPOINT
     try:
-        if out is None or not (Path(out) / "checkpoint.pt").is_file():
+        if not path.is_file():
             return ""
     except OSError:  # the error being reported may be the path's own
         return ""
-    from bumarl.experiments.base import resume_command
-
-    path = Path(out) / "checkpoint.pt"
     return f"\nthe last checkpoint is intact: {path} (continue: {resume_command(out)})"
 
 

@@ -45,7 +45,10 @@ def parse_number(text: str) -> float | None:
     """``text`` as a float if it is a :data:`NUMBER` (YAML's spellings included), else None."""
     if NUMBER.fullmatch(text) is None:
         return None
-    return float(text.lower().replace(".inf", "inf").replace(".nan", "nan"))
+    try:
+        return float(text)  # every match but YAML's spellings, which float() refuses
+    except ValueError:
+        return float(text.lower().replace(".inf", "inf").replace(".nan", "nan"))
 
 
 T = TypeVar("T")

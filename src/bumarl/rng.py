@@ -20,22 +20,12 @@ ENV_STREAM, EXPLORATION_STREAM, COMM_STREAM = 10, 11, 12
 """Per-trial streams (:class:`TrialRNG`) of the ball's start height, the learners' exploration
 noise, and the reward exchange's noise and drops (ball experiment and shaping wrapper)."""
 WRAPPER_SHAPER_STREAM = 13
-"""Shaping wrapper: ``derive_seed(seed, stream, i)`` seeds agent ``i``'s shaper."""
+"""Shaping wrapper: ``derive_seed(seed, stream, i)`` seeds agent ``i``'s shaper (a bare agent
+index ``i`` would give agent ``COMM_STREAM`` the seed of the exchange's generator)."""
 MODEL_INIT_STREAM, POLICY_INIT_STREAM, ORDER_STREAM, ALPHA_STREAM = 30, 31, 32, 33
 """Chapter-3 trainer: per-trial streams of the models' and meta-policies' initial weights, the
 minibatch order and the alpha samples."""
-_STREAMS = (
-    SHAPER_SEED_STREAM,
-    LEARNER_SEED_STREAM,
-    ENV_STREAM,
-    EXPLORATION_STREAM,
-    COMM_STREAM,
-    WRAPPER_SHAPER_STREAM,
-    MODEL_INIT_STREAM,
-    POLICY_INIT_STREAM,
-    ORDER_STREAM,
-    ALPHA_STREAM,
-)
+_STREAMS = [v for k, v in dict(globals()).items() if k.endswith("_STREAM")]  # every one above
 assert len(set(_STREAMS)) == len(_STREAMS), "two uses of randomness share a stream number"
 
 

@@ -46,6 +46,7 @@ from tests.conftest import read_csv_rows
 
 from bumarl.cli import main as bumarl_main
 from bumarl.experiments.ball import EPISODE_COLUMNS, INTEREST_COLUMNS, BallExperiment
+from bumarl.experiments.base import INCOMPLETE
 from bumarl.experiments.meta import (
     EPOCH_COLUMNS,
     SCORE_COLUMNS,
@@ -630,7 +631,7 @@ def _toy_ball(
     rng = np.random.default_rng(seed)
     tmp.mkdir(parents=True, exist_ok=True)
     if skip:
-        (tmp / ".incomplete").touch()
+        (tmp / INCOMPLETE).touch()
     (tmp / "config.yaml").write_text(
         f"experiment: ball\npreset: quick\ntrials: {n_trials}\nepisodes: {n_eps}\n"
         f"last_fraction: 0.25\nconditions: [{', '.join(conds)}]\n"
@@ -689,7 +690,7 @@ def _toy_meta(
     if data == "tag" and len(agents) < 4:
         # Some of tag's four agents only: what an unfinished run holds (a finished run's
         # report refuses CSVs with rows missing).
-        (tmp / ".incomplete").touch()
+        (tmp / INCOMPLETE).touch()
     (tmp / "config.yaml").write_text(
         f"experiment: {kind}\npreset: quick\ndata: {data}\ntrials: {n_trials}\n"
         f"epochs: {n_epochs}\nlast_epochs: {last_epochs}\nmethods: [{', '.join(methods)}]\n" + extra

@@ -116,8 +116,10 @@ def test_read_with_the_label_columns_known_names_a_bad_cell(tmp_path: Path) -> N
         ):
             read_csv(path, labels)
         assert read_csv(path)["zeta"].shape == (2,)  # unchecked: as its cells say
-    path.write_text("condition,episode,zeta\ninterests,0,inf\ninterests,1,-inf\n")
-    assert read_csv(path, labels)["zeta"].tolist() == [np.inf, -np.inf]  # as written
+    # as written; also in YAML's spelling, which config.yaml uses
+    for inf, minus_inf in (("inf", "-inf"), (".inf", "-.INF")):
+        path.write_text(f"condition,episode,zeta\ninterests,0,{inf}\ninterests,1,{minus_inf}\n")
+        assert read_csv(path, labels)["zeta"].tolist() == [np.inf, -np.inf]
 
 
 @pytest.mark.parametrize("cell", ["1_0", " 2.5", "2.5 ", "\u0663"])
@@ -128,12 +130,6 @@ def test_cells_that_float_reads_but_nothing_writes_are_not_numbers(tmp_path: Pat
     with pytest.raises(ValueError, match=rf"line 3, column 'episode': '{cell}' is not a number$"):
         read_csv(path, {"condition": None})
     assert read_csv(path)["episode"].tolist() == ["0", cell]  # unchecked: text, as it is
-
-
-def test_yaml_spellings_of_infinity_are_read_as_numbers(tmp_path: Path) -> None:
-    path = tmp_path / "t.csv"
-    path.write_text("condition,zeta\ninterests,.inf\ninterests,-.INF\n")
-    assert read_csv(path, {"condition": None})["zeta"].tolist() == [np.inf, -np.inf]
 
 
 def test_read_of_a_binary_file_says_so_in_a_line(tmp_path: Path) -> None:

@@ -426,6 +426,11 @@ def _epoch_row(method: str, setting: str, epoch: int = 0) -> list:
     return [method, setting, 0, epoch, 0.5, 0.5, 1, 2, 3, 0]
 
 
+def _score_row(method: str, setting: str) -> list:
+    """A ``scores.csv`` row of trial 0 with fixed values (alpha 0.5, test meta 3.0)."""
+    return [method, setting, 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1]
+
+
 def _write(path: Path, columns: list[str], rows: list[list[object]]) -> dict:
     write_csv(path, columns, rows)
     return read_csv(path)
@@ -514,7 +519,7 @@ def test_weighted_trends_over_three_settings_cannot_hold(tmp_path: Path) -> None
 def test_weighted_trends_over_one_setting_are_not_evaluated(tmp_path: Path) -> None:
     cfg = MetaWeightedConfig(trials=1, epochs=1, w_wm=(0.5,), last_epochs=1)
     rows_e = [_epoch_row(m, "w_wm=0.5") for m in MO_METHODS]
-    rows_s = [[m, "w_wm=0.5", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in MO_METHODS]
+    rows_s = [_score_row(m, "w_wm=0.5") for m in MO_METHODS]
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
     claims = weighted_claims(cfg, epochs, scores)
@@ -678,7 +683,7 @@ def test_claims_of_methods_a_run_lacks_are_stated_as_not_evaluated(tmp_path: Pat
     """Every run states its claims: one without the methods a claim compares lists it with no
     value and ``holds`` False (the results contract needs at least one claim)."""
     rows_e = [_epoch_row(m, "H=10", e) for m in ("Mean", "Worst") for e in (0, 1)]
-    rows_s = [[m, "H=10", 0, 0.5, 1, 2, 3.0, 1, 2, 0, 1] for m in ("Mean", "Worst")]
+    rows_s = [_score_row(m, "H=10") for m in ("Mean", "Worst")]
     epochs = _write(tmp_path / "epochs.csv", EPOCH_COLUMNS, rows_e)
     scores = _write(tmp_path / "scores.csv", SCORE_COLUMNS, rows_s)
     cfg = MetaLongtermConfig(trials=1, epochs=2, horizons=(10,), methods=("Mean", "Worst"))

@@ -1,11 +1,14 @@
 """Checkpoints: a run killed at a random moment and resumed writes the same bytes."""
 
+import io
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager, redirect_stderr
 from pathlib import Path
 
 import pytest
@@ -175,23 +178,29 @@ def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(re
     assert "(partial)" not in (out / "report.md").read_text()
 
 
-def _stopped_run(out: Path, monkeypatch, capsys=None) -> None:
-    """A run stopped (as by Ctrl-C) at its first checkpoint; with ``capsys``, its stop message
-    is checked to be on stderr and then read away."""
-    from contextlib import contextmanager
-
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory) -> Path:
+    """A run stopped (as by Ctrl-C) at its first checkpoint, made once for the module (its stop
+    message checked to be on stderr); tests take copies (:func:`_stopped_run`)."""
     from bumarl.experiments import checkpoint
 
     @contextmanager
     def stop_at_once():
         yield [True]
 
-    with monkeypatch.context() as m:
+    out = tmp_path_factory.mktemp("stopped") / "run"
+    err = io.StringIO()
+    with pytest.MonkeyPatch.context() as m, redirect_stderr(err):
         m.setattr(checkpoint, "stop_on_interrupt", stop_at_once)
         assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
     assert (out / "checkpoint.pt").is_file()
-    if capsys is not None:
-        assert "checkpoint saved. Continue with: bumarl run --resume" in capsys.readouterr().err
+    assert "checkpoint saved. Continue with: bumarl run --resume" in err.getvalue()
+    return out
+
+
+def _stopped_run(stopped: Path, out: Path) -> None:
+    """A copy of the module's stopped run in ``out`` (its files name no path)."""
+    shutil.copytree(stopped, out)
 
 
 def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary(
@@ -218,9 +227,9 @@ def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary
     assert (out / "summary.json").is_file() and not (out / INCOMPLETE).exists()
 
 
-def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
+def test_a_refused_resume_changes_nothing(stopped, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     (out / "interests.csv").write_bytes((out / "interests.csv").read_bytes()[:100])
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -228,9 +237,9 @@ def test_a_refused_resume_changes_nothing(tmp_path, monkeypatch, capsys):
     assert _files(out) == before
 
 
-def test_a_resume_under_an_edited_config_is_refused(tmp_path, monkeypatch, capsys):
+def test_a_resume_under_an_edited_config_is_refused(stopped, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     config = (out / "config.yaml").read_text()
     (out / "config.yaml").write_text(config.replace("trials: 2", "trials: 3"))
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -239,14 +248,14 @@ def test_a_resume_under_an_edited_config_is_refused(tmp_path, monkeypatch, capsy
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
 
 
-def test_wall_time_counts_every_session_up_to_its_last_checkpoint(tmp_path, monkeypatch):
+def test_wall_time_counts_every_session_up_to_its_last_checkpoint(stopped, tmp_path, monkeypatch):
     """The checkpoint records the run's time so far, so a session killed after it counts."""
     import json
 
     from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch)
+    _stopped_run(stopped, out)
     first = float((out / ".elapsed_s").read_text())
     assert first > 0
     (out / ".elapsed_s").write_text("1000.0")  # as if the first session had taken that long
@@ -288,7 +297,6 @@ def test_a_report_that_fails_writes_nothing(reference, tmp_path, capsys, monkeyp
     assert main(["report", str(out)]) == 2
     assert "interests.csv is not a file: the run's CSV is damaged" in capsys.readouterr().err
     (out / "interests.csv").rmdir()
-    (out / "interests.csv").write_bytes(header)
     # An unfinished run's only row not written whole yet: no rows either.
     (out / "interests.csv").write_bytes(header + b"\ninterests,0,0,0")
     (out / INCOMPLETE).touch()
@@ -368,11 +376,11 @@ def test_a_checkpoint_saved_on_a_gpu_is_read_onto_the_cpu(tmp_path, monkeypatch)
     assert state["weights"].tolist() == [0.0, 1.0, 2.0]
 
 
-def test_a_folder_in_use_by_a_live_process_is_refused(tmp_path, monkeypatch, capsys):
+def test_a_folder_in_use_by_a_live_process_is_refused(stopped, tmp_path, monkeypatch, capsys):
     from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     (out / ".lock").write_text(str(os.getpid()))  # a live process holds it
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "in use by another bumarl process" in capsys.readouterr().err
@@ -424,10 +432,10 @@ def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "not-a-checkpoint"])
 def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
-    tmp_path, monkeypatch, capsys, damage
+    stopped, tmp_path, monkeypatch, capsys, damage
 ):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     path = out / "checkpoint.pt"
     if damage == "not-a-checkpoint":
         torch.save([1, 2, 3], path)
@@ -443,7 +451,7 @@ def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
 
 @pytest.mark.parametrize("where", ["payload", "file"])
 def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
-    tmp_path, monkeypatch, capsys, where
+    stopped, tmp_path, monkeypatch, capsys, where
 ):
     """Bytes changed on disk (bit rot) that leave the file readable: refused by its digest (or,
     where the damage breaks the file itself, as unreadable) before the run is touched, instead
@@ -451,7 +459,7 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
     from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     path = out / "checkpoint.pt"
     if where == "payload":
         outer = torch.load(path, weights_only=False)
@@ -475,9 +483,11 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
         checkpoint.read(path)
 
 
-def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(tmp_path, monkeypatch, capsys):
+def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(
+    stopped, tmp_path, monkeypatch, capsys
+):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     torch.save({"state": {}, "csv_sizes": {}}, out / "checkpoint.pt")
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -486,9 +496,11 @@ def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(tmp_path, monk
     assert _files(out) == before
 
 
-def test_a_damaged_elapsed_time_is_named_by_report_and_resume(tmp_path, monkeypatch, capsys):
+def test_a_damaged_elapsed_time_is_named_by_report_and_resume(
+    stopped, tmp_path, monkeypatch, capsys
+):
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     assert main(["report", str(out)]) == 0
     (out / ".elapsed_s").write_text("abc\n")
     before = _files(out)
@@ -650,14 +662,14 @@ def test_a_run_that_finished_in_the_folder_meanwhile_is_not_wiped(
 
 
 def test_a_resume_of_a_run_that_another_resume_finished_meanwhile_is_refused(
-    reference, tmp_path, monkeypatch, capsys
+    stopped, reference, tmp_path, monkeypatch, capsys
 ):
     """Without the check under the lock, the second resume found no checkpoint, emptied the
     CSVs and ran the whole experiment again."""
     from bumarl.experiments import base
 
     out = tmp_path / "run"
-    _stopped_run(out, monkeypatch, capsys)
+    _stopped_run(stopped, out)
     locked = base._locked
 
     def finished_meanwhile(folder):

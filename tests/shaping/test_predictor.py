@@ -263,15 +263,14 @@ def test_a_second_update_without_a_prediction_starts_from_the_stepped_parameters
     if fused:
         p.predict(x1)
         p.update(r0, m0)  # a recorded step, which the one-call step applies
-        state = p.reservoir.state.clone()
+        state, at = p.reservoir.state.clone(), x1
         stepped = p.learn_step(x2, r, mask, None, _no_tail, ())
         assert stepped is not None  # the compiled path ran
     else:
-        state = p.reservoir.state.clone() if p.reservoir is not None else None
+        state, at = (p.reservoir.state.clone() if p.reservoir is not None else None), x0
         p.predict(x1)
         p.update(r, mask)
-    at, ref = (x1, state) if fused else (x0, state)
-    expected = _nll_at(p, ref, at, r, mask)
+    expected = _nll_at(p, state, at, r, mask)
     torch.testing.assert_close(p.update(r, mask), expected, rtol=0, atol=1e-12)
 
 

@@ -33,7 +33,6 @@ from torch import Tensor
 
 from bumarl.checks import (
     all_finite,
-    check_device,
     check_float_dtype,
     check_input,
     check_positive_ints,
@@ -136,24 +135,25 @@ class RewardExchange:
         rewards of unsent entries are ignored (pass any finite value).
         """
         b, _, n = self.shape
-        check_input("rewards", rewards, (b, n), finite=False)  # named below, entry by entry
-        check_device("rewards", rewards, self.device, "the exchange's")
+        owner = (self.device, "the exchange's")
+        # A non-finite reward is named below, entry by entry.
+        check_input("rewards", rewards, (b, n), finite=False, device=owner)
+        published = rewards
         if sent is not None:
-            check_input("sent", sent, (b, n), boolean=True)
-            check_device("sent", sent, self.device, "the exchange's")
+            check_input("sent", sent, (b, n), boolean=True, device=owner)
+            rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
         if self._noise is None:
             raise RuntimeError(
                 "publish() before the first reset(): call reset() at each episode start"
             )
-        if sent is not None:
-            rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
         self._check_finite(rewards, "must be finite")
         if rewards.dtype != self.dtype:
-            published, rewards = rewards, rewards.to(self.dtype)
-            self._check_finite(rewards, f"overflow the exchange's {self.dtype}", published)
+            unconverted, rewards = rewards, rewards.to(self.dtype)
+            self._check_finite(rewards, f"overflow the exchange's {self.dtype}", unconverted)
         if self._t >= self.max_steps:
             raise ValueError(f"publish called more than max_steps={self.max_steps} times")
-        self._last = rewards.clone()
+        # A copy of the caller's tensor only where where/to have not made one already.
+        self._last = rewards.clone() if rewards is published else rewards
         self._sent = None if sent is None else sent.clone()
         self._t += 1
 

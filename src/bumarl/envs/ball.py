@@ -83,7 +83,6 @@ from torch import Tensor
 
 from bumarl.checks import (
     all_finite,
-    check_device,
     check_float_dtype,
     check_input,
     check_positive_ints,
@@ -256,8 +255,9 @@ class BallGame:
 
     def stop(self, games: Tensor) -> None:
         """End the episodes of ``games [B]`` (bool) now; they stay frozen until :meth:`reset`."""
-        check_input("games", games, (self.batch_size,), boolean=True)
-        check_device("games", games, self.device, "the game's")
+        check_input(
+            "games", games, (self.batch_size,), boolean=True, device=(self.device, "the game's")
+        )
         self.stopped = self.stopped | games
         self.done = self.done | games
 

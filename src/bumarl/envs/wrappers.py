@@ -42,14 +42,12 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
 from bumarl.checks import check_positive_ints, check_seed
-from bumarl.comm.exchange import COMM_STREAM, CommConfig, RewardExchange
+from bumarl.comm.exchange import CommConfig, RewardExchange
 from bumarl.config import validate
-from bumarl.rng import WRAPPER_SHAPER_STREAM, TrialRNG, derive_seed
+from bumarl.rng import COMM_STREAM, WRAPPER_SHAPER_STREAM, TrialRNG, derive_seed
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig, ShapingOutput
 
-SHAPER_STREAM = WRAPPER_SHAPER_STREAM
-"""First key of each agent's shaper seed, a stream of its own (:mod:`bumarl.rng`): a bare
-agent index ``i`` would give agent ``COMM_STREAM`` the seed of the exchange's generator."""
+SHAPER_STREAM = WRAPPER_SHAPER_STREAM  # the name the wrapper's users and tests know it by
 
 AgentID = Any
 

@@ -189,14 +189,14 @@ def check_env_output(
     policy: str,
     where: str,
     active: Tensor,
-    row_names: Sequence[str] | None = None,
+    row_names: Sequence[str],
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Guard against NaN/inf from an environment: ``(obs, reward, bad [B])``.
 
     Only the ``active [B]`` trials are checked: a trial whose episode has ended (a dropped step
     among them: its game stays frozen, NaN and all) is not stepped again, as when it runs alone.
     ``policy="stop"`` raises a ValueError naming the row (``row_names[b]``, e.g. its condition
-    and trial; None: ``trial b``), agent and ``where`` (episode and step); ``"drop"`` zeroes the
+    and trial), agent and ``where`` (episode and step); ``"drop"`` zeroes the
     non-finite entries and returns the trials whose episode the caller must end at this step
     (neither that step nor a later one of the episode is learned).
     """
@@ -208,9 +208,8 @@ def check_env_output(
     if policy == "stop" and bool(bad.any()):
         row, agent = (bad_obs | bad_rew).nonzero()[0].tolist()
         what = "observation" if bool(bad_obs[row, agent]) else "reward"
-        name = f"trial {row}" if row_names is None else row_names[row]
         raise ValueError(
-            f"the environment returned a non-finite {what} for {name}, agent {agent} at "
+            f"the environment returned a non-finite {what} for {row_names[row]}, agent {agent} at "
             f"{where} (set nonfinite=drop to skip such steps)"
         )
     if bool(finite_obs.all()) and bool(finite_rew.all()):

@@ -228,18 +228,16 @@ def _holds_a_run(out: Path) -> bool:
     return isinstance(data, dict) and data.get("experiment") in registry()
 
 
-def _prepare_out(out: Path, force: bool) -> None:
-    """An empty ``out`` for the run, after :func:`_check_out` (``force``: the old run's files
-    are removed)."""
-    if out.is_dir() and any(out.iterdir()):
-        # Not while a `bumarl report` writes (its backup and temporaries are live).
-        with checkpoint.one_at_a_time(out):
-            for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
-                (out / name).unlink(missing_ok=True)
-            for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
-                shutil.rmtree(folder, ignore_errors=True)
-            checkpoint.remove_stale_temporaries(out)
-    out.mkdir(parents=True, exist_ok=True)
+def _prepare_out(out: Path) -> None:
+    """Remove an old run's files from ``out`` (created and locked by :func:`run`, after
+    :func:`_check_out`: with ``--force`` a run's, else there are none)."""
+    # Not while a `bumarl report` writes (its backup and temporaries are live).
+    with checkpoint.one_at_a_time(out):
+        for name in (*CONTRACT_FILES, checkpoint.CHECKPOINT, checkpoint.ELAPSED, INCOMPLETE):
+            (out / name).unlink(missing_ok=True)
+        for folder in (out / "figures", *out.glob(_BACKUP_PREFIX + "*")):
+            shutil.rmtree(folder, ignore_errors=True)
+        checkpoint.remove_stale_temporaries(out)
 
 
 def write_config(out: Path, exp: Experiment, preset: str, cfg: Any) -> None:
@@ -323,7 +321,7 @@ def run(
         # Again, now that no other run can write here: one may have, since the check above
         # (the machine check can take minutes generating data).
         _check_out(out, force, locked=True)
-        _prepare_out(out, force)
+        _prepare_out(out)
         (out / INCOMPLETE).touch()
         write_config(out, exp, preset, cfg)
         return _execute(exp, preset, cfg, out, progress, resume=False)

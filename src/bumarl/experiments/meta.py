@@ -144,8 +144,9 @@ METHODS: dict[str, tuple[str, bool]] = {
 }
 """Method name -> (``TrainerConfig.loss``, ``meta_optimize``)."""
 MO_METHODS = ("IDMO+MO", "SPMO+MO")
-DATA_SETS = ("lunar", "tag")
-"""The data sets of chapter 3; each has a model-learning section of its own in the config."""
+DATA_SETS = tuple(LAYOUTS)
+"""The data sets of chapter 3 (``lunar``, ``tag``); each has a model-learning section of its own
+in the config."""
 
 FIGURES = {
     "lunar": {
@@ -263,7 +264,7 @@ class MetaExperimentConfig:
         """Each method sets ``loss``, ``alpha`` and ``meta_optimize`` (METHODS): a value given
         in ``lunar`` or ``tag`` would be silently ignored."""
         default = TrainerConfig()
-        for section in ("lunar", "tag"):
+        for section in DATA_SETS:
             for key in ("loss", "alpha", "meta_optimize"):
                 if getattr(getattr(self, section), key) != getattr(default, key):
                     raise ConfigError(
@@ -297,7 +298,7 @@ class MetaWeightedConfig(MetaExperimentConfig):
 
     @property
     def setting_labels(self) -> list[str]:
-        """The CSVs' labels of the settings, in the order of the batch."""
+        """The CSVs' labels of the settings, in the order of the batch (``e // trials``)."""
         return [w_wm_label(w) for w in self.w_wm]
 
 
@@ -319,7 +320,7 @@ class MetaLongtermConfig(MetaExperimentConfig):
 
     @property
     def setting_labels(self) -> list[str]:
-        """The CSVs' labels of the settings, in the order of the batch."""
+        """The CSVs' labels of the settings, in the order of the batch (``e // trials``)."""
         return [f"H={h}" for h in self.horizons]
 
 
@@ -815,10 +816,6 @@ class _MetaExperiment(ABC):
         }
 
     @abstractmethod
-    def settings(self, cfg: Any) -> list[str]:
-        """Setting labels in the order of the batch (``e // trials``)."""
-
-    @abstractmethod
     def objective(self, cfg: Any, part: Transitions, device: torch.device) -> MetaObjective:
         """The meta-objective of every model of the batch, on the data ``part``."""
 
@@ -828,7 +825,7 @@ class _MetaExperiment(ABC):
         raises ValueError naming its file, line, column and what is allowed. A partial run's
         rows (fewer epochs, later units missing) pass; ``unfinished``: see
         :meth:`bumarl.experiments.base.Experiment.read_tables`."""
-        labels = _setting_labels(self.settings(cfg), cfg.data, self.settings_field)
+        labels = _setting_labels(cfg.setting_labels, cfg.data, self.settings_field)
         tables = []
         for name, columns in (("epochs.csv", EPOCH_COLUMNS), ("scores.csv", SCORE_COLUMNS)):
             required = _REQUIRED[name] + self.needed.get(name, ())
@@ -919,7 +916,7 @@ class _MetaExperiment(ABC):
             for i, (k, agent, method) in enumerate(units):
                 if i < done:
                     continue
-                labels = agent_labels(self.settings(cfg), agent, list(agents))
+                labels = agent_labels(cfg.setting_labels, agent, list(agents))
                 seed = derive_seed(cfg.seed, k)
 
                 def save_unit(state: dict[str, Any], units: int = i) -> None:
@@ -971,9 +968,6 @@ class MetaWeightedExperiment(_MetaExperiment):
         },
     }
 
-    def settings(self, cfg: MetaWeightedConfig) -> list[str]:
-        return cfg.setting_labels
-
     def objective(
         self, cfg: MetaWeightedConfig, part: Transitions, device: torch.device
     ) -> MetaObjective:
@@ -1013,9 +1007,6 @@ class MetaLongtermExperiment(_MetaExperiment):
         # and time; 5 trials for the Welch tests; the tables' hyper-parameters.
         "quick": {"trials": 5, "epochs": 60, "n_transitions": 10_000},
     }
-
-    def settings(self, cfg: MetaLongtermConfig) -> list[str]:
-        return cfg.setting_labels
 
     def objective(
         self, cfg: MetaLongtermConfig, part: Transitions, device: torch.device
