@@ -114,10 +114,11 @@ def experiment_config(
 
 
 def setting_label(
-    experiment: MetaLongtermExperiment | MetaWeightedExperiment, cfg: MetaExperimentConfig
+    experiment: MetaLongtermExperiment | MetaWeightedExperiment,
+    cfg: MetaLongtermConfig | MetaWeightedConfig,
 ) -> str:
-    """The experiments' own label (``H=10``, ``w_wm=0.5``)."""
-    (label,) = experiment.settings(cfg)
+    """The experiments' own label (``H=10``, ``w_wm=0.5``) of ``experiment``'s one setting."""
+    (label,) = cfg.setting_labels
     return label
 
 
