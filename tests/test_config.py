@@ -146,6 +146,38 @@ def test_validate_rejects_nan_given_directly():
         from_dict(Unbounded, {"x": "nan"})
 
 
+@dataclass(frozen=True)
+class Optional_:
+    seed: int | None = param(None, "a seed or none")
+
+
+@pytest.mark.parametrize(
+    ("cfg", "message"),
+    [
+        (Outer(inner=Inner(n=1.5)), r"^inner\.n=1\.5: expected an integer$"),  # not truncated
+        (Outer(inner=Inner(n=True)), r"^inner\.n=True: expected an integer$"),
+        (Outer(inner=Inner(lr="0.1")), r"^inner\.lr='0\.1': expected a number$"),
+        (Outer(flag=1), r"^flag=1: expected true or false$"),
+        (Outer(sizes=[1, 2]), r"^sizes=\[1, 2\]: expected a tuple$"),
+        (Outer(sizes=(1, 2.5)), r"^sizes=\(1, 2\.5\): expected a tuple, each item an integer$"),
+        (Optional_(seed=0.5), r"^seed=0\.5: expected an integer or none$"),
+    ],
+)
+def test_validate_rejects_values_of_the_wrong_type_given_directly(cfg, message):
+    from bumarl.config import validate
+
+    with pytest.raises(ConfigError, match=message):
+        validate(cfg)
+
+
+def test_validate_takes_an_int_for_a_float_and_none_where_allowed():
+    from bumarl.config import validate
+
+    validate(Outer(inner=Inner(lr=1)))
+    validate(Optional_(seed=None))
+    validate(Optional_(seed=3))
+
+
 def _components():
     """Each component built from a config given directly (not through from_dict), with a bad
     field and the message it must raise."""
@@ -169,6 +201,10 @@ def _components():
         (
             lambda: EchoStateNetwork(2, 1, 1, ReservoirConfig(n_res=0), seed=0),
             r"n_res=0 is out of range; allowed: >= 1",
+        ),
+        (
+            lambda: EchoStateNetwork(2, 1, 1, ReservoirConfig(n_res=1.5), seed=0),
+            r"n_res=1\.5: expected an integer",
         ),
         (
             lambda: RewardPredictor(2, 2, 1, 1, PredictorConfig(backbone="foo"), seed=0),

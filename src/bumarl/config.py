@@ -247,19 +247,57 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
 
 
 def validate(cfg: Any, prefix: str = "") -> None:
-    """Check every field of a (nested) config instance against its declared range, then the
-    relations between its fields: a config class may define ``check_relations(prefix)``, which
-    raises :class:`ConfigError` naming the keys (with ``prefix``) and what they must satisfy
-    (e.g. ``sigma_init > sigma_min``)."""
+    """Check every field of a (nested) config instance against its declared type and range,
+    then the relations between its fields: a config class may define
+    ``check_relations(prefix)``, which raises :class:`ConfigError` naming the keys (with
+    ``prefix``) and what they must satisfy (e.g. ``sigma_init > sigma_min``).
+
+    The type check is strict where :func:`from_dict` converts: a config built in code with
+    ``n_res=1.5`` or ``n_res=True`` is refused, not truncated to 1 (an int is a float)."""
+    hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         if dataclasses.is_dataclass(v):
             validate(v, prefix + f.name + ".")
         else:
+            expected = _type_mismatch(v, hints[f.name])
+            if expected is not None:
+                raise ConfigError(f"{prefix}{f.name}={v!r}: expected {expected}")
             _check_range(v, f.metadata, prefix + f.name)
     relations = getattr(cfg, "check_relations", None)
     if relations is not None:
         relations(prefix)
+
+
+def _type_mismatch(value: Any, tp: Any) -> str | None:
+    """What a field of type ``tp`` takes, if ``value`` is not of it; None if it is (types that
+    configs do not use pass unchecked)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        found = [_type_mismatch(value, a) for a in options if a is not type(None)]
+        if (value is None and type(None) in options) or None in found:
+            return None
+        return " or ".join(w for w in found if w is not None) + (
+            " or none" if type(None) in options else ""
+        )
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return "a tuple"
+        args = typing.get_args(tp)
+        problems = [_type_mismatch(v, args[0]) for v in value] if args else []
+        bad = next((p for p in problems if p is not None), None)
+        return None if bad is None else f"a tuple, each item {bad}"
+    if tp is bool:
+        return None if isinstance(value, bool) else "true or false"
+    if tp is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else "an integer"
+    if tp is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        return None if ok else "a number"
+    if tp is str:
+        return None if isinstance(value, str) else "a string"
+    return None
 
 
 def check_unique(cfg: Any, prefix: str, *names: str) -> None:

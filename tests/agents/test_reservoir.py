@@ -151,9 +151,18 @@ def test_step_rejects_bad_shapes(shape: tuple[int, ...]) -> None:
         esn.step(torch.zeros(shape, dtype=F64))
 
 
-@pytest.mark.parametrize("args", [(0, 1, 1), (1, 0, 1), (1, 1, 0)])
-def test_constructor_rejects_empty_dimensions(args: tuple[int, int, int]) -> None:
-    with pytest.raises(ValueError, match="must be >= 1"):
+@pytest.mark.parametrize(
+    ("args", "name"),
+    [
+        ((0, 1, 1), "n_inputs"),
+        ((1, 0, 1), "n_groups"),
+        ((1, 1, 0), "batch_size"),
+        ((1.5, 1, 1), "n_inputs"),  # not truncated to 1
+        ((1, True, 1), "n_groups"),  # a bool is not a size
+    ],
+)
+def test_constructor_rejects_sizes_that_are_not_positive_ints(args: tuple, name: str) -> None:
+    with pytest.raises(ValueError, match=rf"{name} must be an int >= 1"):
         EchoStateNetwork(*args, config=ReservoirConfig(n_res=4), seed=0)
 
 

@@ -56,6 +56,12 @@ def _twin_model(n_rows: int, n_trials: int) -> GaussianDynamicsModel:
     return model
 
 
+@pytest.mark.parametrize(("sizes", "name"), [((0, 8), "n_policies"), ((2, 1.5), "hidden")])
+def test_beta_policy_sizes_must_be_positive_ints(sizes: tuple, name: str) -> None:
+    with pytest.raises(ValueError, match=rf"{name} must be an int >= 1"):
+        BetaMetaPolicy(sizes[0], hidden=sizes[1])
+
+
 def test_beta_policy_matches_torch_beta() -> None:
     policy = BetaMetaPolicy(4, hidden=16, init_concentration=3.0, output_scale=2.0).double()
     c1, c0 = policy.concentrations()
@@ -281,8 +287,9 @@ def test_longterm_objective_with_h1_is_the_one_step_nll() -> None:
     torch.testing.assert_close(h3, longterm_objective((obs, act), 3, chunk_size=3)(model, rows))
     window = [obs[rows, :, :4], act[rows, :, :3]]
     torch.testing.assert_close(h3, model.rollout_nll(*window).mean(-1))
-    with pytest.raises(ValueError, match="horizon"):
-        longterm_objective((obs, act), horizon=4)
+    for bad in (4, 0, 1.5, True):
+        with pytest.raises(ValueError, match=r"horizon must be an int in \[1, 3\]"):
+            longterm_objective((obs, act), horizon=bad)
 
 
 def test_weighted_objective_eq_3_17_with_per_trial_weights() -> None:

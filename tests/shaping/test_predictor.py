@@ -478,6 +478,14 @@ def test_inconsistent_config_is_rejected(cfg: dict[str, float], match: str) -> N
         make(**cfg)
 
 
+@pytest.mark.parametrize("name", ["n_inputs", "n_targets", "n_groups", "batch_size"])
+@pytest.mark.parametrize("value", [0, 2.5, True])
+def test_sizes_that_are_not_positive_ints_are_named(name: str, value: object) -> None:
+    sizes = {"n_inputs": 3, "n_targets": 2, "n_groups": 2, "batch_size": 2, name: value}
+    with pytest.raises(ValueError, match=rf"{name} must be an int >= 1, got {value!r}"):
+        RewardPredictor(**sizes, config=PredictorConfig(), seed=0)
+
+
 @pytest.mark.filterwarnings("error::RuntimeWarning")
 @pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
 def test_identical_reward_streams_give_bit_identical_predictions(compile: bool) -> None:

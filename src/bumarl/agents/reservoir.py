@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from bumarl.checks import check_positive_ints
 from bumarl.config import param, validate
 
 
@@ -95,11 +96,7 @@ class EchoStateNetwork:
         device: str | torch.device = "cpu",
     ) -> None:
         validate(config)
-        if n_inputs < 1 or n_groups < 1 or batch_size < 1:
-            raise ValueError(
-                f"n_inputs, n_groups and batch_size must be >= 1, got {n_inputs}, {n_groups}, "
-                f"{batch_size}"
-            )
+        check_positive_ints(n_inputs=n_inputs, n_groups=n_groups, batch_size=batch_size)
         self.config = config
         self.n_inputs, self.n_groups, self.batch_size = n_inputs, n_groups, batch_size
         w_rec, w_in, bias = draw_weights(n_inputs, n_groups, config, seed)

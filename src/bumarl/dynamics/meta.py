@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_positive_ints
 from bumarl.config import param, validate
 from bumarl.dynamics.losses import (
     DIVERGENCE_REMEDY,
@@ -164,8 +164,7 @@ class BetaMetaPolicy(nn.Module):
         generators: Sequence[torch.Generator] | None = None,
     ) -> None:
         super().__init__()
-        if n_policies < 1 or hidden < 1:
-            raise ValueError(f"n_policies and hidden must be >= 1, got {n_policies}, {hidden}")
+        check_positive_ints(n_policies=n_policies, hidden=hidden)
         if not init_concentration > 1.0:
             raise ValueError(f"init_concentration must exceed 1, got {init_concentration}")
         if not output_scale > 0.0:
@@ -522,8 +521,14 @@ def longterm_objective(
     :meth:`~bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`.
     """
     obs, act = val_windows
-    if isinstance(horizon, bool) or horizon < 1 or horizon > act.shape[-2]:
-        raise ValueError(f"horizon must be in [1, {act.shape[-2]}] (window length), got {horizon}")
+    if (
+        isinstance(horizon, bool)
+        or not isinstance(horizon, int)
+        or not 1 <= horizon <= act.shape[-2]
+    ):
+        raise ValueError(
+            f"horizon must be an int in [1, {act.shape[-2]}] (window length), got {horizon!r}"
+        )
     obs_h, act_h = obs[..., : horizon + 1, :], act[..., :horizon, :]
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:

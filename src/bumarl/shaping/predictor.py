@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
-from bumarl.checks import all_finite, check_float_dtype, check_input
+from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
 from bumarl.shaping.functional import _nll_grad_kernel, _nll_kernel
@@ -298,6 +298,9 @@ class RewardPredictor:
     ) -> None:
         validate(config)  # with the initial values inside the links' ranges
         check_float_dtype(dtype, "in half precision its SGD steps round away")
+        check_positive_ints(
+            n_inputs=n_inputs, n_targets=n_targets, n_groups=n_groups, batch_size=batch_size
+        )
         self.config = config
         self.n_inputs = n_inputs
         self.n_targets, self.n_groups, self.batch_size = n_targets, n_groups, batch_size
