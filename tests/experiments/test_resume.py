@@ -16,6 +16,7 @@ import torch
 from tests.conftest import files as _files
 
 from bumarl.cli import main
+from bumarl.experiments import checkpoint
 from bumarl.experiments.base import INCOMPLETE
 
 TINY = [
@@ -182,7 +183,6 @@ def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(re
 def stopped(tmp_path_factory) -> Path:
     """A run stopped (as by Ctrl-C) at its first checkpoint, made once for the module (its stop
     message checked to be on stderr); tests take copies (:func:`_stopped_run`)."""
-    from bumarl.experiments import checkpoint
 
     @contextmanager
     def stop_at_once():
@@ -227,6 +227,44 @@ def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary
     assert (out / "summary.json").is_file() and not (out / INCOMPLETE).exists()
 
 
+@pytest.mark.parametrize("removed", [1, 2])
+def test_a_run_killed_while_it_removes_its_markers_is_never_run_again(
+    reference, tmp_path, monkeypatch, capsys, removed
+):
+    """Killed after its report, between the removals of what marks it unfinished (after the
+    first or the second of the three): a resume either finishes it without running an episode
+    or finds it finished; either way the CSVs keep their bytes and the report stays."""
+    out = tmp_path / "run"
+    unlink = Path.unlink
+    markers = (INCOMPLETE, checkpoint.CHECKPOINT, checkpoint.ELAPSED)
+    done = []
+
+    def killed_during_the_removals(self, missing_ok=False):
+        unlink(self, missing_ok=missing_ok)
+        if self.parent == out and self.name in markers and (out / "summary.json").is_file():
+            done.append(self.name)
+            if len(done) == removed:
+                raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(Path, "unlink", killed_during_the_removals)
+        assert main(["run", "ball", *TINY, "--out", str(out)]) == 130
+    csvs = {name: (out / name).read_bytes() for name in CSVS}
+    assert csvs == {name: (reference / name).read_bytes() for name in CSVS}
+    capsys.readouterr()
+
+    def no_episode(*args, **kwargs):
+        raise AssertionError("the resume ran an episode")
+
+    with monkeypatch.context() as m:
+        m.setattr("bumarl.experiments.ball.BallTrials.episode", no_episode)
+        code = main(["run", "--resume", str(out), "--no-progress"])
+    assert code == 0 or (code == 2 and "holds no unfinished run" in capsys.readouterr().err)
+    assert {name: (out / name).read_bytes() for name in CSVS} == csvs
+    assert (out / "summary.json").is_file() and (out / "report.md").is_file()
+    assert not (out / INCOMPLETE).exists() and not (out / checkpoint.CHECKPOINT).exists()
+
+
 def test_a_refused_resume_changes_nothing(stopped, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     _stopped_run(stopped, out)
@@ -251,8 +289,6 @@ def test_a_resume_under_an_edited_config_is_refused(stopped, tmp_path, monkeypat
 def test_wall_time_counts_every_session_up_to_its_last_checkpoint(stopped, tmp_path, monkeypatch):
     """The checkpoint records the run's time so far, so a session killed after it counts."""
     import json
-
-    from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
     _stopped_run(stopped, out)
@@ -345,7 +381,6 @@ def test_the_report_of_an_unfinished_run_gives_its_time_so_far(reference, tmp_pa
 
 
 def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
-    from bumarl.experiments import checkpoint
 
     (tmp_path / "config.yaml").write_text("seed: 0\n")
     checkpoint.start_clock(0.0, b"seed: 0\n")
@@ -363,8 +398,6 @@ def test_a_checkpoint_saved_on_a_gpu_is_read_onto_the_cpu(tmp_path, monkeypatch)
     device check, not an unreadable-checkpoint message, then says what is missing)."""
     import torch.serialization
 
-    from bumarl.experiments import checkpoint
-
     checkpoint.start_clock(0.0)
     with monkeypatch.context() as m:  # what torch.save writes for tensors on cuda:0
         m.setattr(torch.serialization, "location_tag", lambda storage: "cuda:0")
@@ -377,7 +410,6 @@ def test_a_checkpoint_saved_on_a_gpu_is_read_onto_the_cpu(tmp_path, monkeypatch)
 
 
 def test_a_folder_in_use_by_a_live_process_is_refused(stopped, tmp_path, monkeypatch, capsys):
-    from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
     _stopped_run(stopped, out)
@@ -402,7 +434,6 @@ def test_a_folder_in_use_by_a_live_process_is_refused(stopped, tmp_path, monkeyp
 def test_a_lock_whose_process_id_was_given_to_a_later_process_is_stale(tmp_path):
     """A run killed by SIGKILL leaves its lock; when the operating system gives its id to a
     later process, that process's other start time shows the lock is stale."""
-    from bumarl.experiments import checkpoint
 
     started = checkpoint._start_time(os.getpid())
     assert started is not None and started > 0
@@ -417,7 +448,6 @@ def test_a_lock_whose_process_id_was_given_to_a_later_process_is_stale(tmp_path)
 
 
 def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_path):
-    from bumarl.experiments import checkpoint
 
     (tmp_path / ".lock").write_text(str(os.getpid()))  # an id alone: alive
     with pytest.raises(checkpoint.LockedError):
@@ -456,7 +486,6 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
     """Bytes changed on disk (bit rot) that leave the file readable: refused by its digest (or,
     where the damage breaks the file itself, as unreadable) before the run is touched, instead
     of a traceback from deep inside the restore or a run continued from garbage weights."""
-    from bumarl.experiments import checkpoint
 
     out = tmp_path / "run"
     _stopped_run(stopped, out)
@@ -550,7 +579,6 @@ def test_a_damaged_csv_is_named_and_the_old_report_kept(
 
 
 def test_the_lock_file_is_not_executable(tmp_path):
-    from bumarl.experiments import checkpoint
 
     umask = os.umask(0o022)
     try:
@@ -561,7 +589,6 @@ def test_the_lock_file_is_not_executable(tmp_path):
 
 
 def _hold_lock(folder, barrier, inside, most):
-    from bumarl.experiments import checkpoint
 
     barrier.wait()
     try:
@@ -578,8 +605,6 @@ def _hold_lock(folder, barrier, inside, most):
 
 def test_a_stale_lock_is_taken_over_where_the_folder_cannot_be_flocked(tmp_path, monkeypatch):
     import fcntl
-
-    from bumarl.experiments import checkpoint
 
     def refuse(fd, op):
         raise OSError(37, "No locks available")  # ENOLCK, as some network file systems
@@ -709,7 +734,6 @@ def test_sigterm_outside_the_run_loop_ends_the_command_as_ctrl_c_does(
 def test_the_first_ctrl_c_says_the_run_stops_at_its_next_checkpoint(capfd):
     """Written to the file descriptor (a print in the handler can collide with the progress
     bar's writes to stderr)."""
-    from bumarl.experiments import checkpoint
 
     with checkpoint.stop_on_interrupt() as requested:
         signal.raise_signal(signal.SIGINT)

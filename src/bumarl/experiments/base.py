@@ -408,9 +408,13 @@ def _execute(
     # move this report's files aside, or write a partial one over it.
     with checkpoint.one_at_a_time(out):
         report_path = finish(out, exp, preset, cfg, wall_s)
-        elapsed_file.unlink()
-        (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
+        # The marker first. Killed between these removals, the checkpoint left behind still
+        # marks the run unfinished, and a resume from it has nothing left to run but the
+        # report; with the checkpoint gone and the marker left, a resume would find no
+        # checkpoint and run the whole experiment again.
         (out / INCOMPLETE).unlink(missing_ok=True)
+        (out / checkpoint.CHECKPOINT).unlink(missing_ok=True)
+        elapsed_file.unlink()
     return report_path
 
 
