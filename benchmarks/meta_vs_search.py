@@ -113,15 +113,6 @@ def experiment_config(
     raise ValueError(f"setting {label!r} is neither H=<int> nor w_wm=<float>")
 
 
-def setting_label(
-    experiment: MetaLongtermExperiment | MetaWeightedExperiment,
-    cfg: MetaLongtermConfig | MetaWeightedConfig,
-) -> str:
-    """The experiments' own label (``H=10``, ``w_wm=0.5``) of ``experiment``'s one setting."""
-    (label,) = cfg.setting_labels
-    return label
-
-
 # -- fixed-alpha batches -------------------------------------------------------------------------
 class FixedAlphaTrainer(ModelTrainer):
     """``S`` fixed alphas for each of ``T`` seeds, ``S * T`` models in one batched pass.
@@ -415,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     results: list[dict[str, Any]] = []
     tables: dict[str, str] = {}
     for experiment, cfg in settings:
-        label = setting_label(experiment, cfg)
+        (label,) = cfg.setting_labels  # the experiments' own label: H=10, w_wm=0.5
         make = partial(experiment.objective, cfg)
         config = replace(getattr(cfg, cfg.data), loss=args.loss, meta_optimize=False)
         for k, (agent, split) in enumerate(agents.items()):

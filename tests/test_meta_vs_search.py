@@ -92,10 +92,10 @@ def test_main_tiny_budget(
 
 def test_setting_parsing(bench: ModuleType) -> None:
     args = bench.parse_args(["--setting", "H=10"])
-    experiment, cfg = bench.experiment_config("H=10", args)
-    assert cfg.horizons == (10,) and bench.setting_label(experiment, cfg) == "H=10"
-    experiment, cfg = bench.experiment_config("w_wm=0.5", args)
-    assert cfg.w_wm == (0.5,) and bench.setting_label(experiment, cfg) == "w_wm=0.5"
+    _, cfg = bench.experiment_config("H=10", args)
+    assert cfg.horizons == (10,) and cfg.setting_labels == ["H=10"]
+    _, cfg = bench.experiment_config("w_wm=0.5", args)
+    assert cfg.w_wm == (0.5,) and cfg.setting_labels == ["w_wm=0.5"]
     assert bench.parse_args([]).setting == ["H=10"]
     for bad in ("H10", "alpha=0.5", "w_wm=2"):
         with pytest.raises(ValueError):
