@@ -88,6 +88,23 @@ def check_positive_ints(**values: object) -> None:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
+def check_self_index(self_index: Sequence[object], n_agents: int, who: str = "receiver") -> None:
+    """Raise ValueError unless ``self_index`` names at least one ``who`` (receiver, observer)
+    and each one's own reward index is an int in ``[0, n_agents)`` (a bool or 1.0 is not)."""
+    if len(self_index) == 0:
+        raise ValueError(f"self_index must name at least one {who}, got an empty list")
+    bad = [
+        i
+        for i in self_index
+        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < n_agents
+    ]
+    if bad:
+        raise ValueError(
+            f"self_index holds each {who}'s own reward index, in [0, {n_agents}) for "
+            f"n_agents={n_agents}; got {bad[0]!r}"
+        )
+
+
 def check_seed(name: str, value: object) -> int:
     """``value`` as a seed: an integer in ``[0, 2^64)`` (what ``torch.Generator.manual_seed``
     and NumPy's ``SeedSequence`` take), NumPy integers included; ValueError naming ``name``

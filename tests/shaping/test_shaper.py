@@ -508,6 +508,14 @@ def test_non_tensor_inputs_and_non_bool_switches_are_refused() -> None:
         RewardShaper(K, SELF, N, 2, config(), seed=0, interests_enabled=torch.tensor([1.0, 0.5]))
 
 
+@pytest.mark.parametrize("bad", [[], [0, N], [0, -1], [1.0], [True]])
+def test_the_interest_estimator_checks_each_observers_own_index(bad: list) -> None:
+    from bumarl.shaping.interests import InterestEstimator
+
+    with pytest.raises(ValueError, match=r"self_index .*observer"):
+        InterestEstimator(2, bad, N, InterestConfig())
+
+
 def test_a_state_loads_across_settings_that_shape_nothing_it_holds() -> None:
     """A learning rate is not part of the state's build; a record entry that this version
     does not know (a later version's) is not compared; the record survives torch.load's

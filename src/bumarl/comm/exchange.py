@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -36,6 +35,7 @@ from bumarl.checks import (
     check_float_dtype,
     check_input,
     check_positive_ints,
+    check_self_index,
 )
 from bumarl.config import param, validate
 from bumarl.rng import COMM_STREAM, TrialRNG
@@ -84,18 +84,7 @@ class RewardExchange:
         check_positive_ints(batch_size=batch_size, n_agents=n_agents, max_steps=max_steps)
         if len(rng) != batch_size:
             raise ValueError(f"rng must hold {batch_size} generators, got {len(rng)}")
-        if len(self_index) == 0:
-            raise ValueError("self_index must name at least one receiver, got an empty list")
-        bad = [
-            i
-            for i in self_index
-            if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < n_agents
-        ]
-        if bad:
-            raise ValueError(
-                f"self_index holds each receiver's own reward index, in [0, {n_agents}) for "
-                f"n_agents={n_agents}; got {bad[0]!r}"
-            )
+        check_self_index(self_index, n_agents)
         self.config, self.rng = config, rng
         self.shape = (batch_size, len(self_index), n_agents)
         self.max_steps = max_steps

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bumarl.checks import check_input
+from bumarl.checks import check_input, check_self_index
 from bumarl.config import param, validate
 from bumarl.shaping.functional import _correlation_kernel, _correlation_update_kernel
 
@@ -67,8 +67,7 @@ class InterestEstimator:
         **tensor_kw,
     ) -> None:
         validate(config)
-        if any(not 0 <= i < n_targets for i in self_index):
-            raise ValueError(f"self_index must lie in [0, {n_targets}), got {self_index}")
+        check_self_index(self_index, n_targets, "observer")
         self.config = config
         device = tensor_kw.get("device")  # the counters and indices live with the statistics
         # Per-trial switch [B] (overrides config.enabled) so both conditions can share a batch.
