@@ -305,3 +305,16 @@ def test_weighted_objective_eq_3_17_with_per_trial_weights() -> None:
     torch.testing.assert_close(weighted_objective(data, 0.3)(model, rows)[1], want[1].double())
     with pytest.raises(ValueError, match="w_wm"):
         weighted_objective(data, 1.5)
+    # One weight, and one data set, per trial: more are not cut to the first, fewer not indexed.
+    for n in (2, 4):
+        with pytest.raises(ValueError, match=rf"w_wm holds {n} trials' entries .* trains 3"):
+            weighted_objective(data, torch.full((n,), 0.5))(model, rows)
+        per_trial = [t.expand(n, -1, -1) for t in data]
+        with pytest.raises(ValueError, match=rf"data holds {n} trials' entries .* trains 3"):
+            weighted_objective(per_trial, 0.5)(model, rows)
+
+
+@pytest.mark.parametrize("n", [0, -1, 1.5])
+def test_beta_policy_sample_count_must_be_a_positive_int(n: object) -> None:
+    with pytest.raises(ValueError, match="n_samples must be an int >= 1"):
+        BetaMetaPolicy(2, hidden=4).sample(torch.Generator(), n_samples=n)  # type: ignore[arg-type]

@@ -192,6 +192,27 @@ def test_configurable_activation_changes_the_function() -> None:
     assert not torch.allclose(relu(obs[None], act[None])[0], tanh(obs[None], act[None])[0])
 
 
+@pytest.mark.parametrize(("low", "high"), [(-10.0, math.inf), (-math.inf, 0.5), (math.nan, 0.5)])
+def test_log_variance_bounds_must_be_finite(low: float, high: float) -> None:
+    with pytest.raises(ValueError, match="min_log_var and max_log_var must be finite"):
+        GaussianDynamicsModel(OBS, ACT, min_log_var=low, max_log_var=high)
+
+
+def test_bounds_beyond_the_dtype_in_the_datas_units_are_refused_leaving_the_model() -> None:
+    """The bounds are on the normalised log-variance: a state change of std 1e-2 moves them by
+    2 log 1e-2 = -9.2, and -80 - 9.2 is beyond float32's exp(-log var)."""
+    model = GaussianDynamicsModel(OBS, ACT, min_log_var=-80.0, max_log_var=0.5)
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(50, OBS, generator=g), torch.randn(50, ACT, generator=g)
+    nxt = obs + 1e-2 * torch.randn(50, OBS, generator=g)
+    with pytest.raises(ValueError, match=r"reach \[-89\.\d+, .*narrow min_log_var"):
+        model.set_normalizer(obs, act, nxt)
+    assert torch.equal(model.delta_std, torch.ones_like(model.delta_std))  # nothing stored
+    assert torch.equal(model.input_std, torch.ones_like(model.input_std))
+    model.set_normalizer(obs, act, obs + 0.1 * torch.randn(50, OBS, generator=g))  # -84.6
+    assert torch.isfinite(model.nll(obs[None], act[None], nxt[None])).all()
+
+
 def test_bad_inputs() -> None:
     model = _model(2, hidden=(8,))
     obs = torch.zeros(2, 5, OBS, dtype=torch.float64)
@@ -228,6 +249,9 @@ def test_bad_inputs() -> None:
         model.set_normalizer(torch.zeros(5, OBS), torch.zeros(4, ACT), torch.zeros(5, OBS))
     with pytest.raises(ValueError, match="at least one"):
         model.set_normalizer(torch.zeros(0, OBS), torch.zeros(0, ACT), torch.zeros(0, OBS))
+    ints = torch.zeros(5, OBS, dtype=torch.int64)
+    with pytest.raises(ValueError, match="states must be a floating-point tensor, got torch.int64"):
+        model.set_normalizer(ints, torch.zeros(5, ACT), ints.double())
     with pytest.raises(ValueError, match="next_states contains NaN or inf"):
         model.set_normalizer(
             torch.zeros(5, OBS), torch.zeros(5, ACT), torch.full((5, OBS), math.inf)

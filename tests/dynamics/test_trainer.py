@@ -134,7 +134,7 @@ def test_slots_per_trial_and_their_bad_values() -> None:
     meta = TrainerConfig(loss="spmo", meta_optimize=True, **TINY)
     with pytest.raises(ValueError, match="n_slots=3"):
         ModelTrainer(data, objective, meta, n_trials=2, n_slots=3)
-    with pytest.raises(ValueError, match="n_slots must be >= 1"):
+    with pytest.raises(ValueError, match="n_slots must be an int >= 1"):
         ModelTrainer(data, objective, TrainerConfig(**TINY), n_trials=2, n_slots=0)
 
 

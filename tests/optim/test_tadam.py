@@ -137,6 +137,7 @@ def test_finite_dof_keeps_w_finite_on_first_step() -> None:
         ({"lr": math.nan}, "lr"),
         ({"betas": (0.0, 0.999)}, r"betas\[0\]"),
         ({"betas": (1.0, 0.999)}, r"betas\[0\]"),
+        ({"betas": (0.4, 0.999)}, r"betas\[0\] must be in \[0\.5, 1\) with a finite k_dof"),
         ({"betas": (0.9, 1.0)}, r"betas\[1\]"),
         ({"betas": (0.9, -0.1)}, r"betas\[1\]"),
         ({"eps": 0.0}, "eps"),
@@ -150,6 +151,13 @@ def test_finite_dof_keeps_w_finite_on_first_step() -> None:
 def test_bad_arguments_name_the_argument(kwargs: dict[str, object], name: str) -> None:
     with pytest.raises(ValueError, match=name):
         TAdam([torch.nn.Parameter(torch.zeros(3))], **kwargs)  # type: ignore[arg-type]
+
+
+def test_a_small_beta1_is_refused_only_where_the_w_recursion_runs() -> None:
+    """2 - 1/beta1 < 0 below beta1 = 0.5 (W alternates in sign); Adam has no W recursion."""
+    p = torch.nn.Parameter(torch.zeros(3))
+    TAdam([p], betas=(0.4, 0.999), k_dof=math.inf)
+    TAdam([p], betas=(0.5, 0.999))  # the factor is 0: W = w, still a weight in [0, 1]
 
 
 def test_bad_group_override_is_rejected() -> None:

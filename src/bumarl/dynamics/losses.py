@@ -151,8 +151,8 @@ def spmo_loss(l: Tensor, alpha: float | Tensor, beta: float) -> Tensor:  # noqa:
     """
     _check_losses(l)
     _check_alpha(alpha, l.shape[:-1])
-    if not beta >= 0.0:
-        raise ValueError(f"beta must be >= 0, got {beta}")
+    if isinstance(beta, bool) or not isinstance(beta, int | float) or not 0.0 <= beta < math.inf:
+        raise ValueError(f"beta must be a finite number >= 0, got {beta!r}")
     return _spmo_kernel(l, alpha, beta)
 
 
@@ -215,7 +215,17 @@ def weighted_meta_objective(
             _reject_nan_or_minus_inf(**{name: value})
         elif math.isnan(value) or value == -math.inf:
             raise ValueError(f"{name} is NaN or -inf")
-    return (1.0 - w_wm) * l_mean + w_wm * l_worst
+    return _weighted(1.0 - w_wm, l_mean) + _weighted(w_wm, l_worst)
+
+
+def _weighted(weight: float | Tensor, value: float | Tensor) -> float | Tensor:
+    """``weight * value``, 0 where ``weight`` is 0: a statistic that eq. 3.17 weights by 0
+    adds nothing even where it is +inf (a diverged model), where ``0 * inf`` would be NaN."""
+    if isinstance(weight, Tensor):
+        return torch.where(weight == 0.0, 0.0, weight * value)
+    if weight == 0.0:
+        return torch.zeros_like(value) if isinstance(value, Tensor) else 0.0
+    return weight * value
 
 
 def longterm_meta_objective(window_nll: Tensor) -> Tensor:

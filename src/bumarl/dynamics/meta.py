@@ -57,19 +57,22 @@ MetaObjective = Callable[[GaussianDynamicsModel, Tensor], Tensor]
 class MetaConfig:
     """Meta-policy and twin meta-optimiser (dissertation §3.4.3, §3.5.1, Tables 3.3/3.4).
 
-    The initialisation and output scaling of the meta-policy are not stated in the dissertation
-    and decide whether alpha can move at all (SPEC §2, last paragraph). The defaults start every
-    trial at ``E[alpha] = 0.5`` with ``Beta(2, 2)`` (std 0.22: wide enough that a sample twin
-    differs measurably from its base twin, narrow enough that samples rarely sit near 0 or 1) and
-    multiply the network output by 10. Why 10: t-Adam moves each parameter by about ``lr`` per
-    step whatever the gradient's size, so the output scale acts as a multiplier of the meta
-    learning rate. Measured on a toy meta-objective ``|alpha - target|`` with targets 0.05 and
-    0.95, 200 epochs at Table 3.3's ``lr = 1e-4``: ``E[alpha]`` moves by 0.025 at scale 1 (the
-    SPEC's "less than 0.02"), 0.21 at scale 10 and 0.33 at scale 30, while a ``dL`` of pure
-    noise spreads it by a std of 0.025 at scale 10 and 0.07 at scale 30. Scale 10 at
-    ``lr = 1e-4`` behaves like scale 1 at ``lr = 1e-3`` (pure-noise std 0.034), the setting that
-    the SPEC's sketch saw drift. ``tests/dynamics/test_meta.py`` checks the scale-1 vs scale-10
-    contrast.
+    The initialisation and output scaling of the meta-policy are not stated in the dissertation and
+    decide whether alpha can move at all (SPEC §2, last paragraph). The defaults start every trial
+    at ``E[alpha] = 0.5`` with ``Beta(2, 2)`` (std 0.22: wide enough that a sample twin differs
+    measurably from its base twin, narrow enough that samples rarely sit near 0 or 1) and multiply
+    the network output by 10. Why 10: once warmed up, t-Adam moves each parameter by about ``lr``
+    per step whatever the gradient's size, so the output scale acts as a multiplier of the meta
+    learning rate. Its warm-up (the first ~40 of the meta-policy's steps, one per epoch) does depend
+    on the size of ``dL``, which scales the policy gradient: gradient entries above about 1e-4 are
+    damped at first, smaller ones are not (:mod:`bumarl.optim.tadam`), so early in a run ``alpha``
+    moves faster for settings whose ``dL`` is small (and differently with ``normalize_dl``).
+    Measured on a toy meta-objective ``|alpha - target|`` with targets 0.05 and 0.95, 200 epochs at
+    Table 3.3's ``lr = 1e-4``: ``E[alpha]`` moves by 0.025 at scale 1 (the SPEC's "less than 0.02"),
+    0.21 at scale 10 and 0.33 at scale 30, while a ``dL`` of pure noise spreads it by a std of 0.025
+    at scale 10 and 0.07 at scale 30. Scale 10 at ``lr = 1e-4`` behaves like scale 1 at
+    ``lr = 1e-3`` (pure-noise std 0.034), the setting that the SPEC's sketch saw drift.
+    ``tests/dynamics/test_meta.py`` checks the scale-1 vs scale-10 contrast.
     """
 
     hidden: int = param(100, "hidden units of the meta-policy MLP (§3.5.1)", low=1)
@@ -216,6 +219,8 @@ class BetaMetaPolicy(nn.Module):
         are clipped to ``[eps, 1 - eps]`` of the dtype: ``X / (X + Y)`` can round to exactly 0
         or 1, where ``log_prob`` would be ``-inf``.
         """
+        if n_samples is not None:
+            check_positive_ints(n_samples=n_samples)
         c1, c0 = self.concentrations()
         n = 1 if n_samples is None else n_samples
         # Gamma draws on the CPU, where the generators live; [E, 2, n]. torch._standard_gamma is
@@ -438,11 +443,24 @@ def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamics
     if data.dim() == trailing:
         return data.expand(rows.shape[0], *data.shape)
     if data.dim() == trailing + 1:
+        _check_per_trial("data", data.shape[0], rows)
         return data[rows]
     raise ValueError(
         f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
         f"got {tuple(data.shape)}"
     )
+
+
+def _check_per_trial(name: str, n_given: int, rows: Tensor) -> None:
+    """Raise ValueError unless per-trial ``name`` holds one entry for each of the trials that
+    the model's ``rows`` belong to (``rows.max() + 1`` of them): more would be cut silently to
+    the first ones, fewer would leave trials without."""
+    n_trials = int(rows.max()) + 1
+    if n_given != n_trials:
+        raise ValueError(
+            f"{name} holds {n_given} trials' entries along its first dimension, but the model "
+            f"trains {n_trials} trials: pass one per trial"
+        )
 
 
 def _chunked_nll(fn: Callable[..., Tensor], tensors: Sequence[Tensor], chunk: int) -> Tensor:
@@ -488,11 +506,8 @@ def weighted_objective(
         raise ValueError("w_wm must be a float or a 1-d tensor with values in [0, 1]")
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        if w.dim() == 1 and int(rows.max()) >= len(w):
-            raise ValueError(
-                f"w_wm holds {len(w)} weights, one per trial, but trial {int(rows.max())} is "
-                "scored: pass a tensor [E] with one w_wm per trial"
-            )
+        if w.dim() == 1:
+            _check_per_trial("w_wm", len(w), rows)
         batch = [_row_data(t, rows, 2, model) for t in (obs, act, next_obs)]
         with torch.no_grad():
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741

@@ -110,6 +110,10 @@ class GaussianDynamicsModel(nn.Module):
         check_positive_ints(obs_dim=obs_dim, act_dim=act_dim, n_models=n_models)
         for width in hidden:
             check_positive_ints(**{"hidden width": width})
+        if not (math.isfinite(min_log_var) and math.isfinite(max_log_var)):
+            raise ValueError(
+                f"min_log_var and max_log_var must be finite, got {min_log_var} and {max_log_var}"
+            )
         if not min_log_var < max_log_var:
             raise ValueError(
                 f"min_log_var must be < max_log_var, got {min_log_var} and {max_log_var}"
@@ -167,18 +171,44 @@ class GaussianDynamicsModel(nn.Module):
         _check_shape("next_states", next_states, tuple(states.shape))
         if states.shape[-2] == 0:
             raise ValueError("set_normalizer needs at least one transition")
+        for name, t in (("states", states), ("actions", actions), ("next_states", next_states)):
+            if not t.is_floating_point():
+                raise ValueError(f"{name} must be a floating-point tensor, got {t.dtype}")
         check_finite(states=states, actions=actions, next_states=next_states)
         inputs = torch.cat([states, actions], dim=-1)
         deltas = next_states - states
-        for mean_buf, std_buf, data in (
-            (self.input_mean, self.input_std, inputs),
-            (self.delta_mean, self.delta_std, deltas),
-        ):
+        fits = []
+        for data in (inputs, deltas):
             mean = data.mean(dim=-2, keepdim=True)
             std = data.std(dim=-2, keepdim=True, correction=0)
-            std = torch.where(std < _MIN_STD, torch.ones_like(std), std)
+            fits.append((mean, torch.where(std < _MIN_STD, torch.ones_like(std), std)))
+        self._check_log_var_range(fits[1][1])  # before anything is stored
+        buffers = ((self.input_mean, self.input_std), (self.delta_mean, self.delta_std))
+        for (mean_buf, std_buf), (mean, std) in zip(buffers, fits, strict=True):
             mean_buf.copy_(mean.expand_as(mean_buf))
             std_buf.copy_(std.expand_as(std_buf))
+
+    def _check_log_var_range(self, delta_std: Tensor) -> None:
+        """Raise ValueError if the log-variance bounds, moved into the data's units by
+        ``2 log delta_std``, leave the range whose ``exp`` the model's dtype holds as a normal
+        number: the NLL's ``exp(-log var)`` would overflow (every NLL inf) or the variance be 0.
+
+        The bounds (``min_log_var``, ``max_log_var``) are on the normalised log-variance; a
+        small delta std (0.01: ``2 log std = -9.2``) moves them down by that much."""
+        info = torch.finfo(self.input_mean.dtype)
+        lowest, highest = math.log(info.tiny), math.log(info.max)
+        shift = 2.0 * torch.log(delta_std.to(self.min_log_var.dtype))
+        low = float((self.min_log_var + shift).amin())
+        high = float((self.max_log_var + shift).amax())
+        if low < lowest or high > highest:
+            raise ValueError(
+                f"the log-variance bounds [{float(self.min_log_var.amin()):g}, "
+                f"{float(self.max_log_var.amax()):g}] (normalised) reach [{low:.4g}, {high:.4g}] "
+                "in the data's units (plus 2 log of the state change's std, "
+                f"{float(delta_std.amin()):.3g} to {float(delta_std.amax()):.3g}), beyond the "
+                f"[{lowest:.4g}, {highest:.4g}] whose exp a {self.input_mean.dtype} holds: "
+                "narrow min_log_var or max_log_var"
+            )
 
     def _check_batch(self, obs: Tensor, act: Tensor) -> None:
         if obs.dim() != 3 or obs.shape[0] != self.n_models or obs.shape[-1] != self.obs_dim:

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_positive_ints
 from bumarl.config import ConfigError, param, validate
 from bumarl.dynamics.losses import DIVERGENCE_REMEDY, check_alpha, training_loss
 from bumarl.dynamics.meta import (
@@ -94,7 +94,8 @@ class TrainerConfig:
         allow_inf=True,
     )
     hidden: tuple[int, ...] = param((100, 100, 100), "hidden widths of the model (§3.5.1)", low=1)
-    # exp of either bound must be a normal float32 number, or the variance is 0 or inf.
+    # exp of either bound must be a normal float32 number, or the variance is 0 or inf (the
+    # model also checks the bounds in the data's units when it fits its normalisation).
     min_log_var: float = param(
         -10.0, "soft lower bound of the normalised log-variance (fixed)", low=-87.0, high=88.0
     )
@@ -177,8 +178,8 @@ class ModelTrainer:
                 f"meta-optimising trains 1 + n_alpha_samples = {twins} rows per trial; "
                 f"got n_slots={n_slots}"
             )
-        elif n_slots < 1:
-            raise ValueError(f"n_slots must be >= 1, got {n_slots}")
+        else:
+            check_positive_ints(n_slots=n_slots)
         obs, act, next_obs = (torch.as_tensor(t, dtype=dtype, device=device) for t in train_data)
         per_trial = obs.dim() == 3
         if obs.dim() not in (2, 3) or (per_trial and obs.shape[0] != n_trials):
@@ -356,7 +357,10 @@ class ModelTrainer:
     def evaluate(self, objective: MetaObjective) -> Tensor:
         """Score each trial's model with ``objective`` (e.g. on test data), ``[E]``.
 
-        Slot 0 is scored: after an epoch the twins of a trial are identical (eq. 3.14).
+        Slot 0 is scored: after a meta-optimised epoch the twins of a trial are identical
+        (eq. 3.14). With ``n_slots > 1`` rows trained apart (a grid of alphas through
+        :meth:`train_epoch`) the rows differ and only the first is scored here; score every
+        row with ``objective(trainer.model, trainer.rows)``.
         """
         with torch.no_grad():
             return objective(self.model, self.rows)[: self.n_trials]

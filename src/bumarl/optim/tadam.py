@@ -16,10 +16,14 @@ weight is computed before either moment is updated). ``w_t`` is the
 E-step weight of the new gradient under the Student-t fitted so far; scoring ``g_t`` against a
 ``v_t`` that already contains ``g_t^2`` would let an outlier inflate its own scale and mask
 itself. A consequence worth knowing: with ``v_0 = 0`` the first gradient is scored against
-``eps`` alone, so ``w_1`` is tiny and the first updates are damped until ``W_0`` has decayed
-(by ``2 - 1/beta1`` per step) and ``v`` has grown. Measured on a 1000-element tensor with
-steady noisy gradients and the defaults: the step is ~1e-8 of Adam's at t = 1, ~0.2 at t = 20,
-~0.94 at t = 40 and equal from t ~ 60 on.
+``eps`` alone, so the warm-up depends on the gradient's size. Where its entries exceed about
+``sqrt(k_dof * eps)`` (1e-4 at the defaults) the distance dwarfs ``nu``, ``w_1`` is tiny and the
+first updates are damped until ``W_0`` has decayed (by ``2 - 1/beta1`` per step) and ``v`` has
+grown; below it ``w_1`` nears its ceiling ``(d + nu) / nu`` and the first steps exceed Adam's.
+Measured on a 1000-element tensor of steady noisy gradients (entries ``s (1 + N(0, 0.5^2))``)
+with the defaults, t-Adam's step over Adam's at t = 1, 5, 20, 40: 1.8e-8, 0.005, 0.22, 0.96 for
+``s = 1``; 0.018, 0.034, 0.34, 0.97 for ``s = 1e-3``; 1.8, 1.4, 1.1, 1.0 for ``s = 1e-5``; equal
+from t ~ 60 on in each.
 
 ``k_dof = inf`` is exactly Adam: ``w_t -> 1``, ``1 / (W_0 + 1) = 1 - beta1`` and ``W_0`` is the
 fixed point of the ``W`` recursion at ``w = 1``, so the ``W`` state never changes. So is a
@@ -81,6 +85,14 @@ def _validate(hp: dict[str, Any]) -> None:
     # beta1 = 0 would make W_0 = 0 and 2 - 1/beta1 = -inf.
     if not 0.0 < beta1 < 1.0:
         raise ValueError(f"betas[0] must be in (0, 1), got {beta1}")
+    # Below 1/2 the W recursion's factor 2 - 1/beta1 is negative: W alternates in sign (the
+    # first moment's weight w / (W + w) then leaves [0, 1] and m overshoots the gradient), and
+    # below 1/3 |W| grows without bound and m stops moving. Adam (k_dof = inf) has no W.
+    if not math.isinf(k_dof) and not beta1 >= 0.5:
+        raise ValueError(
+            f"betas[0] must be in [0.5, 1) with a finite k_dof (its W recursion multiplies by "
+            f"2 - 1/beta1, negative below 0.5), got {beta1}; k_dof=math.inf (Adam) takes (0, 1)"
+        )
     if not 0.0 <= beta2 < 1.0:
         raise ValueError(f"betas[1] must be in [0, 1), got {beta2}")
     # eps also keeps w finite at t = 1, where v_0 = 0.
