@@ -241,6 +241,49 @@ def test_reinforce_step_raises_log_prob_of_a_better_sample(normalize_dl: bool) -
     assert change[0].item() > 0 > change[1].item()
 
 
+def test_normalized_dl_divides_by_its_bias_corrected_running_rms() -> None:
+    """``normalize_dl``: dL over the root of an EMA of its square (over the samples, per
+    trial), bias-corrected as Adam's moments are: by hand for two epochs."""
+    cfg = MetaConfig(normalize_dl=True)
+    meta, _ = _constant_twins([0.0] * 4, cfg)
+    d = cfg.dl_norm_decay
+    first = torch.tensor([[-1.0, 3.0], [1.0, 4.0]], dtype=torch.float64)  # [K = 2, E = 2]
+    torch.testing.assert_close(meta._scaled(first), first / torch.tensor([1.0, 12.5]).sqrt())
+    second = torch.tensor([[2.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+    ms = torch.tensor([2.0, 0.5])  # the mean over the samples of dL^2
+    ema = d * (1 - d) * torch.tensor([1.0, 12.5]) + (1 - d) * ms
+    rms = (ema / (1 - d**2)).sqrt().double()
+    torch.testing.assert_close(meta._scaled(second), second / rms)
+
+
+def test_every_alpha_sample_enters_the_meta_step() -> None:
+    """Eq. 3.12 with two samples: the first twin ties with the base (dL = 0), the second is
+    better (dL = -1); only the second can move the policy, towards its alpha."""
+    cfg = MetaConfig(lr=1e-3, k_dof=math.inf, n_alpha_samples=2)
+    model = _twin_model(3, 1)
+    policy = BetaMetaPolicy(1, hidden=8).double()
+    values = torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64)  # base, sample 1, sample 2
+    meta = TwinMetaOptimizer(
+        model,
+        TAdam(model.parameters(), n_batch_dims=1),
+        policy,
+        lambda m, r: values,
+        cfg,
+        generators=_gens(1),
+    )
+    before = copy.deepcopy(policy)
+    drawn: list[Tensor] = []
+
+    def train_epoch(alpha_rows: Tensor) -> Tensor:
+        drawn.append(alpha_rows.clone())
+        return torch.zeros(3, 1)
+
+    result = meta.epoch(train_epoch)
+    torch.testing.assert_close(result.delta_meta, torch.tensor([-1.0], dtype=torch.float64))
+    second = drawn[0][2:3]
+    assert (policy.log_prob(second) - before.log_prob(second)).item() > 0
+
+
 @pytest.mark.parametrize(("scale", "low", "high"), [(1.0, 0.0, 0.05), (10.0, 0.1, 0.5)])
 def test_output_scale_lets_alpha_move(scale: float, low: float, high: float) -> None:
     # Toy meta-objective |alpha - target| at Table 3.3's lr = 1e-4, 200 epochs (MetaConfig).

@@ -250,7 +250,9 @@ def test_bad_inputs() -> None:
     with pytest.raises(ValueError, match="at least one"):
         model.set_normalizer(torch.zeros(0, OBS), torch.zeros(0, ACT), torch.zeros(0, OBS))
     ints = torch.zeros(5, OBS, dtype=torch.int64)
-    with pytest.raises(ValueError, match="states must be a floating-point tensor, got torch.int64"):
+    with pytest.raises(
+        ValueError, match=r"states must be a floating-point tensor, got torch\.int64"
+    ):
         model.set_normalizer(ints, torch.zeros(5, ACT), ints.double())
     with pytest.raises(ValueError, match="next_states contains NaN or inf"):
         model.set_normalizer(

@@ -109,6 +109,47 @@ def test_fixed_alpha_training_decreases_the_nll(loss: str) -> None:
     torch.testing.assert_close(trainer.evaluate(objective), logs[-1].val_meta)
 
 
+@pytest.mark.parametrize("loss", ["idmo", "spmo"])
+def test_a_fixed_alpha_epoch_trains_with_its_alpha_and_logs_its_minibatches(
+    loss: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every minibatch trains with the configured alpha, and the log's train_mean and
+    train_worst are the minibatches' mean of the utopia-shifted mean and worst losses (eq. 3.6),
+    recomputed here from the NLLs each minibatch trained on."""
+    from bumarl.dynamics import trainer as trainer_module
+
+    seen: list[tuple[Tensor, Tensor]] = []
+    real = trainer_module.training_loss
+
+    def recording(loss_name, nll, alpha, beta):
+        seen.append((nll.detach().clone(), torch.as_tensor(alpha).clone()))
+        return real(loss_name, nll, alpha, beta)
+
+    monkeypatch.setattr(trainer_module, "training_loss", recording)
+    train = _linear_gaussian(256)
+    config = TrainerConfig(loss=loss, alpha=0.3, hidden=(16,), batch_size=64, lr=3e-3)
+    trainer = ModelTrainer(
+        train, weighted_objective(train, 0.0), config, n_trials=2, dtype=torch.float64
+    )
+    log = trainer.run_epoch()
+    assert len(seen) == 4  # 256 transitions, minibatches of 64
+    for _, alpha in seen:
+        torch.testing.assert_close(alpha, torch.full((2,), 0.3, dtype=torch.float64))
+    shifted = [nll - nll.amin(-1, keepdim=True) for nll, _ in seen]
+    torch.testing.assert_close(log.train_mean, sum(s.mean(-1) for s in shifted) / 4)
+    torch.testing.assert_close(log.train_worst, sum(s.amax(-1) for s in shifted) / 4)
+    # alpha is what was trained with: alpha 0 trains other weights (IDMO at 0 is the mean loss).
+    at_zero = ModelTrainer(
+        train,
+        weighted_objective(train, 0.0),
+        replace(config, alpha=0.0),
+        n_trials=2,
+        dtype=torch.float64,
+    )
+    at_zero.run_epoch()
+    assert not torch.equal(at_zero.model.output_layer.weight, trainer.model.output_layer.weight)
+
+
 def test_per_trial_training_data_and_invalid_settings() -> None:
     data = [torch.stack([t, t.flip(0)]) for t in _linear_gaussian(64)]
     objective = weighted_objective(_linear_gaussian(20, seed=1), 1.0)

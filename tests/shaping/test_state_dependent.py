@@ -169,21 +169,34 @@ def test_a_batch_equals_single_trials_stacked():
 
 @pytest.mark.parametrize("backbone", ["reservoir", "mlp"])
 def test_the_ablation_and_inactive_trials_leave_the_interest_outputs_alone(backbone: str):
+    """Trial 1 is the ablation: its interest outputs never learn. Trial 2 learns for four steps
+    and is then inactive: its interest outputs and the eq. 2.7 teacher stay as they were."""
     enabled = torch.tensor([True, False, True])
     shaper = RewardShaper(
         K, SELF, N, 3, config(backbone), seed=0, dtype=F64, interests_enabled=enabled
     )
     shaper.reset()
-    active = torch.tensor([True, True, False])
+    # The reservoir's readout takes its first step at the third step (a deferred update), the
+    # mlp's at the second.
+    first = 2 if backbone == "reservoir" else 1
+    teacher_moved = False
     for k, (x, r, mask) in enumerate(stream(3, 8)):
+        active = torch.tensor([True, True, k < 4])
         before = [q.clone() for q in shaper.predictor.params]
+        teacher = shaper.interests.teacher.clone()
         out = shaper.shape(x, r, mask, active=active)
         assert bool((out.zeta[1] == 1).all())  # the ablation's zeta
-        if backbone == "reservoir" and k >= 2:  # from the third step on, a step was taken
+        if k >= first:
             moved = (shaper.predictor.head - before[-1]).abs().amax(-1)  # [R, outputs]
             rows = moved.view(3, 3, -1)[..., 2 * N + 1 :]
-            assert bool((rows[1] == 0).all()) and bool((rows[2] == 0).all())
             assert bool((rows[0] > 0).any())
+            assert bool((rows[1] == 0).all())
+            assert bool((rows[2] == 0).all()) == (k >= 4)
+        if k >= 4:
+            assert torch.equal(shaper.interests.teacher[2], teacher[2])
+        else:
+            teacher_moved |= not torch.equal(shaper.interests.teacher[2], teacher[2])
+    assert teacher_moved  # while trial 2 was active: its standing still after is no default
 
 
 @pytest.mark.slow
