@@ -1,3 +1,6 @@
+import re
+
+import numpy as np
 import pytest
 import torch
 from torch.overrides import TorchFunctionMode
@@ -85,9 +88,11 @@ def test_a_tensor_that_requires_grad_is_summed_outside_any_graph() -> None:
 
 
 def test_positive_ints_and_float_dtypes_are_named_when_wrong() -> None:
-    check_positive_ints(a=1, b=7)
-    for bad in (0, -2, 1.0, True, "3"):
-        with pytest.raises(ValueError, match=rf"^b must be an int >= 1, got {bad!r}$"):
+    check_positive_ints(a=1, b=7, c=np.int64(3))  # a size taken from NumPy is a size
+    for bad in (0, -2, 1.0, True, "3", np.int64(0)):
+        with pytest.raises(
+            ValueError, match=rf"^b must be an int >= 1, got {re.escape(repr(bad))}$"
+        ):
             check_positive_ints(a=1, b=bad)
     for dtype in (torch.float32, torch.float64, torch.bfloat16):
         check_float_dtype(dtype)

@@ -154,13 +154,18 @@ class Optional_:
 @pytest.mark.parametrize(
     ("cfg", "message"),
     [
-        (Outer(inner=Inner(n=1.5)), r"^inner\.n=1\.5: expected an integer$"),  # not truncated
-        (Outer(inner=Inner(n=True)), r"^inner\.n=True: expected an integer$"),
-        (Outer(inner=Inner(lr="0.1")), r"^inner\.lr='0\.1': expected a number$"),
-        (Outer(flag=1), r"^flag=1: expected true or false$"),
-        (Outer(sizes=[1, 2]), r"^sizes=\[1, 2\]: expected a tuple$"),
-        (Outer(sizes=(1, 2.5)), r"^sizes=\(1, 2\.5\): expected a tuple, each item an integer$"),
-        (Optional_(seed=0.5), r"^seed=0\.5: expected an integer or none$"),
+        (Outer(inner=Inner(n=1.5)), r"^inner\.n: expected an integer, got 1\.5$"),  # not truncated
+        (Outer(inner=Inner(n=True)), r"^inner\.n: expected an integer, got True$"),
+        (Outer(inner=Inner(lr="0.1")), r"^inner\.lr: expected a number, got '0\.1'$"),
+        (Outer(flag=1), r"^flag: expected true or false, got 1$"),
+        (Outer(sizes=[1, 2]), r"^sizes: expected a tuple, got \[1, 2\]$"),
+        (
+            Outer(sizes=(1, 2.5)),
+            r"^sizes: expected a tuple, each item an integer, got \(1, 2\.5\)$",
+        ),
+        (Optional_(seed=0.5), r"^seed: expected an integer or none, got 0\.5$"),
+        (Outer(inner={"n": 2}), r"^inner: expected an instance of Inner, got \{'n': 2\}$"),
+        (Outer(inner=Optional_()), r"^inner: expected an instance of Inner, got Optional_"),
     ],
 )
 def test_validate_rejects_values_of_the_wrong_type_given_directly(cfg, message):
@@ -204,7 +209,7 @@ def _components():
         ),
         (
             lambda: EchoStateNetwork(2, 1, 1, ReservoirConfig(n_res=1.5), seed=0),
-            r"n_res=1\.5: expected an integer",
+            r"n_res: expected an integer, got 1\.5",
         ),
         (
             lambda: RewardPredictor(2, 2, 1, 1, PredictorConfig(backbone="foo"), seed=0),

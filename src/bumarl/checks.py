@@ -82,15 +82,19 @@ def check_finite(**tensors: Tensor) -> None:
 
 
 def check_positive_ints(**values: object) -> None:
-    """Raise ValueError naming the first argument that is not an int >= 1 (a bool is not)."""
+    """Raise ValueError naming the first argument that is not an int >= 1 (a NumPy integer is
+    one; a bool is not)."""
     for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
-def check_self_index(self_index: Sequence[object], n_agents: int, who: str = "receiver") -> None:
+def check_self_index(
+    self_index: Sequence[object], n_agents: int, who: str = "receiver", size: str = "n_agents"
+) -> None:
     """Raise ValueError unless ``self_index`` names at least one ``who`` (receiver, observer)
-    and each one's own reward index is an int in ``[0, n_agents)`` (a bool or 1.0 is not)."""
+    and each one's own reward index is an int in ``[0, n_agents)`` (a bool or 1.0 is not);
+    ``size`` is the caller's name for ``n_agents``."""
     if len(self_index) == 0:
         raise ValueError(f"self_index must name at least one {who}, got an empty list")
     bad = [
@@ -101,7 +105,7 @@ def check_self_index(self_index: Sequence[object], n_agents: int, who: str = "re
     if bad:
         raise ValueError(
             f"self_index holds each {who}'s own reward index, in [0, {n_agents}) for "
-            f"n_agents={n_agents}; got {bad[0]!r}"
+            f"{size}={n_agents}; got {bad[0]!r}"
         )
 
 

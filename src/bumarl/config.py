@@ -257,12 +257,12 @@ def validate(cfg: Any, prefix: str = "") -> None:
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
+        expected = _type_mismatch(v, hints[f.name])
+        if expected is not None:
+            raise ConfigError(f"{prefix}{f.name}: expected {expected}, got {v!r}")
         if dataclasses.is_dataclass(v):
             validate(v, prefix + f.name + ".")
         else:
-            expected = _type_mismatch(v, hints[f.name])
-            if expected is not None:
-                raise ConfigError(f"{prefix}{f.name}={v!r}: expected {expected}")
             _check_range(v, f.metadata, prefix + f.name)
     relations = getattr(cfg, "check_relations", None)
     if relations is not None:
@@ -297,6 +297,8 @@ def _type_mismatch(value: Any, tp: Any) -> str | None:
         return None if ok else "a number"
     if tp is str:
         return None if isinstance(value, str) else "a string"
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a nested config's field
+        return None if isinstance(value, tp) else f"an instance of {tp.__name__}"
     return None
 
 

@@ -330,8 +330,10 @@ def test_longterm_objective_with_h1_is_the_one_step_nll() -> None:
     torch.testing.assert_close(h3, longterm_objective((obs, act), 3, chunk_size=3)(model, rows))
     window = [obs[rows, :, :4], act[rows, :, :3]]
     torch.testing.assert_close(h3, model.rollout_nll(*window).mean(-1))
-    for bad in (4, 0, 1.5, True):
-        with pytest.raises(ValueError, match=r"horizon must be an int in \[1, 3\]"):
+    with pytest.raises(ValueError, match=r"horizon must be at most 3 \(window length\), got 4"):
+        longterm_objective((obs, act), horizon=4)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match=r"horizon must be an int >= 1"):
             longterm_objective((obs, act), horizon=bad)
 
 

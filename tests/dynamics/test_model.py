@@ -198,6 +198,12 @@ def test_log_variance_bounds_must_be_finite(low: float, high: float) -> None:
         GaussianDynamicsModel(OBS, ACT, min_log_var=low, max_log_var=high)
 
 
+def test_bounds_beyond_the_dtype_are_refused_at_construction() -> None:
+    """Before any normalisation is fitted the units are the normalised ones."""
+    with pytest.raises(ValueError, match=r"reach \[-100, .*narrow min_log_var"):
+        GaussianDynamicsModel(OBS, ACT, min_log_var=-100.0)
+
+
 def test_bounds_beyond_the_dtype_in_the_datas_units_are_refused_leaving_the_model() -> None:
     """The bounds are on the normalised log-variance: a state change of std 1e-2 moves them by
     2 log 1e-2 = -9.2, and -80 - 9.2 is beyond float32's exp(-log var)."""

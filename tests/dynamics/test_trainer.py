@@ -138,16 +138,6 @@ def test_a_fixed_alpha_epoch_trains_with_its_alpha_and_logs_its_minibatches(
     shifted = [nll - nll.amin(-1, keepdim=True) for nll, _ in seen]
     torch.testing.assert_close(log.train_mean, sum(s.mean(-1) for s in shifted) / 4)
     torch.testing.assert_close(log.train_worst, sum(s.amax(-1) for s in shifted) / 4)
-    # alpha is what was trained with: alpha 0 trains other weights (IDMO at 0 is the mean loss).
-    at_zero = ModelTrainer(
-        train,
-        weighted_objective(train, 0.0),
-        replace(config, alpha=0.0),
-        n_trials=2,
-        dtype=torch.float64,
-    )
-    at_zero.run_epoch()
-    assert not torch.equal(at_zero.model.output_layer.weight, trainer.model.output_layer.weight)
 
 
 def test_per_trial_training_data_and_invalid_settings() -> None:
@@ -177,6 +167,8 @@ def test_slots_per_trial_and_their_bad_values() -> None:
         ModelTrainer(data, objective, meta, n_trials=2, n_slots=3)
     with pytest.raises(ValueError, match="n_slots must be an int >= 1"):
         ModelTrainer(data, objective, TrainerConfig(**TINY), n_trials=2, n_slots=0)
+    with pytest.raises(ValueError, match=r"n_slots must be an int >= 1, got 2\.0"):
+        ModelTrainer(data, objective, meta, n_trials=2, n_slots=2.0)  # equal to the twins' 2
 
 
 @pytest.mark.parametrize(

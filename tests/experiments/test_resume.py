@@ -232,8 +232,9 @@ def test_a_run_killed_while_it_removes_its_markers_is_never_run_again(
     reference, tmp_path, monkeypatch, capsys, removed
 ):
     """Killed after its report, between the removals of what marks it unfinished (after the
-    first or the second of the three): a resume either finishes it without running an episode
-    or finds it finished; either way the CSVs keep their bytes and the report stays."""
+    first or the second of the three): a resume finishes it without running an episode (the
+    checkpoint still there) or finds it finished; either way the CSVs keep their bytes and the
+    report stays."""
     out = tmp_path / "run"
     unlink = Path.unlink
     markers = (INCOMPLETE, checkpoint.CHECKPOINT, checkpoint.ELAPSED)
@@ -259,7 +260,10 @@ def test_a_run_killed_while_it_removes_its_markers_is_never_run_again(
     with monkeypatch.context() as m:
         m.setattr("bumarl.experiments.ball.BallTrials.episode", no_episode)
         code = main(["run", "--resume", str(out), "--no-progress"])
-    assert code == 0 or (code == 2 and "holds no unfinished run" in capsys.readouterr().err)
+    if removed == 1:  # the marker gone, the checkpoint left: finished from it, nothing re-run
+        assert code == 0
+    else:  # the checkpoint gone too: the folder reads as the finished run it is
+        assert code == 2 and "holds no unfinished run" in capsys.readouterr().err
     assert {name: (out / name).read_bytes() for name in CSVS} == csvs
     assert (out / "summary.json").is_file() and (out / "report.md").is_file()
     assert not (out / INCOMPLETE).exists() and not (out / checkpoint.CHECKPOINT).exists()

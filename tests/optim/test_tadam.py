@@ -158,6 +158,8 @@ def test_a_small_beta1_is_refused_only_where_the_w_recursion_runs() -> None:
     p = torch.nn.Parameter(torch.zeros(3))
     TAdam([p], betas=(0.4, 0.999), k_dof=math.inf)
     TAdam([p], betas=(0.5, 0.999))  # the factor is 0: W = w, still a weight in [0, 1]
+    with pytest.raises(ValueError, match="k_dof must be > 0"):  # named before beta1 reads it
+        TAdam([p], betas=(0.4, 0.999), k_dof=math.nan)
 
 
 def test_bad_group_override_is_rejected() -> None:

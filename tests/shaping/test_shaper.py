@@ -514,6 +514,9 @@ def test_the_interest_estimator_checks_each_observers_own_index(bad: list) -> No
 
     with pytest.raises(ValueError, match=r"self_index .*observer"):
         InterestEstimator(2, bad, N, InterestConfig())
+    # The shaper checks it first, in its own words (not as the predictor's n_groups = 0).
+    with pytest.raises(ValueError, match=r"self_index .*agent"):
+        RewardShaper(K, bad, N, 2, config(), seed=0)
 
 
 def test_a_state_loads_across_settings_that_shape_nothing_it_holds() -> None:

@@ -536,14 +536,9 @@ def longterm_objective(
     :meth:`~bumarl.dynamics.model.GaussianDynamicsModel.rollout_nll`.
     """
     obs, act = val_windows
-    if (
-        isinstance(horizon, bool)
-        or not isinstance(horizon, int)
-        or not 1 <= horizon <= act.shape[-2]
-    ):
-        raise ValueError(
-            f"horizon must be an int in [1, {act.shape[-2]}] (window length), got {horizon!r}"
-        )
+    check_positive_ints(horizon=horizon)
+    if horizon > act.shape[-2]:
+        raise ValueError(f"horizon must be at most {act.shape[-2]} (window length), got {horizon}")
     obs_h, act_h = obs[..., : horizon + 1, :], act[..., :horizon, :]
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:

@@ -77,6 +77,13 @@ def _relu_in_place() -> nn.Module:
     return nn.ReLU(inplace=True)
 
 
+def _mean_std(data: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and population std over the transitions (dim -2), a std below ``_MIN_STD`` (a
+    constant feature) replaced by 1."""
+    std = data.std(dim=-2, keepdim=True, correction=0)
+    return data.mean(dim=-2, keepdim=True), torch.where(std < _MIN_STD, torch.ones_like(std), std)
+
+
 class GaussianDynamicsModel(nn.Module):
     """``E`` independent diagonal-Gaussian models of ``s' | s, a`` predicting ``s' - s``.
 
@@ -152,6 +159,7 @@ class GaussianDynamicsModel(nn.Module):
         self.register_buffer("input_std", torch.ones(n_models, 1, in_dim))
         self.register_buffer("delta_mean", torch.zeros(n_models, 1, obs_dim))
         self.register_buffer("delta_std", torch.ones(n_models, 1, obs_dim))
+        self._check_log_var_range(self.delta_std)  # the identity normalisation's units
 
     @torch.no_grad()
     def set_normalizer(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
@@ -177,16 +185,14 @@ class GaussianDynamicsModel(nn.Module):
         check_finite(states=states, actions=actions, next_states=next_states)
         inputs = torch.cat([states, actions], dim=-1)
         deltas = next_states - states
-        fits = []
-        for data in (inputs, deltas):
-            mean = data.mean(dim=-2, keepdim=True)
-            std = data.std(dim=-2, keepdim=True, correction=0)
-            fits.append((mean, torch.where(std < _MIN_STD, torch.ones_like(std), std)))
-        self._check_log_var_range(fits[1][1])  # before anything is stored
-        buffers = ((self.input_mean, self.input_std), (self.delta_mean, self.delta_std))
-        for (mean_buf, std_buf), (mean, std) in zip(buffers, fits, strict=True):
-            mean_buf.copy_(mean.expand_as(mean_buf))
-            std_buf.copy_(std.expand_as(std_buf))
+        (in_mean, in_std), (d_mean, d_std) = (_mean_std(x) for x in (inputs, deltas))
+        self._check_log_var_range(d_std)  # before anything is stored
+        for buf, value in zip(
+            (self.input_mean, self.input_std, self.delta_mean, self.delta_std),
+            (in_mean, in_std, d_mean, d_std),
+            strict=True,
+        ):
+            buf.copy_(value.expand_as(buf))
 
     def _check_log_var_range(self, delta_std: Tensor) -> None:
         """Raise ValueError if the log-variance bounds, moved into the data's units by

@@ -173,13 +173,12 @@ class ModelTrainer:
         twins = 1 + config.meta.n_alpha_samples if config.meta_optimize else 1
         if n_slots is None:
             n_slots = twins
-        elif config.meta_optimize and n_slots != twins:
+        check_positive_ints(n_slots=n_slots)  # 2.0 would equal the twins' 2 below
+        if config.meta_optimize and n_slots != twins:
             raise ValueError(
                 f"meta-optimising trains 1 + n_alpha_samples = {twins} rows per trial; "
                 f"got n_slots={n_slots}"
             )
-        else:
-            check_positive_ints(n_slots=n_slots)
         obs, act, next_obs = (torch.as_tensor(t, dtype=dtype, device=device) for t in train_data)
         per_trial = obs.dim() == 3
         if obs.dim() not in (2, 3) or (per_trial and obs.shape[0] != n_trials):

@@ -85,6 +85,13 @@ def _validate(hp: dict[str, Any]) -> None:
     # beta1 = 0 would make W_0 = 0 and 2 - 1/beta1 = -inf.
     if not 0.0 < beta1 < 1.0:
         raise ValueError(f"betas[0] must be in (0, 1), got {beta1}")
+    if not 0.0 <= beta2 < 1.0:
+        raise ValueError(f"betas[1] must be in [0, 1), got {beta2}")
+    # eps also keeps w finite at t = 1, where v_0 = 0.
+    if not eps > 0.0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    if not k_dof > 0.0:
+        raise ValueError(f"k_dof must be > 0 (math.inf gives Adam), got {k_dof}")
     # Below 1/2 the W recursion's factor 2 - 1/beta1 is negative: W alternates in sign (the
     # first moment's weight w / (W + w) then leaves [0, 1] and m overshoots the gradient), and
     # below 1/3 |W| grows without bound and m stops moving. Adam (k_dof = inf) has no W.
@@ -93,13 +100,6 @@ def _validate(hp: dict[str, Any]) -> None:
             f"betas[0] must be in [0.5, 1) with a finite k_dof (its W recursion multiplies by "
             f"2 - 1/beta1, negative below 0.5), got {beta1}; k_dof=math.inf (Adam) takes (0, 1)"
         )
-    if not 0.0 <= beta2 < 1.0:
-        raise ValueError(f"betas[1] must be in [0, 1), got {beta2}")
-    # eps also keeps w finite at t = 1, where v_0 = 0.
-    if not eps > 0.0:
-        raise ValueError(f"eps must be > 0, got {eps}")
-    if not k_dof > 0.0:
-        raise ValueError(f"k_dof must be > 0 (math.inf gives Adam), got {k_dof}")
     if not weight_decay >= 0.0:
         raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
     if isinstance(n_batch_dims, bool) or not isinstance(n_batch_dims, int) or n_batch_dims < 0:

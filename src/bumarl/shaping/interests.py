@@ -67,7 +67,7 @@ class InterestEstimator:
         **tensor_kw,
     ) -> None:
         validate(config)
-        check_self_index(self_index, n_targets, "observer")
+        check_self_index(self_index, n_targets, "observer", "n_targets")
         self.config = config
         device = tensor_kw.get("device")  # the counters and indices live with the statistics
         # Per-trial switch [B] (overrides config.enabled) so both conditions can share a batch.

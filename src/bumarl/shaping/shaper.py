@@ -39,7 +39,13 @@ import torch
 from torch import Tensor
 
 from bumarl.agents.reservoir import ReservoirConfig
-from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
+from bumarl.checks import (
+    all_finite,
+    check_float_dtype,
+    check_input,
+    check_positive_ints,
+    check_self_index,
+)
 from bumarl.config import param, to_dict, validate
 from bumarl.fusion import fused
 from bumarl.shaping.bonus import BonusConfig, ExplorationBonus, bonus_step
@@ -121,6 +127,7 @@ class RewardShaper:
     ) -> None:
         validate(config)
         check_positive_ints(n_inputs=n_inputs, n_targets=n_targets, batch_size=batch_size)
+        check_self_index(self_index, n_targets, "agent", "n_targets")  # before n_groups is read
         check_float_dtype(
             dtype,
             "in half precision the KL's quadrature overflows and the predictor's SGD steps "
