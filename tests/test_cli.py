@@ -28,9 +28,28 @@ def test_help_list_version(capsys):
 
 
 def test_config_prints_every_field_with_help(capsys):
+    import dataclasses
+    import typing
+
+    from bumarl.experiments.ball import BallExperimentConfig
+
     assert main(["config", "ball", "--preset", "quick"]) == 0
-    out = capsys.readouterr().out
-    assert "shaper.interests.t_max = 100" in out and "learner.gamma" in out
+    lines = capsys.readouterr().out.splitlines()
+    assert "shaper.interests.t_max = 100" in lines
+
+    def leaves(cls, prefix=""):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                yield from leaves(hints[f.name], prefix + f.name + ".")
+            else:
+                yield prefix + f.name, f.metadata["help"]
+
+    keys = [line.split(" = ")[0] for line in lines[::2]]
+    for key, help_ in leaves(BallExperimentConfig):
+        line = lines[2 * keys.index(key) + 1]  # each value's line is followed by its help
+        assert line.startswith(f"    {help_} ("), (key, line)
+    assert len(keys) == len(list(leaves(BallExperimentConfig)))
 
 
 def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, contract_problems):

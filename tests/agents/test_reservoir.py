@@ -51,14 +51,17 @@ def test_density_is_roughly_as_configured(density: float) -> None:
     frac = (esn.w_rec != 0).to(F64).mean((1, 2))
     # Binomial std of one group's fraction: sqrt(d (1 - d) / n^2) <= 0.01; allow 4 of them.
     assert torch.all((frac - density).abs() < 0.04), frac
-    # Input weights and biases are dense.
+    # Input weights and biases are dense; the recurrent weights take both signs.
     assert bool((esn.w_in != 0).all()) and bool((esn.bias != 0).all())
+    assert bool((esn.w_rec < 0).any()) and bool((esn.w_rec > 0).any())
 
 
 def test_input_and_bias_scales_bound_the_weights() -> None:
+    """U(-s, s): within the bound, reaching near both of its ends."""
     esn = make(input_scale=0.3, bias_scale=0.05, n_res=50)
-    assert float(esn.w_in.abs().max()) <= 0.3 and float(esn.w_in.abs().max()) > 0.2
-    assert float(esn.bias.abs().max()) <= 0.05 and float(esn.bias.abs().max()) > 0.03
+    for w, s in ((esn.w_in, 0.3), (esn.bias, 0.05)):
+        assert float(w.abs().max()) <= s
+        assert float(w.max()) > 0.6 * s and float(w.min()) < -0.6 * s
 
 
 def test_state_starts_at_zero_and_reset_zeroes_it() -> None:

@@ -266,6 +266,14 @@ def test_stop_takes_a_bool_mask_of_the_batch() -> None:
     assert not bool(game.done.any())
     game.stop(torch.tensor([False, True, False, False]))
     assert game.done.tolist() == [False, True, False, False]
+    # A stopped game stays frozen until reset, while the others play on.
+    frozen = (game.agent_pos[1].clone(), game.ball_pos[1].clone())
+    moving = game.agent_pos[0].clone()
+    for _ in range(2):
+        _, _, done = game.step(torch.ones(4, game.n_agents, 2))
+        assert done.tolist() == [False, True, False, False]
+    assert torch.equal(game.agent_pos[1], frozen[0]) and torch.equal(game.ball_pos[1], frozen[1])
+    assert not torch.equal(game.agent_pos[0], moving)
 
 
 def test_max_cycles_names_the_episode_length_and_render_warns() -> None:

@@ -207,13 +207,17 @@ def test_an_agent_that_skipped_a_step_learns_nothing_at_its_next():
 
         shaper.shape = spy  # type: ignore[method-assign]
     env.reset(seed=0)
-    for actions in ({"a": 0, "b": 0}, {"a": 0}, {"a": 0, "b": 0}, {"a": 0, "b": 0}):
-        env.step(actions)
+    returned = [
+        env.step(actions)[1]
+        for actions in ({"a": 0, "b": 0}, {"a": 0}, {"a": 0, "b": 0}, {"a": 0, "b": 0})
+    ]
     a, b = masks["a"], masks["b"]
     assert len(a) == 4 and len(b) == 3
     assert bool(a[1].any()) and bool(a[2].any())  # a learns the others' rewards throughout
+    assert bool(a[2][0, 0, 0]) and not bool(a[2][0, 0, 1])  # b sent nothing at its skip
     assert not bool(b[1].any())  # b's step after the skip learns nothing
     assert bool(b[2][0, 0, 0])  # and the one after learns again (a's reward, sent)
+    assert returned[1]["b"] == 2.0  # the agent that did not act gets its environment reward
 
 
 @pytest.mark.parametrize(
