@@ -301,6 +301,35 @@ def test_nll_and_grad_stay_finite_for_a_finite_reward_whose_z_squared_overflows(
     assert out.d_sigma[0, 0].item() == pytest.approx(-5.0)  # (1 - w z^2) / sigma -> -nu / sigma
 
 
+@pytest.mark.parametrize(
+    ("r", "mu", "sigma"),
+    [
+        (3e38, -3e38, 1.0),  # r - mu itself overflows float32
+        (1e30, 0.0, 1e-10),  # z = 1e40 overflows, r - mu does not
+        (-1e30, 2.0, 1e-10),
+    ],
+)
+def test_nll_and_grad_stay_finite_where_z_itself_overflows(r, mu, sigma) -> None:
+    """float32 inputs whose z is beyond float32 (inf before: the NLL inf and d_mu NaN); the
+    float64 values of the same inputs are the reference."""
+    f32 = [
+        torch.tensor(x, dtype=torch.float32)
+        for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])
+    ]
+    out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
+    for name in ("nll", "d_mu", "d_sigma", "d_nu"):
+        got = getattr(out, name)
+        assert bool(torch.isfinite(got).all()), name
+        torch.testing.assert_close(
+            got.double(), getattr(ref, name), rtol=1e-6, atol=1e-12, msg=name
+        )
+    x = [t.clone().requires_grad_(True) for t in f32]
+    nll = student_t_nll(*x)
+    torch.testing.assert_close(nll.double(), ref.nll, rtol=1e-6, atol=0)
+    nll.sum().backward()
+    assert all(bool(torch.isfinite(t.grad).all()) for t in x[1:])  # autograd through it too
+
+
 # --------------------------------------------------------------------------------------------
 # ii) Student-t KL and exploration bonus
 # --------------------------------------------------------------------------------------------

@@ -107,12 +107,21 @@ def _check_nll_inputs(
             raise ValueError(f"mask must be a bool tensor (True: received), got {mask.dtype}")
 
 
-def _log1p_z2_over_nu(z_abs: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -> Tensor:
+def _log1p_z2_over_nu(log_abs_z: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -> Tensor:
     """``log1p(z^2 / nu)`` for ``z2 = z^2``; where ``z^2`` overflows (``huge = isinf(z2)``:
     ``|z|`` beyond ~1.8e19 in float32, a finite but huge reward) ``2 log|z| - log nu``, equal
     to rounding there, instead of inf. Elsewhere the plain form, so that results do not change
-    by a bit. ``z_abs`` is ``|z|`` where ``huge`` (any positive value elsewhere)."""
-    return torch.where(huge, 2.0 * torch.log(z_abs) - torch.log(nu), torch.log1p(z2 / nu))
+    by a bit. ``log_abs_z`` is ``log|z|`` where ``huge`` (any finite value elsewhere)."""
+    return torch.where(huge, 2.0 * log_abs_z - torch.log(nu), torch.log1p(z2 / nu))
+
+
+def _log_abs_z(r: Tensor, mu: Tensor, sigma: Tensor, huge: Tensor) -> Tensor:
+    """``log|(r - mu) / sigma|`` where ``huge`` (0 elsewhere), finite for finite inputs even
+    where ``z`` itself overflows: ``r - mu`` is halved first (``r - mu`` of two values near the
+    dtype's largest overflows), and ``sigma`` enters as its logarithm. The other rows take
+    ``log 1 = 0``, so that no ``log 0`` enters a gradient through ``torch.where``."""
+    half_gap = torch.where(huge, 0.5 * r - 0.5 * mu, 1.0).abs()
+    return torch.where(huge, torch.log(half_gap) + math.log(2.0) - torch.log(sigma), 0.0)
 
 
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
@@ -120,13 +129,13 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
     if mask is not None:
         # A huge unobserved value would overflow z^2 and turn the masked gradient into NaN.
         r = torch.where(mask.bool(), r, mu.detach())
-    z = (r - mu) / sigma
     nu_ = nu.unsqueeze(-1)
-    z2 = z.square()
-    huge = torch.isinf(z2)
-    # |z| only where it is huge: the other branch's log|z| at z = 0 would make the gradient
-    # through torch.where 0 * inf = NaN (this NLL is differentiated by autograd).
-    log1p = _log1p_z2_over_nu(torch.where(huge, z, 1.0).abs(), z2, nu_, huge)
+    huge = torch.isinf(((r - mu) / sigma).detach().square())
+    # This NLL is differentiated by autograd, through both branches of each torch.where: each
+    # branch is computed from inputs that keep it finite where it is not taken (z = 0 where
+    # z^2 overflows, |z| = 1 elsewhere), as a product 0 * inf in its gradient would be NaN.
+    z2 = (torch.where(huge, 0.0, r - mu) / sigma).square()
+    log1p = _log1p_z2_over_nu(_log_abs_z(r, mu, sigma, huge), z2, nu_, huge)
     nll = -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
@@ -188,13 +197,15 @@ def _nll_grad_kernel(
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
     huge = torch.isinf(z2)
-    log1p = _log1p_z2_over_nu(z.abs(), z2, nu_, huge)  # a closed form: no autograd here
+    log1p = _log1p_z2_over_nu(_log_abs_z(r, mu, sigma, huge), z2, nu_, huge)  # no autograd
     nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
     w = (nu_ + 1) / (nu_ + z2)
-    # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN.
+    # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN; likewise
+    # w z -> (nu + 1) / z, which stays finite (0 as z itself overflows) where w z is 0 * inf.
     w_z2 = torch.where(huge, nu_ + 1, w * z2)
+    w_z = torch.where(huge, (nu_ + 1) / z, w * z)
     inv_sigma = observed / sigma
-    d_mu = -w * z * inv_sigma
+    d_mu = -w_z * inv_sigma
     d_sigma = (1 - w_z2) * inv_sigma
     d_nu = (-_t_log_normaliser_grad(nu_) + 0.5 * log1p - 0.5 * w_z2 / nu_) * observed
     return StudentTNLLGrad(nll.sum(-1), d_mu, d_sigma, d_nu.sum(-1))
