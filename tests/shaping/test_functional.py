@@ -295,8 +295,8 @@ def test_nll_and_grad_stay_finite_for_a_finite_reward_whose_z_squared_overflows(
     out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
     for name in ("nll", "d_mu", "d_sigma", "d_nu"):
         torch.testing.assert_close(
-            getattr(out, name).double(), getattr(ref, name), rtol=1e-6, atol=1e-12, msg=name
-        )  # d_mu of the huge entry: float32's 0 against float64's -6e-20
+            getattr(out, name).double(), getattr(ref, name), rtol=1e-6, atol=0, msg=name
+        )  # relative: d_mu of the huge entry is -6e-20
     torch.testing.assert_close(student_t_nll(*f32).double(), ref.nll, rtol=1e-6, atol=0)
     assert out.d_sigma[0, 0].item() == pytest.approx(-5.0)  # (1 - w z^2) / sigma -> -nu / sigma
 
@@ -317,17 +317,17 @@ def test_nll_and_grad_stay_finite_where_z_itself_overflows(r, mu, sigma) -> None
         for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])
     ]
     out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
-    for name in ("nll", "d_mu", "d_sigma", "d_nu"):
+    for name in ("nll", "d_mu", "d_sigma", "d_nu"):  # relative: d_mu is ~1e-38 to 1e-29 here
         got = getattr(out, name)
         assert bool(torch.isfinite(got).all()), name
-        torch.testing.assert_close(
-            got.double(), getattr(ref, name), rtol=1e-6, atol=1e-12, msg=name
-        )
+        torch.testing.assert_close(got.double(), getattr(ref, name), rtol=1e-5, atol=0, msg=name)
+    assert out.d_mu[0, 0].item() != 0.0
     x = [t.clone().requires_grad_(True) for t in f32]
     nll = student_t_nll(*x)
     torch.testing.assert_close(nll.double(), ref.nll, rtol=1e-6, atol=0)
-    nll.sum().backward()
-    assert all(bool(torch.isfinite(t.grad).all()) for t in x[1:])  # autograd through it too
+    nll.sum().backward()  # autograd through it agrees with the closed form
+    for t, name in zip(x[1:], ("d_mu", "d_sigma", "d_nu"), strict=True):
+        torch.testing.assert_close(t.grad.double(), getattr(ref, name), rtol=1e-5, atol=0, msg=name)
 
 
 # --------------------------------------------------------------------------------------------

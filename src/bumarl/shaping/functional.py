@@ -115,13 +115,17 @@ def _log1p_z2_over_nu(log_abs_z: Tensor, z2: Tensor, nu: Tensor, huge: Tensor) -
     return torch.where(huge, 2.0 * log_abs_z - torch.log(nu), torch.log1p(z2 / nu))
 
 
-def _log_abs_z(r: Tensor, mu: Tensor, sigma: Tensor, huge: Tensor) -> Tensor:
-    """``log|(r - mu) / sigma|`` where ``huge`` (0 elsewhere), finite for finite inputs even
-    where ``z`` itself overflows: ``r - mu`` is halved first (``r - mu`` of two values near the
-    dtype's largest overflows), and ``sigma`` enters as its logarithm. The other rows take
-    ``log 1 = 0``, so that no ``log 0`` enters a gradient through ``torch.where``."""
-    half_gap = torch.where(huge, 0.5 * r - 0.5 * mu, 1.0).abs()
-    return torch.where(huge, torch.log(half_gap) + math.log(2.0) - torch.log(sigma), 0.0)
+def _half_gap(r: Tensor, mu: Tensor, huge: Tensor) -> Tensor:
+    """``(r - mu) / 2`` where ``huge`` (1 elsewhere), which does not overflow where ``r - mu``
+    of two values near the dtype's largest would; the other rows' 1 keeps ``log 0`` and
+    division by 0 out of a gradient through ``torch.where``."""
+    return torch.where(huge, 0.5 * r - 0.5 * mu, 1.0)
+
+
+def _log_abs_z(half_gap: Tensor, log_sigma: Tensor) -> Tensor:
+    """``log|z| = log|r - mu| - log sigma`` from :func:`_half_gap`: finite for finite inputs
+    even where ``z`` itself overflows (used where ``huge``; any finite value elsewhere)."""
+    return torch.log(half_gap.abs()) + math.log(2.0) - log_sigma
 
 
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
@@ -130,13 +134,16 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
         # A huge unobserved value would overflow z^2 and turn the masked gradient into NaN.
         r = torch.where(mask.bool(), r, mu.detach())
     nu_ = nu.unsqueeze(-1)
-    huge = torch.isinf(((r - mu) / sigma).detach().square())
+    gap = r - mu
+    huge = torch.isinf((gap / sigma).square())
     # This NLL is differentiated by autograd, through both branches of each torch.where: each
     # branch is computed from inputs that keep it finite where it is not taken (z = 0 where
-    # z^2 overflows, |z| = 1 elsewhere), as a product 0 * inf in its gradient would be NaN.
-    z2 = (torch.where(huge, 0.0, r - mu) / sigma).square()
-    log1p = _log1p_z2_over_nu(_log_abs_z(r, mu, sigma, huge), z2, nu_, huge)
-    nll = -_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p
+    # z^2 overflows, a half gap of 1 elsewhere), as a product 0 * inf in its gradient is NaN.
+    z2 = (torch.where(huge, 0.0, gap) / sigma).square()
+    log_sigma = torch.log(sigma)
+    log_abs_z = _log_abs_z(_half_gap(r, mu, huge), log_sigma)
+    log1p = _log1p_z2_over_nu(log_abs_z, z2, nu_, huge)
+    nll = -_t_log_normaliser(nu_) + log_sigma + 0.5 * (nu_ + 1) * log1p
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
     return nll.sum(-1)
@@ -197,15 +204,16 @@ def _nll_grad_kernel(
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
     huge = torch.isinf(z2)
-    log1p = _log1p_z2_over_nu(_log_abs_z(r, mu, sigma, huge), z2, nu_, huge)  # no autograd
-    nll = (-_t_log_normaliser(nu_) + torch.log(sigma) + 0.5 * (nu_ + 1) * log1p) * observed
+    half_gap = _half_gap(r, mu, huge)
+    log_sigma = torch.log(sigma)
+    log1p = _log1p_z2_over_nu(_log_abs_z(half_gap, log_sigma), z2, nu_, huge)  # no autograd
+    nll = (-_t_log_normaliser(nu_) + log_sigma + 0.5 * (nu_ + 1) * log1p) * observed
     w = (nu_ + 1) / (nu_ + z2)
     # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN; likewise
-    # w z -> (nu + 1) / z, which stays finite (0 as z itself overflows) where w z is 0 * inf.
+    # w z / sigma -> (nu + 1) / (r - mu), taken from the half gap where z^2 (or z) overflows.
     w_z2 = torch.where(huge, nu_ + 1, w * z2)
-    w_z = torch.where(huge, (nu_ + 1) / z, w * z)
     inv_sigma = observed / sigma
-    d_mu = -w_z * inv_sigma
+    d_mu = torch.where(huge, -0.5 * (nu_ + 1) / half_gap * observed, -(w * z) * inv_sigma)
     d_sigma = (1 - w_z2) * inv_sigma
     d_nu = (-_t_log_normaliser_grad(nu_) + 0.5 * log1p - 0.5 * w_z2 / nu_) * observed
     return StudentTNLLGrad(nll.sum(-1), d_mu, d_sigma, d_nu.sum(-1))
