@@ -46,10 +46,11 @@ def test_config_prints_every_field_with_help(capsys):
                 yield prefix + f.name, f.metadata["help"]
 
     keys = [line.split(" = ")[0] for line in lines[::2]]
-    for key, help_ in leaves(BallExperimentConfig):
+    expected = list(leaves(BallExperimentConfig))
+    for key, help_ in expected:
         line = lines[2 * keys.index(key) + 1]  # each value's line is followed by its help
         assert line.startswith(f"    {help_} ("), (key, line)
-    assert len(keys) == len(list(leaves(BallExperimentConfig)))
+    assert len(keys) == len(expected)
 
 
 def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, contract_problems):

@@ -15,6 +15,7 @@ from bumarl.config import (
     param,
     parse_overrides,
     to_dict,
+    validate,
 )
 
 
@@ -136,8 +137,6 @@ class Unbounded:
 
 
 def test_validate_rejects_nan_given_directly():
-    from bumarl.config import validate
-
     with pytest.raises(ConfigError, match=r"inner\.lr=nan: NaN is not allowed; allowed: > 0\.0"):
         validate(Outer(inner=Inner(lr=float("nan"))))
     with pytest.raises(ConfigError, match=r"^x=nan: NaN is not allowed; allowed: any number$"):
@@ -169,15 +168,11 @@ class Optional_:
     ],
 )
 def test_validate_rejects_values_of_the_wrong_type_given_directly(cfg, message):
-    from bumarl.config import validate
-
     with pytest.raises(ConfigError, match=message):
         validate(cfg)
 
 
 def test_validate_takes_an_int_for_a_float_and_none_where_allowed():
-    from bumarl.config import validate
-
     validate(Outer(inner=Inner(lr=1)))
     validate(Optional_(seed=None))
     validate(Optional_(seed=3))
@@ -264,8 +259,6 @@ class HoldsRelated:
 
 
 def test_relations_are_checked_with_the_nested_key_names():
-    from bumarl.config import validate
-
     with pytest.raises(ConfigError, match=r"^part\.low=2\.0 must be < part\.high=1\.0$"):
         from_dict(HoldsRelated, {"part": {"low": 2.0}})
     with pytest.raises(ConfigError, match=r"^low=1\.0 must be < high=1\.0$"):
@@ -285,7 +278,6 @@ def test_infinity_only_where_the_field_allows_it():
 
 def test_component_configs_check_their_relations_given_directly():
     from bumarl.agents.actor_critic import ActorCriticConfig
-    from bumarl.config import validate
     from bumarl.dynamics.trainer import TrainerConfig
     from bumarl.shaping.predictor import PredictorConfig
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TypeGuard
 
 import numpy as np
 import torch
@@ -59,9 +60,7 @@ def check_input(
         raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
     if device is not None:
         check_device(name, x, *device)
-    if boolean:
-        return x
-    if finite and not all_finite(x):
+    if finite and not all_finite(x):  # a bool tensor is finite (all_finite)
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return x
 
@@ -81,11 +80,24 @@ def check_finite(**tensors: Tensor) -> None:
             raise ValueError(f"{name} contains NaN or inf")
 
 
+def check_floating(**tensors: Tensor) -> None:
+    """Raise ValueError naming the first argument that is not a floating-point tensor (an
+    integer one would have its results cast back to integers, silently truncated)."""
+    for name, t in tensors.items():
+        if not t.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got {t.dtype}")
+
+
+def _is_int(value: object) -> TypeGuard[int | np.integer]:
+    """Whether ``value`` is an integer, a NumPy one included; a bool is not."""
+    return not isinstance(value, bool) and isinstance(value, int | np.integer)
+
+
 def check_positive_ints(**values: object) -> None:
     """Raise ValueError naming the first argument that is not an int >= 1 (a NumPy integer is
     one; a bool is not)."""
     for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        if not _is_int(value) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
@@ -97,11 +109,7 @@ def check_self_index(
     ``size`` is the caller's name for ``n_agents``."""
     if len(self_index) == 0:
         raise ValueError(f"self_index must name at least one {who}, got an empty list")
-    bad = [
-        i
-        for i in self_index
-        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < n_agents
-    ]
+    bad = [i for i in self_index if not _is_int(i) or not 0 <= i < n_agents]
     if bad:
         raise ValueError(
             f"self_index holds each {who}'s own reward index, in [0, {n_agents}) for "
@@ -114,7 +122,7 @@ def check_seed(name: str, value: object) -> int:
     and NumPy's ``SeedSequence`` take), NumPy integers included; ValueError naming ``name``
     otherwise (a bool, a float such as 1.5, which ``int()`` would truncate, a negative or too
     large number)."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+    if not _is_int(value):
         raise ValueError(f"{name} must be an int in [0, 2**64), got {value!r}")
     if not 0 <= int(value) < 2**64:
         raise ValueError(f"{name} must be an int in [0, 2**64), got {value}")

@@ -262,10 +262,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _dispatch(args)
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 @contextmanager
 def _sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM ends the command as Ctrl-C does (its message, exit 130, nothing half-written),
@@ -273,7 +269,7 @@ def _sigterm_as_interrupt() -> Iterator[None]:
     would kill the process silently. A run's loop takes both signals over while it runs
     (:func:`bumarl.experiments.checkpoint.stop_on_interrupt`)."""
     try:
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # KeyboardInterrupt
     except ValueError:  # not the main thread: signals are the main thread's
         yield
         return

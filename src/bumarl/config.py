@@ -140,6 +140,11 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+_EXPECTED = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+"""What a field of each scalar type takes, in the words of both type errors (from_dict's
+conversion and validate's check)."""
+
+
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     """Convert ``value`` (possibly a string from the command line) to the field type ``tp``
     (NaN passes: :func:`validate` rejects it with the field's range)."""
@@ -179,20 +184,20 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        raise ConfigError(f"{key}: expected {_EXPECTED[bool]}, got {value!r}")
     if tp is int:
         if isinstance(value, bool):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected {_EXPECTED[int]}, got {value!r}")
         if isinstance(value, int):
             return value
         if isinstance(value, float) and value.is_integer():
             return int(value)
         if isinstance(value, str) and INTEGER.fullmatch(value.strip()):
             return int(value)
-        raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        raise ConfigError(f"{key}: expected {_EXPECTED[int]}, got {value!r}")
     if tp is float:
         if isinstance(value, bool):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected {_EXPECTED[float]}, got {value!r}")
         if isinstance(value, int | float):
             try:
                 return float(value)
@@ -200,11 +205,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 raise ConfigError(f"{key}: {value} is beyond a float64") from None
         number = parse_number(value.strip()) if isinstance(value, str) else None
         if number is None:
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected {_EXPECTED[float]}, got {value!r}")
         return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected {_EXPECTED[str]}, got {value!r}")
         return value
     raise ConfigError(f"{key}: unsupported field type {tp!r}")
 
@@ -289,14 +294,14 @@ def _type_mismatch(value: Any, tp: Any) -> str | None:
         bad = next((p for p in problems if p is not None), None)
         return None if bad is None else f"a tuple, each item {bad}"
     if tp is bool:
-        return None if isinstance(value, bool) else "true or false"
+        return None if isinstance(value, bool) else _EXPECTED[bool]
     if tp is int:
-        return None if isinstance(value, int) and not isinstance(value, bool) else "an integer"
+        return None if isinstance(value, int) and not isinstance(value, bool) else _EXPECTED[int]
     if tp is float:
         ok = isinstance(value, int | float) and not isinstance(value, bool)
-        return None if ok else "a number"
+        return None if ok else _EXPECTED[float]
     if tp is str:
-        return None if isinstance(value, str) else "a string"
+        return None if isinstance(value, str) else _EXPECTED[str]
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a nested config's field
         return None if isinstance(value, tp) else f"an instance of {tp.__name__}"
     return None

@@ -188,16 +188,21 @@ def test_twins_end_the_epoch_as_copies_of_the_better_twin(
 
 
 def _constant_twins(
-    values: list[float], cfg: MetaConfig | None = None
+    values: list[float], cfg: MetaConfig | None = None, n_trials: int = 2
 ) -> tuple[TwinMetaOptimizer, BetaMetaPolicy]:
-    """Two trials' twins (4 rows, slot-major) whose meta-objective is the fixed per-row
-    ``values``."""
-    model = _twin_model(4, 2)
+    """``n_trials`` trials' twins (one row per value, slot-major) whose meta-objective is the
+    fixed per-row ``values``."""
+    model = _twin_model(len(values), n_trials)
     opt = TAdam(model.parameters(), n_batch_dims=1)
-    policy = BetaMetaPolicy(2, hidden=8).double()
+    policy = BetaMetaPolicy(n_trials, hidden=8).double()
     meta_values = torch.tensor(values, dtype=torch.float64)
     meta = TwinMetaOptimizer(
-        model, opt, policy, lambda m, r: meta_values, cfg or MetaConfig(), generators=_gens(2)
+        model,
+        opt,
+        policy,
+        lambda m, r: meta_values,
+        cfg or MetaConfig(),
+        generators=_gens(n_trials),
     )
     return meta, policy
 
@@ -260,17 +265,8 @@ def test_every_alpha_sample_enters_the_meta_step() -> None:
     """Eq. 3.12 with two samples: the first twin ties with the base (dL = 0), the second is
     better (dL = -1); only the second can move the policy, towards its alpha."""
     cfg = MetaConfig(lr=1e-3, k_dof=math.inf, n_alpha_samples=2)
-    model = _twin_model(3, 1)
-    policy = BetaMetaPolicy(1, hidden=8).double()
-    values = torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64)  # base, sample 1, sample 2
-    meta = TwinMetaOptimizer(
-        model,
-        TAdam(model.parameters(), n_batch_dims=1),
-        policy,
-        lambda m, r: values,
-        cfg,
-        generators=_gens(1),
-    )
+    # base, sample 1, sample 2
+    meta, policy = _constant_twins([1.0, 1.0, 0.0], cfg, n_trials=1)
     before = copy.deepcopy(policy)
     drawn: list[Tensor] = []
 

@@ -16,7 +16,7 @@ import torch
 from tests.conftest import files as _files
 
 from bumarl.cli import main
-from bumarl.experiments import checkpoint
+from bumarl.experiments import base, checkpoint
 from bumarl.experiments.base import INCOMPLETE
 
 TINY = [
@@ -182,7 +182,7 @@ def test_a_run_killed_before_its_first_checkpoint_reports_partial_and_resumes(re
 @pytest.fixture(scope="module")
 def stopped(tmp_path_factory) -> Path:
     """A run stopped (as by Ctrl-C) at its first checkpoint, made once for the module (its stop
-    message checked to be on stderr); tests take copies (:func:`_stopped_run`)."""
+    message checked to be on stderr); tests take copies (:func:`stopped_run`)."""
 
     @contextmanager
     def stop_at_once():
@@ -198,9 +198,12 @@ def stopped(tmp_path_factory) -> Path:
     return out
 
 
-def _stopped_run(stopped: Path, out: Path) -> None:
-    """A copy of the module's stopped run in ``out`` (its files name no path)."""
+@pytest.fixture
+def stopped_run(stopped: Path, tmp_path: Path) -> Path:
+    """A copy of the module's stopped run in ``tmp_path / "run"`` (its files name no path)."""
+    out = tmp_path / "run"
     shutil.copytree(stopped, out)
+    return out
 
 
 def test_a_ctrl_c_while_the_report_is_written_leaves_no_finished_looking_summary(
@@ -269,9 +272,8 @@ def test_a_run_killed_while_it_removes_its_markers_is_never_run_again(
     assert not (out / INCOMPLETE).exists() and not (out / checkpoint.CHECKPOINT).exists()
 
 
-def test_a_refused_resume_changes_nothing(stopped, tmp_path, monkeypatch, capsys):
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_a_refused_resume_changes_nothing(stopped_run, capsys):
+    out = stopped_run
     (out / "interests.csv").write_bytes((out / "interests.csv").read_bytes()[:100])
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -279,9 +281,8 @@ def test_a_refused_resume_changes_nothing(stopped, tmp_path, monkeypatch, capsys
     assert _files(out) == before
 
 
-def test_a_resume_under_an_edited_config_is_refused(stopped, tmp_path, monkeypatch, capsys):
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_a_resume_under_an_edited_config_is_refused(stopped_run, capsys):
+    out = stopped_run
     config = (out / "config.yaml").read_text()
     (out / "config.yaml").write_text(config.replace("trials: 2", "trials: 3"))
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -290,12 +291,11 @@ def test_a_resume_under_an_edited_config_is_refused(stopped, tmp_path, monkeypat
     assert main(["run", "--resume", str(out), "--no-progress"]) == 0
 
 
-def test_wall_time_counts_every_session_up_to_its_last_checkpoint(stopped, tmp_path, monkeypatch):
+def test_wall_time_counts_every_session_up_to_its_last_checkpoint(stopped_run, tmp_path):
     """The checkpoint records the run's time so far, so a session killed after it counts."""
     import json
 
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+    out = stopped_run
     first = float((out / ".elapsed_s").read_text())
     assert first > 0
     (out / ".elapsed_s").write_text("1000.0")  # as if the first session had taken that long
@@ -385,7 +385,6 @@ def test_the_report_of_an_unfinished_run_gives_its_time_so_far(reference, tmp_pa
 
 
 def test_a_checkpoint_records_the_config_the_run_started_with(tmp_path):
-
     (tmp_path / "config.yaml").write_text("seed: 0\n")
     checkpoint.start_clock(0.0, b"seed: 0\n")
     (tmp_path / "config.yaml").write_text("seed: 5\n")  # edited while the run goes on
@@ -413,10 +412,8 @@ def test_a_checkpoint_saved_on_a_gpu_is_read_onto_the_cpu(tmp_path, monkeypatch)
     assert state["weights"].tolist() == [0.0, 1.0, 2.0]
 
 
-def test_a_folder_in_use_by_a_live_process_is_refused(stopped, tmp_path, monkeypatch, capsys):
-
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_a_folder_in_use_by_a_live_process_is_refused(stopped_run, capsys):
+    out = stopped_run
     (out / ".lock").write_text(str(os.getpid()))  # a live process holds it
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
     assert "in use by another bumarl process" in capsys.readouterr().err
@@ -452,7 +449,6 @@ def test_a_lock_whose_process_id_was_given_to_a_later_process_is_stale(tmp_path)
 
 
 def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_path):
-
     (tmp_path / ".lock").write_text(str(os.getpid()))  # an id alone: alive
     with pytest.raises(checkpoint.LockedError):
         with checkpoint.exclusive(tmp_path):
@@ -465,11 +461,8 @@ def test_a_lock_of_an_earlier_version_or_garbled_is_judged_by_what_it_holds(tmp_
 
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "not-a-checkpoint"])
-def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
-    stopped, tmp_path, monkeypatch, capsys, damage
-):
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_an_unreadable_checkpoint_is_named_and_nothing_changes(stopped_run, capsys, damage):
+    out = stopped_run
     path = out / "checkpoint.pt"
     if damage == "not-a-checkpoint":
         torch.save([1, 2, 3], path)
@@ -484,15 +477,12 @@ def test_an_unreadable_checkpoint_is_named_and_nothing_changes(
 
 
 @pytest.mark.parametrize("where", ["payload", "file"])
-def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
-    stopped, tmp_path, monkeypatch, capsys, where
-):
+def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(stopped_run, capsys, where):
     """Bytes changed on disk (bit rot) that leave the file readable: refused by its digest (or,
     where the damage breaks the file itself, as unreadable) before the run is touched, instead
     of a traceback from deep inside the restore or a run continued from garbage weights."""
 
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+    out = stopped_run
     path = out / "checkpoint.pt"
     if where == "payload":
         outer = torch.load(path, weights_only=False)
@@ -516,11 +506,8 @@ def test_a_checkpoint_damaged_on_disk_is_refused_and_nothing_changes(
         checkpoint.read(path)
 
 
-def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(
-    stopped, tmp_path, monkeypatch, capsys
-):
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(stopped_run, capsys):
+    out = stopped_run
     torch.save({"state": {}, "csv_sizes": {}}, out / "checkpoint.pt")
     before = _files(out)
     assert main(["run", "--resume", str(out), "--no-progress"]) == 2
@@ -529,11 +516,8 @@ def test_a_hand_made_checkpoint_without_the_ball_state_is_refused(
     assert _files(out) == before
 
 
-def test_a_damaged_elapsed_time_is_named_by_report_and_resume(
-    stopped, tmp_path, monkeypatch, capsys
-):
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+def test_a_damaged_elapsed_time_is_named_by_report_and_resume(stopped_run, capsys):
+    out = stopped_run
     assert main(["report", str(out)]) == 0
     (out / ".elapsed_s").write_text("abc\n")
     before = _files(out)
@@ -583,7 +567,6 @@ def test_a_damaged_csv_is_named_and_the_old_report_kept(
 
 
 def test_the_lock_file_is_not_executable(tmp_path):
-
     umask = os.umask(0o022)
     try:
         with checkpoint.exclusive(tmp_path):
@@ -593,7 +576,6 @@ def test_the_lock_file_is_not_executable(tmp_path):
 
 
 def _hold_lock(folder, barrier, inside, most):
-
     barrier.wait()
     try:
         with checkpoint.exclusive(folder):
@@ -672,7 +654,6 @@ def test_a_run_that_finished_in_the_folder_meanwhile_is_not_wiped(
     """The folder is checked before the lock is taken; the machine check between the two can
     take minutes (a data set generated). A run that finished there meanwhile was deleted
     without --force."""
-    from bumarl.experiments import base
 
     out = tmp_path / "run"
     check = base._check_machine
@@ -691,14 +672,12 @@ def test_a_run_that_finished_in_the_folder_meanwhile_is_not_wiped(
 
 
 def test_a_resume_of_a_run_that_another_resume_finished_meanwhile_is_refused(
-    stopped, reference, tmp_path, monkeypatch, capsys
+    stopped_run, monkeypatch, capsys
 ):
     """Without the check under the lock, the second resume found no checkpoint, emptied the
     CSVs and ran the whole experiment again."""
-    from bumarl.experiments import base
 
-    out = tmp_path / "run"
-    _stopped_run(stopped, out)
+    out = stopped_run
     locked = base._locked
 
     def finished_meanwhile(folder):

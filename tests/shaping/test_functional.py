@@ -24,6 +24,7 @@ from statsmodels.stats.meta_analysis import combine_effects
 from tests._reference_student_t import t_logpdf
 
 from bumarl.shaping.functional import (
+    StudentTNLLGrad,
     correlation,
     correlation_update,
     exploration_bonus,
@@ -287,12 +288,22 @@ def test_nll_grad_hand_values() -> None:
     assert out.d_nu.item() == pytest.approx(expected, rel=1e-12)
 
 
+def _f32_and_reference(
+    r: float, mu: float, sigma: float
+) -> tuple[list[torch.Tensor], StudentTNLLGrad, StudentTNLLGrad]:
+    """Float32 inputs with one extreme entry beside an ordinary one (nu = 5), their closed-form
+    NLL and gradient, and the float64 values of the same inputs (the reference)."""
+    f32 = [
+        torch.tensor(x, dtype=torch.float32)
+        for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])
+    ]
+    return f32, student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
+
+
 def test_nll_and_grad_stay_finite_for_a_finite_reward_whose_z_squared_overflows() -> None:
     """float32, z = 1e20: z^2 overflows. The float64 values of the same inputs are the
     reference (there z^2 = 1e40 is finite)."""
-    r, mu, sigma, nu = [[1e20, 0.5]], [[0.0, 0.0]], [[1.0, 1.0]], [5.0]
-    f32 = [torch.tensor(x, dtype=torch.float32) for x in (r, mu, sigma, nu)]
-    out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
+    f32, out, ref = _f32_and_reference(1e20, 0.0, 1.0)
     for name in ("nll", "d_mu", "d_sigma", "d_nu"):
         torch.testing.assert_close(
             getattr(out, name).double(), getattr(ref, name), rtol=1e-6, atol=0, msg=name
@@ -312,11 +323,7 @@ def test_nll_and_grad_stay_finite_for_a_finite_reward_whose_z_squared_overflows(
 def test_nll_and_grad_stay_finite_where_z_itself_overflows(r, mu, sigma) -> None:
     """float32 inputs whose z is beyond float32 (inf before: the NLL inf and d_mu NaN); the
     float64 values of the same inputs are the reference."""
-    f32 = [
-        torch.tensor(x, dtype=torch.float32)
-        for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])
-    ]
-    out, ref = student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
+    f32, out, ref = _f32_and_reference(r, mu, sigma)
     for name in ("nll", "d_mu", "d_sigma", "d_nu"):  # relative: d_mu is ~1e-38 to 1e-29 here
         got = getattr(out, name)
         assert bool(torch.isfinite(got).all()), name

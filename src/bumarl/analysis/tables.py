@@ -149,9 +149,12 @@ def _is_number(cell: str) -> bool:
 def _column(cells: list[str]) -> np.ndarray:
     """A float column (NaN for empty cells) if every non-empty cell is a number
     (:func:`_is_number`), else strings."""
-    values = [math.nan if c == "" else parse_number(c) for c in cells]
-    if any(v is None for v in values):
-        return np.array(cells, dtype=str)
+    values = []
+    for c in cells:
+        value = math.nan if c == "" else parse_number(c)
+        if value is None:  # a label column: its other cells need not be parsed
+            return np.array(cells, dtype=str)
+        values.append(value)
     return np.array(values, dtype=np.float64)
 
 

@@ -130,7 +130,7 @@ class RewardExchange:
         published = rewards
         if sent is not None:
             check_input("sent", sent, (b, n), boolean=True, device=owner)
-            rewards = torch.where(sent, rewards, torch.zeros((), dtype=rewards.dtype))
+            rewards = torch.where(sent, rewards, 0.0)  # keeps rewards.dtype
         if self._noise is None:
             raise RuntimeError(
                 "publish() before the first reset(): call reset() at each episode start"

@@ -433,8 +433,11 @@ class TwinMetaOptimizer:
             view.copy_(view[winner_slot, trial].unsqueeze(0).expand_as(view))
 
 
-def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel) -> Tensor:
-    """Per-row view of shared (``trailing`` dims) or per-trial (one more leading dim) data.
+def _row_data(
+    data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel, n_trials: int
+) -> Tensor:
+    """Per-row view of shared (``trailing`` dims) or per-trial (one more leading dim) data, for
+    the ``n_trials`` trials that ``rows`` belong to (:func:`_n_trials`).
 
     Cast to the model's dtype and device (a no-op when they already match).
     """
@@ -443,7 +446,7 @@ def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamics
     if data.dim() == trailing:
         return data.expand(rows.shape[0], *data.shape)
     if data.dim() == trailing + 1:
-        _check_per_trial("data", data.shape[0], rows)
+        _check_per_trial("data", data.shape[0], n_trials)
         return data[rows]
     raise ValueError(
         f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
@@ -451,11 +454,14 @@ def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamics
     )
 
 
-def _check_per_trial(name: str, n_given: int, rows: Tensor) -> None:
-    """Raise ValueError unless per-trial ``name`` holds one entry for each of the trials that
-    the model's ``rows`` belong to (``rows.max() + 1`` of them): more would be cut silently to
-    the first ones, fewer would leave trials without."""
-    n_trials = int(rows.max()) + 1
+def _n_trials(rows: Tensor) -> int:
+    """How many trials the model's ``rows`` belong to (one read-back: once per objective call)."""
+    return int(rows.max()) + 1
+
+
+def _check_per_trial(name: str, n_given: int, n_trials: int) -> None:
+    """Raise ValueError unless per-trial ``name`` holds one entry for each of the ``n_trials``
+    trials: more would be cut silently to the first ones, fewer would leave trials without."""
     if n_given != n_trials:
         raise ValueError(
             f"{name} holds {n_given} trials' entries along its first dimension, but the model "
@@ -481,7 +487,8 @@ def nll_statistics(data: Sequence[Tensor], chunk_size: int = 4096) -> MetaObject
 
     def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
         with torch.no_grad():
-            per_row = [_row_data(t, rows, 2, model) for t in data]
+            n_trials = _n_trials(rows)
+            per_row = [_row_data(t, rows, 2, model, n_trials) for t in data]
             nll = _chunked_nll(model.nll, per_row, chunk_size)
             lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
             return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
@@ -506,9 +513,10 @@ def weighted_objective(
         raise ValueError("w_wm must be a float or a 1-d tensor with values in [0, 1]")
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
+        n_trials = _n_trials(rows)
         if w.dim() == 1:
-            _check_per_trial("w_wm", len(w), rows)
-        batch = [_row_data(t, rows, 2, model) for t in (obs, act, next_obs)]
+            _check_per_trial("w_wm", len(w), n_trials)
+        batch = [_row_data(t, rows, 2, model, n_trials) for t in (obs, act, next_obs)]
         with torch.no_grad():
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741
             l_mean, l_worst = mean_loss(l), worst_loss(l)
@@ -542,7 +550,8 @@ def longterm_objective(
     obs_h, act_h = obs[..., : horizon + 1, :], act[..., :horizon, :]
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        batch = [_row_data(obs_h, rows, 3, model), _row_data(act_h, rows, 3, model)]
+        n_trials = _n_trials(rows)
+        batch = [_row_data(t, rows, 3, model, n_trials) for t in (obs_h, act_h)]
         with torch.no_grad():
             return longterm_meta_objective(_chunked_nll(model.rollout_nll, batch, chunk_size))
 

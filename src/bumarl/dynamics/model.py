@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.checks import check_finite, check_positive_ints
+from bumarl.checks import check_finite, check_floating, check_positive_ints
 from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
 
 # Standard deviations below this are treated as constant features and left unscaled (the
@@ -179,20 +179,18 @@ class GaussianDynamicsModel(nn.Module):
         _check_shape("next_states", next_states, tuple(states.shape))
         if states.shape[-2] == 0:
             raise ValueError("set_normalizer needs at least one transition")
-        for name, t in (("states", states), ("actions", actions), ("next_states", next_states)):
-            if not t.is_floating_point():
-                raise ValueError(f"{name} must be a floating-point tensor, got {t.dtype}")
+        check_floating(states=states, actions=actions, next_states=next_states)
         check_finite(states=states, actions=actions, next_states=next_states)
         inputs = torch.cat([states, actions], dim=-1)
         deltas = next_states - states
-        (in_mean, in_std), (d_mean, d_std) = (_mean_std(x) for x in (inputs, deltas))
-        self._check_log_var_range(d_std)  # before anything is stored
-        for buf, value in zip(
-            (self.input_mean, self.input_std, self.delta_mean, self.delta_std),
-            (in_mean, in_std, d_mean, d_std),
-            strict=True,
+        input_stats, delta_stats = _mean_std(inputs), _mean_std(deltas)
+        self._check_log_var_range(delta_stats[1])  # before anything is stored
+        for (mean_buf, std_buf), (mean, std) in (
+            ((self.input_mean, self.input_std), input_stats),
+            ((self.delta_mean, self.delta_std), delta_stats),
         ):
-            buf.copy_(value.expand_as(buf))
+            mean_buf.copy_(mean.expand_as(mean_buf))
+            std_buf.copy_(std.expand_as(std_buf))
 
     def _check_log_var_range(self, delta_std: Tensor) -> None:
         """Raise ValueError if the log-variance bounds, moved into the data's units by

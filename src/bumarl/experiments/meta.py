@@ -544,10 +544,7 @@ def _settings_by_agent(settings: Sequence[str], data: str) -> dict[str, list[str
     ``settings`` that the run writes (:func:`agent_labels`): the claims of every agent are
     stated, also of one that a partial run has not reached yet."""
     agents = list(LAYOUTS[data])
-    keys = [""] if len(agents) == 1 else agents
-    return {
-        key: agent_labels(settings, agent, agents) for key, agent in zip(keys, agents, strict=True)
-    }
+    return {("" if len(agents) == 1 else a): agent_labels(settings, a, agents) for a in agents}
 
 
 def _too_few_settings(n: int) -> str:
@@ -584,17 +581,17 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
     """
     claims = []
     for agent, settings in _settings_by_agent(cfg.setting_labels, cfg.data).items():
-        present = figs.methods(epochs, settings)
+        methods_run = figs.methods(epochs, settings)
         at = f", agent {agent}" if agent else ""
         of = f" for agent {agent}" if agent else ""
-        for method in [m for m in MO_METHODS if m not in present]:
+        for method in [m for m in MO_METHODS if m not in methods_run]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             reason = _missing_reason(cfg, method, of)
             claims += [
                 _weighted_not_evaluated(name, key, f"{method}{at}", reason)
                 for name in _WEIGHTED_CLAIMS
             ]
-        for method in [m for m in present if m in MO_METHODS]:
+        for method in [m for m in methods_run if m in MO_METHODS]:
             key = f"[{method}{', ' + agent if agent else ''}]"
             final, first, last = figs.final_window(epochs, method, cfg.last_epochs, settings)
             over = _epochs_phrase(first, last)
@@ -634,7 +631,7 @@ def weighted_claims(cfg: MetaWeightedConfig, epochs: Table, scores: Table) -> li
                 _, whole = _trend(scores, f"train_{column}", method, settings, None)
                 _, test = _trend(scores, f"test_{column}", method, settings, None)
                 _, test_raw = _trend(scores, f"test_nll_{raw}", method, settings, None)
-                n_settings = int((~np.isnan(train)).sum())  # an inf ranks, as in spearman
+                n_settings = present(train).size  # an inf ranks, as in spearman
                 name = f"{column}_loss_{word}_with_w_wm"
                 if n_settings < 2:
                     reason = _too_few_settings(n_settings)
@@ -676,7 +673,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
     """Claims of ``meta-longterm`` (module docstring) at the largest horizon, per agent."""
     claims: list[Claim] = []
     for agent, settings in _settings_by_agent(cfg.setting_labels, cfg.data).items():
-        present = figs.methods(scores, settings)
+        methods_run = figs.methods(scores, settings)
         begun = figs.methods(epochs, settings)  # with epochs, perhaps no scores yet
         of = f" for agent {agent}" if agent else ""
         horizon = max(int(figs.parse_setting(s)["H"]) for s in settings)
@@ -685,7 +682,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         suffix = f"[{agent}]" if agent else ""
         spmo = figs.per_trial(scores, "test_meta", "SPMO+MO", setting)
         for other in ("IDMO+MO", "Mean"):
-            missing = next((m for m in ("SPMO+MO", other) if m not in present), None)
+            missing = next((m for m in ("SPMO+MO", other) if m not in methods_run), None)
             if missing is not None:
                 reason = _missing_reason(cfg, missing, of, missing in begun)
                 claims.append(_below_not_evaluated(horizon, agent, other, reason))
@@ -709,7 +706,7 @@ def longterm_claims(cfg: MetaLongtermConfig, epochs: Table, scores: Table) -> li
         # SPMO+MO's claim first, and under its id from before IDMO+MO's was added
         for method, prefix in (("SPMO+MO", ""), ("IDMO+MO", "idmo_")):
             name = f"H{horizon}_{prefix}alpha_above_half{suffix}"
-            if method not in present:
+            if method not in methods_run:
                 claims.append(
                     Claim.not_evaluated(
                         name,
@@ -756,7 +753,7 @@ def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[lis
     """The setting labels the run writes (:func:`agent_labels` for every agent of the data
     set) and what is allowed, for a message (``field``: the config's list of settings)."""
     agents = list(LAYOUTS[data])
-    labels = [label for group in _settings_by_agent(settings, data).values() for label in group]
+    labels = [label for agent in agents for label in agent_labels(settings, agent, agents)]
     if len(agents) == 1:
         return labels, f"{shortened(settings, quote=True)} ({field} in config.yaml)"
     key, values = figs.setting_values(settings)

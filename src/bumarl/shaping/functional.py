@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite
+from bumarl.checks import all_finite, check_floating
 
 # Gauss-Legendre nodes on the angle of z = tan(theta); see student_t_kl.
 KL_QUADRATURE_NODES = 96
@@ -38,10 +38,7 @@ def _check_shape(name: str, x: Tensor, shape: tuple[int, ...]) -> None:
 
 
 def _check_mu_sigma_nu(mu: Tensor, sigma: Tensor, nu: Tensor, suffix: str = "") -> None:
-    for name, t in (("mu", mu), ("sigma", sigma), ("nu", nu)):
-        # An integer tensor would have its result cast back to integers, silently truncated.
-        if not t.is_floating_point():
-            raise ValueError(f"{name}{suffix} must be a floating-point tensor, got {t.dtype}")
+    check_floating(**{"mu" + suffix: mu, "sigma" + suffix: sigma, "nu" + suffix: nu})
     if mu.dim() != 2:
         raise ValueError(f"mu{suffix} must have shape [B, N], got {list(mu.shape)}")
     _check_shape("sigma" + suffix, sigma, tuple(mu.shape))
@@ -128,6 +125,19 @@ def _log_abs_z(half_gap: Tensor, log_sigma: Tensor) -> Tensor:
     return torch.log(half_gap.abs()) + math.log(2.0) - log_sigma
 
 
+def _nll_terms(
+    r: Tensor, mu: Tensor, sigma: Tensor, nu_: Tensor, z2: Tensor, huge: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per entry, the NLL of eq. 2.2 (unmasked), ``log1p(z^2 / nu)`` and :func:`_half_gap`,
+    from ``z2 = z^2`` and ``huge`` (where it overflows); ``nu_`` is ``[B, 1]``. Shared by the
+    autograd and the closed-form kernels, which differ in how they form ``z2``."""
+    half_gap = _half_gap(r, mu, huge)
+    log_sigma = torch.log(sigma)
+    log1p = _log1p_z2_over_nu(_log_abs_z(half_gap, log_sigma), z2, nu_, huge)
+    nll = -_t_log_normaliser(nu_) + log_sigma + 0.5 * (nu_ + 1) * log1p
+    return nll, log1p, half_gap
+
+
 def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None) -> Tensor:
     """:func:`student_t_nll` without the input checks (for callers that checked once)."""
     if mask is not None:
@@ -140,10 +150,7 @@ def _nll_kernel(r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor |
     # branch is computed from inputs that keep it finite where it is not taken (z = 0 where
     # z^2 overflows, a half gap of 1 elsewhere), as a product 0 * inf in its gradient is NaN.
     z2 = (torch.where(huge, 0.0, gap) / sigma).square()
-    log_sigma = torch.log(sigma)
-    log_abs_z = _log_abs_z(_half_gap(r, mu, huge), log_sigma)
-    log1p = _log1p_z2_over_nu(log_abs_z, z2, nu_, huge)
-    nll = -_t_log_normaliser(nu_) + log_sigma + 0.5 * (nu_ + 1) * log1p
+    nll, _, _ = _nll_terms(r, mu, sigma, nu_, z2, huge)
     if mask is not None:
         nll = torch.where(mask.bool(), nll, torch.zeros_like(nll))
     return nll.sum(-1)
@@ -204,10 +211,8 @@ def _nll_grad_kernel(
     z2 = z.square()
     nu_ = nu.unsqueeze(-1)
     huge = torch.isinf(z2)
-    half_gap = _half_gap(r, mu, huge)
-    log_sigma = torch.log(sigma)
-    log1p = _log1p_z2_over_nu(_log_abs_z(half_gap, log_sigma), z2, nu_, huge)  # no autograd
-    nll = (-_t_log_normaliser(nu_) + log_sigma + 0.5 * (nu_ + 1) * log1p) * observed
+    nll, log1p, half_gap = _nll_terms(r, mu, sigma, nu_, z2, huge)  # a closed form: no autograd
+    nll = nll * observed
     w = (nu_ + 1) / (nu_ + z2)
     # w z^2 -> nu + 1 as z^2 -> inf, where the product would be 0 * inf = NaN; likewise
     # w z / sigma -> (nu + 1) / (r - mu), taken from the half gap where z^2 (or z) overflows.
