@@ -279,3 +279,17 @@ def test_bad_inputs() -> None:
         GaussianDynamicsModel(OBS, ACT, n_models=0)
     with pytest.raises(ValueError, match="min_log_var"):
         GaussianDynamicsModel(OBS, ACT, min_log_var=1.0, max_log_var=0.5)
+
+
+def test_bounds_are_checked_against_the_dtype_the_model_is_built_in() -> None:
+    """-100 is beyond float32's exp range but inside float64's (log of its smallest normal
+    number is -708.4): a model built in float64 takes it, and converting that model to float32
+    is refused with the model left as it was."""
+    model = GaussianDynamicsModel(OBS, ACT, min_log_var=-100.0, dtype=torch.float64)
+    assert all(t.dtype == torch.float64 for t in (*model.parameters(), *model.buffers()))
+    assert float(model.min_log_var.amin()) == -100.0
+    with pytest.raises(ValueError, match=r"reach \[-100, .*torch.float32 holds"):
+        model.float()
+    assert all(t.dtype == torch.float64 for t in (*model.parameters(), *model.buffers()))
+    with pytest.raises(ValueError, match=r"reach \[-800, .*torch.float64 holds"):
+        GaussianDynamicsModel(OBS, ACT, min_log_var=-800.0, dtype=torch.float64)

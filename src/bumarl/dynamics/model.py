@@ -37,6 +37,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -56,13 +57,23 @@ class BatchedLinear(nn.Module):
     Initialised per model like ``nn.Linear``: weights and biases ~ U(-1/sqrt(in), 1/sqrt(in)).
     """
 
-    def __init__(self, n_models: int, in_features: int, out_features: int) -> None:
+    def __init__(
+        self,
+        n_models: int,
+        in_features: int,
+        out_features: int,
+        dtype: torch.dtype | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
         super().__init__()
         bound = 1.0 / math.sqrt(in_features)
+        kw: dict[str, Any] = {"dtype": dtype, "device": device}
         self.weight = nn.Parameter(
-            torch.empty(n_models, in_features, out_features).uniform_(-bound, bound)
+            torch.empty(n_models, in_features, out_features, **kw).uniform_(-bound, bound)
         )
-        self.bias = nn.Parameter(torch.empty(n_models, 1, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(
+            torch.empty(n_models, 1, out_features, **kw).uniform_(-bound, bound)
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias, x, self.weight)
@@ -100,6 +111,9 @@ class GaussianDynamicsModel(nn.Module):
         learn_log_var_bounds: train the bounds as parameters (PETS; add
             :meth:`log_var_bound_penalty` to the loss) instead of keeping them fixed (default,
             mbrl-lib's; see the module docstring).
+        dtype, device: of the parameters and buffers (``nn.Linear``'s factory arguments;
+            None: torch's defaults). The bounds are checked against ``dtype``'s range at
+            construction, and again before a conversion (``.to``, ``.double()``) to another.
     """
 
     def __init__(
@@ -112,6 +126,8 @@ class GaussianDynamicsModel(nn.Module):
         min_log_var: float = -10.0,
         max_log_var: float = 0.5,
         learn_log_var_bounds: bool = False,
+        dtype: torch.dtype | None = None,
+        device: str | torch.device | None = None,
     ) -> None:
         super().__init__()
         check_positive_ints(obs_dim=obs_dim, act_dim=act_dim, n_models=n_models)
@@ -128,10 +144,11 @@ class GaussianDynamicsModel(nn.Module):
         self.obs_dim, self.act_dim, self.n_models = obs_dim, act_dim, n_models
         in_dim = obs_dim + act_dim
         widths = [in_dim, *hidden]
+        kw: dict[str, Any] = {"dtype": dtype, "device": device}
         self.hidden_layers = nn.ModuleList(
-            BatchedLinear(n_models, a, b) for a, b in itertools.pairwise(widths)
+            BatchedLinear(n_models, a, b, **kw) for a, b in itertools.pairwise(widths)
         )
-        self.output_layer = BatchedLinear(n_models, widths[-1], 2 * obs_dim)
+        self.output_layer = BatchedLinear(n_models, widths[-1], 2 * obs_dim, **kw)
         if isinstance(activation, nn.Module):
             # A module instance is callable too, and would fail only in the forward pass.
             raise ValueError(
@@ -144,7 +161,7 @@ class GaussianDynamicsModel(nn.Module):
         self.max_log_var: Tensor
         self.min_log_var: Tensor
         for name, value in (("max_log_var", max_log_var), ("min_log_var", min_log_var)):
-            bound = torch.full((n_models, 1, obs_dim), float(value))
+            bound = torch.full((n_models, 1, obs_dim), float(value), **kw)
             if learn_log_var_bounds:
                 self.register_parameter(name, nn.Parameter(bound))
             else:
@@ -155,11 +172,21 @@ class GaussianDynamicsModel(nn.Module):
         self.input_std: Tensor
         self.delta_mean: Tensor
         self.delta_std: Tensor
-        self.register_buffer("input_mean", torch.zeros(n_models, 1, in_dim))
-        self.register_buffer("input_std", torch.ones(n_models, 1, in_dim))
-        self.register_buffer("delta_mean", torch.zeros(n_models, 1, obs_dim))
-        self.register_buffer("delta_std", torch.ones(n_models, 1, obs_dim))
+        self.register_buffer("input_mean", torch.zeros(n_models, 1, in_dim, **kw))
+        self.register_buffer("input_std", torch.ones(n_models, 1, in_dim, **kw))
+        self.register_buffer("delta_mean", torch.zeros(n_models, 1, obs_dim, **kw))
+        self.register_buffer("delta_std", torch.ones(n_models, 1, obs_dim, **kw))
         self._check_log_var_range(self.delta_std)  # the identity normalisation's units
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> GaussianDynamicsModel:
+        """``nn.Module``'s conversion (``.to``, ``.float()``, ...), refused before anything is
+        converted where the bounds leave the target dtype's range (see
+        :meth:`_check_log_var_range`): a float64 model with bounds below float32's would
+        otherwise become one whose every NLL is inf."""
+        target = fn(self.input_mean).dtype
+        if target != self.input_mean.dtype and target.is_floating_point:
+            self._check_log_var_range(self.delta_std, target)
+        return super()._apply(fn, recurse)
 
     @torch.no_grad()
     def set_normalizer(self, states: Tensor, actions: Tensor, next_states: Tensor) -> None:
@@ -192,14 +219,16 @@ class GaussianDynamicsModel(nn.Module):
             mean_buf.copy_(mean.expand_as(mean_buf))
             std_buf.copy_(std.expand_as(std_buf))
 
-    def _check_log_var_range(self, delta_std: Tensor) -> None:
+    def _check_log_var_range(self, delta_std: Tensor, dtype: torch.dtype | None = None) -> None:
         """Raise ValueError if the log-variance bounds, moved into the data's units by
-        ``2 log delta_std``, leave the range whose ``exp`` the model's dtype holds as a normal
-        number: the NLL's ``exp(-log var)`` would overflow (every NLL inf) or the variance be 0.
+        ``2 log delta_std``, leave the range whose ``exp`` ``dtype`` (None: the model's) holds
+        as a normal number: the NLL's ``exp(-log var)`` would overflow (every NLL inf) or the
+        variance be 0.
 
         The bounds (``min_log_var``, ``max_log_var``) are on the normalised log-variance; a
         small delta std (0.01: ``2 log std = -9.2``) moves them down by that much."""
-        info = torch.finfo(self.input_mean.dtype)
+        dtype = self.input_mean.dtype if dtype is None else dtype
+        info = torch.finfo(dtype)
         lowest, highest = math.log(info.tiny), math.log(info.max)
         shift = 2.0 * torch.log(delta_std.to(self.min_log_var.dtype))
         low = float((self.min_log_var + shift).amin())
@@ -210,7 +239,7 @@ class GaussianDynamicsModel(nn.Module):
                 f"{float(self.max_log_var.amax()):g}] (normalised) reach [{low:.4g}, {high:.4g}] "
                 "in the data's units (plus 2 log of the state change's std, "
                 f"{float(delta_std.amin()):.3g} to {float(delta_std.amax()):.3g}), beyond the "
-                f"[{lowest:.4g}, {highest:.4g}] whose exp a {self.input_mean.dtype} holds: "
+                f"[{lowest:.4g}, {highest:.4g}] whose exp a {dtype} holds: "
                 "narrow min_log_var or max_log_var"
             )
 

@@ -206,7 +206,9 @@ class ModelTrainer:
             config.hidden,
             min_log_var=config.min_log_var,
             max_log_var=config.max_log_var,
-        ).to(dtype=dtype, device=device)
+            dtype=dtype,
+            device=device,
+        )
         init_rng = rng(MODEL_INIT_STREAM)
         for layer in self.model.modules():
             if isinstance(layer, BatchedLinear):
