@@ -38,6 +38,10 @@ from bumarl.shaping.functional import (
 F64 = torch.float64
 
 
+def t32(x: object) -> torch.Tensor:
+    return torch.tensor(x, dtype=torch.float32)
+
+
 def t64(x: object) -> torch.Tensor:
     return torch.tensor(x, dtype=F64)
 
@@ -1110,6 +1114,101 @@ def _bad_cases() -> list[tuple[str, object, str]]:
             "corr_update n=inf",
             lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), mu, math.inf),
             r"\bn\b.*must be finite and >= 1",
+        ),
+        # Finite, valid inputs beyond what float32 holds: an error, never a silent NaN or inf.
+        (
+            "util sigma beyond float32",
+            lambda: util(t32([[1.0, 2.0]]), t32([[1e-20, 1.0]]), t32([5.0]), t32([[1.0, 1.0]])),
+            r"random_effects_utility overflowed torch.float32.*\bsigma\b",
+        ),
+        (
+            "kl scale ratio beyond float64",
+            lambda: kl(
+                t64([[0.0]]), t64([[1e300]]), t64([5.0]), t64([[0.0]]), t64([[1e-300]]), t64([5.0])
+            ),
+            r"student_t_kl overflowed torch.float64.*scale ratio.*rescale them$",
+        ),
+        (
+            "bonus alpha1 beyond float32",
+            lambda: exploration_bonus(t32([0.0]), t32([0.0]), 1e39, 0.9),
+            r"exploration_bonus overflowed torch.float32.*\balpha1\b",
+        ),
+        (
+            "corr_update beyond float32",
+            lambda: correlation_update(
+                t32([[-3e38, 0.0]]), torch.zeros(1, 2, 2), t32([[3e38, 1.0]]), 1
+            ),
+            r"correlation_update overflowed torch.float32",
+        ),
+        (
+            "nll grad sigma denormal",
+            lambda: student_t_nll_grad(
+                t32([[1.0, 0.0]]), torch.zeros(1, 2), t32([[1e-45, 1.0]]), t32([5.0])
+            ),
+            r"student_t_nll_grad overflowed torch.float32.*\bsigma\b",
+        ),
+        # Arguments of the wrong kind, named.
+        (
+            "nll r a list",
+            lambda: nll([[0.0]], mu[:1, :1], sig[:1, :1], nu[:1]),
+            r"\br must be a torch.Tensor, got list",
+        ),
+        (
+            "nll devices differ",
+            lambda: nll(r.to("meta"), mu, sig, nu),
+            r"\bmu must be on r's device meta, got cpu",
+        ),
+        (
+            "bonus alpha1 a string",
+            lambda: exploration_bonus(t64([0.1]), t64([0.0]), "a", 0.9),
+            r"\balpha1 must be a number",
+        ),
+        (
+            "bonus alpha2 a tensor",
+            lambda: exploration_bonus(t64([0.1]), t64([0.0]), 0.5, t64([0.9])),
+            r"\balpha2 must be a number",
+        ),
+        (
+            "bonus integer rho",
+            lambda: exploration_bonus(torch.tensor([1]), t64([0.0]), 0.5, 0.9),
+            r"\brho must be a floating-point",
+        ),
+        (
+            "bonus beta_prev < 0",
+            lambda: exploration_bonus(t64([1.0]), t64([-1.0]), 0.5, 0.9),
+            r"\bbeta_prev must be >= 0",
+        ),
+        *(
+            (
+                f"corr_update n={value!r}",
+                lambda value=value: correlation_update(
+                    mu, torch.zeros(b, n, n, dtype=F64), mu, value
+                ),
+                r"\bn\b.*an int or \[B\]",
+            )
+            for value in (1.5, True, "3", 10**400)
+        ),
+        (
+            "corr_update n a bool tensor",
+            lambda: correlation_update(
+                mu, torch.zeros(b, n, n, dtype=F64), mu, torch.ones(b, dtype=torch.bool)
+            ),
+            r"\bn\b.*got a bool tensor",
+        ),
+        (
+            "correlation eps < 0",
+            lambda: correlation(torch.zeros(b, n, n), eps=-1.0),
+            r"\beps must be finite and >= 0",
+        ),
+        (
+            "correlation eps a string",
+            lambda: correlation(torch.zeros(b, n, n), eps="x"),
+            r"\beps must be a number",
+        ),
+        (
+            "tau2 integer v",
+            lambda: random_effects_tau2(torch.ones(b, n, dtype=torch.long), mu),
+            r"\bv must be a floating-point",
         ),
     ]
     return cases

@@ -21,10 +21,43 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bumarl.checks import all_finite, check_floating
+from bumarl.checks import _is_int, all_finite, check_floating
 
 # Gauss-Legendre nodes on the angle of z = tan(theta); see student_t_kl.
 KL_QUADRATURE_NODES = 96
+
+
+def _check_tensors(**tensors: object) -> None:
+    """Raise ValueError naming the first argument that is not a torch.Tensor, or not on the
+    first one's device (None entries, optional arguments not given, are skipped)."""
+    device = None
+    for name, t in tensors.items():
+        if t is None:
+            continue
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if device is None:
+            device, first = t.device, name
+        elif t.device != device:
+            raise ValueError(f"{name} must be on {first}'s device {device}, got {t.device}")
+
+
+def _check_number(name: str, value: object, allowed: str) -> float:
+    """``value`` as a float: a real number (a bool or a tensor is not one), else ValueError."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number ({allowed}), got {value!r}")
+    return float(value)
+
+
+def _checked_result(function: str, why: str, *results: Tensor) -> None:
+    """Raise ValueError if a result of finite, valid inputs is not finite: the dtype overflowed
+    (``why`` names the inputs that can make it), rather than return a silent NaN or inf."""
+    for t in results:
+        if not all_finite(t):
+            remedy = "rescale them" if t.dtype == torch.float64 else "pass float64, or rescale"
+            raise ValueError(
+                f"{function} overflowed {t.dtype} on these finite inputs ({why}): {remedy}"
+            )
 
 
 def _check_finite(name: str, x: Tensor) -> None:
@@ -89,12 +122,15 @@ def student_t_nll(
         ``[B]`` summed NLL over observed entries (0 for a row with none observed).
     """
     _check_nll_inputs(r, mu, sigma, nu, mask)
-    return _nll_kernel(r, mu, sigma, nu, mask)
+    nll = _nll_kernel(r, mu, sigma, nu, mask)
+    _checked_result("student_t_nll", "a sigma near the dtype's smallest number", nll)
+    return nll
 
 
 def _check_nll_inputs(
     r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None
 ) -> None:
+    _check_tensors(r=r, mu=mu, sigma=sigma, nu=nu, mask=mask)
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("r", r, tuple(mu.shape))
     _check_finite("r", r)
@@ -197,7 +233,9 @@ def student_t_nll_grad(
         :class:`StudentTNLLGrad`; ``d_nu`` sums over the observed entries (``nu`` is shared).
     """
     _check_nll_inputs(r, mu, sigma, nu, mask)
-    return _nll_grad_kernel(r, mu, sigma, nu, mask)
+    out = _nll_grad_kernel(r, mu, sigma, nu, mask)
+    _checked_result("student_t_nll_grad", "a sigma near the dtype's smallest number", *out)
+    return out
 
 
 def _nll_grad_kernel(
@@ -295,6 +333,7 @@ def student_t_kl(
     Returns:
         ``[B, N]`` KL divergences, in the dtype of ``mu_p``.
     """
+    _check_tensors(mu_p=mu_p, sigma_p=sigma_p, nu_p=nu_p, mu_q=mu_q, sigma_q=sigma_q, nu_q=nu_q)
     _check_mu_sigma_nu(mu_p, sigma_p, nu_p, "_p")
     _check_mu_sigma_nu(mu_q, sigma_q, nu_q, "_q")
     _check_shape("mu_q", mu_q, tuple(mu_p.shape))
@@ -309,6 +348,9 @@ def student_t_kl(
         )
         wide = kl_quadrature(nodes, torch.float64, mu_p.device)
         kl = _kl_kernel(m_p, s_p, n_p, m_q, s_q, n_q, wide).to(kl.dtype)
+    _checked_result(
+        "student_t_kl", "a scale ratio or a mean shift near the dtype's largest number", kl
+    )
     return kl
 
 
@@ -368,12 +410,14 @@ def exploration_bonus(
 
     Args:
         rho: KL of the predictor's latest update at the current input, ``[B]``, >= 0 (eq. 2.4).
-        beta_prev: the previous moving average ``[B]``.
+        beta_prev: the previous moving average ``[B]``, >= 0 (an average of KLs; 0 at first).
         alpha1: scale of the bonus (>= 0). alpha2: moving-average weight in [0, 1].
 
     Returns:
         ``(bonus [B], beta [B])``.
     """
+    _check_tensors(rho=rho, beta_prev=beta_prev)
+    check_floating(rho=rho, beta_prev=beta_prev)
     if rho.dim() != 1:
         raise ValueError(f"rho must have shape [B], got {list(rho.shape)}")
     _check_shape("beta_prev", beta_prev, tuple(rho.shape))
@@ -381,11 +425,15 @@ def exploration_bonus(
     _check_finite("beta_prev", beta_prev)
     if bool((rho < 0).any()):
         raise ValueError("rho must be >= 0 (a KL divergence)")
-    if not 0 <= alpha1 < math.inf:
+    if bool((beta_prev < 0).any()):
+        raise ValueError("beta_prev must be >= 0 (a moving average of KL divergences)")
+    if not 0 <= _check_number("alpha1", alpha1, "finite and >= 0") < math.inf:
         raise ValueError(f"alpha1 must be finite and >= 0, got {alpha1}")
-    if not 0 <= alpha2 <= 1:
+    if not 0 <= _check_number("alpha2", alpha2, "in [0, 1]") <= 1:
         raise ValueError(f"alpha2 must be in [0, 1], got {alpha2}")
-    return _bonus_kernel(rho, beta_prev, alpha1, alpha2)
+    bonus, beta = _bonus_kernel(rho, beta_prev, alpha1, alpha2)
+    _checked_result("exploration_bonus", "alpha1 near the dtype's largest number", bonus, beta)
+    return bonus, beta
 
 
 def _bonus_kernel(
@@ -418,6 +466,8 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
     Returns:
         The updated ``(m, C)``.
     """
+    _check_tensors(m=m, C=C, x=x, n=n if isinstance(n, Tensor) else None)
+    check_floating(m=m, C=C, x=x)
     if x.dim() != 2:
         raise ValueError(f"x must have shape [B, N], got {list(x.shape)}")
     b, k = x.shape
@@ -426,14 +476,24 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
     _check_finite("x", x)
     _check_finite("m", m)
     _check_finite("C", C)
-    n_t = torch.as_tensor(n, dtype=x.dtype, device=x.device)
+    window = "n (the window count min(t, t_max)) must be finite and >= 1, an int or [B]"
+    if isinstance(n, Tensor):
+        if n.dtype == torch.bool:
+            raise ValueError(f"{window} tensor, got a bool tensor")
+        n_t = n.to(dtype=x.dtype)
+    elif _is_int(n) and 1 <= n <= 2**53:  # beyond 2**53 a float64 count is no longer exact
+        n_t = torch.tensor(float(n), dtype=x.dtype, device=x.device)
+    else:
+        raise ValueError(f"{window}; got {repr(n)[:40]}")
     if n_t.dim() == 1:
         _check_shape("n", n_t, (b,))
     elif n_t.dim() != 0:
         raise ValueError(f"n must be an int or have shape [B], got {list(n_t.shape)}")
     if not bool(((n_t >= 1) & torch.isfinite(n_t)).all()):
-        raise ValueError("n (the window count min(t, t_max)) must be finite and >= 1")
-    return _correlation_update_kernel(m, C, x, n_t)
+        raise ValueError(window)
+    m_new, C_new = _correlation_update_kernel(m, C, x, n_t)
+    _checked_result("correlation_update", "x - m near the dtype's largest number", m_new, C_new)
+    return m_new, C_new
 
 
 def _correlation_update_kernel(m: Tensor, C: Tensor, x: Tensor, n: Tensor) -> tuple[Tensor, Tensor]:
@@ -460,9 +520,13 @@ def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
         zeta ``[B, N, N]``; row ``i`` holds agent ``i``'s interests when ``C`` was computed by
         the observer from its own predictions.
     """
+    _check_tensors(C=C)
+    check_floating(C=C)
     if C.dim() != 3 or C.shape[-1] != C.shape[-2]:
         raise ValueError(f"C must have shape [B, N, N], got {list(C.shape)}")
     _check_finite("C", C)
+    if not 0 <= _check_number("eps", eps, "finite and >= 0") < math.inf:
+        raise ValueError(f"eps must be finite and >= 0 (a variance floor), got {eps}")
     return _correlation_kernel(C, eps)
 
 
@@ -494,6 +558,8 @@ def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
     Args:
         v: variances ``[B, N]``, finite and > 0. y: values ``[B, N]``, finite.
     """
+    _check_tensors(v=v, y=y)
+    check_floating(v=v, y=y)
     if v.dim() != 2:
         raise ValueError(f"v must have shape [B, N], got {list(v.shape)}")
     _check_shape("y", y, tuple(v.shape))
@@ -501,7 +567,9 @@ def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
     _check_finite("y", y)
     if not bool((v > 0).all()):
         raise ValueError("v (variances) must be > 0 everywhere")
-    return _tau2_kernel(v, y)
+    tau2 = _tau2_kernel(v, y)
+    _checked_result("random_effects_tau2", "v near the dtype's smallest number", tau2)
+    return tau2
 
 
 def _tau2_kernel(v: Tensor, y: Tensor) -> Tensor:
@@ -538,14 +606,22 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
     Returns:
         The utility without bonus ``[B]``; it lies between ``min(y)`` and ``max(y)``.
     """
+    _check_tensors(mu=mu, sigma=sigma, nu=nu, zeta=zeta)
     _check_mu_sigma_nu(mu, sigma, nu)
+    check_floating(zeta=zeta)
     if mu.shape[1] == 0:
         raise ValueError("mu must hold at least one agent's prediction (N >= 1), got N = 0")
     _check_shape("zeta", zeta, tuple(mu.shape))
     _check_finite("zeta", zeta)
     if bool((zeta.abs() > 1).any()):
         raise ValueError("zeta (interests, correlations) must lie in [-1, 1]")
-    return _utility_kernel(mu, sigma, nu, zeta)
+    utility = _utility_kernel(mu, sigma, nu, zeta)
+    _checked_result(
+        "random_effects_utility",
+        "a sigma near the dtype's smallest or largest number, or a mu near its largest",
+        utility,
+    )
+    return utility
 
 
 def _utility_kernel(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) -> Tensor:
