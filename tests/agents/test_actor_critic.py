@@ -306,6 +306,29 @@ def test_learner_matches_autograd_reference() -> None:
     assert float((s["actor_theta"] - s0["actor_theta"]).abs().max()) > 1e-3  # it did learn
 
 
+def test_normalized_features_are_the_raw_state_scaled_and_a_bias_of_one() -> None:
+    """``normalize_features`` scales the reservoir state by 1/sqrt(n_res), as the predictor
+    does, and leaves the bias feature 1; the readouts then learn on those features."""
+    n_res = 16
+    raw_cfg = ActorCriticConfig(reservoir=ReservoirConfig(n_res=n_res))
+    scaled_cfg = ActorCriticConfig(reservoir=ReservoirConfig(n_res=n_res), normalize_features=True)
+    raw, scaled = make(config=raw_cfg), make(config=scaled_cfg)
+    obs = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(2), dtype=F64)
+    for ac in (raw, scaled):
+        ac.reset(obs)
+    phi_raw, phi = raw.state_dict()["features"], scaled.state_dict()["features"]
+    assert float(phi_raw[:, :-1].abs().max()) > 0.1  # a state worth scaling
+    torch.testing.assert_close(phi[:, :-1], phi_raw[:, :-1] / 4.0, rtol=1e-15, atol=0.0)
+    assert bool((phi[:, -1] == 1.0).all())
+    # The critic's step acts on the scaled features: after one update from w = 0 its weights
+    # lie along them (a TD(lambda) step from zero moves w along e = phi).
+    reward = torch.ones(2, 3, dtype=F64)
+    scaled.update(reward, obs, torch.zeros(2, dtype=torch.bool), torch.ones(2, dtype=torch.bool))
+    w = scaled.state_dict()["critic_w"]
+    ratio = w[:, :-1] / phi[:, :-1]
+    torch.testing.assert_close(ratio, ratio[:, :1].expand_as(ratio), rtol=1e-10, atol=0.0)
+
+
 # --------------------------------------------------------------------------------------------
 # (c) policy-gradient sign on one-state bandits
 # --------------------------------------------------------------------------------------------

@@ -53,6 +53,12 @@ Choices the dissertation leaves open, each a config field or stated here:
   setting of SPEC §4's feasibility sketch), whatever its reservoir.
 - ``lam = 0.9`` (the feasibility sketch) for both traces; separate step sizes for actor and
   critic, both Table 2.2's 0.0005 by default.
+- *Raw reservoir features* by default (``normalize_features=False``), on which Table 2.2's step
+  size acts as printed. The reward predictor scales its features by ``1 / sqrt(n_res)``
+  (:mod:`bumarl.shaping.predictor`), so on raw features the learner's effective step (step
+  size times ``|phi|^2``) is about ``n_res`` times the predictor's; ``normalize_features=True``
+  scales them as the predictor does (the bias feature stays 1). The README reports the ball
+  experiment's claims under both.
 
 Layout. The ``B * G`` (trial, agent) pairs are rows ``R``: the critic is ``[R, F]``, the actor
 ``[R, 2 act_dim, F]``, and one step is a fixed sequence of batched tensor operations, with no
@@ -111,6 +117,11 @@ class ActorCriticConfig:
     )
     max_scale: float = param(
         1.0, "upper bound of the policy scale, fraction of action_scale", low=0.0, low_open=True
+    )
+    normalize_features: bool = param(
+        False,
+        "scale the reservoir features by 1/sqrt(n_res) before the readouts, as the predictor's "
+        "(False: the raw state; see the module doc)",
     )
 
     def check_relations(self, prefix: str) -> None:
@@ -302,6 +313,9 @@ class ActorCritic:
             obs_dim, n_groups, batch_size, config.reservoir, seed, dtype, device
         )
         self._obs_scale = obs_scale.to(**kw).expand(n_groups, obs_dim)
+        self._feature_scale = (
+            1 / math.sqrt(self.reservoir.n_features) if config.normalize_features else 1.0
+        )
         self._log_scale_min = math.log(config.min_scale * action_scale)
         self._log_scale_max = math.log(config.max_scale * action_scale)
         rows, n_feat = batch_size * n_groups, self.reservoir.n_features + 1
@@ -323,8 +337,9 @@ class ActorCritic:
 
     # -- internals -----------------------------------------------------------------------------
     def _features(self, obs: Tensor) -> Tensor:
-        """Advance the reservoirs with ``obs [B, G, obs_dim]``; ``[h, 1]`` rows ``[R, F]``."""
-        return feature_rows(self.reservoir.step(obs * self._obs_scale))
+        """Advance the reservoirs with ``obs [B, G, obs_dim]``; ``[s h, 1]`` rows ``[R, F]``
+        (``s`` the feature scale, 1 unless ``normalize_features``)."""
+        return feature_rows(self.reservoir.step(obs * self._obs_scale), self._feature_scale)
 
     def _policy(self) -> GaussianPolicy:
         """The policy at the current features and readouts, rows ``[R, act_dim]``.
