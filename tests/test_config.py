@@ -75,6 +75,9 @@ def test_bad_values_name_the_key_and_what_is_allowed(data, message):
         ("inner.n=1_0", r"inner\.n: expected an integer, got '1_0'"),
         ("inner.n=\u0663", r"inner\.n: expected an integer"),  # an Arabic-Indic 3
         ("inner.lr=1_0.5", r"inner\.lr: expected a number, got '1_0\.5'"),
+        ("sizes=[3", r"sizes: unmatched brackets in the list '\[3'"),
+        ("sizes=3]", r"sizes: unmatched brackets in the list '3\]'"),
+        ("sizes=[3)", r"sizes: unmatched brackets in the list '\[3\)'"),
     ],
 )
 def test_typos_that_int_and_float_would_take_are_refused(override, message):
@@ -86,6 +89,11 @@ def test_typos_that_int_and_float_would_take_are_refused(override, message):
 
 def test_a_trailing_comma_makes_a_one_item_list():
     assert from_dict(Outer, parse_overrides(["sizes=3,"])).sizes == (3,)
+
+
+@pytest.mark.parametrize("typed", ["[3, 4]", "(3, 4)", " [ 3,4 ] ", "3, 4"])
+def test_a_list_may_be_typed_in_one_pair_of_brackets(typed):
+    assert from_dict(Outer, parse_overrides([f"sizes={typed}"])).sizes == (3, 4)
 
 
 def test_yaml_spellings_of_infinity_and_nan_are_numbers():

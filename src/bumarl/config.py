@@ -166,8 +166,14 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if origin is tuple:
         args = typing.get_args(tp)
         if isinstance(value, str):
-            # "a, b" is what one types: each item is stripped, as numbers are.
-            inner = value.strip().strip("()[]").strip()
+            # "a, b" is what one types: each item is stripped, as numbers are; one matching
+            # pair of brackets around the list may be typed too.
+            inner = value.strip()
+            pair = next((b for b in ("[]", "()") if inner[:1] == b[0] or inner[-1:] == b[1]), "")
+            if pair:
+                if not (len(inner) >= 2 and inner[0] == pair[0] and inner[-1] == pair[1]):
+                    raise ConfigError(f"{key}: unmatched brackets in the list {value!r}")
+                inner = inner[1:-1].strip()
             value = [v.strip() for v in inner.split(",")] if inner else []
             if value and value[-1] == "":
                 value.pop()  # "1," is a one-item list, as Python writes a one-item tuple
