@@ -164,9 +164,14 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
         ),
         (
             ["run", "meta-longterm", "--set", "n_transitions=20000000"],
-            "n_transitions=20000000 is out of range; allowed: >= 1 and <= 10000000",
+            "n_transitions=20000000 is out of range; allowed: >= 2 and <= 10000000",
         ),
         (["data", "lunar", "--n", "20000000"], "--n must be >= 2 and <= 10000000"),
+        (
+            ["run", "meta-weighted", "--set", "n_transitions=1"],
+            "n_transitions=1 is out of range; allowed: >= 2",
+        ),
+        (["data", "lunar", "--n", "1"], "--n must be >= 2"),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
         (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
         (

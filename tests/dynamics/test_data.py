@@ -591,6 +591,19 @@ def test_each_generator_version_names_its_own_cache_files(tmp_path: Path) -> Non
     assert D.cached_sizes("tag", cache=tmp_path) == {60: path}
 
 
+def test_a_cache_file_too_small_to_use_is_not_to_be_renamed(tmp_path: Path) -> None:
+    """A file of one transition cannot be used under any name (a data set needs at least 2,
+    as n_transitions and bumarl data --n do): the message says to rebuild or delete it."""
+    path = D.dataset_path("lunar", seed=0, n_transitions=60, cache=tmp_path)
+    path.parent.mkdir(parents=True)
+    save(path, {"lander": _toy([1], obs_dim=8)})
+    with pytest.raises(DataFileError, match=r"holds \[1\] transitions per agent") as err:
+        dataset("lunar", n_transitions=60, cache=tmp_path)
+    message = str(err.value)
+    assert "too few to use (at least 2)" in message and "--regenerate" in message
+    assert "rename" not in message
+
+
 def test_a_recording_in_the_cache_is_read_under_its_own_size(tmp_path: Path) -> None:
     """What bumarl record writes (save of one "lander" set) replaces the generated data when it
     is named by its size; under another size the message says to rename it, not to rebuild it."""

@@ -654,11 +654,16 @@ def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transiti
     if rows != {n_transitions}:
         # Likely a recording (bumarl record) put in the cache: its own size, not to be rebuilt.
         k = min(rows)
+        mend = (
+            f"if that is its size, rename it to {file_stem(name)}-seed<S>-n{k}.npz and pass "
+            f"--set n_transitions={k} (bumarl data: --n {k})"
+            if k >= 2
+            else f"too few to use (at least 2); rebuild it: bumarl data {name} --regenerate "
+            "(with the same --n and --seed), or delete the file"
+        )
         raise DataFileError(
             f"data file {path} holds {sorted(rows)} transitions per agent, not the "
-            f"{n_transitions} its name says; if that is its size, rename it to "
-            f"{file_stem(name)}-seed<S>-n{k}.npz and pass --set n_transitions={k} "
-            f"(bumarl data: --n {k})"
+            f"{n_transitions} its name says; {mend}"
         )
     return data
 

@@ -227,7 +227,7 @@ class MetaExperimentConfig:
     n_transitions: int | None = param(
         None,
         "transitions per agent (None: the dissertation's 70,394 lunar / 30,000 tag)",
-        low=1,
+        low=2,  # as bumarl data --n
         high=MAX_TRANSITIONS,
     )
     last_epochs: int = param(
