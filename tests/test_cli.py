@@ -172,6 +172,10 @@ def test_run_ball_writes_the_contract_and_report_rebuilds_it(tmp_path, capsys, c
             "n_transitions=1 is out of range; allowed: >= 2",
         ),
         (["data", "lunar", "--n", "1"], "--n must be >= 2"),
+        (
+            ["run", "ball", "--set", "env=3"],
+            "env is a section, not a value ('3'); its keys: env.dt, env.max_steps",
+        ),
         (["run", "ball", "--set", "shaper.interests.enabled=false"], "set by the condition"),
         (["data", "lunar", "--seed", "-1"], "--seed must be >= 0"),
         (
@@ -232,6 +236,27 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, message):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "ball", "--out", ""],
+        ["run", "--resume", " "],
+        ["report", ""],
+        ["data", "lunar", "--cache", ""],
+        ["record", "lunar", "--out", ""],
+    ],
+)
+def test_an_empty_path_exits_2(tmp_path, monkeypatch, capsys, argv):
+    """Path("") is the current folder: an empty --out was taken for it ("--out . is not
+    empty")."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert "must name a path, got" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("command", ["run", "resume", "report", "data", "record"])
@@ -364,6 +389,10 @@ def test_corrupt_or_incomplete_run_folders_are_reported_clearly(tmp_path, capsys
     (out / "config.yaml").write_text("experiment: ball\n  bad: [indent")
     assert main(["report", str(out)]) == 2
     assert "config.yaml is not valid YAML" in capsys.readouterr().err
+    (out / "config.yaml").write_text("experiment: ball\ntrials: abc\n")  # edited by hand
+    for argv in (["report", str(out)], ["run", "--resume", str(out)]):
+        assert main(argv) == 2
+        assert f"{out / 'config.yaml'}: trials: expected an integer" in capsys.readouterr().err
 
 
 def test_a_run_folder_whose_config_an_earlier_version_allowed_is_reported(tmp_path, capsys):

@@ -36,6 +36,13 @@ def _add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
     )
 
 
+def _path(text: str) -> Path:
+    """A path argument; an empty one is refused (``Path("")`` would be the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"must name a path, got {text!r}")
+    return Path(text)
+
+
 def _parser() -> argparse.ArgumentParser:
     # No abbreviated options (allow_abbrev=False, on every parser): `--f` must not be taken
     # for `--force`, which replaces a previous run.
@@ -66,31 +73,31 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--epochs", type=int, help="chapter 3: training epochs (overrides the preset)")
     r.add_argument("--data", help="chapter 3: data set, lunar or tag (default lunar)")
     r.add_argument("--device", help="chapter 3: torch device, cpu or cuda (default cpu)")
-    r.add_argument("--out", type=Path, help="output folder (default runs/EXPERIMENT-PRESET-TIME)")
+    r.add_argument("--out", type=_path, help="output folder (default runs/EXPERIMENT-PRESET-TIME)")
     _add_set_option(
         r, "override config fields, e.g. --set shaper.interests.t_max=50 trials=4 (repeatable)"
     )
     r.add_argument("--force", action="store_true", help="overwrite a previous run in --out")
     r.add_argument(
-        "--resume", type=Path, metavar="DIR", help="continue the run in DIR from its checkpoint"
+        "--resume", type=_path, metavar="DIR", help="continue the run in DIR from its checkpoint"
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rep = command("report", "rebuild summary, figures and report from a run's CSVs")
-    rep.add_argument("dir", type=Path, help="the run's folder (its --out)")
+    rep.add_argument("dir", type=_path, help="the run's folder (its --out)")
 
     d = command("data", "generate (or load) a chapter-3 data set into the cache")
     d.add_argument("name", help="lunar or tag")
     d.add_argument("--seed", type=int, default=0, help="seed of the data set (a run's data_seed)")
     d.add_argument("--n", type=int, help="number of transitions (default: the dissertation's)")
     d.add_argument(
-        "--cache", type=Path, help="cache folder (default $BUMARL_CACHE or ~/.cache/bumarl)"
+        "--cache", type=_path, help="cache folder (default $BUMARL_CACHE or ~/.cache/bumarl)"
     )
     d.add_argument("--regenerate", action="store_true", help="rebuild even if cached")
 
     rec = command("record", "fly the lunar lander with the keyboard and save the data")
     rec.add_argument("name", choices=["lunar"])
-    rec.add_argument("--out", type=Path, required=True, help="output .npz file")
+    rec.add_argument("--out", type=_path, required=True, help="output .npz file")
     rec.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     rec.add_argument("--episodes", type=int, default=5, help="episodes to fly (default 5)")
     rec.add_argument("--seed", type=int, default=0, help="seed of the first episode's start")

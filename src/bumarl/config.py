@@ -353,7 +353,9 @@ def from_dict(
     validates, e.g. to accept a run folder whose config an earlier version allowed).
     """
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: expected a mapping")
+        name = prefix.rstrip(".") or cls.__name__
+        keys = ", ".join(f"{prefix}{f.name}" for f in dataclasses.fields(cls))
+        raise ConfigError(f"{name} is a section, not a value ({data!r}); its keys: {keys}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(typing.cast(Any, cls))}
     kwargs: dict[str, Any] = {}

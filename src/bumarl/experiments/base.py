@@ -274,7 +274,10 @@ def read_config(out: Path, *, strict: bool = True) -> tuple[Experiment, str, Any
     exp = get_experiment(str(data.pop("experiment")))
     preset = str(data.pop("preset", ""))
     # Keys and types are checked as for a new run in either case.
-    cfg = from_dict(exp.config_class, data, check_values=False)
+    try:
+        cfg = from_dict(exp.config_class, data, check_values=False)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
     try:
         validate(cfg)
     except ConfigError as e:
