@@ -1,3 +1,4 @@
+import math
 import re
 
 import numpy as np
@@ -5,7 +6,13 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
-from bumarl.checks import all_finite, check_float_dtype, check_positive_ints
+from bumarl.checks import (
+    all_finite,
+    check_float_dtype,
+    check_number,
+    check_positive_ints,
+    check_tensors,
+)
 from bumarl.envs.ball import BallGame
 from bumarl.shaping.predictor import PredictorConfig, RewardPredictor
 from bumarl.shaping.shaper import RewardShaper, ShaperConfig
@@ -120,3 +127,33 @@ def test_the_batched_components_refuse_a_non_float_dtype_and_a_bool_batch_size()
         BallGame(1, dtype=torch.int64)
     with pytest.raises(ValueError, match="batch_size must be an int >= 1, got True"):
         RewardShaper(3, [0], 2, True, ShaperConfig(), seed=0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("value", "low", "high", "high_open", "message"),
+    [
+        ("x", 0.0, math.inf, False, r"^a must be a number finite and >= 0, got 'x'$"),
+        (True, 0.0, 1.0, False, r"^a must be a number in \[0, 1\], got True$"),
+        (torch.tensor(0.5), 0.0, 1.0, False, r"^a must be a number in \[0, 1\]"),
+        (math.inf, 0.0, math.inf, False, r"^a must be finite and >= 0, got inf$"),
+        (math.nan, 0.0, 1.0, False, r"^a must be in \[0, 1\], got nan$"),
+        (1.0, 0.0, 1.0, True, r"^a must be in \[0, 1\), got 1.0$"),
+        (-1, 0.0, 1.0, False, r"^a must be in \[0, 1\], got -1$"),
+    ],
+)
+def test_check_number_names_the_range(value, low, high, high_open, message):
+    with pytest.raises(ValueError, match=message):
+        check_number("a", value, low, high, high_open=high_open)
+
+
+def test_check_number_takes_numbers_in_range():
+    assert check_number("a", np.int64(1), 0.0, 1.0) == 1.0
+    assert check_number("a", 0.0, 0.0, 1.0, high_open=True) == 0.0
+
+
+def test_check_tensors_names_a_non_tensor_and_a_stray_device():
+    check_tensors(a=torch.zeros(1), b=None, c=torch.ones(2))
+    with pytest.raises(ValueError, match=r"^b must be a torch.Tensor, got list$"):
+        check_tensors(a=torch.zeros(1), b=[0.0])
+    with pytest.raises(ValueError, match=r"^b must be on a's device meta, got cpu$"):
+        check_tensors(a=torch.zeros(1, device="meta"), b=torch.zeros(1))

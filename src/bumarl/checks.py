@@ -72,6 +72,41 @@ def check_device(name: str, x: Tensor, device: torch.device, owner: str) -> None
         raise ValueError(f"{name} must be on {owner} device {device}, got {x.device}")
 
 
+def check_tensors(**tensors: object) -> None:
+    """Raise ValueError naming the first argument that is not a torch.Tensor, or not on the
+    first one's device (None entries, optional arguments not given, are skipped)."""
+    first: tuple[str, torch.device] | None = None
+    for name, t in tensors.items():
+        if t is None:
+            continue
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if first is None:
+            first = (name, t.device)
+        else:
+            check_device(name, t, first[1], f"{first[0]}'s")
+
+
+def check_number(
+    name: str, value: object, low: float, high: float = math.inf, *, high_open: bool = False
+) -> float:
+    """``value`` as a float, if it is a real number (a bool or a tensor is not one) in
+    ``[low, high]`` (``[low, high)`` if ``high_open``; an infinite ``high`` is open: the number
+    must be finite); ValueError naming ``name`` and the range otherwise (NaN fails it)."""
+    high_open = high_open or math.isinf(high)
+    allowed = (
+        f"finite and >= {low:g}"
+        if math.isinf(high)
+        else f"in [{low:g}, {high:g}{')' if high_open else ']'}"
+    )
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number {allowed}, got {value!r}")
+    v = float(value)
+    if not (low <= v and (v < high if high_open else v <= high)):
+        raise ValueError(f"{name} must be {allowed}, got {value}")
+    return v
+
+
 def check_finite(**tensors: Tensor) -> None:
     """Raise ValueError naming the first argument that contains a NaN or an infinity
     (:func:`all_finite` each: one reduction unless something is wrong)."""
@@ -88,7 +123,7 @@ def check_floating(**tensors: Tensor) -> None:
             raise ValueError(f"{name} must be a floating-point tensor, got {t.dtype}")
 
 
-def _is_int(value: object) -> TypeGuard[int | np.integer]:
+def is_int(value: object) -> TypeGuard[int | np.integer]:
     """Whether ``value`` is an integer, a NumPy one included; a bool is not."""
     return not isinstance(value, bool) and isinstance(value, int | np.integer)
 
@@ -97,7 +132,7 @@ def check_positive_ints(**values: object) -> None:
     """Raise ValueError naming the first argument that is not an int >= 1 (a NumPy integer is
     one; a bool is not)."""
     for name, value in values.items():
-        if not _is_int(value) or value < 1:
+        if not is_int(value) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
@@ -109,7 +144,7 @@ def check_self_index(
     ``size`` is the caller's name for ``n_agents``."""
     if len(self_index) == 0:
         raise ValueError(f"self_index must name at least one {who}, got an empty list")
-    bad = [i for i in self_index if not _is_int(i) or not 0 <= i < n_agents]
+    bad = [i for i in self_index if not is_int(i) or not 0 <= i < n_agents]
     if bad:
         raise ValueError(
             f"self_index holds each {who}'s own reward index, in [0, {n_agents}) for "
@@ -122,7 +157,7 @@ def check_seed(name: str, value: object) -> int:
     and NumPy's ``SeedSequence`` take), NumPy integers included; ValueError naming ``name``
     otherwise (a bool, a float such as 1.5, which ``int()`` would truncate, a negative or too
     large number)."""
-    if not _is_int(value):
+    if not is_int(value):
         raise ValueError(f"{name} must be an int in [0, 2**64), got {value!r}")
     if not 0 <= int(value) < 2**64:
         raise ValueError(f"{name} must be an int in [0, 2**64), got {value}")

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TextIO
 
 from bumarl import __version__
-from bumarl.config import MAX_TRANSITIONS, ConfigError, describe
+from bumarl.config import MAX_TRANSITIONS, MIN_TRANSITIONS, ConfigError, describe
 from bumarl.errors import ConfigWarning, RunError, StopRequested
 
 
@@ -190,8 +190,8 @@ def _cmd_data(args: argparse.Namespace) -> None:
         raise RunError(f"unknown data set {args.name!r}; allowed: {', '.join(LAYOUTS)}")
     if args.seed < 0:
         raise RunError(f"--seed must be >= 0, got {args.seed}")
-    if args.n is not None and not 2 <= args.n <= MAX_TRANSITIONS:
-        raise RunError(f"--n must be >= 2 and <= {MAX_TRANSITIONS}, got {args.n}")
+    if args.n is not None and not MIN_TRANSITIONS <= args.n <= MAX_TRANSITIONS:
+        raise RunError(f"--n must be >= {MIN_TRANSITIONS} and <= {MAX_TRANSITIONS}, got {args.n}")
     start = time.perf_counter()
     try:
         data = dataset(

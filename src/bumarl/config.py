@@ -70,6 +70,8 @@ MAX_TRIALS = 100_000
 largest is 50): an absurd value is refused with its range before anything is written, instead
 of overflowing or growing into the machine's memory (a value within it may still need more
 memory than the machine has: the run then stops with an out-of-memory error)."""
+MIN_TRANSITIONS = 2
+"""The smallest chapter-3 data set (``n_transitions``, ``bumarl data --n``)."""
 MAX_TRANSITIONS = 10_000_000
 """The upper bound of a chapter-3 data set's size (``n_transitions``, ``bumarl data --n``):
 over 100 times the dissertation's 70,394, refused with its range instead of generating for days."""
@@ -169,9 +171,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             # "a, b" is what one types: each item is stripped, as numbers are; one matching
             # pair of brackets around the list may be typed too.
             inner = value.strip()
-            pair = next((b for b in ("[]", "()") if inner[:1] == b[0] or inner[-1:] == b[1]), "")
-            if pair:
-                if not (len(inner) >= 2 and inner[0] == pair[0] and inner[-1] == pair[1]):
+            if inner[:1] in ("[", "(") or inner[-1:] in ("]", ")"):
+                if inner[:1] + inner[-1:] not in ("[]", "()"):
                     raise ConfigError(f"{key}: unmatched brackets in the list {value!r}")
                 inner = inner[1:-1].strip()
             value = [v.strip() for v in inner.split(",")] if inner else []

@@ -320,13 +320,15 @@ def test_normalized_features_are_the_raw_state_scaled_and_a_bias_of_one() -> Non
     assert float(phi_raw[:, :-1].abs().max()) > 0.1  # a state worth scaling
     torch.testing.assert_close(phi[:, :-1], phi_raw[:, :-1] / 4.0, rtol=1e-15, atol=0.0)
     assert bool((phi[:, -1] == 1.0).all())
-    # The critic's step acts on the scaled features: after one update from w = 0 its weights
-    # lie along them (a TD(lambda) step from zero moves w along e = phi).
+    # The critic learns on the scaled features: its first step from w = 0, alpha delta phi
+    # (delta = r, both values 0), is the raw learner's scaled alike, with the same bias weight.
     reward = torch.ones(2, 3, dtype=F64)
-    scaled.update(reward, obs, torch.zeros(2, dtype=torch.bool), torch.ones(2, dtype=torch.bool))
-    w = scaled.state_dict()["critic_w"]
-    ratio = w[:, :-1] / phi[:, :-1]
-    torch.testing.assert_close(ratio, ratio[:, :1].expand_as(ratio), rtol=1e-10, atol=0.0)
+    for ac in (raw, scaled):
+        ac.update(reward, obs, torch.zeros(2, dtype=torch.bool), torch.ones(2, dtype=torch.bool))
+    w_raw, w = raw.state_dict()["critic_w"], scaled.state_dict()["critic_w"]
+    torch.testing.assert_close(w[:, :-1], w_raw[:, :-1] / 4.0, rtol=1e-15, atol=0.0)
+    torch.testing.assert_close(w[:, -1], w_raw[:, -1], rtol=0.0, atol=0.0)
+    assert float(w[:, -1].abs().min()) > 0.0
 
 
 # --------------------------------------------------------------------------------------------

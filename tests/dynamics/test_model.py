@@ -293,3 +293,9 @@ def test_bounds_are_checked_against_the_dtype_the_model_is_built_in() -> None:
     assert all(t.dtype == torch.float64 for t in (*model.parameters(), *model.buffers()))
     with pytest.raises(ValueError, match=r"reach \[-800, .*torch.float64 holds"):
         GaussianDynamicsModel(OBS, ACT, min_log_var=-800.0, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("dtype", [torch.long, "float64"])
+def test_a_model_of_a_dtype_that_is_not_floating_point_is_refused(dtype: object) -> None:
+    with pytest.raises(ValueError, match=r"dtype must be a floating-point torch.dtype"):
+        GaussianDynamicsModel(OBS, ACT, dtype=dtype)  # type: ignore[arg-type]

@@ -1188,6 +1188,26 @@ def _bad_cases() -> list[tuple[str, object, str]]:
             )
             for value in (1.5, True, "3", 10**400)
         ),
+        *(
+            (
+                f"corr_update n tensor {value}",
+                lambda value=value: correlation_update(
+                    mu, torch.zeros(b, n, n, dtype=F64), mu, torch.full((b,), value, dtype=F64)
+                ),
+                r"\bn\b.*a whole number up to 2\*\*53",
+            )
+            for value in (1.5, 2.0**60)
+        ),
+        (
+            "tau2 y beyond float32",
+            lambda: random_effects_tau2(t32([[1.0, 1.0]]), t32([[3e38, -3e38]])),
+            r"random_effects_tau2 overflowed torch.float32.*y near its largest",
+        ),
+        (
+            "bonus rho beyond float32",
+            lambda: exploration_bonus(t32([3e38]), t32([0.0]), 10.0, 1.0),
+            r"exploration_bonus overflowed torch.float32.*\brho\b",
+        ),
         (
             "corr_update n a bool tensor",
             lambda: correlation_update(

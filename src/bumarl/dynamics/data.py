@@ -36,6 +36,7 @@ from torch import Tensor
 
 from bumarl.analysis.tables import atomic_open, write_problem
 from bumarl.checks import check_positive_ints
+from bumarl.config import MIN_TRANSITIONS
 
 LUNAR_N = 70_394
 """Transitions in the lunar data set (§3.5.1.1)."""
@@ -558,12 +559,17 @@ def _generator(
     generate, default_n = _GENERATORS[name]
     if n_transitions is not None:
         check_positive_ints(n_transitions=n_transitions)
+        if n_transitions < MIN_TRANSITIONS:
+            raise ValueError(
+                f"n_transitions must be >= {MIN_TRANSITIONS} (a data set to split), got "
+                f"{n_transitions}"
+            )
     return generate, default_n if n_transitions is None else n_transitions
 
 
 def cached_sizes(name: str, *, seed: int = 0, cache: Path | None = None) -> dict[int, Path]:
     """The sizes of ``name`` at ``seed`` already in the cache, each with its file."""
-    folder = dataset_path(name, seed=seed, n_transitions=1, cache=cache).parent
+    folder = dataset_path(name, seed=seed, n_transitions=None, cache=cache).parent
     stem = file_stem(name)
     pattern = re.compile(rf"{re.escape(stem)}-seed{seed}-n(\d+)\.npz")
     return {
@@ -657,9 +663,9 @@ def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transiti
         mend = (
             f"if that is its size, rename it to {file_stem(name)}-seed<S>-n{k}.npz and pass "
             f"--set n_transitions={k} (bumarl data: --n {k})"
-            if k >= 2
-            else f"too few to use (at least 2); rebuild it: bumarl data {name} --regenerate "
-            "(with the same --n and --seed), or delete the file"
+            if k >= MIN_TRANSITIONS
+            else f"too few to use (at least {MIN_TRANSITIONS}); rebuild it: bumarl data {name} "
+            "--regenerate (with the same --n and --seed), or delete the file"
         )
         raise DataFileError(
             f"data file {path} holds {sorted(rows)} transitions per agent, not the "

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bumarl.checks import check_finite, check_floating, check_positive_ints
+from bumarl.checks import check_finite, check_float_dtype, check_floating, check_positive_ints
 from bumarl.dynamics.losses import gaussian_nll, gaussian_nll_unchecked
 
 # Standard deviations below this are treated as constant features and left unscaled (the
@@ -131,6 +131,8 @@ class GaussianDynamicsModel(nn.Module):
     ) -> None:
         super().__init__()
         check_positive_ints(obs_dim=obs_dim, act_dim=act_dim, n_models=n_models)
+        if dtype is not None:
+            check_float_dtype(dtype)
         for width in hidden:
             check_positive_ints(**{"hidden width": width})
         if not (math.isfinite(min_log_var) and math.isfinite(max_log_var)):
@@ -183,7 +185,7 @@ class GaussianDynamicsModel(nn.Module):
         converted where the bounds leave the target dtype's range (see
         :meth:`_check_log_var_range`): a float64 model with bounds below float32's would
         otherwise become one whose every NLL is inf."""
-        target = fn(self.input_mean).dtype
+        target = fn(self.input_mean.new_empty(0)).dtype  # what fn makes of the dtype
         if target != self.input_mean.dtype and target.is_floating_point:
             self._check_log_var_range(self.delta_std, target)
         return super()._apply(fn, recurse)

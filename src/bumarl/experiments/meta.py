@@ -101,6 +101,7 @@ from bumarl.config import (
     MAX_THREADS,
     MAX_TRANSITIONS,
     MAX_TRIALS,
+    MIN_TRANSITIONS,
     ConfigError,
     check_unique,
     param,
@@ -227,7 +228,7 @@ class MetaExperimentConfig:
     n_transitions: int | None = param(
         None,
         "transitions per agent (None: the dissertation's 70,394 lunar / 30,000 tag)",
-        low=2,  # as bumarl data --n
+        low=MIN_TRANSITIONS,
         high=MAX_TRANSITIONS,
     )
     last_epochs: int = param(

@@ -21,32 +21,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bumarl.checks import _is_int, all_finite, check_floating
+from bumarl.checks import all_finite, check_floating, check_number, check_tensors, is_int
 
 # Gauss-Legendre nodes on the angle of z = tan(theta); see student_t_kl.
 KL_QUADRATURE_NODES = 96
-
-
-def _check_tensors(**tensors: object) -> None:
-    """Raise ValueError naming the first argument that is not a torch.Tensor, or not on the
-    first one's device (None entries, optional arguments not given, are skipped)."""
-    device = None
-    for name, t in tensors.items():
-        if t is None:
-            continue
-        if not isinstance(t, Tensor):
-            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-        if device is None:
-            device, first = t.device, name
-        elif t.device != device:
-            raise ValueError(f"{name} must be on {first}'s device {device}, got {t.device}")
-
-
-def _check_number(name: str, value: object, allowed: str) -> float:
-    """``value`` as a float: a real number (a bool or a tensor is not one), else ValueError."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{name} must be a number ({allowed}), got {value!r}")
-    return float(value)
 
 
 def _checked_result(function: str, why: str, *results: Tensor) -> None:
@@ -130,7 +108,7 @@ def student_t_nll(
 def _check_nll_inputs(
     r: Tensor, mu: Tensor, sigma: Tensor, nu: Tensor, mask: Tensor | None
 ) -> None:
-    _check_tensors(r=r, mu=mu, sigma=sigma, nu=nu, mask=mask)
+    check_tensors(r=r, mu=mu, sigma=sigma, nu=nu, mask=mask)
     _check_mu_sigma_nu(mu, sigma, nu)
     _check_shape("r", r, tuple(mu.shape))
     _check_finite("r", r)
@@ -333,7 +311,7 @@ def student_t_kl(
     Returns:
         ``[B, N]`` KL divergences, in the dtype of ``mu_p``.
     """
-    _check_tensors(mu_p=mu_p, sigma_p=sigma_p, nu_p=nu_p, mu_q=mu_q, sigma_q=sigma_q, nu_q=nu_q)
+    check_tensors(mu_p=mu_p, sigma_p=sigma_p, nu_p=nu_p, mu_q=mu_q, sigma_q=sigma_q, nu_q=nu_q)
     _check_mu_sigma_nu(mu_p, sigma_p, nu_p, "_p")
     _check_mu_sigma_nu(mu_q, sigma_q, nu_q, "_q")
     _check_shape("mu_q", mu_q, tuple(mu_p.shape))
@@ -342,7 +320,9 @@ def student_t_kl(
     dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
     quadrature = kl_quadrature(nodes, dt, mu_p.device)
     kl = _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
-    if dt == torch.float32 and not all_finite(kl):  # the folded pairs overflowed float32
+    if all_finite(kl):
+        return kl
+    if dt == torch.float32:  # the folded pairs overflowed float32
         m_p, s_p, n_p, m_q, s_q, n_q = (
             t.double() for t in (mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q)
         )
@@ -416,7 +396,7 @@ def exploration_bonus(
     Returns:
         ``(bonus [B], beta [B])``.
     """
-    _check_tensors(rho=rho, beta_prev=beta_prev)
+    check_tensors(rho=rho, beta_prev=beta_prev)
     check_floating(rho=rho, beta_prev=beta_prev)
     if rho.dim() != 1:
         raise ValueError(f"rho must have shape [B], got {list(rho.shape)}")
@@ -427,12 +407,12 @@ def exploration_bonus(
         raise ValueError("rho must be >= 0 (a KL divergence)")
     if bool((beta_prev < 0).any()):
         raise ValueError("beta_prev must be >= 0 (a moving average of KL divergences)")
-    if not 0 <= _check_number("alpha1", alpha1, "finite and >= 0") < math.inf:
-        raise ValueError(f"alpha1 must be finite and >= 0, got {alpha1}")
-    if not 0 <= _check_number("alpha2", alpha2, "in [0, 1]") <= 1:
-        raise ValueError(f"alpha2 must be in [0, 1], got {alpha2}")
+    check_number("alpha1", alpha1, 0.0)
+    check_number("alpha2", alpha2, 0.0, 1.0)
     bonus, beta = _bonus_kernel(rho, beta_prev, alpha1, alpha2)
-    _checked_result("exploration_bonus", "alpha1 near the dtype's largest number", bonus, beta)
+    _checked_result(
+        "exploration_bonus", "alpha1, rho or beta_prev near the dtype's largest number", bonus, beta
+    )
     return bonus, beta
 
 
@@ -466,7 +446,7 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
     Returns:
         The updated ``(m, C)``.
     """
-    _check_tensors(m=m, C=C, x=x, n=n if isinstance(n, Tensor) else None)
+    check_tensors(m=m, C=C, x=x, n=n if isinstance(n, Tensor) else None)
     check_floating(m=m, C=C, x=x)
     if x.dim() != 2:
         raise ValueError(f"x must have shape [B, N], got {list(x.shape)}")
@@ -476,21 +456,26 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
     _check_finite("x", x)
     _check_finite("m", m)
     _check_finite("C", C)
-    window = "n (the window count min(t, t_max)) must be finite and >= 1, an int or [B]"
+    window = (
+        "n (the window count min(t, t_max)) must be finite and >= 1, a whole number up to "
+        "2**53, an int or [B]"
+    )
     if isinstance(n, Tensor):
-        if n.dtype == torch.bool:
-            raise ValueError(f"{window} tensor, got a bool tensor")
+        if n.dtype == torch.bool or n.is_complex():
+            kind = "bool" if n.dtype == torch.bool else "complex"
+            raise ValueError(f"{window} tensor, got a {kind} tensor")
+        if n.dim() == 1:
+            _check_shape("n", n, (b,))
+        elif n.dim() != 0:
+            raise ValueError(f"n must be an int or have shape [B], got {list(n.shape)}")
+        wide = n.double()  # exact for every count below 2**53
+        if not bool(((wide >= 1) & (wide <= 2**53) & (wide == wide.round())).all()):
+            raise ValueError(window)
         n_t = n.to(dtype=x.dtype)
-    elif _is_int(n) and 1 <= n <= 2**53:  # beyond 2**53 a float64 count is no longer exact
+    elif is_int(n) and 1 <= n <= 2**53:  # beyond 2**53 a float64 count is no longer exact
         n_t = torch.tensor(float(n), dtype=x.dtype, device=x.device)
     else:
         raise ValueError(f"{window}; got {repr(n)[:40]}")
-    if n_t.dim() == 1:
-        _check_shape("n", n_t, (b,))
-    elif n_t.dim() != 0:
-        raise ValueError(f"n must be an int or have shape [B], got {list(n_t.shape)}")
-    if not bool(((n_t >= 1) & torch.isfinite(n_t)).all()):
-        raise ValueError(window)
     m_new, C_new = _correlation_update_kernel(m, C, x, n_t)
     _checked_result("correlation_update", "x - m near the dtype's largest number", m_new, C_new)
     return m_new, C_new
@@ -520,13 +505,12 @@ def correlation(C: Tensor, eps: float = 1e-12) -> Tensor:
         zeta ``[B, N, N]``; row ``i`` holds agent ``i``'s interests when ``C`` was computed by
         the observer from its own predictions.
     """
-    _check_tensors(C=C)
+    check_tensors(C=C)
     check_floating(C=C)
     if C.dim() != 3 or C.shape[-1] != C.shape[-2]:
         raise ValueError(f"C must have shape [B, N, N], got {list(C.shape)}")
     _check_finite("C", C)
-    if not 0 <= _check_number("eps", eps, "finite and >= 0") < math.inf:
-        raise ValueError(f"eps must be finite and >= 0 (a variance floor), got {eps}")
+    check_number("eps", eps, 0.0)
     return _correlation_kernel(C, eps)
 
 
@@ -558,7 +542,7 @@ def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
     Args:
         v: variances ``[B, N]``, finite and > 0. y: values ``[B, N]``, finite.
     """
-    _check_tensors(v=v, y=y)
+    check_tensors(v=v, y=y)
     check_floating(v=v, y=y)
     if v.dim() != 2:
         raise ValueError(f"v must have shape [B, N], got {list(v.shape)}")
@@ -568,7 +552,9 @@ def random_effects_tau2(v: Tensor, y: Tensor) -> Tensor:
     if not bool((v > 0).all()):
         raise ValueError("v (variances) must be > 0 everywhere")
     tau2 = _tau2_kernel(v, y)
-    _checked_result("random_effects_tau2", "v near the dtype's smallest number", tau2)
+    _checked_result(
+        "random_effects_tau2", "v near the dtype's smallest number or y near its largest", tau2
+    )
     return tau2
 
 
@@ -606,7 +592,7 @@ def random_effects_utility(mu: Tensor, sigma: Tensor, nu: Tensor, zeta: Tensor) 
     Returns:
         The utility without bonus ``[B]``; it lies between ``min(y)`` and ``max(y)``.
     """
-    _check_tensors(mu=mu, sigma=sigma, nu=nu, zeta=zeta)
+    check_tensors(mu=mu, sigma=sigma, nu=nu, zeta=zeta)
     _check_mu_sigma_nu(mu, sigma, nu)
     check_floating(zeta=zeta)
     if mu.shape[1] == 0:
