@@ -55,10 +55,10 @@ Choices the dissertation leaves open, each a config field or stated here:
   critic, both Table 2.2's 0.0005 by default.
 - *Raw reservoir features* by default (``normalize_features=False``), on which Table 2.2's step
   size acts as printed. The reward predictor scales its features by ``1 / sqrt(n_res)``
-  (:mod:`bumarl.shaping.predictor`), so on raw features the learner's effective step (step
-  size times ``|phi|^2``) is about ``n_res`` times the predictor's; ``normalize_features=True``
-  scales them as the predictor does (the bias feature stays 1). The README reports the ball
-  experiment's claims under both.
+  (:mod:`bumarl.shaping.predictor`), so on those features the learner's effective step (step
+  size times their ``|phi|^2``) is ``n_res`` times the predictor's (the bias feature, 1 in
+  both, adds the same to each); ``normalize_features=True`` scales them as the predictor does
+  (the bias feature stays 1). The README reports the ball experiment's claims under both.
 
 Layout. The ``B * G`` (trial, agent) pairs are rows ``R``: the critic is ``[R, F]``, the actor
 ``[R, 2 act_dim, F]``, and one step is a fixed sequence of batched tensor operations, with no
