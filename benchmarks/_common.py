@@ -115,6 +115,11 @@ def add_run_options(p: argparse.ArgumentParser, name: str) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--repeats", type=int, default=3, help="rounds; the fastest of each counts")
+    add_save_option(p, name)
+
+
+def add_save_option(p: argparse.ArgumentParser, name: str) -> None:
+    """``--save [PATH]``: also write the JSON (:func:`save_result`)."""
     p.add_argument(
         "--save",
         nargs="?",

@@ -18,7 +18,8 @@ import argparse
 
 import torch
 
-from _common import save_result
+from _common import add_save_option, save_result
+from bumarl.agents.actor_critic import ActorCriticConfig
 from bumarl.envs.ball import BallConfig, BallGame
 from bumarl.experiments.ball import LEFT
 
@@ -43,9 +44,10 @@ def random_play(games: int, scale: float, seed: int, advance_ball_per_agent: boo
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--games", type=int, default=4000)
-    p.add_argument("--scale", type=float, default=2.0, help="the policies' initial scale")
+    initial = ActorCriticConfig().init_scale * BallConfig().max_speed  # 0.4 * 5 = 2
+    p.add_argument("--scale", type=float, default=initial, help="the policies' initial scale")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save", nargs="?", const="default", metavar="PATH")
+    add_save_option(p, "ball_random_play")
     args = p.parse_args()
     result: dict[str, object] = {"games": args.games, "scale": args.scale, "seed": args.seed}
     for flag in (True, False):

@@ -48,8 +48,7 @@ def check_input(
     Raises ``ValueError`` naming the argument, so that a wrong call fails at its source rather
     than as a broadcasting error (or a silent broadcast) deep inside an update.
     """
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    x = _tensor(name, x)
     if boolean:
         if tuple(x.shape) != tuple(shape) or x.dtype != torch.bool:
             raise ValueError(
@@ -72,6 +71,13 @@ def check_device(name: str, x: Tensor, device: torch.device, owner: str) -> None
         raise ValueError(f"{name} must be on {owner} device {device}, got {x.device}")
 
 
+def _tensor(name: str, x: object) -> Tensor:
+    """``x``, if it is a torch.Tensor; else ValueError naming ``name``."""
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
 def check_tensors(**tensors: object) -> None:
     """Raise ValueError naming the first argument that is not a torch.Tensor, or not on the
     first one's device (None entries, optional arguments not given, are skipped)."""
@@ -79,12 +85,11 @@ def check_tensors(**tensors: object) -> None:
     for name, t in tensors.items():
         if t is None:
             continue
-        if not isinstance(t, Tensor):
-            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        x = _tensor(name, t)
         if first is None:
-            first = (name, t.device)
+            first = (name, x.device)
         else:
-            check_device(name, t, first[1], f"{first[0]}'s")
+            check_device(name, x, first[1], f"{first[0]}'s")
 
 
 def check_number(

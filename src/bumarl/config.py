@@ -353,12 +353,12 @@ def from_dict(
     out of range or fields that break a relation (:func:`validate`; without it the caller
     validates, e.g. to accept a run folder whose config an earlier version allowed).
     """
+    fields = {f.name: f for f in dataclasses.fields(typing.cast(Any, cls))}
     if not isinstance(data, Mapping):
         name = prefix.rstrip(".") or cls.__name__
-        keys = ", ".join(f"{prefix}{f.name}" for f in dataclasses.fields(cls))
+        keys = ", ".join(prefix + k for k in fields)
         raise ConfigError(f"{name} is a section, not a value ({data!r}); its keys: {keys}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(typing.cast(Any, cls))}
     kwargs: dict[str, Any] = {}
     for k, v in data.items():
         if k not in fields:

@@ -100,6 +100,18 @@ def test_meta_objectives() -> None:
         weighted_meta_objective(torch.tensor([2.0, 1.0]), torch.tensor([10.0, 3.0]), 1.0),
         torch.tensor([10.0, 3.0]),
     )
+    # A statistic weighted by 0 adds nothing, even an overflowed one (0 * inf would be NaN).
+    assert weighted_meta_objective(math.inf, math.inf, 0.0) == math.inf
+    assert weighted_meta_objective(1.0, math.inf, 0.0) == 1.0
+    assert weighted_meta_objective(math.inf, 2.0, 1.0) == 2.0
+    got = weighted_meta_objective(
+        torch.tensor([1.0, math.inf, 3.0]),
+        torch.tensor([math.inf, 2.0, 5.0]),
+        torch.tensor([0.0, 1.0, 0.5]),
+    )
+    assert torch.equal(got, torch.tensor([1.0, 2.0, 4.0]))
+    got = weighted_meta_objective(torch.tensor([1.0]), torch.tensor([math.inf]), 0.0)
+    assert torch.equal(got, torch.tensor([1.0]))
     # eq. 3.18: the mean NLL over the windows, not shifted by their minimum.
     assert longterm_meta_objective(torch.tensor([3.0, 1.0, 2.0])).item() == pytest.approx(2.0)
     # A model worse on every window scores worse, however flat its NLLs (with the per-model
@@ -132,18 +144,6 @@ def test_bad_inputs_name_the_argument() -> None:
     assert longterm_meta_objective(torch.tensor([[1.0, math.inf]]))[0] == math.inf
     with pytest.raises(ValueError, match="l_mean is NaN or -inf"):
         weighted_meta_objective(-math.inf, 1.0, 0.5)
-    # A statistic weighted by 0 adds nothing, even an overflowed one (0 * inf would be NaN).
-    assert weighted_meta_objective(math.inf, math.inf, 0.0) == math.inf
-    assert weighted_meta_objective(1.0, math.inf, 0.0) == 1.0
-    assert weighted_meta_objective(math.inf, 2.0, 1.0) == 2.0
-    got = weighted_meta_objective(
-        torch.tensor([1.0, math.inf, 3.0]),
-        torch.tensor([math.inf, 2.0, 5.0]),
-        torch.tensor([0.0, 1.0, 0.5]),
-    )
-    assert torch.equal(got, torch.tensor([1.0, 2.0, 4.0]))
-    got = weighted_meta_objective(torch.tensor([1.0]), torch.tensor([math.inf]), 0.0)
-    assert torch.equal(got, torch.tensor([1.0]))
     for beta in (-1.0, math.nan, math.inf, torch.tensor(0.1), True):
         with pytest.raises(ValueError, match="beta must be a finite number >= 0"):
             spmo_loss(L, 0.5, beta)

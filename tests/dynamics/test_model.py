@@ -199,9 +199,12 @@ def test_log_variance_bounds_must_be_finite(low: float, high: float) -> None:
 
 
 def test_bounds_beyond_the_dtype_are_refused_at_construction() -> None:
-    """Before any normalisation is fitted the units are the normalised ones."""
+    """Before any normalisation is fitted the units are the normalised ones; the range is the
+    dtype's the model is built in."""
     with pytest.raises(ValueError, match=r"reach \[-100, .*narrow min_log_var"):
         GaussianDynamicsModel(OBS, ACT, min_log_var=-100.0)
+    with pytest.raises(ValueError, match=r"reach \[-800, .*torch.float64 holds"):
+        GaussianDynamicsModel(OBS, ACT, min_log_var=-800.0, dtype=torch.float64)
 
 
 def test_bounds_beyond_the_dtype_in_the_datas_units_are_refused_leaving_the_model() -> None:
@@ -291,8 +294,6 @@ def test_bounds_are_checked_against_the_dtype_the_model_is_built_in() -> None:
     with pytest.raises(ValueError, match=r"reach \[-100, .*torch.float32 holds"):
         model.float()
     assert all(t.dtype == torch.float64 for t in (*model.parameters(), *model.buffers()))
-    with pytest.raises(ValueError, match=r"reach \[-800, .*torch.float64 holds"):
-        GaussianDynamicsModel(OBS, ACT, min_log_var=-800.0, dtype=torch.float64)
 
 
 @pytest.mark.parametrize("dtype", [torch.long, "float64"])

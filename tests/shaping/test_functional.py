@@ -297,10 +297,7 @@ def _f32_and_reference(
 ) -> tuple[list[torch.Tensor], StudentTNLLGrad, StudentTNLLGrad]:
     """Float32 inputs with one extreme entry beside an ordinary one (nu = 5), their closed-form
     NLL and gradient, and the float64 values of the same inputs (the reference)."""
-    f32 = [
-        torch.tensor(x, dtype=torch.float32)
-        for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])
-    ]
+    f32 = [t32(x) for x in ([[r, 0.5]], [[mu, 0.0]], [[sigma, 1.0]], [5.0])]
     return f32, student_t_nll_grad(*f32), student_t_nll_grad(*[t.double() for t in f32])
 
 

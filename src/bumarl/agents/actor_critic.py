@@ -80,7 +80,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows, feature_scale
 from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
@@ -313,9 +313,7 @@ class ActorCritic:
             obs_dim, n_groups, batch_size, config.reservoir, seed, dtype, device
         )
         self._obs_scale = obs_scale.to(**kw).expand(n_groups, obs_dim)
-        self._feature_scale = (
-            1 / math.sqrt(self.reservoir.n_features) if config.normalize_features else 1.0
-        )
+        self._feature_scale = feature_scale(self.reservoir.n_features, config.normalize_features)
         self._log_scale_min = math.log(config.min_scale * action_scale)
         self._log_scale_max = math.log(config.max_scale * action_scale)
         rows, n_feat = batch_size * n_groups, self.reservoir.n_features + 1

@@ -16,6 +16,7 @@ readouts, communication noise); ``seed`` picks the draw.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -152,6 +153,13 @@ class EchoStateNetwork:
         """Multiply-adds of one :meth:`step` (recurrent plus input products), for benchmarks."""
         n = self.config.n_res
         return self.n_groups * self.batch_size * n * (n + self.n_inputs)
+
+
+def feature_scale(n_features: int, normalize: bool) -> float:
+    """The factor :func:`feature_rows` applies to reservoir states: ``1 / sqrt(n_features)``
+    where the readouts' features are normalised (their squared norm then stays about the same
+    whatever the reservoir's size), else 1."""
+    return 1 / math.sqrt(n_features) if normalize else 1.0
 
 
 def feature_rows(h: Tensor, scale: float = 1.0, out: Tensor | None = None) -> Tensor:

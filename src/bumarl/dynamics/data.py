@@ -646,16 +646,18 @@ def check_cached(
         load_cached(name, path, n)
 
 
+def _rebuild(name: str) -> str:
+    """How to replace a broken cache file of data set ``name`` (the end of an error message)."""
+    return f"bumarl data {name} --regenerate (with the same --n and --seed), or delete the file"
+
+
 def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transitions]:
     """:func:`load` of the cache file of data set ``name`` with ``n_transitions`` rows per agent,
     checked against its layout and row count; an error says how to mend the file."""
     try:
         data = load(path, layout=LAYOUTS[name])
     except DataFileError as e:
-        raise DataFileError(
-            f"{e}. Rebuild it: bumarl data {name} --regenerate (with the same --n and --seed), "
-            "or delete the file"
-        ) from None
+        raise DataFileError(f"{e}. Rebuild it: {_rebuild(name)}") from None
     rows = {len(t) for t in data.values()}
     if rows != {n_transitions}:
         # Likely a recording (bumarl record) put in the cache: its own size, not to be rebuilt.
@@ -664,8 +666,7 @@ def load_cached(name: str, path: Path, n_transitions: int) -> dict[str, Transiti
             f"if that is its size, rename it to {file_stem(name)}-seed<S>-n{k}.npz and pass "
             f"--set n_transitions={k} (bumarl data: --n {k})"
             if k >= MIN_TRANSITIONS
-            else f"too few to use (at least {MIN_TRANSITIONS}); rebuild it: bumarl data {name} "
-            "--regenerate (with the same --n and --seed), or delete the file"
+            else f"too few to use (at least {MIN_TRANSITIONS}); rebuild it: {_rebuild(name)}"
         )
         raise DataFileError(
             f"data file {path} holds {sorted(rows)} transitions per agent, not the "

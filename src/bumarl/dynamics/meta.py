@@ -433,11 +433,9 @@ class TwinMetaOptimizer:
             view.copy_(view[winner_slot, trial].unsqueeze(0).expand_as(view))
 
 
-def _row_data(
-    data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel, n_trials: int
-) -> Tensor:
+def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel) -> Tensor:
     """Per-row view of shared (``trailing`` dims) or per-trial (one more leading dim) data, for
-    the ``n_trials`` trials that ``rows`` belong to (:func:`_n_trials`).
+    the trials that ``rows`` belong to (per-trial data must hold each of them, :func:`_n_trials`).
 
     Cast to the model's dtype and device (a no-op when they already match).
     """
@@ -446,7 +444,7 @@ def _row_data(
     if data.dim() == trailing:
         return data.expand(rows.shape[0], *data.shape)
     if data.dim() == trailing + 1:
-        _check_per_trial("data", data.shape[0], n_trials)
+        _check_per_trial("data", data.shape[0], _n_trials(rows))
         return data[rows]
     raise ValueError(
         f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
@@ -455,7 +453,8 @@ def _row_data(
 
 
 def _n_trials(rows: Tensor) -> int:
-    """How many trials the model's ``rows`` belong to (one read-back: once per objective call)."""
+    """How many trials the model's ``rows`` belong to (one read-back: read only where per-trial
+    data or w_wm are checked against it; shared ones need no count)."""
     return int(rows.max()) + 1
 
 
@@ -487,8 +486,7 @@ def nll_statistics(data: Sequence[Tensor], chunk_size: int = 4096) -> MetaObject
 
     def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
         with torch.no_grad():
-            n_trials = _n_trials(rows)
-            per_row = [_row_data(t, rows, 2, model, n_trials) for t in data]
+            per_row = [_row_data(t, rows, 2, model) for t in data]
             nll = _chunked_nll(model.nll, per_row, chunk_size)
             lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
             return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
@@ -513,10 +511,9 @@ def weighted_objective(
         raise ValueError("w_wm must be a float or a 1-d tensor with values in [0, 1]")
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        n_trials = _n_trials(rows)
         if w.dim() == 1:
-            _check_per_trial("w_wm", len(w), n_trials)
-        batch = [_row_data(t, rows, 2, model, n_trials) for t in (obs, act, next_obs)]
+            _check_per_trial("w_wm", len(w), _n_trials(rows))
+        batch = [_row_data(t, rows, 2, model) for t in (obs, act, next_obs)]
         with torch.no_grad():
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741
             l_mean, l_worst = mean_loss(l), worst_loss(l)
@@ -550,8 +547,7 @@ def longterm_objective(
     obs_h, act_h = obs[..., : horizon + 1, :], act[..., :horizon, :]
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        n_trials = _n_trials(rows)
-        batch = [_row_data(t, rows, 3, model, n_trials) for t in (obs_h, act_h)]
+        batch = [_row_data(t, rows, 3, model) for t in (obs_h, act_h)]
         with torch.no_grad():
             return longterm_meta_objective(_chunked_nll(model.rollout_nll, batch, chunk_size))
 

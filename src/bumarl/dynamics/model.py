@@ -214,13 +214,11 @@ class GaussianDynamicsModel(nn.Module):
         deltas = next_states - states
         input_stats, delta_stats = _mean_std(inputs), _mean_std(deltas)
         self._check_log_var_range(delta_stats[1])  # before anything is stored
-        for (mean_buf, std_buf), (mean, std) in (
-            ((self.input_mean, self.input_std), input_stats),
-            ((self.delta_mean, self.delta_std), delta_stats),
-        ):
-            mean_buf.copy_(mean.expand_as(mean_buf))
-            std_buf.copy_(std.expand_as(std_buf))
+        buffers = (self.input_mean, self.input_std, self.delta_mean, self.delta_std)
+        for buf, value in zip(buffers, (*input_stats, *delta_stats), strict=True):
+            buf.copy_(value.expand_as(buf))
 
+    @torch.no_grad()  # a check: learnt bounds (parameters) need no graph for it
     def _check_log_var_range(self, delta_std: Tensor, dtype: torch.dtype | None = None) -> None:
         """Raise ValueError if the log-variance bounds, moved into the data's units by
         ``2 log delta_std``, leave the range whose ``exp`` ``dtype`` (None: the model's) holds

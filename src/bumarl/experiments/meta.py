@@ -753,14 +753,14 @@ def agent_labels(settings: Sequence[str], agent: str, agents: Sequence[str]) -> 
 def _setting_labels(settings: Sequence[str], data: str, field: str) -> tuple[list[str], str]:
     """The setting labels the run writes (:func:`agent_labels` for every agent of the data
     set) and what is allowed, for a message (``field``: the config's list of settings)."""
-    agents = list(LAYOUTS[data])
-    labels = [label for agent in agents for label in agent_labels(settings, agent, agents)]
-    if len(agents) == 1:
+    by_agent = _settings_by_agent(settings, data)
+    labels = [label for group in by_agent.values() for label in group]
+    if len(by_agent) == 1:
         return labels, f"{shortened(settings, quote=True)} ({field} in config.yaml)"
     key, values = figs.setting_values(settings)
     return labels, (
         f"'{key}=X agent=A', X in {shortened(values)} ({field} in config.yaml), A in "
-        f"{shortened(agents, limit=4)} ({data}'s agents)"
+        f"{shortened(list(by_agent), limit=4)} ({data}'s agents)"
     )
 
 

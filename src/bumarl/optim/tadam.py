@@ -179,7 +179,8 @@ class TAdam(Optimizer):
     Args:
         params: parameters or parameter groups.
         lr: learning rate, >= 0.
-        betas: ``(beta1, beta2)``, beta1 in (0, 1), beta2 in [0, 1).
+        betas: ``(beta1, beta2)``, beta1 in [0.5, 1) (in (0, 1) with ``k_dof=math.inf``), beta2
+            in [0, 1).
         eps: > 0; added to ``v`` in the t-weight and to ``sqrt(v_hat)`` in the step.
         k_dof: > 0; degrees of freedom per parameter element, ``nu = k_dof * d``;
             ``math.inf`` is exactly Adam.

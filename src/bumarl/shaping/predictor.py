@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows
+from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig, feature_rows, feature_scale
 from bumarl.checks import all_finite, check_float_dtype, check_input, check_positive_ints
 from bumarl.config import ConfigError, param, validate
 from bumarl.fusion import fused
@@ -333,7 +333,7 @@ class RewardPredictor:
             config.sigma_init - config.sigma_min
         )
         head[:, 2 * n_targets, -1] = _inverse_softplus(config.nu_init - 2 - config.nu_eps)
-        self._feature_scale = 1 / math.sqrt(n_feat) if config.normalize_features else 1.0
+        self._feature_scale = feature_scale(n_feat, config.normalize_features)
         # Reservoir only: buffers of the feature rows, reused, so that they stay in cache. At
         # most three are read at a time (those of x_t, x_{t-1} and the latest update's).
         self._row_buffers = (
