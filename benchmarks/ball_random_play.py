@@ -3,8 +3,10 @@
 Every learner starts with mean 0 and scale ``0.4 * action_scale`` (2 on the game's +-5,
 SPEC §4). This plays ``--games`` independent games (one batch of :class:`BallGame`) with
 actions drawn from exactly that policy, without learning, and reports the left team's mean
-return per agent per episode with its standard error over games, and the fraction of games
-that end scoreless; once with the original's ball advance per agent (the default,
+return per agent per episode with its standard error over games, the fraction of games in
+which nobody touches the ball (it stays at rest at x = 0, and both teams' return is exactly 0:
+the reward is ``ball_x / 2`` every step) and the fraction that end in a goal (``|ball_x| >
+end_x``); once with the original's ball advance per agent (the default,
 ``advance_ball_per_agent``) and once without. A left-team return above 0 here is the game's own
 bias, which C1 ("with interests, the left team beats the right") does not control for; C4 (with
 against without interests) does.
@@ -37,7 +39,8 @@ def random_play(games: int, scale: float, seed: int, advance_ball_per_agent: boo
     return {
         "left_return_per_agent": round(float(left.mean()), 4),
         "standard_error": round(float(left.std() / games**0.5), 4),
-        "scoreless_fraction": round(float((left == 0).double().mean()), 4),
+        "untouched_fraction": round(float((left == 0).double().mean()), 4),
+        "goal_fraction": round(float(game.terminated.double().mean()), 4),
     }
 
 
