@@ -255,18 +255,19 @@ class ModelTrainer:
         """
         # Before anything advances the trainer's state (its order generators).
         check_alpha(alpha_rows, self.rows.shape[0], "alpha_rows")
-        b, n_batches = self.config.batch_size, self.n_batches
+        b, n_batches, n = self.config.batch_size, self.n_batches, self._data[0].shape[1]
         perms = torch.stack(
-            [
-                torch.randperm(self._data[0].shape[1], generator=g)
-                for g in self._order_rng.generators
-            ]
+            [torch.randperm(n, generator=g) for g in self._order_rng.generators]
         ).to(self.rows.device)
         order = perms[:, : n_batches * b].view(self.n_trials, n_batches, b)[self.rows]
-        stats = torch.zeros(self.rows.shape[0], 2, dtype=alpha_rows.dtype, device=self.rows.device)
-        data_row = self._data_row.unsqueeze(1)
+        rows = self.rows.shape[0]
+        stats = torch.zeros(rows, 2, dtype=alpha_rows.dtype, device=self.rows.device)
+        # Each minibatch as rows of the flattened data, [n_batches, R * b]: index_select of
+        # those is several times faster than indexing [R, n, dim] by (row, sample) pairs.
+        flat = (self._data_row[:, None, None] * n + order).transpose(0, 1).reshape(n_batches, -1)
+        data = [t.reshape(-1, t.shape[-1]) for t in self._data]
         for j in range(n_batches):
-            obs, act, next_obs = (t[data_row, order[:, j]] for t in self._data)
+            obs, act, next_obs = (t.index_select(0, flat[j]).view(rows, b, -1) for t in data)
             # Unchecked: the batches are valid by construction, and each check would read a
             # tensor back from the device; the epoch's statistics are checked once below.
             loss, l = training_loss(  # noqa: E741
