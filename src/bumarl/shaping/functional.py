@@ -315,8 +315,9 @@ def student_t_kl(
     _check_mu_sigma_nu(mu_p, sigma_p, nu_p, "_p")
     _check_mu_sigma_nu(mu_q, sigma_q, nu_q, "_q")
     _check_shape("mu_q", mu_q, tuple(mu_p.shape))
-    if isinstance(nodes, bool) or not isinstance(nodes, int) or nodes < 2:
+    if not is_int(nodes) or nodes < 2:
         raise ValueError(f"nodes must be an integer >= 2, got {nodes!r}")
+    nodes = int(nodes)  # a NumPy integer too: one cached rule per count
     dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
     quadrature = kl_quadrature(nodes, dt, mu_p.device)
     kl = _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
