@@ -259,15 +259,18 @@ class ModelTrainer:
         perms = torch.stack(
             [torch.randperm(n, generator=g) for g in self._order_rng.generators]
         ).to(self.rows.device)
-        order = perms[:, : n_batches * b].view(self.n_trials, n_batches, b)[self.rows]
-        rows = self.rows.shape[0]
-        stats = torch.zeros(rows, 2, dtype=alpha_rows.dtype, device=self.rows.device)
+        n_rows = self.rows.shape[0]
+        stats = torch.zeros(n_rows, 2, dtype=alpha_rows.dtype, device=self.rows.device)
         # Each minibatch as rows of the flattened data, [n_batches, R * b]: index_select of
-        # those is several times faster than indexing [R, n, dim] by (row, sample) pairs.
-        flat = (self._data_row[:, None, None] * n + order).transpose(0, 1).reshape(n_batches, -1)
-        data = [t.reshape(-1, t.shape[-1]) for t in self._data]
+        # those is several times faster than indexing [R, n, dim] by (row, sample) pairs. The
+        # row gather makes the one copy of the epoch's order; the offsets are added in place.
+        flat = perms[:, : n_batches * b].view(self.n_trials, n_batches, b).transpose(0, 1)
+        flat = flat[:, self.rows]
+        flat += self._data_row[None, :, None] * n
+        flat = flat.view(n_batches, -1)
+        data = [t.reshape(-1, t.shape[-1]) for t in self._data]  # views of contiguous data
         for j in range(n_batches):
-            obs, act, next_obs = (t.index_select(0, flat[j]).view(rows, b, -1) for t in data)
+            obs, act, next_obs = (t.index_select(0, flat[j]).view(n_rows, b, -1) for t in data)
             # Unchecked: the batches are valid by construction, and each check would read a
             # tensor back from the device; the epoch's statistics are checked once below.
             loss, l = training_loss(  # noqa: E741

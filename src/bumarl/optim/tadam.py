@@ -159,16 +159,17 @@ def fused_step(
         if weight_decay != 0.0:
             g = g + weight_decay * p
         d = math.prod(p.shape[n_batch_dims:])
-        # The step's scalars (per model slice, and per step) are stacked into small tensors
-        # of their own, which inductor computes before the loop over the parameter. Inlined,
-        # as it would otherwise generate them, they were evaluated again for every vector of
-        # that loop (two powers, a square root, divisions: the C++ compiler cannot hoist them),
-        # which took longer than the loop's memory traffic. Measured on the M = 42 sweep's
-        # parameters, 2 threads: 1.0 ms per step against 1.6 ms, bit-identical results.
         if _is_adam(k_dof, d, p.dtype):
             m.lerp_(g, 1.0 - beta1)
         else:
             w = _student_t_weight((g - m).square() / (v + eps), d, k_dof * d, n_batch_dims)
+            # This stack and the one below put the step's scalars (per model slice; per step)
+            # into small tensors of their own, which inductor computes before the loop over the
+            # parameter. Inlined, as it would otherwise generate them, they were evaluated
+            # again for every vector of that loop (two powers, a square root, divisions: the
+            # C++ compiler cannot hoist them), which took longer than the loop's memory
+            # traffic. Measured on the M = 42 sweep's parameters, this CPU, 2 threads: 1.0 ms
+            # per step against 1.6 ms, with bit-identical results.
             w, m_weight = torch.stack(torch.broadcast_tensors(w, w / (big_w + w)))
             m.lerp_(g, m_weight)
             big_w.mul_(2.0 - 1.0 / beta1).add_(w)

@@ -317,7 +317,6 @@ def student_t_kl(
     _check_shape("mu_q", mu_q, tuple(mu_p.shape))
     if not is_int(nodes) or nodes < 2:
         raise ValueError(f"nodes must be an integer >= 2, got {nodes!r}")
-    nodes = int(nodes)  # a NumPy integer too: one cached rule per count
     dt = torch.float64 if mu_p.dtype == torch.float64 else torch.float32
     quadrature = kl_quadrature(nodes, dt, mu_p.device)
     kl = _kl_kernel(mu_p, sigma_p, nu_p, mu_q, sigma_q, nu_q, quadrature)
@@ -340,7 +339,8 @@ def kl_quadrature(
 ) -> tuple[Tensor, Tensor]:
     """The nodes ``z_j >= 0`` and weights ``w_j (1 + z_j^2)`` of :func:`student_t_kl` (cached),
     folded: ``ceil(nodes / 2)`` of them, each standing for the pair ``+-z_j``."""
-    return _quadrature_tensors(nodes, dtype, str(torch.device(device)))
+    # int(): a NumPy integer count shares the cached rule of the same int.
+    return _quadrature_tensors(int(nodes), dtype, str(torch.device(device)))
 
 
 def _kl_kernel(
