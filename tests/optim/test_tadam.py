@@ -6,6 +6,7 @@ import copy
 import math
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -160,6 +161,24 @@ def test_a_small_beta1_is_refused_only_where_the_w_recursion_runs() -> None:
     TAdam([p], betas=(0.5, 0.999))  # the factor is 0: W = w, still a weight in [0, 1]
     with pytest.raises(ValueError, match="k_dof must be > 0"):  # named before beta1 reads it
         TAdam([p], betas=(0.4, 0.999), k_dof=math.nan)
+
+
+def test_a_numpy_integer_n_batch_dims_steps_as_the_int() -> None:
+    start = torch.randn(3, 2, 4, generator=torch.Generator().manual_seed(0))
+    params = [torch.nn.Parameter(start.clone()) for _ in range(2)]
+    opts = [
+        TAdam([q], lr=0.05, n_batch_dims=k) for q, k in zip(params, (1, np.int64(1)), strict=True)
+    ]
+    assert type(opts[1].param_groups[0]["n_batch_dims"]) is int
+    for step in range(3):
+        for q in params:
+            q.grad = torch.full_like(q, float(step + 1))
+        for opt in opts:
+            opt.step()
+    assert torch.equal(params[0], params[1])
+    for bad in (1.0, True, "1", np.int64(-1)):
+        with pytest.raises(ValueError, match="n_batch_dims must be an int >= 0"):
+            TAdam([torch.nn.Parameter(start.clone())], n_batch_dims=bad)  # type: ignore[arg-type]
 
 
 def test_bad_group_override_is_rejected() -> None:

@@ -521,7 +521,7 @@ def test_kl_folded_nodes_equal_the_full_rule(nodes: int) -> None:
 def test_kl_takes_a_numpy_integer_node_count_and_refuses_other_types() -> None:
     args = (t64([[0.0]]), t64([[1.0]]), t64([3.0]), t64([[0.4]]), t64([[1.7]]), t64([9.0]))
     assert student_t_kl(*args, nodes=np.int64(7)).item() == student_t_kl(*args, nodes=7).item()
-    for bad in (7.0, True, "7", np.float64(7.0)):
+    for bad in (7.0, True, "7", np.float64(7.0), np.int64(1)):
         with pytest.raises(ValueError, match=r"nodes must be an integer >= 2"):
             student_t_kl(*args, nodes=bad)  # type: ignore[arg-type]
 

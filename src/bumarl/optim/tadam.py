@@ -72,6 +72,7 @@ import torch
 from torch import Tensor
 from torch.optim.optimizer import Optimizer, ParamsT
 
+from bumarl.checks import is_int
 from bumarl.fusion import fused as _fused
 
 
@@ -102,7 +103,7 @@ def _validate(hp: dict[str, Any]) -> None:
         )
     if not weight_decay >= 0.0:
         raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
-    if isinstance(n_batch_dims, bool) or not isinstance(n_batch_dims, int) or n_batch_dims < 0:
+    if not is_int(n_batch_dims) or n_batch_dims < 0:
         raise ValueError(f"n_batch_dims must be an int >= 0, got {n_batch_dims!r}")
 
 
@@ -267,6 +268,7 @@ class TAdam(Optimizer):
         group = self.param_groups[-1]
         try:
             _validate(group)
+            group["n_batch_dims"] = int(group["n_batch_dims"])  # a NumPy integer too
             for p in group["params"]:
                 if p.is_complex():
                     # Adam steps a complex parameter as its real view (|g|^2, not g^2).
