@@ -513,6 +513,13 @@ def test_a_size_below_one_transition_is_refused_before_anything_is_made(tmp_path
     assert not (tmp_path / "cache").exists()
 
 
+def test_a_data_set_of_fewer_than_two_transitions_is_refused(tmp_path: Path) -> None:
+    """The minimum of n_transitions and bumarl data --n, also where the library is called."""
+    with pytest.raises(ValueError, match=r"n_transitions must be >= 2 \(a data set to split\)"):
+        dataset("lunar", n_transitions=1, cache=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_rows_that_are_not_consecutive_steps_need_not_chain(tmp_path: Path) -> None:
     """Only a row that is the next step of its episode must continue the row before: a gap in
     the steps, an episode's end and a step count restarting (in a narrow integer type too)
@@ -688,10 +695,3 @@ def test_a_flight_stopped_early_keeps_what_was_flown(
     # The unfinished episode's 30 steps, saved (a stop takes no further step). A Ctrl-C between
     # a step's two appends (the trim in _fly_episode) cannot be placed by a stand-in.
     assert len(data) == 30 and len(load(out)["lander"]) == 30
-
-
-def test_a_data_set_of_fewer_than_two_transitions_is_refused(tmp_path: Path) -> None:
-    """The minimum of n_transitions and bumarl data --n, also where the library is called."""
-    with pytest.raises(ValueError, match=r"n_transitions must be >= 2 \(a data set to split\)"):
-        dataset("lunar", n_transitions=1, cache=tmp_path)
-    assert list(tmp_path.iterdir()) == []

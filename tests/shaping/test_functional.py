@@ -991,6 +991,7 @@ def _bad_cases() -> list[tuple[str, object, str]]:
     nu = torch.full((b,), 4.0, dtype=F64)
     z = torch.ones(b, n, dtype=F64)
     wide = torch.ones(b, n + 1, dtype=F64)
+    cov0 = torch.zeros(b, n, n, dtype=F64)  # a window's co-moment, before any step
 
     def put(x: torch.Tensor, value: float) -> torch.Tensor:
         y = x.clone()
@@ -1049,28 +1050,28 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ),
         (
             "corr_update m wide",
-            lambda: correlation_update(wide, torch.zeros(b, n, n, dtype=F64), mu, 1),
+            lambda: correlation_update(wide, cov0, mu, 1),
             r"\b(m|x)\b",
         ),
         (
             "corr_update x nan",
-            lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), put(mu, math.nan), 1),
+            lambda: correlation_update(mu, cov0, put(mu, math.nan), 1),
             r"\bx\b",
         ),
         (
             "corr_update n long",
-            lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), mu, torch.ones(b + 1)),
+            lambda: correlation_update(mu, cov0, mu, torch.ones(b + 1)),
             r"\bn\b",
         ),
         (
             "corr_update n=0",
-            lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), mu, 0),
+            lambda: correlation_update(mu, cov0, mu, 0),
             r"\bn\b",
         ),
         ("correlation not square", lambda: correlation(torch.zeros(b, n, n + 1)), r"\bC\b"),
         (
             "corr_update m nan",
-            lambda: correlation_update(put(mu, math.nan), torch.zeros(b, n, n, dtype=F64), mu, 1),
+            lambda: correlation_update(put(mu, math.nan), cov0, mu, 1),
             r"\bm must be finite",
         ),
         (
@@ -1117,7 +1118,7 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ),
         (
             "corr_update n=inf",
-            lambda: correlation_update(mu, torch.zeros(b, n, n, dtype=F64), mu, math.inf),
+            lambda: correlation_update(mu, cov0, mu, math.inf),
             r"\bn\b.*must be finite and >= 1",
         ),
         # Finite, valid inputs beyond what float32 holds: an error, never a silent NaN or inf.
@@ -1186,9 +1187,7 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         *(
             (
                 f"corr_update n={value!r}",
-                lambda value=value: correlation_update(
-                    mu, torch.zeros(b, n, n, dtype=F64), mu, value
-                ),
+                lambda value=value: correlation_update(mu, cov0, mu, value),
                 r"\bn\b.*an int or \[B\]",
             )
             for value in (1.5, True, "3", 10**400)
@@ -1197,7 +1196,7 @@ def _bad_cases() -> list[tuple[str, object, str]]:
             (
                 f"corr_update n tensor {value}",
                 lambda value=value: correlation_update(
-                    mu, torch.zeros(b, n, n, dtype=F64), mu, torch.full((b,), value, dtype=F64)
+                    mu, cov0, mu, torch.full((b,), value, dtype=F64)
                 ),
                 r"\bn\b.*a whole number up to 2\*\*53",
             )
@@ -1215,9 +1214,7 @@ def _bad_cases() -> list[tuple[str, object, str]]:
         ),
         (
             "corr_update n a bool tensor",
-            lambda: correlation_update(
-                mu, torch.zeros(b, n, n, dtype=F64), mu, torch.ones(b, dtype=torch.bool)
-            ),
+            lambda: correlation_update(mu, cov0, mu, torch.ones(b, dtype=torch.bool)),
             r"\bn\b.*got a bool tensor",
         ),
         (

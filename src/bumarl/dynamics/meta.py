@@ -433,9 +433,32 @@ class TwinMetaOptimizer:
             view.copy_(view[winner_slot, trial].unsqueeze(0).expand_as(view))
 
 
-def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel) -> Tensor:
+def _per_row_data(
+    data: Sequence[Tensor],
+    rows: Tensor,
+    trailing: int,
+    model: GaussianDynamicsModel,
+    w_wm: Tensor | None = None,
+) -> list[Tensor]:
+    """:func:`_row_data` of each of ``data``, after checking a per-trial ``w_wm`` ``[E]`` (if
+    given) against the trial count; the count (a read-back) is read once, and only where
+    per-trial data or ``w_wm`` are checked against it."""
+    per_trial_w = w_wm is not None and w_wm.dim() == 1
+    n_trials = (
+        _n_trials(rows) if per_trial_w or any(t.dim() == trailing + 1 for t in data) else None
+    )
+    if per_trial_w:
+        assert w_wm is not None and n_trials is not None
+        _check_per_trial("w_wm", len(w_wm), n_trials)
+    return [_row_data(t, rows, trailing, model, n_trials) for t in data]
+
+
+def _row_data(
+    data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel, n_trials: int | None
+) -> Tensor:
     """Per-row view of shared (``trailing`` dims) or per-trial (one more leading dim) data, for
-    the trials that ``rows`` belong to (per-trial data must hold each of them, :func:`_n_trials`).
+    the ``n_trials`` trials that ``rows`` belong to (per-trial data must hold each of them;
+    ``n_trials`` is read only for it, :func:`_per_row_data`).
 
     Cast to the model's dtype and device (a no-op when they already match).
     """
@@ -444,7 +467,8 @@ def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamics
     if data.dim() == trailing:
         return data.expand(rows.shape[0], *data.shape)
     if data.dim() == trailing + 1:
-        _check_per_trial("data", data.shape[0], _n_trials(rows))
+        assert n_trials is not None
+        _check_per_trial("data", data.shape[0], n_trials)
         return data[rows]
     raise ValueError(
         f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
@@ -453,8 +477,7 @@ def _row_data(data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamics
 
 
 def _n_trials(rows: Tensor) -> int:
-    """How many trials the model's ``rows`` belong to (one read-back: read only where per-trial
-    data or w_wm are checked against it; shared ones need no count)."""
+    """How many trials the model's ``rows`` belong to (one read-back, :func:`_per_row_data`)."""
     return int(rows.max()) + 1
 
 
@@ -486,7 +509,7 @@ def nll_statistics(data: Sequence[Tensor], chunk_size: int = 4096) -> MetaObject
 
     def statistics(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
         with torch.no_grad():
-            per_row = [_row_data(t, rows, 2, model) for t in data]
+            per_row = _per_row_data(data, rows, 2, model)
             nll = _chunked_nll(model.nll, per_row, chunk_size)
             lo, mean, hi = nll.amin(dim=1), nll.mean(dim=1), nll.amax(dim=1)
             return torch.stack([mean, hi, mean - lo, hi - lo], dim=1)
@@ -511,9 +534,7 @@ def weighted_objective(
         raise ValueError("w_wm must be a float or a 1-d tensor with values in [0, 1]")
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        if w.dim() == 1:
-            _check_per_trial("w_wm", len(w), _n_trials(rows))
-        batch = [_row_data(t, rows, 2, model) for t in (obs, act, next_obs)]
+        batch = _per_row_data((obs, act, next_obs), rows, 2, model, w_wm=w)
         with torch.no_grad():
             l = utopia_shift(_chunked_nll(model.nll, batch, chunk_size))  # noqa: E741
             l_mean, l_worst = mean_loss(l), worst_loss(l)
@@ -547,7 +568,7 @@ def longterm_objective(
     obs_h, act_h = obs[..., : horizon + 1, :], act[..., :horizon, :]
 
     def objective(model: GaussianDynamicsModel, rows: Tensor) -> Tensor:
-        batch = [_row_data(t, rows, 3, model) for t in (obs_h, act_h)]
+        batch = _per_row_data((obs_h, act_h), rows, 3, model)
         with torch.no_grad():
             return longterm_meta_objective(_chunked_nll(model.rollout_nll, batch, chunk_size))
 

@@ -263,10 +263,11 @@ class ModelTrainer:
         stats = torch.zeros(n_rows, 2, dtype=alpha_rows.dtype, device=self.rows.device)
         # Each minibatch as rows of the flattened data, [n_batches, R * b]: index_select of
         # those is several times faster than indexing [R, n, dim] by (row, sample) pairs. The
-        # row gather makes the one copy of the epoch's order; the offsets are added in place.
+        # row gather makes the one copy of the epoch's order; offsets are added in place.
         flat = perms[:, : n_batches * b].view(self.n_trials, n_batches, b).transpose(0, 1)
         flat = flat[:, self.rows]
-        flat += self._data_row[None, :, None] * n
+        if self._data[0].shape[0] > 1:  # per-trial data: each row reads its trial's rows
+            flat += self._data_row[None, :, None] * n
         flat = flat.view(n_batches, -1)
         data = [t.reshape(-1, t.shape[-1]) for t in self._data]  # views of contiguous data
         for j in range(n_batches):

@@ -339,8 +339,7 @@ def kl_quadrature(
 ) -> tuple[Tensor, Tensor]:
     """The nodes ``z_j >= 0`` and weights ``w_j (1 + z_j^2)`` of :func:`student_t_kl` (cached),
     folded: ``ceil(nodes / 2)`` of them, each standing for the pair ``+-z_j``."""
-    # int(): a NumPy integer count shares the cached rule of the same int.
-    return _quadrature_tensors(int(nodes), dtype, str(torch.device(device)))
+    return _quadrature_tensors(nodes, dtype, str(torch.device(device)))
 
 
 def _kl_kernel(
@@ -462,8 +461,8 @@ def correlation_update(m: Tensor, C: Tensor, x: Tensor, n: int | Tensor) -> tupl
         "2**53, an int or [B]"
     )
     if isinstance(n, Tensor):
-        if n.dtype == torch.bool or n.is_complex():
-            kind = "bool" if n.dtype == torch.bool else "complex"
+        kind = "bool" if n.dtype == torch.bool else "complex" if n.is_complex() else None
+        if kind is not None:
             raise ValueError(f"{window} tensor, got a {kind} tensor")
         if n.dim() == 1:
             _check_shape("n", n, (b,))
