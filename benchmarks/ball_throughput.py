@@ -4,7 +4,8 @@ The loop is the experiment's own (:class:`bumarl.experiments.ball.BallTrials`): 
 reward exchange, four reward shapers and four actor-critic learners per trial. Reports
 agent-steps per second at each batch size, their ratio (target >= 20x), and the fraction of
 this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
-the shaper's and the learner's), both measured in this run. ``--modes eager compiled`` (the
+the shaper's and the learner's; their sparse products' multiply-adds, one per non-zero weight,
+:mod:`bumarl.agents.reservoir`), both measured in this run. ``--modes eager compiled`` (the
 default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
 happens in the warm-up episodes and is not timed. ``--repeats`` rounds alternate the batch sizes
 and the fastest round of each batch size counts (interference on a shared machine only adds

@@ -4,8 +4,13 @@ The shaper step is Alg. 1 lines 14-19 in one call (``shape(x, r_prev, mask)``; c
 fused pass from an episode's third step on), as the ball experiment runs it. Reports
 milliseconds per batched step and the fraction of the matmul bound it reaches: the
 reservoir's multiply-adds per step divided by this machine's torch matmul rate, both measured in
-this run (a GEMM of the same shape as the reservoir's, ``[B, n_res] x [n_res, n_res]`` per agent).
-A fraction of 1 would mean the step costs no more than its reservoir product. Both execution
+this run (a dense GEMM ``[B, n_res] x [n_res, n_res]`` per agent). A fraction of 1 would mean
+the step costs no more than its reservoir product at that rate. The reservoir's recurrent
+product is sparse (:mod:`bumarl.agents.reservoir`: one multiply-add per non-zero weight, a
+tenth of the dense product's at the default density), so two bounds are reported:
+``matmul_bound_ms`` counts the multiply-adds the reservoir does, ``dense_matmul_bound_ms`` those
+of the dense product it replaces (every weight, zero or not), with ``fraction_of_bound`` and
+``fraction_of_dense_bound`` per mode. Both execution
 modes of :mod:`bumarl.fusion` are measured in the same run (``--modes``), in ``--repeats``
 alternating rounds of which the fastest counts; compilation happens in the warm-up steps and is
 not timed. The matmul rate is the highest of its samples before, between the rounds and after;
@@ -62,11 +67,11 @@ def time_steps(
     compile: bool,
     instrument: Callable[[RewardShaper], None] | None = None,
     on_step: Callable[[bool], None] | None = None,
-) -> tuple[float, int, dict[str, float]]:
-    """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds, and the
-    seconds per step of each part: ``shape`` (Alg. 1 lines 14-19: reservoir, readout, the
-    shaper's tail and the update, which records the SGD step that the next readout applies)
-    and ``env`` (the ball game).
+) -> tuple[float, tuple[int, int], dict[str, float]]:
+    """Seconds per shaper + ball step (warm-up excluded), the reservoir's multiply-adds (those
+    it does, and those of the dense product), and the seconds per step of each part: ``shape``
+    (Alg. 1 lines 14-19: reservoir, readout, the shaper's tail and the update, which records
+    the SGD step that the next readout applies) and ``env`` (the ball game).
 
     ``instrument`` is called with the shaper once it is built; ``on_step`` before every step,
     with whether the step is timed (past the warm-up)."""
@@ -111,7 +116,9 @@ def time_steps(
                 parts[part] += seconds / steps
         if bool(done.all()):
             obs, r_prev, mask = episode_start()
-    macs = shaper.predictor.reservoir.multiply_adds_per_step()  # type: ignore[union-attr]
+    reservoir = shaper.predictor.reservoir
+    assert reservoir is not None
+    macs = (reservoir.multiply_adds_per_step(), reservoir.dense_multiply_adds_per_step())
     return sum(parts.values()), macs, parts
 
 
@@ -196,13 +203,15 @@ def main() -> None:
     (timings, reservoir_s), matmul = with_matmul_rate(
         measure, b, args.n_res, BallGame.n_agents, repeats=50
     )
-    macs = next(iter(timings.values()))[1]
-    bound_s = macs / matmul.rate
+    macs, dense_macs = next(iter(timings.values()))[1]
+    bound_s, dense_bound_s = macs / matmul.rate, dense_macs / matmul.rate
     result.update(
         {
             "reservoir_mmacs_per_step": round(macs / 1e6, 1),
+            "dense_reservoir_mmacs_per_step": round(dense_macs / 1e6, 1),
             **matmul.report(),
             "matmul_bound_ms": round(bound_s * 1e3, 3),
+            "dense_matmul_bound_ms": round(dense_bound_s * 1e3, 3),
             "reservoir_alone_ms": round(reservoir_s * 1e3, 3),
         }
     )
@@ -210,6 +219,7 @@ def main() -> None:
         result[mode] = {
             "ms_per_step": round(step_s * 1e3, 3),
             "fraction_of_bound": round(bound_s / step_s, 3),
+            "fraction_of_dense_bound": round(dense_bound_s / step_s, 3),
             "ms_per_part": {part: round(sec * 1e3, 3) for part, sec in parts.items()},
         }
     if args.in_place:

@@ -7,10 +7,17 @@ the echo-state property is checked by starting two copies from different states.
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
-from bumarl.agents.reservoir import EchoStateNetwork, ReservoirConfig
+from bumarl.agents.reservoir import (
+    EchoStateNetwork,
+    ReservoirConfig,
+    block_diagonal_csr,
+    draw_weights,
+)
 
 F64 = torch.float64
 
@@ -182,13 +189,66 @@ def test_state_dict_round_trip() -> None:
     torch.testing.assert_close(esn.step(u), expected, rtol=0, atol=0)
 
 
-def test_a_returned_state_holds_until_the_step_after_next() -> None:
-    """The reservoir alternates between two buffers: the state a step returns is not changed
-    by the next step (the readouts read the previous step's features then)."""
+def test_a_returned_state_is_not_changed_by_later_steps() -> None:
+    """The readouts read the previous step's features after the next step."""
     esn = EchoStateNetwork(3, 2, 4, ReservoirConfig(n_res=30), seed=0)
     u = torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(0))
     first = esn.step(u)
     kept = first.clone()
     second = esn.step(-u)
+    esn.step(u)
     assert torch.equal(first, kept)
     assert not torch.equal(second, kept)
+
+
+# -- the sparse recurrent product ---------------------------------------------------------------
+def test_block_diagonal_csr_equals_torch_block_diag() -> None:
+    g = torch.Generator().manual_seed(6)
+    w = torch.randn(3, 5, 4, generator=g, dtype=F64)
+    w = w * (torch.rand(3, 5, 4, generator=g) < 0.4)
+    got = block_diagonal_csr(w)
+    assert got.layout == torch.sparse_csr and got.shape == (15, 12)
+    assert got.crow_indices().dtype == torch.int32  # what MKL takes without a conversion
+    assert got.values().numel() == int((w != 0).sum())  # the zeros are not stored
+    torch.testing.assert_close(got.to_dense(), torch.block_diag(*w), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_w_rec_is_the_draw_and_counts_its_non_zeros(dtype: torch.dtype) -> None:
+    """The dense view equals the draw; the step's multiply-adds count the non-zeros only."""
+    b, gr, k, n = 4, 2, 3, 30
+    esn = make(n_inputs=k, n_groups=gr, batch_size=b, n_res=n, dtype=dtype)
+    w_t = draw_weights(k, gr, ReservoirConfig(n_res=n), 0)[0]
+    assert torch.equal(esn.w_rec, w_t.to(dtype))
+    nnz = int((w_t != 0).sum())
+    assert 0 < nnz < gr * n * n
+    assert esn.multiply_adds_per_step() == b * (nnz + gr * n * k)
+    assert esn.dense_multiply_adds_per_step() == b * (gr * n * n + gr * n * k)
+
+
+def test_a_deep_copy_steps_alike_and_apart() -> None:
+    """torch deep-copies no sparse CSR tensor: the reservoir copies its own."""
+    esn = make()
+    gen = torch.Generator().manual_seed(7)
+    esn.step(torch.randn(4, 2, 3, generator=gen, dtype=F64))
+    twin = copy.deepcopy(esn)
+    u = torch.randn(4, 2, 3, generator=gen, dtype=F64)
+    torch.testing.assert_close(twin.step(u), esn.step(u), rtol=0, atol=0)
+    twin.step(u)  # the copy moves on alone
+    assert not torch.equal(twin.state, esn.state)
+    assert twin.state.data_ptr() != esn.state.data_ptr()
+
+
+def test_state_dict_holds_the_state_as_g_b_n() -> None:
+    """The checkpoints' layout, that of the versions before (``[G, B, n_res]``)."""
+    esn = make()
+    esn.step(torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(8), dtype=F64))
+    h = esn.state_dict()["h"]
+    assert h.shape == (2, 4, 30)
+    assert torch.equal(h, esn.state.transpose(0, 1))
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_narrow_dtypes_are_refused(dtype: torch.dtype) -> None:
+    with pytest.raises(ValueError, match=r"float32 or torch\.float64"):
+        make(dtype=dtype)

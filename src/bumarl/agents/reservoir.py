@@ -6,23 +6,38 @@ forgets its initial condition). Only linear readouts on ``h`` are trained, by th
 that use the features (reward predictor, actor, critic).
 
 Layout. A reservoir serves ``G`` agents (each with its own random weights) across ``B`` trials.
-The weights are drawn once from a generator and shared by the ``B`` trials, so one step is ``G``
-dense matrix products ``[B, n_res] x [n_res, n_res]`` (compute-bound, near the machine's matmul
-rate) instead of ``B * G`` matrix-vector products that would read ``B`` times more weights per
-step. Trials therefore differ in everything but the reservoir draw (environment, exploration,
-readouts, communication noise); ``seed`` picks the draw.
+The weights are drawn once from a generator and shared by the ``B`` trials, so one step is one
+product of the ``G`` recurrent matrices with all ``B`` states at once, instead of ``B * G``
+matrix-vector products that would read ``B`` times more weights per step. Trials therefore
+differ in everything but the reservoir draw (environment, exploration, readouts, communication
+noise); ``seed`` picks the draw.
+
+The recurrent matrices are sparse (``density`` of them non-zero, 0.1 by default), so the product
+is a sparse one: the ``G`` matrices form one block-diagonal CSR matrix ``[G n_res, G n_res]``
+that multiplies the states held as columns, ``[G n_res, B]``. It does ``density`` times the
+multiply-adds of ``G`` dense products ``[B, n_res] x [n_res, n_res]``, and at Table 2.2's sizes
+(``B = 100``, 4 agents, ``n_res = 700``) takes about half their time on 2 cores (0.6-0.7
+against 1.4 ms, standalone, measured; MKL's sparse kernel runs at about a fifth of the dense
+rate). With MKL a batch of trials then rounds as the trials would alone (measured: 7 trials'
+float32 states bit-identical to 7 single ones' over 20 steps). The rounding differs from a
+dense product's (the sums run in another order), so runs are not bit-identical to those made
+with one. Near ``density`` 1 a dense product would be faster (about 5x at density 1, where CSR
+stores every weight); the sparse one serves every density, so that one code path rounds alike.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
+import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from bumarl.checks import check_positive_ints
+from bumarl.checks import check_float_dtype, check_positive_ints
 from bumarl.config import param, validate
 
 
@@ -77,6 +92,28 @@ def draw_weights(
     return w.transpose(1, 2).contiguous(), w_in, bias
 
 
+def block_diagonal_csr(w: Tensor) -> Tensor:
+    """The non-zeros of ``G`` matrices ``w [G, n, m]`` as one block-diagonal sparse CSR matrix
+    ``[G n, G m]`` (``torch.block_diag`` would build it dense first: ``G^2`` times the size)."""
+    g, n, m = w.shape
+    group, row, col = w.nonzero(as_tuple=True)  # in row-major order, as CSR lists them
+    crow = torch.zeros(g * n + 1, dtype=torch.int64, device=w.device)
+    torch.cumsum(torch.bincount(group * n + row, minlength=g * n), 0, out=crow[1:])
+    # 32-bit indices where they fit: MKL's kernel takes them as they are (int64 ones it
+    # converts on every product), and they are half the bytes to read.
+    index = torch.int32 if w.numel() < 2**31 else torch.int64
+    with warnings.catch_warnings():
+        # torch's notice that its CSR support is in beta: its product is all that is used.
+        warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(
+            crow.to(index),
+            (group * m + col).to(index),
+            w[group, row, col],
+            (g * n, g * m),
+            check_invariants=True,
+        )
+
+
 class EchoStateNetwork:
     """``G`` fixed random reservoirs advanced for ``B`` trials in lock-step.
 
@@ -98,19 +135,39 @@ class EchoStateNetwork:
     ) -> None:
         validate(config)
         check_positive_ints(n_inputs=n_inputs, n_groups=n_groups, batch_size=batch_size)
+        check_float_dtype(dtype, "the sparse recurrent product has no kernel for narrower ones")
         self.config = config
         self.n_inputs, self.n_groups, self.batch_size = n_inputs, n_groups, batch_size
         w_rec, w_in, bias = draw_weights(n_inputs, n_groups, config, seed)
         # Copies, so that no reservoir can alter the cached draw that others share.
-        self.w_rec = w_rec.to(dtype=dtype, device=device, copy=True)
         self.w_in = w_in.to(dtype=dtype, device=device, copy=True)
         self.bias = bias.to(dtype=dtype, device=device, copy=True)
-        self._h = torch.zeros(n_groups, batch_size, config.n_res, dtype=dtype, device=device)
-        # Each step writes its state into the other of two buffers (the one not read): memory
-        # reused every other step is still in cache, while a fresh 1 MB block per step costs
-        # the step its cache misses (measured: the step's other work ran ~0.1 ms slower).
-        self._buffers = (torch.empty_like(self._h), torch.empty_like(self._h))
-        self._next = 0
+        # W (column form, the transpose of the draw's W^T) of every group, block-diagonal.
+        # Built where the draw is (the CPU): the non-zeros' pattern is read there once.
+        self._w_rec = block_diagonal_csr(w_rec.transpose(1, 2).to(dtype)).to(device)
+        # The states as columns, [G, n_res, B]: the sparse product's layout (see the module).
+        self._h = torch.zeros(n_groups, config.n_res, batch_size, dtype=dtype, device=device)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> EchoStateNetwork:
+        # torch deep-copies no sparse CSR tensor (it has no storage); clone() copies one.
+        new = copy.copy(self)
+        memo[id(self)] = new
+        for name, value in vars(self).items():
+            copied = value.clone() if name == "_w_rec" else copy.deepcopy(value, memo)
+            setattr(new, name, copied)
+        return new
+
+    @property
+    def w_rec(self) -> Tensor:
+        """The recurrent weights ``W^T [G, n_res, n_res]`` (for right-multiplication of row
+        states, as :func:`draw_weights` returns them), dense: a copy made from the sparse form
+        that the step uses."""
+        g, n = self.n_groups, self.config.n_res
+        w, crow = self._w_rec, self._w_rec.crow_indices()
+        row = torch.arange(g * n, device=crow.device).repeat_interleave(crow.diff())
+        w_t = w.values().new_zeros(g, n, n)
+        w_t[row // n, w.col_indices() % n, row % n] = w.values()
+        return w_t
 
     @property
     def n_features(self) -> int:
@@ -118,9 +175,9 @@ class EchoStateNetwork:
 
     @property
     def state(self) -> Tensor:
-        """The reservoir state ``[B, G, n_res]``: a view, valid until the step after next
-        (the reservoir alternates between two buffers); clone it to keep it longer."""
-        return self._h.transpose(0, 1)
+        """The reservoir state ``[B, G, n_res]``: a view of the columns the next step reads
+        (each step makes new ones); clone it to change it."""
+        return self._h.permute(2, 0, 1)
 
     def reset(self) -> None:
         """Zero the state of every trial (episode start)."""
@@ -128,31 +185,41 @@ class EchoStateNetwork:
 
     def step(self, u: Tensor) -> Tensor:
         """One step with inputs ``u [B, G, n_inputs]``; returns the state ``[B, G, n_res]``
-        (see :attr:`state`: it is overwritten by the step after next)."""
+        (see :attr:`state`)."""
         expected = (self.batch_size, self.n_groups, self.n_inputs)
         if tuple(u.shape) != expected:
             raise ValueError(f"u must have shape {list(expected)}, got {list(u.shape)}")
-        pre = self._buffers[self._next]  # never self._h, which the product reads
-        self._next ^= 1
-        # The small input product and the bias first, then the recurrent product accumulates
-        # onto them: no concatenation of [h, u] (a copy of the whole state) per step.
-        torch.baddbmm(self.bias, u.transpose(0, 1).to(self._h.dtype), self.w_in, out=pre)
-        pre.baddbmm_(self._h, self.w_rec)
+        g, n, b = self._h.shape
+        # W h for every group and trial in one sparse product, then W_in u and b added onto
+        # it in place: the columns' layout needs no copy of the state on the way.
+        pre = torch.sparse.mm(self._w_rec, self._h.view(g * n, b)).view(g, n, b)
+        pre.baddbmm_(self.w_in.transpose(1, 2), u.permute(1, 2, 0).to(pre.dtype))
+        h = pre.add_(self.bias.transpose(1, 2)).tanh_()
         a = self.config.leak
-        h = pre.tanh_()
         self._h = h if a == 1.0 else (1 - a) * self._h + a * h
         return self.state
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {"h": self._h.clone()}
+        """The state as ``h [G, B, n_res]`` (the layout of the versions before, whose
+        checkpoints :meth:`load_state_dict` reads)."""
+        return {"h": self._h.transpose(1, 2).clone()}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self._h = state["h"].clone()
+        self._h = state["h"].transpose(1, 2).contiguous()
 
     def multiply_adds_per_step(self) -> int:
-        """Multiply-adds of one :meth:`step` (recurrent plus input products), for benchmarks."""
+        """Multiply-adds of one :meth:`step` (the sparse recurrent product's, one per non-zero
+        weight and trial, plus the dense input product's), for benchmarks."""
+        return self.batch_size * (self._w_rec.values().numel() + self._dense_input_macs())
+
+    def dense_multiply_adds_per_step(self) -> int:
+        """Multiply-adds of one step computed with dense recurrent matrices (every weight,
+        zero or not), for benchmarks that compare with a dense product."""
         n = self.config.n_res
-        return self.n_groups * self.batch_size * n * (n + self.n_inputs)
+        return self.batch_size * (self.n_groups * n * n + self._dense_input_macs())
+
+    def _dense_input_macs(self) -> int:
+        return self.n_groups * self.config.n_res * self.n_inputs
 
 
 def feature_scale(n_features: int, normalize: bool) -> float:
