@@ -88,7 +88,8 @@ def draw_weights(
     bias = (torch.rand(n_groups, 1, n, generator=g, dtype=torch.float64) * 2 - 1) * (
         config.bias_scale
     )
-    # Transposed for right-multiplication of row-vector states [G, B, n].
+    # Transposed, for right-multiplication of row-vector states (the convention of w_rec and
+    # of the readouts' rows; the step itself multiplies columns by W).
     return w.transpose(1, 2).contiguous(), w_in, bias
 
 
@@ -232,8 +233,8 @@ def feature_scale(n_features: int, normalize: bool) -> float:
 def feature_rows(h: Tensor, scale: float = 1.0, out: Tensor | None = None) -> Tensor:
     """Reservoir states ``h [B, G, n_res]`` as the readouts' feature rows ``[B * G, n_res + 1]``:
     ``scale * h`` and a bias column of ones, written into one tensor (no pad, no second copy;
-    the one copy out of the reservoir's ``[G, B]`` layout): ``out`` (contiguous, of that shape)
-    or a new one."""
+    the one copy out of the reservoir's columns ``[G, n_res, B]``): ``out`` (contiguous, of
+    that shape) or a new one."""
     b, g, n = h.shape
     phi = h.new_empty(b * g, n + 1) if out is None else out
     phi[:, n] = 1.0

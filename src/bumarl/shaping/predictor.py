@@ -483,7 +483,7 @@ class RewardPredictor:
     def _next_features(self, x: Tensor) -> Tensor:
         """Advance the reservoir at ``x`` and return its feature rows ``[R, 1, F + 1]``."""
         assert self.reservoir is not None
-        h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's [G, B] layout
+        h = self.reservoir.step(x)  # [B, G, n_res], a view of the reservoir's columns
         # Eager even when compiling: traced into readout_step's loop, the bias column costs
         # inductor a masked load per vector, and the fused step ran slower than the two apart
         # (measured at Table 2.2's sizes).
