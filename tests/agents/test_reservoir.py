@@ -239,6 +239,25 @@ def test_a_deep_copy_steps_alike_and_apart() -> None:
     assert twin.state.data_ptr() != esn.state.data_ptr()
 
 
+def test_a_loaded_state_shares_no_memory_with_the_state_dict() -> None:
+    """A state_dict's h lies in the columns' order; loading it must still copy it."""
+    esn = make()
+    gen = torch.Generator().manual_seed(9)
+    esn.step(torch.randn(4, 2, 3, generator=gen, dtype=F64))
+    saved = esn.state_dict()
+    esn.load_state_dict(saved)
+    kept = esn.state.clone()
+    saved["h"].fill_(7.0)
+    assert torch.equal(esn.state, kept)
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 30), (4, 2, 30), (2, 4, 31)])
+def test_load_state_dict_refuses_another_shape(shape: tuple[int, ...]) -> None:
+    esn = make()
+    with pytest.raises(ValueError, match=r"h must have shape \[G, B, n_res\] = \[2, 4, 30\]"):
+        esn.load_state_dict({"h": torch.zeros(shape, dtype=F64)})
+
+
 def test_state_dict_holds_the_state_as_g_b_n() -> None:
     """The checkpoints' layout, that of the versions before (``[G, B, n_res]``)."""
     esn = make()

@@ -206,7 +206,17 @@ class EchoStateNetwork:
         return {"h": self._h.transpose(1, 2).clone()}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self._h = state["h"].transpose(1, 2).contiguous()
+        """Restore a :meth:`state_dict`'s ``h [G, B, n_res]`` (copied: the state held
+        afterwards shares no memory with ``state``)."""
+        h = state["h"]
+        expected = (self.n_groups, self.batch_size, self.config.n_res)
+        if tuple(h.shape) != expected:
+            raise ValueError(
+                f"h must have shape [G, B, n_res] = {list(expected)}, got {list(h.shape)}"
+            )
+        # A contiguous clone: state_dict's h lies in the columns' order, and contiguous() of
+        # its transpose would return that very tensor.
+        self._h = h.transpose(1, 2).clone(memory_format=torch.contiguous_format)
 
     def multiply_adds_per_step(self) -> int:
         """Multiply-adds of one :meth:`step` (the sparse recurrent product's, one per non-zero
