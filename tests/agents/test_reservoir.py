@@ -259,12 +259,26 @@ def test_load_state_dict_refuses_another_shape(shape: tuple[int, ...]) -> None:
 
 
 def test_state_dict_holds_the_state_as_g_b_n() -> None:
-    """The checkpoints' layout, that of the versions before (``[G, B, n_res]``)."""
+    """The checkpoints' layout, that of the versions before (``[G, B, n_res]``, contiguous)."""
     esn = make()
     esn.step(torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(8), dtype=F64))
     h = esn.state_dict()["h"]
-    assert h.shape == (2, 4, 30)
+    assert h.shape == (2, 4, 30) and h.is_contiguous()
     assert torch.equal(h, esn.state.transpose(0, 1))
+
+
+def test_load_state_dict_converts_to_the_reservoir_dtype() -> None:
+    esn = make()  # float64
+    h = torch.rand(2, 4, 30, generator=torch.Generator().manual_seed(10))  # float32
+    esn.load_state_dict({"h": h})
+    assert esn.state.dtype == F64
+    assert torch.equal(esn.state, h.transpose(0, 1).to(F64))
+
+
+def test_w_rec_on_the_meta_device() -> None:
+    """The dense view is computed where the weights are, without reading a count back."""
+    esn = EchoStateNetwork(3, 2, 4, ReservoirConfig(n_res=30), seed=0, device="meta")
+    assert esn.w_rec.device.type == "meta" and esn.w_rec.shape == (2, 30, 30)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])

@@ -165,7 +165,10 @@ class EchoStateNetwork:
         that the step uses."""
         g, n = self.n_groups, self.config.n_res
         w, crow = self._w_rec, self._w_rec.crow_indices()
-        row = torch.arange(g * n, device=crow.device).repeat_interleave(crow.diff())
+        # output_size: known, so that no count is read back (and the meta device works).
+        row = torch.arange(g * n, device=crow.device).repeat_interleave(
+            crow.diff(), output_size=w.values().numel()
+        )
         w_t = w.values().new_zeros(g, n, n)
         w_t[row // n, w.col_indices() % n, row % n] = w.values()
         return w_t
@@ -203,20 +206,20 @@ class EchoStateNetwork:
     def state_dict(self) -> dict[str, Tensor]:
         """The state as ``h [G, B, n_res]`` (the layout of the versions before, whose
         checkpoints :meth:`load_state_dict` reads)."""
-        return {"h": self._h.transpose(1, 2).clone()}
+        return {"h": self._h.transpose(1, 2).clone(memory_format=torch.contiguous_format)}
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        """Restore a :meth:`state_dict`'s ``h [G, B, n_res]`` (copied: the state held
-        afterwards shares no memory with ``state``)."""
+        """Restore a :meth:`state_dict`'s ``h [G, B, n_res]``, copied (the state held afterwards
+        shares no memory with ``state``) to the reservoir's dtype and device."""
         h = state["h"]
         expected = (self.n_groups, self.batch_size, self.config.n_res)
         if tuple(h.shape) != expected:
             raise ValueError(
                 f"h must have shape [G, B, n_res] = {list(expected)}, got {list(h.shape)}"
             )
-        # A contiguous clone: state_dict's h lies in the columns' order, and contiguous() of
-        # its transpose would return that very tensor.
-        self._h = h.transpose(1, 2).clone(memory_format=torch.contiguous_format)
+        # copy=True: where h already lies in the columns' order, its transpose is contiguous
+        # and would otherwise be that very tensor.
+        self._h = h.transpose(1, 2).to(self._h, memory_format=torch.contiguous_format, copy=True)
 
     def multiply_adds_per_step(self) -> int:
         """Multiply-adds of one :meth:`step` (the sparse recurrent product's, one per non-zero
