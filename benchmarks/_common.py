@@ -25,8 +25,9 @@ a variant of its own (the readout has a step to apply but no previous features).
 
 
 def matmul_rate(batch: int, n_res: int, groups: int, repeats: int = 30) -> float:
-    """Multiply-adds per second of a reservoir-shaped batched GEMM ``[G, B, n] x [G, n, n]``,
-    over ``repeats`` products."""
+    """Multiply-adds per second of a dense batched GEMM of the reservoir's shape ``[G, B, n] x
+    [G, n, n]`` (the reference rate; the reservoir's own product is sparse), over ``repeats``
+    products."""
     h, w = torch.randn(groups, batch, n_res), torch.randn(groups, n_res, n_res)
     for _ in range(3):
         torch.bmm(h, w)

@@ -5,7 +5,8 @@ reward exchange, four reward shapers and four actor-critic learners per trial. R
 agent-steps per second at each batch size, their ratio (target >= 20x), and the fraction of
 this machine's matmul rate that the loop's reservoir products reach (two reservoirs per agent:
 the shaper's and the learner's; their sparse products' multiply-adds, one per non-zero weight,
-:mod:`bumarl.agents.reservoir`), both measured in this run. ``--modes eager compiled`` (the
+:mod:`bumarl.agents.reservoir`; ``fraction_of_matmul_rate_dense`` counts those of the dense
+products they replace), both measured in this run. ``--modes eager compiled`` (the
 default) measures both execution modes of :mod:`bumarl.fusion` in the same run; compilation
 happens in the warm-up episodes and is not timed. ``--repeats`` rounds alternate the batch sizes
 and the fastest round of each batch size counts (interference on a shared machine only adds
@@ -60,12 +61,14 @@ def measure(trials: BallTrials, episodes: int) -> dict[str, float]:
     wall = time.perf_counter() - start
     agent_steps = steps * 4
     # Two reservoirs per agent, the shaper's and the learner's; their counts are for all B.
-    per_step = (
-        trials.shaper.predictor.reservoir.multiply_adds_per_step()
-        + trials.learner.reservoir.multiply_adds_per_step()
-    ) / trials.batch_size
-    macs = per_step * steps
-    return {"agent_steps_per_s": agent_steps / wall, "reservoir_macs_per_s": macs / wall}
+    reservoirs = (trials.shaper.predictor.reservoir, trials.learner.reservoir)
+    macs = sum(r.multiply_adds_per_step() for r in reservoirs) / trials.batch_size * steps
+    dense = sum(r.dense_multiply_adds_per_step() for r in reservoirs) / trials.batch_size * steps
+    return {
+        "agent_steps_per_s": agent_steps / wall,
+        "reservoir_macs_per_s": macs / wall,
+        "dense_reservoir_macs_per_s": dense / wall,
+    }
 
 
 def main() -> None:
@@ -109,6 +112,9 @@ def main() -> None:
             ),
             "fraction_of_matmul_rate": {
                 str(b): round(r["reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
+            },
+            "fraction_of_matmul_rate_dense": {
+                str(b): round(r["dense_reservoir_macs_per_s"] / rate, 3) for b, r in results.items()
             },
         }
     save_result(out, "ball_throughput", args.save)

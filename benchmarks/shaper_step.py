@@ -195,7 +195,7 @@ def main() -> None:
 
     def measure(
         sample_rate: Callable[[], None],
-    ) -> tuple[dict[str, tuple[float, int, dict[str, float]]], float]:
+    ) -> tuple[dict[str, tuple[float, tuple[int, int], dict[str, float]]], float]:
         timings = fastest_of_rounds(runs, args.repeats, cost=lambda t: t[0], between=sample_rate)
         reservoir_s = min(time_reservoir(b, args.n_res, args.steps) for _ in range(args.repeats))
         return timings, reservoir_s
