@@ -108,13 +108,15 @@ def test_echo_state_property_forgets_the_initial_state() -> None:
 def test_step_equals_a_hand_written_update(leak: float) -> None:
     b, gr, k, n = 3, 2, 4, 20
     esn = make(n_inputs=k, n_groups=gr, batch_size=b, n_res=n, leak=leak)
+    # W from the draw itself (its W^T transposed), not from the reservoir's sparse form.
+    w_draw = draw_weights(k, gr, ReservoirConfig(n_res=n, leak=leak), 0)[0].transpose(1, 2)
     gen = torch.Generator().manual_seed(2)
     h = torch.zeros(b, gr, n, dtype=F64)
     for _ in range(4):
         u = torch.randn(b, gr, k, generator=gen, dtype=F64)
         out = esn.step(u)
         for g in range(gr):
-            w = recurrent_matrices(esn)[g]  # [n, n]
+            w = w_draw[g]  # [n, n]
             w_in = esn.w_in[g].T  # [n, k]
             bias = esn.bias[g, 0]  # [n]
             for t in range(b):
@@ -206,6 +208,8 @@ def test_block_diagonal_csr_equals_torch_block_diag() -> None:
     g = torch.Generator().manual_seed(6)
     w = torch.randn(3, 5, 4, generator=g, dtype=F64)
     w = w * (torch.rand(3, 5, 4, generator=g) < 0.4)
+    w[1] = 0.0  # a group without connections
+    w[2, 3] = 0.0  # and a row without
     got = block_diagonal_csr(w)
     assert got.layout == torch.sparse_csr and got.shape == (15, 12)
     assert got.crow_indices().dtype == torch.int32  # what MKL takes without a conversion
@@ -232,6 +236,9 @@ def test_a_deep_copy_steps_alike_and_apart() -> None:
     gen = torch.Generator().manual_seed(7)
     esn.step(torch.randn(4, 2, 3, generator=gen, dtype=F64))
     twin = copy.deepcopy(esn)
+    pairs = [(twin._w_rec.values(), esn._w_rec.values()), (twin._h, esn._h)]
+    pairs += [(getattr(twin, k), getattr(esn, k)) for k in ("w_in", "bias")]
+    assert all(a.data_ptr() != b.data_ptr() for a, b in pairs)  # a copy shares no memory
     u = torch.randn(4, 2, 3, generator=gen, dtype=F64)
     torch.testing.assert_close(twin.step(u), esn.step(u), rtol=0, atol=0)
     twin.step(u)  # the copy moves on alone
