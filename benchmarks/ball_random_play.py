@@ -22,7 +22,7 @@ import torch
 
 from _common import add_save_option, save_result
 from bumarl.envs.ball import BallConfig, BallGame
-from bumarl.experiments.ball import LEFT, BallExperimentConfig
+from bumarl.experiments.ball import LEFT, BallExperimentConfig, initial_policy_scale
 
 
 def random_play(games: int, scale: float, seed: int, advance_ball_per_agent: bool) -> dict:
@@ -46,8 +46,7 @@ def random_play(games: int, scale: float, seed: int, advance_ball_per_agent: boo
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--games", type=int, default=4000)
-    cfg = BallExperimentConfig()  # the learners' initial scale, as the experiment sets it
-    initial = cfg.learner.init_scale * cfg.env.max_speed  # 0.4 * 5 = 2
+    initial = initial_policy_scale(BallExperimentConfig())  # 2, as the experiment sets it
     p.add_argument("--scale", type=float, default=initial, help="the policies' initial scale")
     p.add_argument("--seed", type=int, default=0)
     add_save_option(p, "ball_random_play")

@@ -440,45 +440,32 @@ def _per_row_data(
     model: GaussianDynamicsModel,
     w_wm: Tensor | None = None,
 ) -> list[Tensor]:
-    """:func:`_row_data` of each of ``data``, after checking a per-trial ``w_wm`` ``[E]`` (if
-    given) against the trial count; the count (a read-back) is read once, and only where
-    per-trial data or ``w_wm`` are checked against it."""
+    """Per-row views of shared (``trailing`` dims) or per-trial (one more leading dim) data,
+    cast to the model's dtype and device (a no-op when they already match), for the trials that
+    ``rows`` belong to: per-trial data, and a per-trial ``w_wm`` ``[E]`` (if given), must hold
+    each of them. The trial count (a read-back) is read once, and only where something is
+    per-trial."""
     per_trial_w = w_wm is not None and w_wm.dim() == 1
-    n_trials = (
-        _n_trials(rows) if per_trial_w or any(t.dim() == trailing + 1 for t in data) else None
-    )
+    per_trial = per_trial_w or any(t.dim() == trailing + 1 for t in data)
+    n_trials = int(rows.max()) + 1 if per_trial else 0  # rows run over trials 0..E-1
     if per_trial_w:
-        assert w_wm is not None and n_trials is not None
+        assert w_wm is not None
         _check_per_trial("w_wm", len(w_wm), n_trials)
-    return [_row_data(t, rows, trailing, model, n_trials) for t in data]
-
-
-def _row_data(
-    data: Tensor, rows: Tensor, trailing: int, model: GaussianDynamicsModel, n_trials: int | None
-) -> Tensor:
-    """Per-row view of shared (``trailing`` dims) or per-trial (one more leading dim) data, for
-    the ``n_trials`` trials that ``rows`` belong to (per-trial data must hold each of them;
-    ``n_trials`` is read only for it, :func:`_per_row_data`).
-
-    Cast to the model's dtype and device (a no-op when they already match).
-    """
     weight = model.output_layer.weight
-    data = data.to(dtype=weight.dtype, device=weight.device)
-    if data.dim() == trailing:
-        return data.expand(rows.shape[0], *data.shape)
-    if data.dim() == trailing + 1:
-        assert n_trials is not None
-        _check_per_trial("data", data.shape[0], n_trials)
-        return data[rows]
-    raise ValueError(
-        f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
-        f"got {tuple(data.shape)}"
-    )
-
-
-def _n_trials(rows: Tensor) -> int:
-    """How many trials the model's ``rows`` belong to (one read-back, :func:`_per_row_data`)."""
-    return int(rows.max()) + 1
+    views = []
+    for t in data:
+        t = t.to(dtype=weight.dtype, device=weight.device)
+        if t.dim() == trailing:
+            views.append(t.expand(rows.shape[0], *t.shape))
+        elif t.dim() == trailing + 1:
+            _check_per_trial("data", t.shape[0], n_trials)
+            views.append(t[rows])
+        else:
+            raise ValueError(
+                f"data must have {trailing} (shared) or {trailing + 1} (per trial) dimensions, "
+                f"got {tuple(t.shape)}"
+            )
+    return views
 
 
 def _check_per_trial(name: str, n_given: int, n_trials: int) -> None:

@@ -192,9 +192,12 @@ class ModelTrainer:
         self.n_batches = n // config.batch_size
         n_rows = n_slots * n_trials
         self.rows = torch.arange(n_rows, device=device) % n_trials
-        # Shared data are one "trial" of data that every row indexes.
-        self._data = [t if per_trial else t.unsqueeze(0) for t in (obs, act, next_obs)]
-        self._data_row = self.rows if per_trial else torch.zeros_like(self.rows)
+        self._n = n
+        # The data flattened to rows [(E or 1) * n, dim], once: each minibatch is an
+        # index_select of them (train_epoch). Per-trial data: row r reads its trial's block,
+        # from its offset on; shared data: every row reads the one block (no offsets).
+        self._flat = [t.reshape(-1, t.shape[-1]) for t in (obs, act, next_obs)]
+        self._row_offsets = self.rows * n if per_trial else None
 
         def rng(stream: int) -> TrialRNG:
             return TrialRNG(seed, n_trials, stream, trial_offset)
@@ -216,7 +219,7 @@ class ModelTrainer:
                 bound = 1.0 / math.sqrt(layer.weight.shape[1])
                 uniform_per_trial_(layer.weight, bound, init_rng.generators)
                 uniform_per_trial_(layer.bias, bound, init_rng.generators)
-        self.model.set_normalizer(*(t[self._data_row] if per_trial else t[0] for t in self._data))
+        self.model.set_normalizer(*(t[self.rows] if per_trial else t for t in (obs, act, next_obs)))
         self.optimizer = TAdam(
             self.model.parameters(),
             lr=config.lr,
@@ -255,7 +258,7 @@ class ModelTrainer:
         """
         # Before anything advances the trainer's state (its order generators).
         check_alpha(alpha_rows, self.rows.shape[0], "alpha_rows")
-        b, n_batches, n = self.config.batch_size, self.n_batches, self._data[0].shape[1]
+        b, n_batches, n = self.config.batch_size, self.n_batches, self._n
         perms = torch.stack(
             [torch.randperm(n, generator=g) for g in self._order_rng.generators]
         ).to(self.rows.device)
@@ -266,12 +269,13 @@ class ModelTrainer:
         # row gather makes the one copy of the epoch's order; offsets are added in place.
         flat = perms[:, : n_batches * b].view(self.n_trials, n_batches, b).transpose(0, 1)
         flat = flat[:, self.rows]
-        if self._data[0].shape[0] > 1:  # per-trial data: each row reads its trial's rows
-            flat += self._data_row[None, :, None] * n
+        if self._row_offsets is not None:
+            flat += self._row_offsets[None, :, None]
         flat = flat.view(n_batches, -1)
-        data = [t.reshape(-1, t.shape[-1]) for t in self._data]  # views of contiguous data
         for j in range(n_batches):
-            obs, act, next_obs = (t.index_select(0, flat[j]).view(n_rows, b, -1) for t in data)
+            obs, act, next_obs = (
+                t.index_select(0, flat[j]).view(n_rows, b, -1) for t in self._flat
+            )
             # Unchecked: the batches are valid by construction, and each check would read a
             # tensor back from the device; the epoch's statistics are checked once below.
             loss, l = training_loss(  # noqa: E741

@@ -164,6 +164,12 @@ def shaper_inputs(cfg: BallExperimentConfig) -> int:
     return BallGame.obs_dim + (BallGame.act_dim if cfg.shaper.use_action else 0)
 
 
+def initial_policy_scale(cfg: BallExperimentConfig) -> float:
+    """The learners' initial policy scale: ``init_scale`` times their action scale, the game's
+    ``max_speed`` (0.4 * 5 = 2 in the presets)."""
+    return cfg.learner.init_scale * cfg.env.max_speed
+
+
 def check_reservoir_draws(cfg: BallExperimentConfig) -> None:
     """Draw the run's reservoirs as :class:`BallTrials` will (cached, so the run reuses the
     draws) and raise ConfigError, naming the config, for a draw that is no reservoir."""
@@ -761,10 +767,9 @@ class BallExperiment:
     ) -> list[Path]:
         fig_dir = out / "figures"
         episodes, interests = tables
-        init = cfg.learner.init_scale * cfg.env.max_speed
         return [
             figs.learning_curves(episodes, fig_dir / "learning_curves.png"),
-            figs.policy_scales(episodes, fig_dir / "policy_scales.png", init),
+            figs.policy_scales(episodes, fig_dir / "policy_scales.png", initial_policy_scale(cfg)),
             figs.interest_matrices(interests, fig_dir / "interests.png"),
         ]
 
